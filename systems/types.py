@@ -1,0 +1,206 @@
+"""Value types that travel on the diagram's abstract ports.
+
+Every stage of lapclip passes one of these dataclasses to the next. They are plain data (numpy arrays,
+Drake math types) so each stage can be unit-tested by building a value by hand, fixing it on an input
+port, and reading the output.
+
+Conventions (architecture.md): SI units (metres, radians, seconds); monogram frame names (``X_WC`` is
+the pose of the camera frame C in the world W). Shapes stay fixed when something is missing: arrays
+are NaN-filled and a ``reason`` string says why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+# Class ids (architecture.md "Classes").
+BACKGROUND = 0
+TARGET_DUCT = 1
+TARGET_ARTERY = 2
+GALLBLADDER = 3
+FAT = 4
+DUCT_OTHER = 5
+ARTERY_OTHER = 6
+NUM_CLASSES = 7
+CLASS_NAMES = ("background", "target_duct", "target_artery", "gallbladder", "fat", "duct_other",
+               "artery_other")
+
+# The two vessels, in the order their targets appear everywhere (duct first, as label 1).
+VESSELS = ("cystic_duct", "cystic_artery")
+VESSEL_TARGET_LABEL = {"cystic_duct": TARGET_DUCT, "cystic_artery": TARGET_ARTERY}
+TARGETS_PER_VESSEL = 3
+
+
+def to_three_labels(labels: np.ndarray) -> np.ndarray:
+    """Map 7-class labels onto the 3-label view of phantom/real data (0 background, 1 duct, 2 artery)."""
+    labels = np.asarray(labels)
+    out = np.zeros_like(labels)
+    out[labels == TARGET_DUCT] = TARGET_DUCT
+    out[labels == TARGET_ARTERY] = TARGET_ARTERY
+    return out
+
+
+@dataclass
+class Cloud:
+    """A (usually preprocessed) point cloud in the camera frame C.
+
+    Attributes:
+        points: (N, 3) float32, metres, frame C.
+        X_WC: camera pose in the world.
+        time: capture time, seconds (simulation or wall clock).
+        labels: (N,) uint8 ground-truth labels where known (simulation), else None.
+        capture_id: counts captures from 0; -1 when nothing was captured yet.
+        reason: empty when the cloud is usable, else why not (e.g. "camera returned no points").
+    """
+
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    X_WC: RigidTransform = field(default_factory=RigidTransform)
+    time: float = 0.0
+    labels: np.ndarray | None = None
+    capture_id: int = -1
+    reason: str = "no capture yet"
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason and len(self.points) > 0
+
+
+@dataclass
+class Segmentation:
+    """Per-point result of the segmenter, in the camera frame C.
+
+    Attributes:
+        points: (N, 3) float32, metres, frame C (the segmenter's input cloud).
+        labels: (N,) uint8 in {0, 1, 2} (background, target duct, target artery).
+        scores: (N, 3) float32 per-class probabilities of the merged 3-way scores.
+        X_WC: camera pose the cloud was captured from.
+        model_id: which network/weights produced it.
+        elapsed_s: inference wall time.
+        capture_id: the Cloud it came from.
+        reason: empty when segmented, else why not ("not segmented: ...").
+    """
+
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    labels: np.ndarray = field(default_factory=lambda: np.zeros((0,), np.uint8))
+    scores: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    X_WC: RigidTransform = field(default_factory=RigidTransform)
+    model_id: str = ""
+    elapsed_s: float = 0.0
+    capture_id: int = -1
+    reason: str = "not segmented yet"
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason
+
+
+@dataclass
+class ClipTarget:
+    """One clip target on a vessel, with the full clip pose.
+
+    Attributes:
+        vessel: "cystic_duct" or "cystic_artery".
+        index: 0, 1, 2 along the vessel from the gallbladder neck.
+        fraction: arc-length fraction of the spline (0.35, 0.5, 0.65 by default).
+        p_W: (3,) target point on the vessel centreline, world frame (NaN when not found).
+        tangent_W: (3,) unit vessel tangent at the target, pointing from the gallbladder neck onwards.
+        X_WT: desired pose of the clip applier tip frame T (architecture.md) at the target.
+        found: False when there is no spline for the vessel.
+        flags: human-readable warnings (e.g. "shaft within 25 deg of the vessel").
+    """
+
+    vessel: str
+    index: int
+    fraction: float
+    p_W: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    tangent_W: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    X_WT: RigidTransform = field(default_factory=RigidTransform)
+    found: bool = False
+    flags: tuple[str, ...] = ()
+
+    def replace(self, **changes) -> "ClipTarget":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class VesselStatus:
+    """What the localizer found for one vessel."""
+
+    vessel: str
+    found: bool = False
+    n_points: int = 0
+    residual_m: float = float("nan")
+    reason: str = "not localized yet"
+
+
+@dataclass
+class Localization:
+    """Output of the spline localizer for one capture.
+
+    Attributes:
+        splines_W / splines_C: vessel name -> fitted spline object (lapclip.systems.localizer.spline.
+            VesselSpline) in the world / camera frame, or None when not found.
+        targets: the 6 clip targets (3 per vessel, duct first), NaN-filled when not found.
+        status: vessel name -> VesselStatus.
+        capture_id: the capture it came from.
+    """
+
+    splines_W: dict = field(default_factory=dict)
+    splines_C: dict = field(default_factory=dict)
+    targets: list[ClipTarget] = field(default_factory=list)
+    status: dict = field(default_factory=dict)
+    capture_id: int = -1
+
+
+# Render labels: SceneGraph perception label of a geometry of class c is CLASS_RENDER_LABEL_OFFSET + c.
+# Any other label (robot bodies, which MultibodyPlant labels with their body index; kEmpty; ...) is
+# background. The offset keeps class ids clear of MultibodyPlant's automatic body-index labels.
+CLASS_RENDER_LABEL_OFFSET = 1000
+
+
+def render_labels_to_classes(label_image: np.ndarray) -> np.ndarray:
+    """Map a label image (int) to class ids (uint8): offset labels become classes, the rest background."""
+    lab = np.asarray(label_image).astype(np.int64) - CLASS_RENDER_LABEL_OFFSET
+    out = np.where((lab >= 0) & (lab < NUM_CLASSES), lab, BACKGROUND)
+    return out.astype(np.uint8)
+
+
+@dataclass
+class Plan:
+    """A planned, verified clip motion, as the operator reviews it and the controller executes it.
+
+    Attributes:
+        plan_id: unique id; the operator approves exactly this id, and any change makes a new id.
+        vessel, index: which clip target it serves.
+        X_WT_target: the clip pose it reaches.
+        t_s: (K,) sample times from 0, seconds.
+        q: (K, 7) joint positions at t_s (rad); the controller interpolates between samples.
+        p_WT: (K, 3) tip positions at t_s (world), for display and tracking.
+        R_WT: (K, 3, 3) tip orientations at t_s.
+        phase: (K,) str phase names at t_s ("approach", "align", "insert", "retract").
+        t_insert_end_s: time at which the tip reaches the target (clip may be closed there).
+        duration_s: total duration (approach + insertion; retraction is a separate plan).
+        ok: passed verification.
+        reason: why it failed verification (empty when ok).
+        verification: figures: max joint-limit margin, max |qdot|/limit, max |qddot|/limit, max RCM error (m),
+            min clearance (m), ...
+    """
+
+    plan_id: str
+    vessel: str
+    index: int
+    X_WT_target: RigidTransform
+    t_s: np.ndarray
+    q: np.ndarray
+    p_WT: np.ndarray
+    R_WT: np.ndarray
+    phase: np.ndarray
+    t_insert_end_s: float
+    duration_s: float
+    ok: bool = False
+    reason: str = "not verified"
+    verification: dict = field(default_factory=dict)
