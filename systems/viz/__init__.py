@@ -1,0 +1,1 @@
+"""Drawing of perception and planning results: class palette, Meshcat drawing functions."""

@@ -1,0 +1,88 @@
+"""Class palette and curve sampling shared by the Meshcat drawing, the MCAP logger and figures.
+
+The palette (RGB in [0, 1], one row per class id of architecture.md "Classes"):
+
+==  ==============  =================  =========
+id  class           colour             hex
+==  ==============  =================  =========
+0   background      grey               #999999
+1   target duct     green              #00cc4d
+2   target artery   red                #e61a1a
+3   gallbladder     blue               #3373e6
+4   fatty tissue    yellow             #ffd94d
+5   duct, other     pale green         #8cd999
+6   artery, other   pale red           #f28c8c
+==  ==============  =================  =========
+
+Any other label (e.g. 255, "unknown") is drawn magenta (``UNKNOWN_COLOR_RGB``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lapclip.systems.types import NUM_CLASSES
+
+# (7, 3) float RGB in [0, 1], indexed by class id.
+CLASS_COLORS_RGB = np.array([
+    [0.60, 0.60, 0.60],   # 0 background
+    [0.00, 0.80, 0.30],   # 1 target duct
+    [0.90, 0.10, 0.10],   # 2 target artery
+    [0.20, 0.45, 0.90],   # 3 gallbladder
+    [1.00, 0.85, 0.30],   # 4 fatty tissue
+    [0.55, 0.85, 0.60],   # 5 cystic duct outside the target region
+    [0.95, 0.55, 0.55],   # 6 cystic artery outside the target region
+], dtype=np.float64)
+assert CLASS_COLORS_RGB.shape == (NUM_CLASSES, 3)
+UNKNOWN_COLOR_RGB = np.array([1.0, 0.0, 1.0])
+# Label written for points whose class is not known (e.g. a real cloud without ground truth).
+UNKNOWN_LABEL = 255
+CLASS_COLORS_HEX = tuple("#%02x%02x%02x" % tuple(int(round(255 * c)) for c in rgb) for rgb in CLASS_COLORS_RGB)
+
+
+def class_colors(labels: np.ndarray) -> np.ndarray:
+    """Per-point colours for class labels.
+
+    Args:
+        labels: (N,) integer class ids.
+    Returns:
+        (N, 3) float64 RGB in [0, 1]; labels outside 0..6 get ``UNKNOWN_COLOR_RGB``.
+    """
+    labels = np.asarray(labels).astype(np.int64).reshape(-1)
+    out = np.tile(UNKNOWN_COLOR_RGB, (len(labels), 1))
+    known = (labels >= 0) & (labels < NUM_CLASSES)
+    out[known] = CLASS_COLORS_RGB[labels[known]]
+    return out
+
+
+def sample_curve(curve, n: int = 100) -> np.ndarray | None:
+    """Sample a vessel curve as a polyline.
+
+    Accepts, in this order: None (returns None); a (K, 3) array (returned as float64, n ignored); an object
+    with ``sample(n)`` or ``points(n)`` returning (n, 3); an object with ``evaluate(s)`` by arc length s (m)
+    and a ``length`` (attribute or method).
+
+    Returns:
+        (K, 3) float64 points in the curve's own frame (metres), or None for a missing curve.
+    Raises:
+        TypeError: for an object that offers none of these.
+    """
+    if curve is None:
+        return None
+    if isinstance(curve, (np.ndarray, list, tuple)):
+        pts = np.asarray(curve, dtype=np.float64)
+    elif hasattr(curve, "sample"):
+        pts = np.asarray(curve.sample(n), dtype=np.float64)
+    elif hasattr(curve, "points"):
+        pts = np.asarray(curve.points(n), dtype=np.float64)
+    elif hasattr(curve, "evaluate") and hasattr(curve, "length"):
+        length = curve.length() if callable(curve.length) else curve.length
+        s_all = np.linspace(0.0, float(length), n)
+        pts = np.asarray(curve.evaluate(s_all), dtype=np.float64)
+        if pts.shape != (n, 3):  # a scalar-only evaluate
+            pts = np.asarray([np.asarray(curve.evaluate(s), dtype=np.float64).reshape(3) for s in s_all])
+    else:
+        raise TypeError(f"cannot sample a curve of type {type(curve).__name__}: "
+                        "expected a (K, 3) array or an object with sample(n), points(n) or evaluate(s)/length")
+    pts = pts.reshape(-1, 3)
+    return pts

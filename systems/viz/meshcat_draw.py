@@ -1,0 +1,121 @@
+"""Drawing perception and planning results on a pydrake Meshcat (pure functions, no Drake systems).
+
+Everything is drawn in the world frame W, in metres. Each function owns the Meshcat subtree at the ``path``
+it is given and replaces what was there, so calling it again with a new result updates the view. The
+colours are the class palette of ``lapclip.systems.viz.common`` (also used by the MCAP log and figures).
+Works headless: a Meshcat created without a browser records everything, and ``meshcat.StaticHtml()``
+exports it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.geometry import Box, Cylinder, Meshcat, Rgba, Sphere
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.perception import BaseField, Fields, PointCloud
+
+from lapclip.systems.types import VESSEL_TARGET_LABEL
+from lapclip.systems.viz.common import CLASS_COLORS_RGB, class_colors, sample_curve
+
+
+def _rgba(rgb, a: float = 1.0) -> Rgba:
+    return Rgba(float(rgb[0]), float(rgb[1]), float(rgb[2]), a)
+
+
+def draw_cloud(meshcat: Meshcat, path: str, points_W: np.ndarray, labels: np.ndarray | None = None,
+               *, point_size: float = 0.002) -> None:
+    """Draw a point cloud coloured by class.
+
+    Args:
+        points_W: (N, 3) metres, world frame (transform camera-frame points with X_WC first).
+        labels: (N,) class ids (palette of viz.common); None draws every point grey (background colour).
+        point_size: metres.
+    Raises:
+        ValueError: points not (N, 3), or labels of another length.
+    """
+    points_W = np.asarray(points_W, dtype=np.float32)
+    if points_W.ndim != 2 or points_W.shape[1] != 3:
+        raise ValueError(f"points_W must be (N, 3), got shape {points_W.shape}")
+    n = len(points_W)
+    if labels is None:
+        labels = np.zeros(n, np.uint8)
+    labels = np.asarray(labels).reshape(-1)
+    if len(labels) != n:
+        raise ValueError(f"{n} points but {len(labels)} labels")
+    cloud = PointCloud(n, Fields(BaseField.kXYZs | BaseField.kRGBs))
+    cloud.mutable_xyzs()[:] = points_W.T
+    cloud.mutable_rgbs()[:] = np.round(255 * class_colors(labels)).astype(np.uint8).T
+    meshcat.SetObject(path, cloud, point_size=point_size)
+
+
+def draw_splines(meshcat: Meshcat, path: str, splines_W: dict, *, n: int = 100, line_width: float = 4.0) -> None:
+    """Draw vessel splines as polylines at ``path/<vessel>``, in the vessel's target-class colour.
+
+    Args:
+        splines_W: vessel name -> spline in W (anything ``viz.common.sample_curve`` accepts: a VesselSpline,
+            an object with sample(n)/points(n), or a (K, 3) array), or None for a vessel without a spline
+            (its drawing is deleted).
+        n: samples per spline.
+    """
+    for vessel, spline in splines_W.items():
+        pts = sample_curve(spline, n)
+        sub = f"{path}/{vessel}"
+        if pts is None or len(pts) < 2 or not np.all(np.isfinite(pts)):
+            meshcat.Delete(sub)
+            continue
+        rgb = CLASS_COLORS_RGB[VESSEL_TARGET_LABEL.get(vessel, 0)]
+        meshcat.SetLine(sub, np.asfortranarray(pts.T), line_width, _rgba(rgb))
+
+
+def draw_triad(meshcat: Meshcat, path: str, X_WF: RigidTransform, *, length: float = 0.015,
+               radius: float = 0.0006, opacity: float = 1.0) -> None:
+    """Draw the axes of frame F at X_WF: x red, y green, z blue cylinders of ``length`` (m)."""
+    meshcat.SetTransform(path, X_WF)
+    axes = {"x": (RollPitchYaw(0, np.pi / 2, 0), [length / 2, 0, 0], (1, 0, 0)),
+            "y": (RollPitchYaw(np.pi / 2, 0, 0), [0, length / 2, 0], (0, 1, 0)),
+            "z": (RollPitchYaw(0, 0, 0), [0, 0, length / 2], (0, 0, 1))}
+    for name, (rpy, offset, rgb) in axes.items():
+        meshcat.SetObject(f"{path}/{name}-axis", Cylinder(radius, length), _rgba(rgb, opacity))
+        meshcat.SetTransform(f"{path}/{name}-axis", RigidTransform(rpy, offset))
+
+
+def draw_targets(meshcat: Meshcat, path: str, targets: list, *, length: float = 0.015) -> None:
+    """Draw clip targets (types.ClipTarget) at ``path/<vessel>/<index>``: a triad at X_WT and a 2 mm sphere
+    at p_W. Targets not found are deleted from the view."""
+    for target in targets:
+        sub = f"{path}/{target.vessel}/{target.index}"
+        p = np.asarray(target.p_W, dtype=float)
+        if not target.found or not np.all(np.isfinite(p)):
+            meshcat.Delete(sub)
+            continue
+        draw_triad(meshcat, f"{sub}/X_WT", target.X_WT, length=length)
+        meshcat.SetObject(f"{sub}/point", Sphere(0.002), Rgba(1.0, 0.6, 0.0, 0.9))
+        meshcat.SetTransform(f"{sub}/point", RigidTransform(p))
+
+
+def draw_plan(meshcat: Meshcat, plan, path: str = "/lapclip/plan", *, line_width: float = 3.0) -> None:
+    """Draw a types.Plan: the tip path p_WT as a polyline (green when verified ok, red otherwise) at
+    ``path/tip_path`` and the target pose X_WT_target as a triad at ``path/X_WT_target``."""
+    pts = np.asarray(plan.p_WT, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) >= 2:
+        rgb = (0.1, 0.9, 0.2) if plan.ok else (1.0, 0.1, 0.1)
+        meshcat.SetLine(f"{path}/tip_path", np.asfortranarray(pts.T), line_width, _rgba(rgb))
+    else:
+        meshcat.Delete(f"{path}/tip_path")
+    draw_triad(meshcat, f"{path}/X_WT_target", plan.X_WT_target, length=0.02)
+
+
+def draw_clip(meshcat: Meshcat, path: str, X_WT: RigidTransform, *, size=(0.009, 0.0015, 0.002)) -> None:
+    """Draw a closed clip as a box at X_WT: ``size`` (m) along T's x (across the vessel), y, z."""
+    meshcat.SetObject(path, Box(*size), Rgba(0.75, 0.75, 0.8, 1.0))
+    meshcat.SetTransform(path, X_WT)
+
+
+def static_html_commands(html: str) -> list[bytes]:
+    """The Meshcat commands embedded in ``meshcat.StaticHtml()`` (msgpack bytes, one per command), e.g. to
+    check that a path was drawn: ``any(b"/lapclip/cloud" in c for c in static_html_commands(html))``."""
+    import base64
+    import re
+
+    return [base64.b64decode(m) for m in re.findall(r'data:application/octet-binary;base64,([A-Za-z0-9+/=]+)', html)]
