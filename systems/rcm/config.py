@@ -1,0 +1,116 @@
+"""Configs of the RCM stage (nested by the lead as Scenario.planner and Scenario.controller).
+
+Plain dataclasses loadable by ``pydrake.common.yaml.yaml_load_typed``. SI units: m, rad, s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class QpConfig:
+    """Weights and settings of the RCM diff-IK QP (systems/rcm/qp.py)."""
+
+    # Diagonal weight of the tip twist rows [wx, wy, wz, vx, vy, vz]; rotation rows in (rad/s)^-2,
+    # translation rows in (m/s)^-2 scaled so 1 mm/s counts like ~0.1 rad/s.
+    task_weight: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 100.0, 100.0, 100.0])
+    # Damping on |v|^2 (keeps the problem strictly convex near singularities).
+    eps: float = 1e-6
+    # Weight of the joint-centring (null-space) term, relative to the task.
+    centring_weight: float = 1e-3
+    # Gain (1/s) of the centring velocity k_c (q_nominal - q).
+    centring_gain: float = 2.0
+    # Fraction of the lateral RCM error removed per control step (0..1].
+    rcm_gain: float = 0.2
+    # OSQP absolute / relative tolerances and iteration cap.
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    max_iter: int = 200
+
+
+@dataclass
+class PtsdLimitsConfig:
+    """Limits on the ptsd task space about the trocar (rad, m)."""
+
+    # Largest |pan| and |tilt| (rad): the shaft's cone about the trocar axis R_z.
+    pan_max: float = 1.0
+    tilt_max: float = 1.0
+    # Tip depth range beyond the trocar point (m).
+    depth_min: float = 0.0
+    depth_max: float = 0.30
+
+
+@dataclass
+class PlannerConfig:
+    """Clip motion planning: phases, interpolation, time scaling and verification."""
+
+    # Depth offset of the waypoint before insertion (m): the paper's 2.3 cm (the jaw length); the
+    # approach ends here, the spin alignment happens here, insertion starts from here.
+    standoff_m: float = 0.023
+    # Path sampling: at most this tip travel (m) and this rotation (rad) between joint waypoints.
+    path_step_m: float = 0.01
+    path_step_rad: float = 0.1
+    # Iterations of diff-IK per path sample, and the convergence tolerances (m, rad).
+    ik_iterations: int = 30
+    ik_tol_m: float = 2e-5
+    ik_tol_rad: float = 2e-4
+    # Joint centring in the planning IK (first two iterations of each sample): weight and gain (per
+    # iteration) towards the middle of the joint range; resolves the redundant DoF away from limits.
+    ik_centring_weight: float = 1e-3
+    ik_centring_gain: float = 0.05
+    # Fraction of the Panda's joint velocity / acceleration limits given to toppra.
+    velocity_margin: float = 0.8
+    acceleration_margin: float = 0.8
+    # Tip speed limit (m/s) anywhere, and near tissue (within near_tissue_m of the target).
+    tip_speed_max: float = 0.05
+    tip_speed_near_tissue: float = 0.01
+    near_tissue_m: float = 0.03
+    # Angular speed limit (rad/s) of the ptsd rotations (pan, tilt, spin), largest of the three.
+    tip_angular_speed_max: float = 0.5
+    # toppra grid points per phase.
+    toppra_gridpoints: int = 40
+    # Sample period (s) of the stored plan (the controller interpolates between samples).
+    sample_dt: float = 0.01
+    # Verification: max RCM error (m), min shaft clearance from the scene (m), limit on the tip error
+    # of the joint path against the ptsd path (m), a margin kept from the joint limits (rad).
+    max_rcm_error_m: float = 0.5e-3
+    min_clearance_m: float = 0.0
+    max_path_error_m: float = 0.3e-3
+    joint_limit_margin_rad: float = 0.01
+    # Every n-th plan sample is checked with the (possibly slow) scene_query callback.
+    clearance_every: int = 5
+    # Retraction: depth (m) of the tip beyond the trocar at the end of a retraction.
+    retract_depth_m: float = 0.05
+    # Rejection: the start pose must already pass the shaft through the trocar within this (m).
+    max_start_rcm_error_m: float = 1e-3
+    # Largest misalignment (rad) between the target's z axis and the shaft through the trocar.
+    max_target_misalignment_rad: float = 0.05
+    # ptsd limits.
+    limits: PtsdLimitsConfig = field(default_factory=PtsdLimitsConfig)
+    qp: QpConfig = field(default_factory=QpConfig)
+
+
+@dataclass
+class ControllerConfig:
+    """RcmController (1 kHz tracking of a plan's tip trajectory with the RCM QP)."""
+
+    # Control period (s).
+    period_s: float = 1e-3
+    # Proportional gains (1/s) on the tip position and rotation error.
+    kp_position: float = 20.0
+    kp_rotation: float = 20.0
+    # Hold (fault) when the RCM error of the commanded configuration exceeds this (m).
+    max_rcm_error_m: float = 1e-3
+    # Hold when |q_measured - q_commanded| exceeds this on any joint (rad): a jumping state.
+    max_tracking_deviation_rad: float = 0.05
+    # Hold when the measured state has not changed for this many steps while commanding motion.
+    stale_steps: int = 200
+    # A plan is executed only if its first sample is within this of the measured q (rad).
+    max_plan_start_deviation_rad: float = 0.02
+    # The motion counts as done when the plan has ended and the tip is within these (m, rad).
+    done_tol_m: float = 0.2e-3
+    done_tol_rad: float = 5e-3
+    # After the plan's end time, keep converging for at most this long (s) before reporting done.
+    settle_time_s: float = 0.5
+    qp: QpConfig = field(default_factory=QpConfig)

@@ -1,0 +1,328 @@
+"""RcmController: executes approved clip plans at 1 kHz with the RCM diff-IK QP.
+
+The pure logic is :class:`RcmTracker` (``step(memory, t, x, plan)``), unit-tested without a Simulator;
+:class:`RcmController` is the LeafSystem shell around it.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from lapclip.systems.rcm.config import ControllerConfig
+from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error
+from lapclip.systems.rcm.qp import RcmQp
+from lapclip.systems.types import Plan
+
+log = logging.getLogger(__name__)
+
+IDLE, EXECUTING, DONE, HOLD, FAULT = "idle", "executing", "done", "hold", "fault"
+
+
+@dataclass
+class ControllerMemory:
+    """The controller's state (abstract state of RcmController).
+
+    Attributes:
+        initialized: q_cmd has been latched from the measured state.
+        q_cmd: (7,) commanded joint positions (rad).
+        mode: idle | executing | done | hold | fault.
+        plan: the plan being (or last) executed; shared, never modified (plans are immutable).
+        plan_id: its id ("" when none).
+        t_start: simulation time at which it started (s).
+        done_plan_id: id of the last plan that finished.
+        refused_plan_id: id of the last plan refused (not ok, wrong start, ...), so it is reported once.
+        reason: why the controller holds or refused (empty when all is well).
+        phase: current plan phase ("" when none).
+        progress: fraction of the plan's duration elapsed (0..1).
+        rcm_error_m, tracking_error_m, tracking_error_rad: at the last step (commanded configuration).
+        solver: last QP status.
+        q_meas_last: (7,) last measured q (stale detection); stale_count: unchanged steps.
+    """
+
+    initialized: bool = False
+    q_cmd: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    mode: str = IDLE
+    plan: Plan | None = None
+    plan_id: str = ""
+    t_start: float = 0.0
+    done_plan_id: str = ""
+    refused_plan_id: str = ""
+    reason: str = ""
+    phase: str = ""
+    progress: float = 0.0
+    rcm_error_m: float = float("nan")
+    tracking_error_m: float = float("nan")
+    tracking_error_rad: float = float("nan")
+    solver: str = "not run"
+    q_meas_last: np.ndarray = field(default_factory=lambda: np.full(7, np.nan))
+    stale_count: int = 0
+
+    def __deepcopy__(self, memo):
+        # Drake clones abstract state often; share the (immutable) plan, copy the small fields.
+        new = copy.copy(self)
+        new.q_cmd = self.q_cmd.copy()
+        new.q_meas_last = self.q_meas_last.copy()
+        return new
+
+    def status(self) -> dict:
+        """The status dict published on the ``status`` port."""
+        return {"mode": self.mode, "phase": self.phase or self.mode, "plan_id": self.plan_id,
+                "progress": self.progress, "done": self.mode == DONE, "done_plan_id": self.done_plan_id,
+                "rcm_error_m": self.rcm_error_m, "tracking_error_m": self.tracking_error_m,
+                "tracking_error_rad": self.tracking_error_rad, "solver": self.solver,
+                "reason": self.reason}
+
+
+def plan_reference(plan: Plan, tau: float):
+    """Reference at plan time tau (s): (q_ref (7,), p_ref (3,), R_ref (3, 3), V_ff (6,) [w; v] in W,
+    phase). Linear interpolation between samples; the feed-forward twist is the sample-to-sample
+    twist; beyond the end the last sample with zero twist."""
+    t_s = plan.t_s
+    K = len(t_s)
+    if tau >= t_s[-1]:
+        return plan.q[-1], plan.p_WT[-1], plan.R_WT[-1], np.zeros(6), plan.phase[-1]
+    k = max(0, min(int(np.searchsorted(t_s, tau, side="right")) - 1, K - 2))
+    h = t_s[k + 1] - t_s[k]
+    a = (tau - t_s[k]) / h if h > 0 else 0.0
+    w = rotation_error(plan.R_WT[k], plan.R_WT[k + 1])
+    q_ref = plan.q[k] + a * (plan.q[k + 1] - plan.q[k])
+    p_ref = plan.p_WT[k] + a * (plan.p_WT[k + 1] - plan.p_WT[k])
+    R_ref = _exp_so3(a * w) @ plan.R_WT[k]
+    V_ff = np.concatenate((w / h, (plan.p_WT[k + 1] - plan.p_WT[k]) / h)) if h > 0 else np.zeros(6)
+    return q_ref, p_ref, R_ref, V_ff, plan.phase[k]
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+
+
+class RcmTracker:
+    """Pure controller logic: one 1 kHz step of plan execution with the RCM QP.
+
+    Args:
+        plant: the controller's own finalized Panda + tool MultibodyPlant.
+        p_WC: (3,) trocar point in W (m).
+        config: ControllerConfig.
+        limits: PandaLimits-like (q_min, q_max, v_max arrays).
+    """
+
+    def __init__(self, plant, p_WC, config: ControllerConfig | None = None, limits=None):
+        if limits is None:
+            from lapclip.models.robot import PandaLimits
+            limits = PandaLimits()
+        self.config = c = config or ControllerConfig()
+        self.limits = limits
+        self.kin = RcmKinematics(plant, p_WC)
+        self.v_max = np.asarray(limits.v_max, float)
+        q = c.qp
+        self.qp = RcmQp(limits.q_min, limits.q_max, limits.v_max, dt=c.period_s, task_weight=q.task_weight,
+                        eps=q.eps, centring_weight=q.centring_weight, centring_gain=q.centring_gain,
+                        rcm_gain=q.rcm_gain, eps_abs=q.eps_abs, eps_rel=q.eps_rel, max_iter=q.max_iter)
+
+    # -------------------------------------------------------------------------------------------------
+    def _hold(self, m: ControllerMemory, mode: str, reason: str) -> ControllerMemory:
+        if m.mode == EXECUTING or mode == FAULT:
+            log.warning("RcmController holds: %s", reason)
+        m.mode = mode
+        m.reason = reason
+        return m
+
+    def _accept(self, m: ControllerMemory, t: float, q_meas: np.ndarray, plan) -> ControllerMemory:
+        """Start ``plan`` if it may be executed, else record why not."""
+        if not isinstance(plan, Plan):
+            m.refused_plan_id = "?"
+            return self._hold(m, m.mode if m.mode != EXECUTING else HOLD,
+                              f"plan input is a {type(plan).__name__}, not a Plan")
+        why = ""
+        if not plan.ok:
+            why = f"plan {plan.plan_id} is not verified: {plan.reason}"
+        elif len(plan.t_s) < 2 or plan.q.shape != (len(plan.t_s), 7):
+            why = f"plan {plan.plan_id} has no trajectory"
+        elif not np.all(np.isfinite(plan.q)):
+            why = f"plan {plan.plan_id} has NaN joint positions"
+        else:
+            dev = float(np.max(np.abs(plan.q[0] - q_meas)))
+            if dev > self.config.max_plan_start_deviation_rad:
+                why = (f"plan {plan.plan_id} starts {np.degrees(dev):.1f} deg from the measured "
+                       f"configuration (max {np.degrees(self.config.max_plan_start_deviation_rad):.1f} deg)")
+        if why:
+            m.refused_plan_id = plan.plan_id
+            m.reason = why
+            return m
+        m.plan = plan
+        m.plan_id = plan.plan_id
+        m.t_start = t
+        m.mode = EXECUTING
+        m.reason = ""
+        m.progress = 0.0
+        m.stale_count = 0
+        return m
+
+    def step(self, m: ControllerMemory, t: float, x: np.ndarray, plan) -> ControllerMemory:
+        """Advance the memory ``m`` (modified in place and returned) by one period.
+
+        Args:
+            m: controller memory.
+            t: time (s).
+            x: (14,) measured state [q; v].
+            plan: the plan input's value: an approved Plan, or None (hold / abort).
+        """
+        c = self.config
+        x = np.asarray(x, float)
+        q_meas = x[:7]
+        if x.shape != (14,) or not np.all(np.isfinite(x)):
+            return self._hold(m, FAULT if m.mode == EXECUTING else HOLD,
+                              "measured state is not 14 finite numbers: holding")
+        if not m.initialized:
+            m.q_cmd = q_meas.copy()
+            m.initialized = True
+        # Stale / jumping measured state (checked against the last command).
+        dev = float(np.max(np.abs(q_meas - m.q_cmd)))
+        if m.mode == EXECUTING:
+            if dev > c.max_tracking_deviation_rad:
+                j = int(np.argmax(np.abs(q_meas - m.q_cmd)))
+                m.q_meas_last = q_meas.copy()
+                return self._hold(m, FAULT, f"measured state jumped: panda_joint{j + 1} "
+                                            f"{np.degrees(dev):.1f} deg from the command")
+            if np.array_equal(q_meas, m.q_meas_last):
+                m.stale_count += 1
+            else:
+                m.stale_count = 0
+            m.q_meas_last = q_meas.copy()
+            if m.stale_count > c.stale_steps:
+                return self._hold(m, FAULT, f"measured state stale for {m.stale_count} steps")
+        else:
+            m.q_meas_last = q_meas.copy()
+        # Plan selection: None means hold (abort a running plan); a new id starts when not executing.
+        if plan is None:
+            if m.mode == EXECUTING:
+                m.plan = None
+                return self._hold(m, HOLD, f"plan {m.plan_id} withdrawn: holding")
+            return m
+        plan_id = getattr(plan, "plan_id", None)
+        if m.mode != EXECUTING:
+            if plan_id not in (m.plan_id, m.done_plan_id, m.refused_plan_id):
+                m = self._accept(m, t, q_meas, plan)
+            if m.mode != EXECUTING:
+                return m
+        elif plan_id != m.plan_id:
+            m.reason = f"plan {plan_id} waits: {m.plan_id} is executing"
+        return self._track(m, t)
+
+    def _track(self, m: ControllerMemory, t: float) -> ControllerMemory:
+        c = self.config
+        plan = m.plan
+        tau = t - m.t_start
+        q_ref, p_ref, R_ref, V_ff, phase = plan_reference(plan, tau)
+        st = self.kin.evaluate(m.q_cmd)
+        m.rcm_error_m = st.rcm_error
+        e_p = p_ref - st.p_WT
+        e_R = rotation_error(st.R_WT, R_ref)
+        m.tracking_error_m = float(np.linalg.norm(e_p))
+        m.tracking_error_rad = float(np.linalg.norm(e_R))
+        m.phase = str(phase)
+        m.progress = float(min(1.0, tau / plan.duration_s)) if plan.duration_s > 0 else 1.0
+        if st.rcm_error > c.max_rcm_error_m:
+            return self._hold(m, FAULT, f"RCM error {st.rcm_error * 1e3:.2f} mm > "
+                                        f"{c.max_rcm_error_m * 1e3:.2f} mm: holding")
+        V = V_ff.copy()
+        V[:3] += c.kp_rotation * e_R
+        V[3:] += c.kp_position * e_p
+        v, status = self.qp.solve(st.J_T, V, st.J_P, st.B, st.e_W, m.q_cmd, q_nominal=q_ref)
+        m.solver = status
+        if v is None:
+            return self._hold(m, FAULT, f"QP failed ({status}): holding")
+        v = np.clip(v, -self.v_max, self.v_max)          # never a jump beyond v_max * dt
+        m.q_cmd = m.q_cmd + v * c.period_s
+        if tau >= plan.duration_s:
+            settled = m.tracking_error_m <= c.done_tol_m and m.tracking_error_rad <= c.done_tol_rad
+            if settled or tau >= plan.duration_s + c.settle_time_s:
+                m.mode = DONE
+                m.done_plan_id = plan.plan_id
+                m.reason = "" if settled else (f"settle time over with tip error "
+                                               f"{m.tracking_error_m * 1e3:.2f} mm")
+        return m
+
+
+class RcmController(LeafSystem):
+    """Executes approved clip plans at 1 kHz: tip tracking through the trocar with the RCM QP.
+
+    .. pydrake_system::
+
+        name: RcmController
+        input_ports:
+        - panda.state_estimated
+        - plan
+        output_ports:
+        - panda.position
+        - status
+
+    - ``panda.state_estimated``: (14,) measured [q; v] (rad, rad/s).
+    - ``plan``: abstract; a :class:`lapclip.systems.types.Plan` approved by the operator gate, or None
+      (hold; a running plan is aborted). A plan is executed once per plan_id, only when ``ok`` is True
+      and its first sample matches the measured configuration.
+    - ``panda.position``: (7,) commanded joint positions (rad), latched from the measured state at
+      initialization, then ``q_cmd += v dt`` with |v| <= v_max.
+    - ``status``: abstract dict (mode, phase, plan_id, progress, done, done_plan_id, rcm_error_m,
+      tracking_error_m, tracking_error_rad, solver, reason).
+
+    On a QP failure, a stale or jumping measured state or an RCM error above the threshold it holds the
+    last command and reports why (mode "fault"); a new plan id is needed to move again.
+
+    Args:
+        plant: the controller's own finalized Panda + tool MultibodyPlant (not the simulation plant).
+        p_WC: (3,) trocar point in W.
+        config: ControllerConfig.
+        limits: PandaLimits-like.
+    """
+
+    def __init__(self, plant, p_WC, config: ControllerConfig | None = None, limits=None):
+        super().__init__()
+        self.tracker = RcmTracker(plant, p_WC, config, limits)
+        c = self.tracker.config
+        self._state_port = self.DeclareVectorInputPort(name="panda.state_estimated", size=14)
+        self._plan_port = self.DeclareAbstractInputPort(name="plan", model_value=AbstractValue.Make(None))
+        self._mem_index = self.DeclareAbstractState(AbstractValue.Make(ControllerMemory()))
+        self.DeclareVectorOutputPort(name="panda.position", size=7, calc=self._calc_position,
+                                     prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
+        self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make({}),
+                                       calc=self._calc_status,
+                                       prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=c.period_s, offset_sec=0.0,
+                                                    update=self._update)
+
+    def _plan_value(self, context):
+        if not self._plan_port.HasValue(context):
+            return None
+        return self._plan_port.Eval(context)
+
+    def _initialize(self, context, state):
+        m = copy.deepcopy(context.get_abstract_state(self._mem_index).get_value())
+        x = self._state_port.Eval(context)
+        if np.all(np.isfinite(x)):
+            m.q_cmd = np.array(x[:7], float)
+            m.q_meas_last = m.q_cmd.copy()
+            m.initialized = True
+        state.get_mutable_abstract_state(self._mem_index).set_value(m)
+
+    def _update(self, context, state):
+        m = state.get_mutable_abstract_state(self._mem_index).get_mutable_value()
+        self.tracker.step(m, context.get_time(), self._state_port.Eval(context), self._plan_value(context))
+
+    def _calc_position(self, context, output):
+        output.SetFromVector(context.get_abstract_state(self._mem_index).get_value().q_cmd)
+
+    def _calc_status(self, context, output):
+        output.set_value(context.get_abstract_state(self._mem_index).get_value().status())

@@ -1,0 +1,437 @@
+"""Clip motion planning through the trocar: ptsd path -> joint path (RCM diff-IK) -> toppra -> verification.
+
+A clip motion has three phases (seed paper): approach (pan/tilt onto the target's line through the
+trocar, depth to the waypoint ``standoff_m`` = 2.3 cm short of the target), align (spin about the shaft
+at the waypoint, so the jaws straddle the vessel before insertion), insert (along the shaft to the
+target). Each phase is a straight line in ptsd space, so every intermediate pose respects the RCM; it is
+mapped to joint space by iterating the same QP as the controller, time-parameterized with toppra (start
+and end at rest, joint velocity/acceleration limits with a margin, a tip speed limit that is lower near
+tissue), and then verified by sampling against the true limits, the RCM tolerance and the scene
+clearance. A plan that fails has ``ok=False`` and the reason; the controller refuses it.
+
+Bad input never raises: it gives a Plan with ``ok=False`` and a one-line reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+from typing import Callable
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+from lapclip.systems.rcm.config import PlannerConfig
+from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error
+from lapclip.systems.rcm.ptsd import PtsdLimits, pose_to_ptsd, ptsd_to_pose, rot_z, wrap_angle
+from lapclip.systems.rcm.qp import RcmQp
+from lapclip.systems.types import Plan
+
+log = logging.getLogger(__name__)
+
+SceneQuery = Callable[[np.ndarray], float]
+
+
+def ptsd_limits_from_config(config: PlannerConfig) -> PtsdLimits:
+    """PtsdLimits (spin unlimited: joint 7's limits are checked on the joint path)."""
+    lim = config.limits
+    return PtsdLimits(pan_min=-lim.pan_max, pan_max=lim.pan_max, tilt_min=-lim.tilt_max,
+                      tilt_max=lim.tilt_max, spin_min=-np.inf, spin_max=np.inf,
+                      depth_min=lim.depth_min, depth_max=lim.depth_max)
+
+
+def failed_plan(reason: str, X_WT_target=None, vessel: str = "", index: int = -1,
+                plan_id: str = "") -> Plan:
+    """An empty Plan with ok=False (shapes: t_s (0,), q (0, 7), p_WT (0, 3), R_WT (0, 3, 3))."""
+    return Plan(plan_id=plan_id or "rejected", vessel=vessel, index=index,
+                X_WT_target=X_WT_target if isinstance(X_WT_target, RigidTransform) else RigidTransform(),
+                t_s=np.zeros(0), q=np.zeros((0, 7)), p_WT=np.zeros((0, 3)), R_WT=np.zeros((0, 3, 3)),
+                phase=np.zeros(0, dtype=object), t_insert_end_s=float("nan"), duration_s=0.0,
+                ok=False, reason=reason, verification={})
+
+
+class _PathSpeedConstraint:
+    """toppra constraint sdot <= sd_max(s) (a first-order bound written as x = sdot^2 bounds)."""
+
+    def __new__(cls, sd_max_func, dof):
+        from toppra.constraint import LinearConstraint
+
+        class PathSpeed(LinearConstraint):
+            def __init__(self):
+                super().__init__()
+                self.dof = dof
+                self._format_string = "    Path speed limit\n"
+
+            def compute_constraint_params(self, path, gridpoints):
+                sd = np.array([sd_max_func(s) for s in gridpoints])
+                xbound = np.zeros((len(gridpoints), 2))
+                xbound[:, 1] = sd ** 2
+                return None, None, None, None, None, None, xbound
+
+        return PathSpeed()
+
+
+class ClipPlanner:
+    """Plans clip and retraction motions for one arm + trocar.
+
+    Args:
+        plant: finalized MultibodyPlant with the Panda + clip applier only (the controller's own plant).
+        X_WR: RCM / trocar frame R in W (R_z points into the body).
+        config: PlannerConfig.
+        limits: PandaLimits-like object with q_min, q_max, v_max, a_max (7,) arrays.
+    """
+
+    def __init__(self, plant, X_WR: RigidTransform, config: PlannerConfig | None = None, limits=None):
+        if limits is None:
+            from lapclip.models.robot import PandaLimits
+            limits = PandaLimits()
+        self.config = config or PlannerConfig()
+        self.limits = limits
+        self.kin = RcmKinematics(plant, X_WR.translation())
+        self.X_WR = X_WR
+        self.R_WR = X_WR.rotation().matrix()
+        self.p_WR = X_WR.translation().copy()
+        c = self.config
+        # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
+        self.ik_qp = RcmQp(limits.q_min + c.joint_limit_margin_rad, limits.q_max - c.joint_limit_margin_rad,
+                           np.full(7, 0.3), dt=1.0, task_weight=c.qp.task_weight, eps=1e-8,
+                           centring_weight=c.ik_centring_weight, centring_gain=c.ik_centring_gain,
+                           rcm_gain=1.0,
+                           eps_abs=1e-9, eps_rel=1e-9, max_iter=400)
+        self.ptsd_limits = ptsd_limits_from_config(self.config)
+        self._q_centre = 0.5 * (np.asarray(limits.q_min) + np.asarray(limits.q_max))
+
+    # ----------------------------------------------------------------------------------------- helpers
+    def ptsd_of(self, R_WT: np.ndarray, p_WT: np.ndarray, ptsd_ref=None):
+        """(ptsd (4,), shaft misalignment rad) of a tip pose in W."""
+        return pose_to_ptsd(self.R_WR.T @ R_WT, self.R_WR.T @ (np.asarray(p_WT) - self.p_WR),
+                            ptsd_ref=ptsd_ref)
+
+    def pose_of(self, ptsd: np.ndarray):
+        """(R_WT (3, 3), p_WT (3,)) of a ptsd."""
+        R_RT, p_RT = ptsd_to_pose(ptsd)
+        return self.R_WR @ R_RT, self.p_WR + self.R_WR @ p_RT
+
+    def ik_to_pose(self, q: np.ndarray, R_WTd: np.ndarray, p_WTd: np.ndarray):
+        """Iterated RCM diff-IK from q to a tip pose; returns (q, position error m, rotation error rad,
+        RCM error m)."""
+        c = self.config
+        q_mid = self._q_centre
+        for it in range(c.ik_iterations):
+            st = self.kin.evaluate(q)
+            e_R = rotation_error(st.R_WT, R_WTd)
+            e_p = p_WTd - st.p_WT
+            if (np.linalg.norm(e_p) < c.ik_tol_m and np.linalg.norm(e_R) < c.ik_tol_rad
+                    and st.rcm_error < 0.1 * c.ik_tol_m):
+                return q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_R)), st.rcm_error
+            # Centring (null-space use of the redundant DoF) on the first steps, then polish without it.
+            w_c = None if it < 2 else 0.0
+            v, _ = self.ik_qp.solve(st.J_T, np.concatenate((e_R, e_p)), st.J_P, st.B, st.e_W, q,
+                                    q_nominal=q_mid, centring_weight=w_c)
+            if v is None:
+                break
+            q = q + v
+        st = self.kin.evaluate(q)
+        return (q, float(np.linalg.norm(p_WTd - st.p_WT)),
+                float(np.linalg.norm(rotation_error(st.R_WT, R_WTd))), st.rcm_error)
+
+    # ----------------------------------------------------------------------------------------- planning
+    def _validate_start(self, q_start):
+        q_start = np.asarray(q_start, float).reshape(-1)
+        if q_start.shape != (7,) or not np.all(np.isfinite(q_start)):
+            return None, None, "start configuration must be 7 finite joint positions"
+        lim = self.limits
+        if np.any(q_start < lim.q_min) or np.any(q_start > lim.q_max):
+            j = int(np.argmax(np.maximum(lim.q_min - q_start, q_start - lim.q_max)))
+            return None, None, f"start configuration outside the joint limits (panda_joint{j + 1})"
+        st = self.kin.evaluate(q_start)
+        if st.rcm_error > self.config.max_start_rcm_error_m:
+            return None, None, (f"start pose does not pass through the trocar "
+                                f"(RCM error {st.rcm_error * 1e3:.2f} mm)")
+        ptsd0, _ = self.ptsd_of(st.R_WT, st.p_WT)
+        return q_start, ptsd0, ""
+
+    def plan_clip(self, q_start, X_WT_target: RigidTransform, scene_query: SceneQuery | None = None, *,
+                  vessel: str = "", index: int = -1, jaw_symmetric: bool = True) -> Plan:
+        """Approach / align / insert plan from q_start (7,) to the clip pose X_WT_target.
+
+        With ``jaw_symmetric`` the clip pose rotated by pi about T_z (same clip, jaws swapped) is used
+        when it needs less spin. The returned plan's X_WT_target is the pose actually reached.
+        """
+        try:
+            return self._plan_clip(q_start, X_WT_target, scene_query, vessel, index, jaw_symmetric)
+        except Exception as exc:   # a planner bug must not reach the robot as an exception
+            log.exception("plan_clip failed")
+            return failed_plan(f"planner error: {exc}", X_WT_target, vessel, index)
+
+    def _plan_clip(self, q_start, X_WT_target, scene_query, vessel, index, jaw_symmetric):
+        c = self.config
+        if not isinstance(X_WT_target, RigidTransform):
+            return failed_plan("target pose must be a RigidTransform", None, vessel, index)
+        M = X_WT_target.GetAsMatrix4()
+        if not np.all(np.isfinite(M)):
+            return failed_plan("target pose has NaN entries (no target found?)", X_WT_target, vessel, index)
+        q0, ptsd0, why = self._validate_start(q_start)
+        if why:
+            return failed_plan(why, X_WT_target, vessel, index)
+        R_WTt = M[:3, :3]
+        p_WTt = M[:3, 3]
+        p_RT = self.R_WR.T @ (p_WTt - self.p_WR)
+        if p_RT[2] <= 1e-3:
+            return failed_plan(f"target behind the trocar ({p_RT[2] * 1e3:.1f} mm along the insertion "
+                               "axis)", X_WT_target, vessel, index)
+        ptsd_t, mis = self.ptsd_of(R_WTt, p_WTt, ptsd_ref=ptsd0)
+        if mis > c.max_target_misalignment_rad:
+            return failed_plan(f"target shaft direction {math.degrees(mis):.1f} deg off the line through "
+                               f"the trocar (max {math.degrees(c.max_target_misalignment_rad):.1f} deg)",
+                               X_WT_target, vessel, index)
+        if jaw_symmetric:
+            alt = wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])
+            if abs(alt - ptsd0[2]) < abs(ptsd_t[2] - ptsd0[2]):
+                ptsd_t[2] = alt
+        ptsd_w = ptsd_t.copy()
+        ptsd_w[3] -= c.standoff_m
+        for name, x in (("target", ptsd_t), ("waypoint", ptsd_w)):
+            why = self.ptsd_limits.violation(x)
+            if why:
+                return failed_plan(f"{name} beyond the ptsd limits: {why}", X_WT_target, vessel, index)
+        ptsd_a = ptsd_w.copy()
+        ptsd_a[2] = ptsd0[2]
+        phases = [("approach", ptsd0, ptsd_a), ("align", ptsd_a, ptsd_w), ("insert", ptsd_w, ptsd_t)]
+        R_reached, p_reached = self.pose_of(ptsd_t)
+        X_reached = RigidTransform(RotationMatrix(R_reached), p_reached)
+        plan_id = self._plan_id("clip", vessel, index, q0, ptsd_t)
+        return self._plan_phases(q0, phases, p_reached, X_reached, scene_query, vessel, index, plan_id,
+                                 insert_end=True)
+
+    def plan_retract(self, q_start, scene_query: SceneQuery | None = None, *, vessel: str = "",
+                     index: int = -1, depth_m: float | None = None) -> Plan:
+        """Retraction along the shaft from q_start (7,) to ``depth_m`` (default config.retract_depth_m)
+        beyond the trocar, pan/tilt/spin held; the near-tissue speed limit applies at the start."""
+        try:
+            c = self.config
+            q0, ptsd0, why = self._validate_start(q_start)
+            if why:
+                return failed_plan(why, None, vessel, index)
+            ptsd_e = ptsd0.copy()
+            ptsd_e[3] = c.retract_depth_m if depth_m is None else float(depth_m)
+            if not np.isfinite(ptsd_e[3]):
+                return failed_plan("retraction depth must be finite", None, vessel, index)
+            if ptsd_e[3] > ptsd0[3]:
+                return failed_plan(f"retraction depth {ptsd_e[3] * 1e3:.1f} mm is deeper than the tip "
+                                   f"({ptsd0[3] * 1e3:.1f} mm)", None, vessel, index)
+            why = self.ptsd_limits.violation(ptsd_e)
+            if why:
+                return failed_plan(f"retraction beyond the ptsd limits: {why}", None, vessel, index)
+            R_e, p_e = self.pose_of(ptsd_e)
+            _, p_tissue = self.pose_of(ptsd0)
+            plan_id = self._plan_id("retract", vessel, index, q0, ptsd_e)
+            return self._plan_phases(q0, [("retract", ptsd0, ptsd_e)], p_tissue,
+                                     RigidTransform(RotationMatrix(R_e), p_e), scene_query, vessel, index,
+                                     plan_id, insert_end=False)
+        except Exception as exc:
+            log.exception("plan_retract failed")
+            return failed_plan(f"planner error: {exc}", None, vessel, index)
+
+    @staticmethod
+    def _plan_id(kind, vessel, index, q0, ptsd_end) -> str:
+        h = hashlib.sha1(np.concatenate((q0, ptsd_end)).round(7).tobytes()).hexdigest()[:10]
+        return f"{kind}-{vessel or 'target'}-{index}-{h}"
+
+    def _sample_phase(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(N, 4) ptsd samples on the straight ptsd line from a to b (N >= 2)."""
+        c = self.config
+        d = max(a[3], b[3])
+        travel = max(abs(b[3] - a[3]), d * abs(b[0] - a[0]), d * abs(b[1] - a[1]))
+        rot = max(abs(b[0] - a[0]), abs(b[1] - a[1]), abs(b[2] - a[2]))
+        n = max(1, int(math.ceil(max(travel / c.path_step_m, rot / c.path_step_rad))))
+        s = np.linspace(0.0, 1.0, n + 1)
+        return a[None, :] + s[:, None] * (b - a)[None, :]
+
+    def _plan_phases(self, q0, phases, p_tissue, X_reached, scene_query, vessel, index, plan_id,
+                     insert_end: bool) -> Plan:
+        import toppra as ta
+        import toppra.algorithm as algo
+        import toppra.constraint as constraint
+
+        c = self.config
+        lim = self.limits
+        vlim = np.vstack((-lim.v_max, lim.v_max)).T * c.velocity_margin
+        alim = np.vstack((-lim.a_max, lim.a_max)).T * c.acceleration_margin
+        q = q0
+        t_all, q_all, qd_all, qdd_all, ph_all = [], [], [], [], []
+        t_offset = 0.0
+        t_insert_end = float("nan")
+        max_ik_err = 0.0
+        for name, a, b in phases:
+            samples = self._sample_phase(a, b)
+            if np.max(np.abs(b - a)) < 1e-9:
+                continue
+            qs = [q]
+            p_path = [self.pose_of(samples[0])[1]]
+            for x in samples[1:]:
+                R_d, p_d = self.pose_of(x)
+                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d)
+                max_ik_err = max(max_ik_err, e_p)
+                if e_p > c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.2 * c.max_rcm_error_m:
+                    return failed_plan(f"unreachable: {name} pose at depth {x[3] * 1e3:.1f} mm has no joint "
+                                       f"solution through the trocar (tip error {e_p * 1e3:.2f} mm, "
+                                       f"RCM {e_rcm * 1e3:.2f} mm)", X_reached, vessel, index, plan_id)
+                qs.append(q)
+                p_path.append(p_d)
+            qs = np.array(qs)
+            p_path = np.array(p_path)
+            ss = np.linspace(0.0, 1.0, len(qs))
+            path = ta.SplineInterpolator(ss, qs)
+            # Path-speed bound from the tip speed and angular speed limits (ptsd lines: constant rates).
+            dp = np.linalg.norm(np.diff(p_path, axis=0), axis=1) * (len(qs) - 1)      # |dp/ds| per segment
+            d_tissue = np.linalg.norm(p_path - p_tissue, axis=1)
+            dang = max(abs(b[0] - a[0]), abs(b[1] - a[1]), abs(b[2] - a[2]))
+            sd_rot = c.tip_angular_speed_max / dang if dang > 1e-9 else np.inf
+
+            def sd_max(s, dp=dp, d_tissue=d_tissue, n=len(qs) - 1, sd_rot=sd_rot):
+                k = min(int(s * n), n - 1)
+                near = min(d_tissue[k], d_tissue[k + 1]) < c.near_tissue_m
+                v = c.tip_speed_near_tissue if near else c.tip_speed_max
+                sd = v / dp[k] if dp[k] > 1e-12 else np.inf
+                return min(sd, sd_rot, 1e3)
+
+            cons = [constraint.JointVelocityConstraint(vlim), constraint.JointAccelerationConstraint(alim),
+                    _PathSpeedConstraint(sd_max, 7)]
+            grid = np.linspace(0.0, 1.0, c.toppra_gridpoints)
+            inst = algo.TOPPRA(cons, path, gridpoints=grid, parametrizer="ParametrizeSpline")
+            traj = inst.compute_trajectory(0.0, 0.0)
+            if traj is None:
+                return failed_plan(f"toppra found no time scaling for the {name} phase", X_reached,
+                                   vessel, index, plan_id)
+            dur = float(traj.duration)
+            n_t = max(2, int(math.ceil(dur / c.sample_dt)) + 1)
+            ts = np.linspace(0.0, dur, n_t)
+            first = 0 if not t_all else 1
+            t_all.append(ts[first:] + t_offset)
+            q_all.append(traj(ts)[first:])
+            qd_all.append(traj(ts, 1)[first:])
+            qdd_all.append(traj(ts, 2)[first:])
+            ph_all.append(np.full(n_t - first, name, dtype=object))
+            t_offset += dur
+            q = qs[-1]
+            if name == "insert":
+                t_insert_end = t_offset
+        if not t_all:
+            return failed_plan("already at the target: nothing to plan", X_reached, vessel, index, plan_id)
+        t_s = np.concatenate(t_all)
+        Q = np.concatenate(q_all)
+        Qd = np.concatenate(qd_all)
+        Qdd = np.concatenate(qdd_all)
+        phase = np.concatenate(ph_all)
+        # Pin the first and last samples to the exact joint waypoints (toppra's spline ends there).
+        Q[0] = q0
+        Q[-1] = q
+        plan = self._verify(t_s, Q, Qd, Qdd, phase, X_reached, scene_query, vessel, index, plan_id,
+                            t_insert_end if insert_end else t_offset)
+        plan.verification["ik_max_error_m"] = max_ik_err
+        return plan
+
+    def _verify(self, t_s, Q, Qd, Qdd, phase, X_reached, scene_query, vessel, index, plan_id, t_end) -> Plan:
+        c = self.config
+        lim = self.limits
+        K = len(t_s)
+        p_WT = np.zeros((K, 3))
+        R_WT = np.zeros((K, 3, 3))
+        rcm = np.zeros(K)
+        for k in range(K):
+            st_q = Q[k]
+            X = self.kin.X_WT(st_q)
+            p_WT[k] = X.translation()
+            R_WT[k] = X.rotation().matrix()
+            rcm[k] = self.kin.rcm_error(st_q)
+        # The last sample is the exact clip pose (its joint solution is within ik_tol of it).
+        p_WT[-1] = X_reached.translation()
+        R_WT[-1] = X_reached.rotation().matrix()
+        margin = np.minimum(Q - lim.q_min, lim.q_max - Q)
+        ver = {
+            "n_samples": K,
+            "duration_s": float(t_s[-1]),
+            "min_joint_limit_margin_rad": float(margin.min()),
+            "max_velocity_ratio": float(np.max(np.abs(Qd) / lim.v_max)),
+            "max_acceleration_ratio": float(np.max(np.abs(Qdd) / lim.a_max)),
+            "max_rcm_error_m": float(rcm.max()),
+            "max_tip_speed_m_s": float(np.max(np.linalg.norm(np.diff(p_WT, axis=0), axis=1)
+                                              / np.maximum(np.diff(t_s), 1e-9))) if K > 1 else 0.0,
+            "min_clearance_m": float("nan"),
+        }
+        reason = ""
+        if ver["min_joint_limit_margin_rad"] < 0.0:
+            k, j = np.unravel_index(np.argmin(margin), margin.shape)
+            reason = f"joint limit exceeded: panda_joint{j + 1} at t = {t_s[k]:.2f} s ({phase[k]})"
+        elif ver["max_velocity_ratio"] > 1.0:
+            k, j = np.unravel_index(np.argmax(np.abs(Qd) / lim.v_max), Qd.shape)
+            reason = (f"joint velocity limit exceeded: panda_joint{j + 1} at {ver['max_velocity_ratio']:.2f}x "
+                      f"at t = {t_s[k]:.2f} s ({phase[k]})")
+        elif ver["max_acceleration_ratio"] > 1.0:
+            k, j = np.unravel_index(np.argmax(np.abs(Qdd) / lim.a_max), Qdd.shape)
+            reason = (f"joint acceleration limit exceeded: panda_joint{j + 1} at "
+                      f"{ver['max_acceleration_ratio']:.2f}x at t = {t_s[k]:.2f} s ({phase[k]})")
+        elif ver["max_rcm_error_m"] > c.max_rcm_error_m:
+            k = int(np.argmax(rcm))
+            reason = (f"RCM error {rcm[k] * 1e3:.2f} mm > {c.max_rcm_error_m * 1e3:.2f} mm at "
+                      f"t = {t_s[k]:.2f} s ({phase[k]})")
+        if not reason and scene_query is not None:
+            idx = sorted(set(range(0, K, max(1, c.clearance_every))) | {K - 1})
+            d_min, k_min = np.inf, 0
+            for k in idx:
+                d = float(scene_query(Q[k]))
+                if not np.isfinite(d):
+                    d = -np.inf
+                if d < d_min:
+                    d_min, k_min = d, k
+            ver["min_clearance_m"] = d_min
+            if d_min < c.min_clearance_m:
+                reason = (f"collision: shaft clearance {d_min * 1e3:.1f} mm < {c.min_clearance_m * 1e3:.1f} mm "
+                          f"at t = {t_s[k_min]:.2f} s ({phase[k_min]})")
+        return Plan(plan_id=plan_id, vessel=vessel, index=index, X_WT_target=X_reached, t_s=t_s, q=Q,
+                    p_WT=p_WT, R_WT=R_WT, phase=phase, t_insert_end_s=float(t_end),
+                    duration_s=float(t_s[-1]), ok=not reason, reason=reason, verification=ver)
+
+
+def plan_clip(plant_or_planner, q_start, X_WT_target: RigidTransform, X_WR: RigidTransform | None = None,
+              config: PlannerConfig | None = None, scene_query: SceneQuery | None = None, **kwargs) -> Plan:
+    """Functional form of :meth:`ClipPlanner.plan_clip`.
+
+    Args:
+        plant_or_planner: a ClipPlanner (reused: fast), or a finalized Panda + tool MultibodyPlant
+            (a planner is built for this call; then X_WR is required).
+        q_start: (7,) current joint positions (rad); the shaft must already pass through the trocar.
+        X_WT_target: desired clip pose of T in W.
+        X_WR: trocar frame in W.
+        config: PlannerConfig.
+        scene_query: optional q -> min distance (m) of the shaft from the scene.
+    """
+    planner = _as_planner(plant_or_planner, X_WR, config)
+    if isinstance(planner, Plan):
+        return planner
+    return planner.plan_clip(q_start, X_WT_target, scene_query, **kwargs)
+
+
+def plan_retract(plant_or_planner, q_start, X_WR: RigidTransform | None = None,
+                 config: PlannerConfig | None = None, scene_query: SceneQuery | None = None, **kwargs) -> Plan:
+    """Functional form of :meth:`ClipPlanner.plan_retract`."""
+    planner = _as_planner(plant_or_planner, X_WR, config)
+    if isinstance(planner, Plan):
+        return planner
+    return planner.plan_retract(q_start, scene_query, **kwargs)
+
+
+def _as_planner(plant_or_planner, X_WR, config):
+    if isinstance(plant_or_planner, ClipPlanner):
+        return plant_or_planner
+    if X_WR is None:
+        return failed_plan("X_WR (trocar pose) is required when a plant is given")
+    return ClipPlanner(plant_or_planner, X_WR, config)
+
+
+def spin_target(X_WT: RigidTransform, angle: float) -> RigidTransform:
+    """X_WT rotated by ``angle`` about its own z axis (the shaft)."""
+    R = X_WT.rotation().matrix() @ rot_z(angle)
+    return RigidTransform(RotationMatrix(R), X_WT.translation())
