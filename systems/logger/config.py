@@ -1,7 +1,5 @@
 """Configuration of the MCAP logger (nested by the scenario as ``Scenario.logging``)."""
 
-from __future__ import annotations
-
 from dataclasses import dataclass
 
 

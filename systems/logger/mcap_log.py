@@ -42,7 +42,7 @@ written and the file flushed at once, and the open chunk is also closed and flus
 (SIGKILL, Ctrl-C, an exception) thus leaves a file whose records up to the last flushed chunk are intact;
 only the summary (index, statistics) and the footer are missing. Such a file is read sequentially with
 mcap's non-seeking reader (``mcap.reader.NonSeekingReader``), which stops with ``mcap.exceptions.EndOfFile``
-at the cut; ``iter_log`` below does exactly that and reports the truncation instead of raising.
+(or ``struct.error`` when the cut falls inside a record header) at the cut; ``iter_log`` below does exactly that and reports the truncation instead of raising.
 Foxglove and ``mcap recover`` also open such files.
 """
 

@@ -117,7 +117,9 @@ class McapLogger(LeafSystem):
         self._status_ports = {stage: abstract(f"{stage}_status") for stage in status_stages}
         self._state_port = self.DeclareVectorInputPort("panda.state_estimated", 14)
         self._position_port = self.DeclareVectorInputPort("panda.position", 7)
-        self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(""), self._calc_status)
+        # The status reflects the writer, not the Context: recompute it whenever time advances.
+        self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(""), self._calc_status,
+                                       prerequisites_of_calc={self.time_ticket()})
 
         self.DeclarePeriodicPublishEvent(1.0 / c.joint_rate_hz, 0.0, self._publish_joints)
         self.DeclarePeriodicPublishEvent(1.0 / c.poll_rate_hz, 0.0, self._publish_changes)

@@ -78,8 +78,11 @@ def sample_curve(curve, n: int = 100) -> np.ndarray | None:
     elif hasattr(curve, "evaluate") and hasattr(curve, "length"):
         length = curve.length() if callable(curve.length) else curve.length
         s_all = np.linspace(0.0, float(length), n)
-        pts = np.asarray(curve.evaluate(s_all), dtype=np.float64)
-        if pts.shape != (n, 3):  # a scalar-only evaluate
+        try:
+            pts = np.asarray(curve.evaluate(s_all), dtype=np.float64)
+        except (TypeError, ValueError):
+            pts = None
+        if pts is None or pts.shape != (n, 3):  # a scalar-only evaluate
             pts = np.asarray([np.asarray(curve.evaluate(s), dtype=np.float64).reshape(3) for s in s_all])
     else:
         raise TypeError(f"cannot sample a curve of type {type(curve).__name__}: "

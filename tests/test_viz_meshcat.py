@@ -1,0 +1,95 @@
+"""Meshcat drawing of perception results (headless) and the class palette."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.geometry import Meshcat
+from pydrake.math import RigidTransform
+
+from lapclip.systems.logger.fixtures import fake_localize, fake_segment, make_cloud, make_plan
+from lapclip.systems.types import NUM_CLASSES
+from lapclip.systems.viz.common import (CLASS_COLORS_HEX, CLASS_COLORS_RGB, UNKNOWN_COLOR_RGB, class_colors,
+                                        sample_curve)
+from lapclip.systems.viz.meshcat_draw import (draw_clip, draw_cloud, draw_plan, draw_splines, draw_targets,
+                                              static_html_commands)
+
+
+@pytest.fixture(scope="module")
+def meshcat():
+    return Meshcat()
+
+
+def _drawn(meshcat, path: str) -> list[bytes]:
+    """Commands in the static HTML export that set an object or transform at exactly ``path``."""
+    key = path.encode()
+    return [c for c in static_html_commands(meshcat.StaticHtml()) if key in c]
+
+
+def test_draw_cloud_colours_by_class(meshcat):
+    cloud = make_cloud(0, n=200)
+    points_W = (cloud.X_WC @ cloud.points.astype(float).T).T
+    draw_cloud(meshcat, "/test/cloud", points_W, cloud.labels)
+    commands = _drawn(meshcat, "/test/cloud")
+    assert len(commands) == 1 and b"set_object" in commands[0]
+    # The colours travel as float32 RGB (the uint8 channel / 255): the duct colour is in the message.
+    duct = (np.round(255 * CLASS_COLORS_RGB[1]) / 255).astype("<f4").tobytes()
+    assert duct in commands[0]
+    with pytest.raises(ValueError, match="200 points but 3 labels"):
+        draw_cloud(meshcat, "/test/bad", points_W, np.zeros(3))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        draw_cloud(meshcat, "/test/bad", np.zeros((5, 2)))
+
+
+def test_draw_splines_targets_plan_clip(meshcat):
+    cloud = make_cloud(1)
+    loc = fake_localize(fake_segment(cloud.points, 1))
+    loc.splines_W["cystic_artery"] = None  # a vessel without a spline is not drawn, nor its targets
+    loc.targets = [t if t.vessel == "cystic_duct" else t.replace(found=False) for t in loc.targets]
+    draw_splines(meshcat, "/test/splines", loc.splines_W)
+    draw_targets(meshcat, "/test/targets", loc.targets)
+    draw_plan(meshcat, make_plan("p1"), "/test/plan")
+    draw_clip(meshcat, "/test/clips/0", RigidTransform([0.6, 0.0, 0.04]))
+    assert _drawn(meshcat, "/test/splines/cystic_duct")
+    assert not _drawn(meshcat, "/test/splines/cystic_artery")
+    for i in range(3):
+        assert _drawn(meshcat, f"/test/targets/cystic_duct/{i}/X_WT/z-axis")
+        assert _drawn(meshcat, f"/test/targets/cystic_duct/{i}/point")
+    assert _drawn(meshcat, "/test/plan/tip_path") and _drawn(meshcat, "/test/plan/X_WT_target/x-axis")
+    assert _drawn(meshcat, "/test/clips/0")
+    assert meshcat.HasPath("/test/targets/cystic_duct/2/X_WT")
+    assert not meshcat.HasPath("/test/targets/cystic_artery/0")
+
+
+def test_palette_is_fixed_distinct_and_marks_unknown_labels():
+    assert CLASS_COLORS_RGB.shape == (NUM_CLASSES, 3) and len(set(CLASS_COLORS_HEX)) == NUM_CLASSES
+    assert CLASS_COLORS_HEX[2] == "#e61a1a"
+    colors = class_colors(np.array([0, 2, 6, 255, -1]))
+    np.testing.assert_array_equal(colors[:3], CLASS_COLORS_RGB[[0, 2, 6]])
+    np.testing.assert_array_equal(colors[3], UNKNOWN_COLOR_RGB)
+    np.testing.assert_array_equal(colors[4], UNKNOWN_COLOR_RGB)
+
+
+class _ByArcLength:
+    """A straight 0.1 m curve offering only evaluate(s) and a length."""
+
+    length = 0.1
+
+    def evaluate(self, s):
+        return np.array([float(s), 0.0, 0.0])
+
+
+def test_sample_curve_accepts_arrays_and_spline_like_objects():
+    assert sample_curve(None) is None
+    arr = np.arange(12.0).reshape(4, 3)
+    np.testing.assert_array_equal(sample_curve(arr), arr)
+
+    class Sampler:
+        def sample(self, n):
+            return np.zeros((n, 3)) + np.arange(n)[:, None]
+
+    assert sample_curve(Sampler(), 5).shape == (5, 3)
+    pts = sample_curve(_ByArcLength(), 11)
+    np.testing.assert_allclose(pts[:, 0], np.linspace(0, 0.1, 11))
+    with pytest.raises(TypeError, match="cannot sample"):
+        sample_curve(object())
