@@ -1,0 +1,417 @@
+"""``lapclip generate``: synthetic and phantom point-cloud datasets (issue 7).
+
+Each sample is rendered by Drake (RgbdSensor, headless VTK), labelled from the render labels (target
+classes by arc length along the centreline), degraded by the Zivid-like noise model and preprocessed
+exactly as the live PointCloudSource does (crop, outlier removal, table removal, 3 mm voxels), then
+written in the sample format of :mod:`lapclip.systems.pointcloud.samples`.
+
+Determinism: sample ``i`` of a dataset with seed ``S`` draws everything (phantom seed, camera pose,
+noise) from ``numpy.random.default_rng(SeedSequence([S, i]))``, so it does not depend on shards,
+workers or order, and the same seed gives byte-identical files. Runs are resumable (existing samples
+are skipped; files appear atomically) and shardable (``--shard i/n`` takes indices i, i+n, ...).
+
+Kinds:
+
+* ``synthetic``: a new procedural phantom (kind "synthetic", vessel diameters U[2, 4] mm) per sample;
+  camera incline U[30, 70] deg, distance U[0.30, 0.40] m and azimuth U[-180, 180] deg about the
+  midpoint of the two target centres, look-at jitter U[-5, 5] mm per axis. Rendered at a quarter of the
+  Zivid resolution (480 x 300, intrinsics scaled): at 0.3-0.4 m a pixel covers 0.4-0.6 mm, so each 3 mm
+  voxel still gathers ~25-50 pixels and the voxelized cloud is the same as at full resolution
+  (measured: same voxel count within 1 %), at a sixteenth of the cost.
+* ``phantom``: 12 distinct procedural phantoms of kind "phantom" (5 mm vessels, RCM ring, grasper,
+  0-5 placed clips; phantom seed ``S * 1000 + i % 12``) or the user phantom of ``--phantom DIR``, with
+  a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera
+  with +-5 mm / +-0.5 deg jitter, rendered at half the Zivid resolution (960 x 600: ~1 mm pixels at
+  1.3 m, still 3x finer than the voxels).
+
+If a sample shows no target point of a vessel (occluded), the camera pose is drawn again (up to 4
+times, from the same per-sample generator).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import multiprocessing
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from lapclip.systems.pointcloud.camera import CloudRenderer, depth_to_points, label_targets, look_at_pose
+from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
+from lapclip.systems.pointcloud.noise import apply_depth_noise
+from lapclip.systems.pointcloud.preprocess import preprocess
+from lapclip.systems.pointcloud.samples import (
+    GENERATOR_VERSION,
+    SampleError,
+    class_counts,
+    load_sample,
+    make_sample,
+    sample_name,
+    write_manifest,
+    write_sample,
+)
+from lapclip.systems.types import (
+    BACKGROUND,
+    CLASS_NAMES,
+    CLASS_RENDER_LABEL_OFFSET,
+    NUM_CLASSES,
+    VESSEL_TARGET_LABEL,
+    VESSELS,
+)
+
+log = logging.getLogger(__name__)
+
+# Bench layout: the phantom frame P in W, m.
+X_WP_BENCH = RigidTransform([0.55, 0.0, 0.0])
+# Half length of a target region along the vessel, m.
+TARGET_HALF_LENGTH = 0.030
+# Allowance on "within radius of the centreline" for tessellation and depth noise, m.
+TARGET_TOLERANCE = 0.0015
+# Distinct phantoms of a phantom-kind dataset.
+PHANTOMS_PER_DATASET = 12
+CAMERA_RETRIES = 4
+SCENES = ("procedural", "test")
+
+
+def synthetic_camera() -> CameraConfig:
+    """Zivid intrinsics at quarter resolution, a near depth range for the 0.3-0.4 m views."""
+    return CameraConfig(render_scale=0.25, depth_min=0.1, depth_max=1.0)
+
+
+def phantom_camera() -> CameraConfig:
+    """The bench camera (CameraConfig defaults) at half resolution."""
+    return CameraConfig(render_scale=0.5)
+
+
+def sample_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator every random choice of sample ``index`` of dataset ``seed`` is drawn from."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
+    """X_WC on the sphere about ``p_Wcentre``: incline U[30, 70] deg above the table, distance
+    U[0.30, 0.40] m, azimuth U[-180, 180] deg, looking at the centre jittered by U[-5, 5] mm per axis."""
+    inc = np.radians(rng.uniform(30.0, 70.0))
+    dist = rng.uniform(0.30, 0.40)
+    az = np.radians(rng.uniform(-180.0, 180.0))
+    look = np.asarray(p_Wcentre, float) + rng.uniform(-0.005, 0.005, 3)
+    p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
+    return look_at_pose(p, look)
+
+
+def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_jitter: float = 0.005,
+                      angle_jitter_deg: float = 0.5) -> RigidTransform:
+    """The fixed bench camera's X_WC with U[-5, 5] mm position and U[-0.5, 0.5] deg rotation jitter."""
+    X = look_at_pose(camera.position, camera.look_at)
+    dR = RotationMatrix(RollPitchYaw(np.radians(rng.uniform(-angle_jitter_deg, angle_jitter_deg, 3))))
+    return RigidTransform(X.rotation() @ dR, X.translation() + rng.uniform(-position_jitter,
+                                                                           position_jitter, 3))
+
+
+def _add_table(scene_graph):
+    """The table top (z = 0 of W) as a background box."""
+    from pydrake.geometry import Box, GeometryInstance, PerceptionProperties, RenderLabel
+    src = scene_graph.RegisterSource("lapclip_generate_table")
+    gi = GeometryInstance(RigidTransform([0.55, 0.0, -0.01]), Box(1.2, 1.0, 0.02), "table")
+    props = PerceptionProperties()
+    props.AddProperty("label", "id", RenderLabel(CLASS_RENDER_LABEL_OFFSET + BACKGROUND))
+    gi.set_perception_properties(props)
+    scene_graph.RegisterAnchoredGeometry(src, gi)
+
+
+class SampleGenerator:
+    """Makes samples of one kind in one process (keeps the renderers and a phantom cache).
+
+    Args:
+        kind: "synthetic" or "phantom".
+        phantom_dir: a user phantom directory (phantom kind only) instead of procedural phantoms.
+        scene: "procedural" (lapclip.models.phantom) or "test" (the primitive stand-in scene of
+            lapclip.systems.pointcloud.testscene, for tests).
+        preprocess_config: PreprocessConfig (default: the reference values).
+    """
+
+    def __init__(self, kind: str, phantom_dir: Path | None = None, scene: str = "procedural",
+                 preprocess_config: PreprocessConfig | None = None):
+        if kind not in ("synthetic", "phantom"):
+            raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
+        if scene not in SCENES:
+            raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
+        if phantom_dir is not None and kind != "phantom":
+            raise ValueError("--phantom DIR is for --kind phantom only")
+        self.kind = kind
+        self.scene = scene
+        self.phantom_dir = None if phantom_dir is None else Path(phantom_dir)
+        self.camera = synthetic_camera() if kind == "synthetic" else phantom_camera()
+        self.preprocess_config = preprocess_config or PreprocessConfig()
+        self.renderer = CloudRenderer(self.camera)
+        self._user_phantom = None
+        self._scene_key = None
+        if self.phantom_dir is not None:
+            from lapclip.models.phantom.phantom import load_phantom
+            self._user_phantom = load_phantom(self.phantom_dir)
+
+    # -- scene ---------------------------------------------------------------------------------
+
+    def _phantom(self, phantom_seed: int):
+        if self._user_phantom is not None:
+            return self._user_phantom
+        if self.scene == "test":
+            from lapclip.systems.pointcloud.testscene import make_test_scene
+            return make_test_scene(phantom_seed, radius=0.0025 if self.kind == "phantom" else None)
+        from lapclip.models.phantom.builder import build_phantom
+        return build_phantom(phantom_seed, self.kind)
+
+    def _set_scene(self, phantom, X_WP: RigidTransform, key):
+        if key == self._scene_key:
+            return
+        if self.scene == "test" and self._user_phantom is None:
+            from lapclip.systems.pointcloud.testscene import add_test_scene
+
+            def add(sg):
+                _add_table(sg)
+                add_test_scene(sg, phantom, X_WP, table=False)
+        else:
+            from lapclip.models.phantom.scene import AddPhantomGeometry
+
+            def add(sg):
+                _add_table(sg)
+                AddPhantomGeometry(sg, phantom, X_WP)
+        self.renderer.set_scene(add)
+        self._scene_key = key
+
+    # -- one sample ----------------------------------------------------------------------------
+
+    def make(self, seed: int, index: int) -> dict:
+        """The sample ``index`` of the dataset with seed ``seed`` (a dict in the sample format)."""
+        rng = sample_rng(seed, index)
+        sample_seed = int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+        if self._user_phantom is not None:
+            phantom_seed = -1 if self._user_phantom.seed is None else int(self._user_phantom.seed)
+        elif self.kind == "synthetic":
+            phantom_seed = int(rng.integers(0, 2**31 - 1))
+        else:
+            phantom_seed = int(seed) * 1000 + int(index) % PHANTOMS_PER_DATASET
+        phantom = self._phantom(phantom_seed)
+        if self.kind == "phantom":
+            yaw = np.radians(rng.uniform(-3.0, 3.0))
+            X_WP = RigidTransform(RotationMatrix.MakeZRotation(yaw),
+                                  X_WP_BENCH.translation() + np.r_[rng.uniform(-0.005, 0.005, 2), 0.0])
+        else:
+            X_WP = X_WP_BENCH
+        self._set_scene(phantom, X_WP, (phantom_seed, tuple(np.round(X_WP.GetAsMatrix4().ravel(), 12))))
+        centres_W = {v: X_WP @ np.asarray(phantom.target_centres[v], float) for v in VESSELS}
+        p_Wcentre = 0.5 * (centres_W[VESSELS[0]] + centres_W[VESSELS[1]])
+        best = None
+        for attempt in range(CAMERA_RETRIES):
+            if self.kind == "synthetic":
+                X_WC = synthetic_camera_pose(rng, p_Wcentre)
+            else:
+                X_WC = bench_camera_pose(rng, self.camera)
+            sample = self._capture(rng, phantom, X_WP, X_WC, seed=sample_seed,
+                                   phantom_seed=phantom_seed)
+            counts = class_counts(sample["labels"])
+            n_targets = sum(counts[VESSEL_TARGET_LABEL[v]] > 0 for v in VESSELS)
+            if best is None or n_targets > best[0]:
+                best = (n_targets, sample)
+            if n_targets == len(VESSELS):
+                break
+        return best[1]
+
+    def _capture(self, rng, phantom, X_WP, X_WC, seed, phantom_seed) -> dict:
+        depth, classes = self.renderer.render(X_WC)
+        depth = apply_depth_noise(depth, self.renderer.K, self.camera.noise, rng)
+        points_C, valid = depth_to_points(depth, self.renderer.K)
+        labels = classes[valid]
+        X_CP = X_WC.inverse() @ X_WP
+        R, p = X_CP.rotation().matrix(), X_CP.translation()
+        lines = {v: phantom.vessels[v].centreline @ R.T + p for v in VESSELS}
+        centres = {v: R @ np.asarray(phantom.target_centres[v], float) + p for v in VESSELS}
+        radii = {v: float(phantom.vessels[v].radius) for v in VESSELS}
+        labels = label_targets(points_C, labels, lines, centres, TARGET_HALF_LENGTH, radii,
+                               TARGET_TOLERANCE)
+        pts, lab = preprocess(points_C, labels, X_WC, self.preprocess_config)
+        return make_sample(pts, lab, X_WC, self.renderer.intrinsics, self.kind, seed, phantom_seed,
+                           lines, centres, radii)
+
+
+# -- the dataset run ---------------------------------------------------------------------------
+
+_WORKER: SampleGenerator | None = None
+
+
+def _init_worker(kind, phantom_dir, scene, single_thread):
+    global _WORKER
+    if single_thread:
+        os.environ["OMP_NUM_THREADS"] = "1"
+    _WORKER = SampleGenerator(kind, phantom_dir, scene)
+
+
+def _make_one(job):
+    seed, index, path = job
+    d = _WORKER.make(seed, index)
+    write_sample(path, d)
+    return index, class_counts(d["labels"]), len(d["points"]), int(d["phantom_seed"])
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'i/n' -> (i, n) with 0 <= i < n."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like i/n (e.g. 0/4), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard i/n needs 0 <= i < n, got {text!r}")
+    return i, n
+
+
+def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int, int] = (0, 1),
+             workers: int = 1, phantom_dir: Path | str | None = None, progress: bool = True,
+             scene: str = "procedural") -> dict:
+    """Generate samples ``0 .. count-1`` (this shard's share) into ``out``; returns the manifest.
+
+    Args:
+        kind: "synthetic" or "phantom". count: dataset size (all shards). seed: dataset seed.
+        out: output folder (created). shard: (i, n): this run makes the indices i, i+n, i+2n, ...
+        workers: processes (1: in this process). phantom_dir: user phantom (phantom kind).
+        progress: show a tqdm bar. scene: "procedural" or "test" (see SampleGenerator).
+    """
+    if count < 0:
+        raise ValueError(f"--count must be >= 0, got {count}")
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    i_shard, n_shard = shard
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise SampleError(f"{out}: output folder is not writable ({e.strerror or e})") from None
+    indices = list(range(i_shard, count, n_shard))
+    todo, skipped = [], []
+    for i in indices:
+        (skipped if (out / sample_name(i)).exists() else todo).append(i)
+    counts = np.zeros(NUM_CLASSES, np.int64)
+    n_points, phantom_seeds = [], set()
+    for i in skipped:
+        d = load_sample(out / sample_name(i))
+        counts += class_counts(d["labels"])
+        n_points.append(len(d["points"]))
+        phantom_seeds.add(d["phantom_seed"])
+    jobs = [(seed, i, out / sample_name(i)) for i in todo]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(indices), initial=len(skipped), desc=f"generate {kind}", unit="cloud")
+
+    def account(result):
+        _, c, n, ps = result
+        counts[:] += c
+        n_points.append(n)
+        phantom_seeds.add(ps)
+        if bar is not None:
+            bar.update(1)
+
+    if workers == 1 or len(jobs) <= 1:
+        _init_worker(kind, phantom_dir, scene, False)
+        for job in jobs:
+            account(_make_one(job))
+    else:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["lapclip.diagrams.generate"])
+        with ctx.Pool(workers, initializer=_init_worker,
+                      initargs=(kind, phantom_dir, scene, True)) as pool:
+            for result in pool.imap_unordered(_make_one, jobs):
+                account(result)
+    if bar is not None:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    total = counts.sum()
+    manifest = {
+        "format": "lapclip-samples/1",
+        "generator_version": GENERATOR_VERSION,
+        "kind": kind,
+        "seed": int(seed),
+        "count": int(count),
+        "shard": [int(i_shard), int(n_shard)],
+        "samples": len(indices),
+        "samples_written": len(todo),
+        "samples_skipped": len(skipped),
+        "phantom_seeds": sorted(int(s) for s in phantom_seeds),
+        "phantom_dir": None if phantom_dir is None else str(phantom_dir),
+        "points_per_sample": {"min": int(min(n_points, default=0)), "max": int(max(n_points, default=0)),
+                              "mean": float(np.mean(n_points)) if n_points else 0.0},
+        "class_counts": {CLASS_NAMES[c]: int(counts[c]) for c in range(NUM_CLASSES)},
+        "class_frequencies": {CLASS_NAMES[c]: (float(counts[c] / total) if total else 0.0)
+                              for c in range(NUM_CLASSES)},
+        "elapsed_s": round(elapsed, 3),
+        "clouds_per_s": round(len(todo) / elapsed, 3) if todo and elapsed > 0 else None,
+        "workers": int(workers),
+        "scene": scene,
+    }
+    name = "manifest.json" if n_shard == 1 else f"manifest_shard_{i_shard}of{n_shard}.json"
+    write_manifest(out / name, manifest)
+    return manifest
+
+
+def bench_generate(n: int = 20, workers: int = 2, seed: int = 0, scene: str = "procedural") -> float:
+    """Synthetic clouds per second with ``workers`` processes (for ``lapclip bench``:
+    generate_clouds_per_s). Writes into a temporary folder; includes worker start-up."""
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        generate("synthetic", n, seed, tmp, workers=workers, progress=False, scene=scene)
+        return n / (time.perf_counter() - t0)
+
+
+# -- CLI -------------------------------------------------------------------------------------
+
+
+def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``lapclip generate``."""
+    parser.add_argument("--kind", choices=("synthetic", "phantom"), required=True,
+                        help="synthetic (pre-training, 7 classes) or phantom (bench stand-in)")
+    parser.add_argument("--count", type=int, required=True, help="number of samples in the dataset")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--shard", default="0/1", help="i/n: make every n-th sample from i (default 0/1)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--phantom", type=Path, default=None,
+                        help="user phantom directory (phantom.json + meshes), --kind phantom only")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--scene", choices=SCENES, default="procedural", help=argparse.SUPPRESS)
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    """Run ``lapclip generate``; one-line error and exit status 2 on bad input."""
+    try:
+        shard = parse_shard(args.shard)
+        m = generate(args.kind, args.count, args.seed, args.out, shard=shard, workers=args.workers,
+                     phantom_dir=args.phantom, progress=not args.no_progress,
+                     scene=getattr(args, "scene", "procedural"))
+    except (ValueError, OSError) as e:  # SampleError, PhantomError are ValueErrors
+        print(f"lapclip generate: error: {e}", file=sys.stderr)
+        return 2
+    rate = m["clouds_per_s"]
+    print(f"{m['samples_written']} written, {m['samples_skipped']} already there, "
+          f"{m['points_per_sample']['mean']:.0f} points per cloud"
+          + (f", {rate:.2f} clouds/s" if rate else "") + f" -> {args.out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="lapclip generate", description=__doc__.splitlines()[0])
+    add_generate_arguments(parser)
+    return run_generate(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

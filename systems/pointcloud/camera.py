@@ -1,0 +1,266 @@
+"""Rendering depth and label images with Drake and turning them into labelled points.
+
+The pieces, from pure to Drake-bound:
+
+* :func:`render_intrinsics` scales a :class:`CameraConfig`'s intrinsics to its render resolution.
+* :func:`look_at_pose` builds ``X_WC`` from a camera position and a look-at point (frame C as Drake's
+  RgbdSensor: +z forward, +x right, +y down).
+* :func:`depth_to_points` back-projects a depth image (H, W) float32 m into points in C.
+* :func:`project_onto_polyline` and :func:`label_targets` relabel vessel points (classes 5/6) that lie
+  within ``half_length`` of the vessel's target centre *measured along the centreline* as target
+  classes 1/2.
+* :class:`CloudRenderer` owns one SceneGraph + RgbdSensor diagram with a headless RenderEngineVtk and
+  renders depth (float32, m) and label images (mapped to class ids with ``render_labels_to_classes``).
+
+Design note (measured on the 2-core machine, 480x300 render): building a fresh diagram per phantom
+(SceneGraph, renderer, RgbdSensor, geometry) and rendering it once costs about 20 ms, while the first
+render of a process costs ~0.1-0.45 s (VTK start-up, paid once). So the renderer is kept per process and
+:meth:`CloudRenderer.set_scene` rebuilds the small diagram when the phantom changes; camera poses change
+through ``RgbdSensor.SetX_PB`` on the same context.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import numpy as np
+from pydrake.geometry import (
+    ClippingRange,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    SceneGraph,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
+
+from lapclip.systems.pointcloud.config import CameraConfig
+from lapclip.systems.types import (
+    ARTERY_OTHER,
+    DUCT_OTHER,
+    VESSEL_TARGET_LABEL,
+    render_labels_to_classes,
+)
+
+RENDERER_NAME = "lapclip_vtk"
+# Source class of each vessel (outside its target region).
+VESSEL_OTHER_LABEL = {"cystic_duct": DUCT_OTHER, "cystic_artery": ARTERY_OTHER}
+
+
+def render_intrinsics(camera: CameraConfig, render_scale: float | None = None) -> list[float]:
+    """Intrinsics ``[width, height, fx, fy, cx, cy]`` of the image actually rendered.
+
+    Pixel centres are kept consistent when scaling: ``c' = (c + 0.5) s - 0.5``.
+    """
+    s = camera.render_scale if render_scale is None else render_scale
+    if not 0.0 < s <= 4.0:
+        raise ValueError(f"render_scale must be in (0, 4], got {s}")
+    w = max(1, int(round(camera.width * s)))
+    h = max(1, int(round(camera.height * s)))
+    sx, sy = w / camera.width, h / camera.height
+    return [float(w), float(h), camera.fx * sx, camera.fy * sy,
+            (camera.cx + 0.5) * sx - 0.5, (camera.cy + 0.5) * sy - 0.5]
+
+
+def intrinsics_matrix(intrinsics) -> np.ndarray:
+    """3x3 pinhole matrix K from ``[width, height, fx, fy, cx, cy]``."""
+    _, _, fx, fy, cx, cy = (float(v) for v in intrinsics)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def look_at_pose(p_WC, p_Wtarget, up_W=(0.0, 0.0, 1.0)) -> RigidTransform:
+    """Pose X_WC of a camera at ``p_WC`` (m) looking at ``p_Wtarget`` with W's ``up_W`` up in the image.
+
+    C follows Drake's RgbdSensor convention: +z forward (towards the target), +x right, +y down.
+    """
+    p_WC = np.asarray(p_WC, float)
+    z = np.asarray(p_Wtarget, float) - p_WC
+    n = np.linalg.norm(z)
+    if n < 1e-9:
+        raise ValueError("camera position and look-at point coincide")
+    z /= n
+    up = np.asarray(up_W, float)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:  # looking along up: pick any right direction
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p_WC)
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a depth image into camera-frame points.
+
+    Args:
+        depth: (H, W) or (H, W, 1) float depth along C's +z, m; missing returns are NaN, inf, or <= 0.
+        K: (3, 3) pinhole matrix (or ``[width, height, fx, fy, cx, cy]``).
+
+    Returns:
+        points_C: (N, 3) float32, m, frame C, one per valid pixel in row-major order.
+        valid: (H, W) bool mask of the pixels that produced a point.
+    """
+    depth = np.asarray(depth, np.float32)
+    if depth.ndim == 3:
+        depth = depth[..., 0]
+    if np.asarray(K).shape != (3, 3):
+        K = intrinsics_matrix(K)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    valid = np.isfinite(depth) & (depth > 0)
+    v, u = np.nonzero(valid)
+    z = depth[v, u]
+    pts = np.empty((len(z), 3), np.float32)
+    pts[:, 0] = (u - cx) / fx * z
+    pts[:, 1] = (v - cy) / fy * z
+    pts[:, 2] = z
+    return pts, valid
+
+
+def polyline_arc_lengths(polyline: np.ndarray) -> np.ndarray:
+    """Cumulative arc length (M,) of a polyline (M, 3), from 0 at its first vertex."""
+    seg = np.linalg.norm(np.diff(polyline, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def project_onto_polyline(points: np.ndarray, polyline: np.ndarray,
+                          chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point of a polyline to each point.
+
+    Args:
+        points: (N, 3) m. polyline: (M, 3) m, M >= 2, same frame.
+
+    Returns:
+        s: (N,) arc length along the polyline of each closest point, m.
+        d: (N,) distance from each point to the polyline, m.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    line = np.asarray(polyline, np.float64)
+    if line.ndim != 2 or line.shape[1] != 3 or len(line) < 2:
+        raise ValueError(f"polyline must be (M>=2, 3), got {line.shape}")
+    a = line[:-1]
+    ab = line[1:] - a
+    len2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    s0 = polyline_arc_lengths(line)[:-1]
+    seg_len = np.sqrt(len2)
+    s_out = np.empty(len(pts))
+    d_out = np.empty(len(pts))
+    for i in range(0, len(pts), chunk):
+        p = pts[i:i + chunk]
+        ap = p[:, None, :] - a[None]                                  # (n, M-1, 3)
+        t = np.clip(np.einsum("nmk,mk->nm", ap, ab) / len2, 0.0, 1.0)  # (n, M-1)
+        diff = ap - t[..., None] * ab[None]
+        d2 = np.einsum("nmk,nmk->nm", diff, diff)
+        j = np.argmin(d2, axis=1)
+        r = np.arange(len(p))
+        s_out[i:i + chunk] = s0[j] + t[r, j] * seg_len[j]
+        d_out[i:i + chunk] = np.sqrt(d2[r, j])
+    return s_out, d_out
+
+
+def label_targets(points_C: np.ndarray, labels: np.ndarray, centrelines_C: Mapping[str, np.ndarray],
+                  centres: Mapping[str, np.ndarray], half_length: float = 0.03,
+                  radii: Mapping[str, float] | None = None, tolerance: float = 0.002) -> np.ndarray:
+    """Relabel vessel points near each vessel's target centre as target classes.
+
+    A point of class 5 (cystic duct) or 6 (cystic artery) becomes 1 or 2 when its closest point on the
+    vessel's centreline lies within ``half_length`` of the target centre's closest point, measured as
+    arc length along the centreline (not a 3D ball), and (if ``radii`` is given) it lies within
+    ``radius + tolerance`` of the centreline.
+
+    Args:
+        points_C: (N, 3) m. labels: (N,) 7-class ids.
+        centrelines_C: vessel name -> (M, 3) centreline, m, same frame as the points.
+        centres: vessel name -> (3,) target-region centre, m (projected onto the centreline).
+        half_length: half the target region's length along the vessel, m (30 mm).
+        radii: vessel name -> radius, m; None skips the distance check.
+        tolerance: allowance on the distance check for noise and tessellation, m.
+
+    Returns:
+        (N,) uint8 labels with target classes set.
+    """
+    out = np.asarray(labels).astype(np.uint8).copy()
+    for vessel, line in centrelines_C.items():
+        other = VESSEL_OTHER_LABEL[vessel]
+        sel = np.flatnonzero(out == other)
+        if len(sel) == 0:
+            continue
+        s, d = project_onto_polyline(points_C[sel], line)
+        s_c, _ = project_onto_polyline(np.asarray(centres[vessel], float)[None], line)
+        hit = np.abs(s - s_c[0]) <= half_length
+        if radii is not None:
+            hit &= d <= float(radii[vessel]) + tolerance
+        out[sel[hit]] = VESSEL_TARGET_LABEL[vessel]
+    return out
+
+
+class CloudRenderer:
+    """Headless depth + label rendering of one scene from any camera pose (Drake RgbdSensor, VTK).
+
+    Usage::
+
+        renderer = CloudRenderer(camera_config)          # once per process
+        renderer.set_scene(lambda sg: AddPhantomGeometry(sg, phantom, X_WP))
+        depth, classes = renderer.render(X_WC)           # (H, W) float32 m, (H, W) uint8
+
+    ``set_scene`` takes a callable that registers geometry on a fresh SceneGraph (perception labels
+    ``CLASS_RENDER_LABEL_OFFSET + class``); any other label renders as background.
+    """
+
+    def __init__(self, camera: CameraConfig, render_scale: float | None = None,
+                 clip_near: float = 0.01, clip_far: float = 5.0):
+        self.camera = camera
+        self.intrinsics = render_intrinsics(camera, render_scale)
+        w, h, fx, fy, cx, cy = self.intrinsics
+        if not 0 < camera.depth_min < camera.depth_max:
+            raise ValueError(f"camera depth range must satisfy 0 < min < max, got "
+                             f"[{camera.depth_min}, {camera.depth_max}]")
+        self._core = RenderCameraCore(RENDERER_NAME, CameraInfo(int(w), int(h), fx, fy, cx, cy),
+                                      ClippingRange(clip_near, max(clip_far, camera.depth_max * 1.5)),
+                                      RigidTransform())
+        self._depth_camera = DepthRenderCamera(self._core, DepthRange(camera.depth_min,
+                                                                      camera.depth_max))
+        self._diagram = None
+        self._sensor = None
+        self._sensor_context = None
+
+    @property
+    def K(self) -> np.ndarray:
+        return intrinsics_matrix(self.intrinsics)
+
+    def set_scene(self, add_geometry: Callable[[SceneGraph], object]):
+        """Build the render diagram around the geometry ``add_geometry(scene_graph)`` registers.
+
+        Returns what ``add_geometry`` returned.
+        """
+        builder = DiagramBuilder()
+        scene_graph = builder.AddSystem(SceneGraph())
+        scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        result = add_geometry(scene_graph)
+        sensor = builder.AddSystem(RgbdSensor(scene_graph.world_frame_id(), RigidTransform(),
+                                              self._depth_camera, False))
+        builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+        self._diagram = builder.Build()
+        context = self._diagram.CreateDefaultContext()
+        self._context = context
+        self._sensor = sensor
+        self._sensor_context = sensor.GetMyMutableContextFromRoot(context)
+        return result
+
+    def render(self, X_WC: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+        """Render from camera pose X_WC.
+
+        Returns:
+            depth: (H, W) float32 depth along C's +z, m; NaN where there is no return (outside the
+                camera's depth range).
+            classes: (H, W) uint8 class ids (render labels mapped by ``render_labels_to_classes``).
+        """
+        if self._sensor is None:
+            raise RuntimeError("CloudRenderer.render called before set_scene")
+        self._sensor.SetX_PB(self._sensor_context, X_WC)
+        depth = np.array(self._sensor.depth_image_32F_output_port().Eval(self._sensor_context).data,
+                         np.float32)[..., 0]
+        label = np.array(self._sensor.label_image_output_port().Eval(self._sensor_context).data)[..., 0]
+        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+        return depth, render_labels_to_classes(label)

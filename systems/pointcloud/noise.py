@@ -1,0 +1,107 @@
+"""A Zivid-like noise model for rendered depth images.
+
+Structured-light cameras such as the Zivid One+ M are very precise (< 0.1 mm) but lose returns in
+characteristic places. :func:`apply_depth_noise` reproduces, in this order, on a depth image (H, W)
+float32 m (NaN = no return):
+
+1. *Grazing angles*: pixels whose surface normal (estimated from the depth image by central
+   differences of the back-projected points) makes more than ``grazing_angle_deg`` with the viewing
+   ray are dropped. Depth discontinuities give near-perpendicular normal estimates, so the 1-pixel
+   rims of occluding edges drop too, as in real captures.
+2. *Specular spots*: Poisson(``specular_spots_mean``) blobs are dropped, centred on pixels whose
+   surface faces the camera (normal within ``specular_angle_deg`` of the ray, where a highlight is
+   seen), with a radius U[``specular_radius_min``, ``specular_radius_max``] m on the surface.
+3. *Precision*: the range along each ray gets Gaussian noise of std ``depth_sigma`` (m).
+4. *Outliers*: a fraction ``outlier_fraction`` of the remaining pixels move along their ray by
+   U[-``outlier_max_offset``, ``outlier_max_offset``] m (flying pixels).
+
+Deterministic given the ``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lapclip.systems.pointcloud.config import NoiseConfig
+
+
+def _rays(shape, K) -> np.ndarray:
+    """(H, W, 3) viewing rays (x/z, y/z, 1) per pixel."""
+    h, w = shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = (np.arange(w, dtype=np.float32) - cx) / fx
+    v = (np.arange(h, dtype=np.float32) - cy) / fy
+    rays = np.empty((h, w, 3), np.float32)
+    rays[..., 0] = u[None, :]
+    rays[..., 1] = v[:, None]
+    rays[..., 2] = 1.0
+    return rays
+
+
+def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """|cos| of the angle between the estimated surface normal and the viewing ray, per pixel.
+
+    Args:
+        depth: (H, W) float depth, m (NaN = no return). K: (3, 3) pinhole matrix.
+
+    Returns:
+        (H, W) float32 in [0, 1]; 0 where the normal cannot be estimated (image border, missing
+        neighbours).
+    """
+    rays = _rays(depth.shape, K)
+    P = rays * depth[..., None]
+    du = np.full_like(P, np.nan)
+    dv = np.full_like(P, np.nan)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1, :] = P[2:, :] - P[:-2, :]
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n, axis=-1)
+    rn = np.linalg.norm(rays, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.abs(np.einsum("hwk,hwk->hw", n, rays)) / (nn * rn)
+    return np.nan_to_num(c, nan=0.0).astype(np.float32)
+
+
+def apply_depth_noise(depth: np.ndarray, K: np.ndarray, config: NoiseConfig,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Return a noisy copy of ``depth`` (H, W) float32 m (NaN = no return); see the module docstring."""
+    out = np.array(depth, np.float32, copy=True)
+    if not config.enabled:
+        return out
+    valid = np.isfinite(out) & (out > 0)
+    out[~valid] = np.nan
+    cos = incidence_cosine(out, K)
+    # 1. grazing angles
+    drop = valid & (cos < np.cos(np.radians(config.grazing_angle_deg)))
+    # 2. specular spots where the surface faces the camera
+    n_spots = rng.poisson(config.specular_spots_mean) if config.specular_spots_mean > 0 else 0
+    facing = np.flatnonzero((valid & (cos > np.cos(np.radians(config.specular_angle_deg)))).ravel())
+    h, w = out.shape
+    if n_spots and len(facing):
+        centres = rng.choice(facing, size=min(n_spots, len(facing)), replace=False)
+        radii_m = rng.uniform(config.specular_radius_min, config.specular_radius_max, len(centres))
+        for c, r_m in zip(centres, radii_m):
+            v0, u0 = divmod(int(c), w)
+            r_px = r_m * K[0, 0] / float(out[v0, u0])
+            ri = int(np.ceil(r_px))
+            v_lo, v_hi = max(0, v0 - ri), min(h, v0 + ri + 1)
+            u_lo, u_hi = max(0, u0 - ri), min(w, u0 + ri + 1)
+            vv, uu = np.mgrid[v_lo:v_hi, u_lo:u_hi]
+            drop[v_lo:v_hi, u_lo:u_hi] |= (vv - v0) ** 2 + (uu - u0) ** 2 <= r_px ** 2
+    keep = valid & ~drop
+    out[~keep] = np.nan
+    # 3. range noise along the ray: z' = z (1 + delta / range), range = z |ray|
+    idx = np.flatnonzero(keep.ravel())
+    flat = out.reshape(-1)
+    rays = _rays(out.shape, K).reshape(-1, 3)
+    ray_norm = np.linalg.norm(rays[idx], axis=1)
+    z = flat[idx]
+    delta = rng.normal(0.0, config.depth_sigma, len(idx)).astype(np.float32)
+    # 4. outliers
+    n_out = int(round(config.outlier_fraction * len(idx)))
+    if n_out:
+        which = rng.choice(len(idx), size=n_out, replace=False)
+        delta[which] += rng.uniform(-config.outlier_max_offset, config.outlier_max_offset,
+                                    n_out).astype(np.float32)
+    flat[idx] = z * (1.0 + delta / (z * ray_norm))
+    return out

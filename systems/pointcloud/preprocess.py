@@ -1,0 +1,234 @@
+"""The paper's point-cloud preprocessing, in metres (kirurc-digest section 4.1).
+
+Reference order: crop to the workspace -> statistical outlier removal (50 neighbours, 2.0 std) ->
+RANSAC table-plane removal (0.01 m, ransac_n 10, 1000 iterations) -> 3 mm voxel grid (mean position,
+majority label, ties to the lower id).
+
+Our order, for speed on millions of raw camera points (documented reordering):
+
+1. crop (vectorized numpy, in W or C);
+2. *pre-voxel* grid of ``prevoxel_size`` (default 3 mm; 1.5 or 1 mm also nest exactly in the 3 mm
+   grid, at 1.6-2.4x the time) (both are
+   anchored at integer multiples of the voxel size in frame C). Each pre-voxel keeps its point count,
+   coordinate sum and per-class label counts, so nothing of the final result's statistics is lost;
+3. statistical outlier removal and RANSAC plane removal on the pre-voxel means. The outlier removal
+   uses ``outlier_neighbors_prevoxel`` (12) neighbours there, as 50 neighbours of 3 mm voxels span
+   ~12 mm and strip the thin vessels, whereas 50 raw Zivid points span ~2 mm; the plane is the same
+   plane of the same surface;
+4. the 3 mm grid reduces the surviving pre-voxels with their counts: each voxel's position is the exact
+   mean of its raw points and its label the exact majority of its raw points' labels.
+
+So steps 2-4 equal the reference's voxel grid of the points that survive the filters; only the
+filters' decisions are taken per pre-voxel rather than per raw point. ``prevoxel_size = 0`` runs the
+reference order on raw points.
+
+The table plane is removed only if its normal is within ``plane_max_tilt_deg`` of W's +z and it holds
+at least ``plane_min_fraction`` of the points, so a scene without a visible table keeps its largest
+flat organ. RANSAC is made deterministic by seeding open3d's RNG (``open3d.utility.random.seed``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+from lapclip.systems.pointcloud.config import PreprocessConfig
+from lapclip.systems.types import NUM_CLASSES
+
+
+def _o3d():
+    import open3d as o3d  # lazy: heavy import
+    return o3d
+
+
+def crop_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConfig) -> np.ndarray:
+    """(N,) bool: points (N, 3) m in C that lie inside the config's crop box (in W or C)."""
+    lo = np.asarray(config.crop_min, np.float64)
+    hi = np.asarray(config.crop_max, np.float64)
+    pts = np.asarray(points_C)
+    if config.crop_frame == "W":
+        T = X_WC.GetAsMatrix4()
+    elif config.crop_frame == "C":
+        T = np.eye(4)
+    else:
+        raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    mask = np.ones(len(pts), bool)
+    for k in range(3):  # per axis, elementwise (faster than a BLAS matmul with inner size 3)
+        c = x * T[k, 0] + y * T[k, 1] + z * T[k, 2] + T[k, 3]
+        mask &= (c >= lo[k]) & (c <= hi[k])
+    return mask
+
+
+def _voxel_reduce(points: np.ndarray, weights: np.ndarray | None, label_counts: np.ndarray | None,
+                  size: float, labels: np.ndarray | None = None):
+    """Reduce weighted points to one per voxel of ``size`` (grid anchored at multiples of size).
+
+    Args:
+        points: (N, 3) mean positions, m. weights: (N,) point counts (None: all 1).
+        label_counts: (N, 7) per-class counts, or None; labels: (N,) class ids of single points
+            (alternative to label_counts, faster).
+
+    Returns:
+        (means (V, 3) float64, weights (V,), label_counts (V, 7) or None), voxels in key order.
+    """
+    if len(points) == 0:
+        lc = (None if label_counts is None and labels is None
+              else np.zeros((0, NUM_CLASSES), np.int64))
+        return np.zeros((0, 3)), np.zeros(0, np.int64), lc
+    ijk = np.floor(points / size).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    dims = ijk.max(axis=0) + 1
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    uniq, inv = np.unique(key, return_inverse=True)
+    v = len(uniq)
+    if weights is None:
+        w = np.bincount(inv, minlength=v).astype(np.float64)
+        sums = np.stack([np.bincount(inv, weights=points[:, k], minlength=v) for k in range(3)], axis=1)
+    else:
+        w = np.bincount(inv, weights=weights, minlength=v)
+        sums = np.stack([np.bincount(inv, weights=points[:, k] * weights, minlength=v)
+                         for k in range(3)], axis=1)
+    means = sums / w[:, None]
+    lc = None
+    if labels is not None:
+        lab = np.asarray(labels).astype(np.int64)
+        lc = np.bincount(inv * NUM_CLASSES + lab, minlength=v * NUM_CLASSES).reshape(v, NUM_CLASSES)
+    elif label_counts is not None:
+        flat = np.bincount((inv[:, None] * NUM_CLASSES + np.arange(NUM_CLASSES)).ravel(),
+                           weights=label_counts.ravel(), minlength=v * NUM_CLASSES)
+        lc = np.rint(flat).astype(np.int64).reshape(v, NUM_CLASSES)
+    return means, np.rint(w).astype(np.int64), lc
+
+
+def _check_labels(labels: np.ndarray) -> np.ndarray:
+    lab = np.asarray(labels).astype(np.int64)
+    if len(lab) and (lab.min() < 0 or lab.max() >= NUM_CLASSES):
+        raise ValueError(f"labels must be in [0, {NUM_CLASSES}), got range [{lab.min()}, {lab.max()}]")
+    return lab
+
+
+def voxel_grid(points: np.ndarray, labels: np.ndarray | None, size: float):
+    """Voxel-grid downsampling: mean position and majority label (ties to the lower id) per voxel.
+
+    The grid is anchored at integer multiples of ``size`` in the points' frame.
+
+    Args:
+        points: (N, 3) m. labels: (N,) class ids or None. size: voxel edge, m.
+
+    Returns:
+        points (V, 3) float32 and labels (V,) uint8 (or None), ordered by voxel key.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    lab = None if labels is None else _check_labels(labels)
+    means, _, lc = _voxel_reduce(pts, None, None, size, labels=lab)
+    return means.astype(np.float32), (None if lc is None else np.argmax(lc, axis=1).astype(np.uint8))
+
+
+def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """(N,) bool inliers of open3d's statistical outlier removal (mean distance to ``neighbors``)."""
+    if neighbors <= 0 or len(points) <= neighbors:
+        return np.ones(len(points), bool)
+    o3d = _o3d()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    _, idx = pcd.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
+    mask = np.zeros(len(points), bool)
+    mask[np.asarray(idx, np.int64)] = True
+    return mask
+
+
+def fit_table_plane(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConfig):
+    """RANSAC plane of the table: (4,) plane (a, b, c, d) in C with unit normal, or None.
+
+    open3d's segment_plane runs on a seeded random subset of at most ``plane_sample_points`` points
+    (its cost is points x iterations; the plane of a table that fills a good part of the view is
+    found as well from a few thousand points). The plane is refused (None) when its normal is more
+    than ``plane_max_tilt_deg`` from W's +z.
+    """
+    if not config.remove_plane or len(points_C) < max(config.plane_ransac_n, 3) * 2:
+        return None
+    o3d = _o3d()
+    pts = np.asarray(points_C, np.float64)
+    if config.plane_sample_points and len(pts) > config.plane_sample_points:
+        rng = np.random.default_rng(config.seed)
+        pts = pts[np.sort(rng.choice(len(pts), config.plane_sample_points, replace=False))]
+    o3d.utility.random.seed(int(config.seed))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    plane, _ = pcd.segment_plane(distance_threshold=float(config.plane_distance),
+                                 ransac_n=int(config.plane_ransac_n),
+                                 num_iterations=int(config.plane_iterations))
+    plane = np.asarray(plane, np.float64)
+    plane /= max(np.linalg.norm(plane[:3]), 1e-12)
+    n_W = X_WC.rotation().matrix() @ plane[:3]
+    tilt = np.degrees(np.arccos(min(1.0, abs(n_W[2]))))
+    if tilt > config.plane_max_tilt_deg:
+        return None
+    if config.plane_height_min < config.plane_height_max:
+        # height in W of the plane's point closest to the crop box centre (through the camera origin)
+        p_C = -plane[3] * plane[:3]
+        z_W = (X_WC @ p_C.reshape(3, 1))[2, 0]
+        if not config.plane_height_min <= z_W <= config.plane_height_max:
+            return None
+    return plane
+
+
+def table_plane_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConfig):
+    """(N,) bool of the points to keep after table-plane removal, and the plane (4,) in C or None.
+
+    Points within ``plane_distance`` of the fitted plane are removed when they are at least
+    ``plane_min_fraction`` of all points; otherwise nothing is removed.
+    """
+    keep = np.ones(len(points_C), bool)
+    plane = fit_table_plane(points_C, X_WC, config)
+    if plane is None:
+        return keep, None
+    inlier = np.abs(np.asarray(points_C, np.float64) @ plane[:3] + plane[3]) <= config.plane_distance
+    if inlier.sum() < config.plane_min_fraction * len(points_C):
+        return keep, None
+    return ~inlier, plane
+
+
+def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTransform,
+               config: PreprocessConfig) -> tuple[np.ndarray, np.ndarray | None]:
+    """Crop, outlier removal, table removal and 3 mm voxel grid (see the module docstring).
+
+    Args:
+        points_C: (N, 3) float, m, camera frame C (raw capture; NaN/inf rows are dropped).
+        labels: (N,) 7-class ids or None.
+        X_WC: camera pose in W (used by the W crop box and the table-normal check).
+        config: PreprocessConfig.
+
+    Returns:
+        points (V, 3) float32 m in C and labels (V,) uint8 (None if labels was None).
+    """
+    pts = np.asarray(points_C).reshape(-1, 3)
+    if labels is not None and len(labels) != len(pts):
+        raise ValueError(f"labels ({len(labels)}) and points ({len(pts)}) differ in length")
+    if config.voxel_size <= 0:
+        raise ValueError(f"voxel_size must be > 0, got {config.voxel_size}")
+    finite = np.all(np.isfinite(pts), axis=1)
+    keep = crop_mask(np.where(finite[:, None], pts, 0.0), X_WC, config) & finite
+    pts = pts[keep].astype(np.float64)
+    lab = None if labels is None else _check_labels(np.asarray(labels)[keep])
+    pre = config.prevoxel_size
+    if pre > 0:
+        ratio = config.voxel_size / pre
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError(f"voxel_size ({config.voxel_size}) must be an integer multiple of "
+                             f"prevoxel_size ({pre})")
+        pts, w, lc = _voxel_reduce(pts, None, None, pre, labels=lab)
+    else:
+        w = np.ones(len(pts), np.int64)
+        lc = None if lab is None else np.eye(NUM_CLASSES, dtype=np.int64)[lab]
+    k = config.outlier_neighbors_prevoxel if pre > 0 else config.outlier_neighbors
+    m = statistical_outlier_mask(pts, k, config.outlier_std_ratio)
+    m_plane, _ = table_plane_mask(pts[m], X_WC, config)
+    m[np.flatnonzero(m)[~m_plane]] = False
+    pts, w = pts[m], w[m]
+    lc = None if lc is None else lc[m]
+    if pre > 0 and abs(pre - config.voxel_size) < 1e-12:
+        means = pts
+    else:
+        means, _, lc = _voxel_reduce(pts, w.astype(np.float64), lc, config.voxel_size)
+    out_labels = None if lc is None else np.argmax(lc, axis=1).astype(np.uint8)
+    return means.astype(np.float32), out_labels
