@@ -18,7 +18,8 @@ Interrupted logs (no summary) are read up to their last complete chunk.
 
 The perception is pluggable (``replay_captures(captures, segment_fn, localize_fn)``) so it can run with a
 fake segmenter in tests; the command uses ``lapclip.systems.segmenter.segmenter.Segmenter(weights=...)``
-and the ``SplineLocalizer`` system of ``lapclip.systems.localizer.system`` with its default config.
+and the SplineLocalizer's logic (``localize_segmentation`` of ``lapclip.systems.localizer.system``) with
+the ``localizer`` config of the scenario logged on /scenario (defaults when the log has none).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ import numpy as np
 from pydrake.math import RigidTransform
 
 from lapclip.systems.logger.mcap_log import (LogReadResult, TOPIC_CAPTURE, TOPIC_LOCALIZATION, TOPIC_POINTS,
-                                             TOPIC_SEGMENTATION, TOPIC_SEGMENTATION_INFO, decode_point_cloud,
+                                             TOPIC_SCENARIO, TOPIC_SEGMENTATION, TOPIC_SEGMENTATION_INFO,
+                                             decode_point_cloud,
                                              iter_log)
 from lapclip.systems.types import Localization, Segmentation, to_three_labels
 
@@ -251,28 +253,38 @@ def default_segment_fn(weights: str | None = None) -> Callable:
     return segmenter.segment
 
 
-def default_localize_fn() -> Callable:
-    """Runs the SplineLocalizer system (default config) on one segmentation: fix the input, run its forced
-    events, and if it works on a periodic event instead, advance a Simulator until the output's capture_id
-    matches (at most 2 s of simulation time)."""
-    from pydrake.systems.analysis import Simulator
+def localizer_config_from_scenario(scenario_yaml: str | None):
+    """The ``localizer:`` section of a logged scenario YAML as a LocalizerConfig (defaults where absent or
+    unreadable), and a note saying which was used."""
+    from pydrake.common.yaml import yaml_load_typed
 
-    from lapclip.systems.localizer.system import SplineLocalizer
+    from lapclip.systems.localizer.config import LocalizerConfig
 
-    system = SplineLocalizer()
-    context = system.CreateDefaultContext()
-    simulator = Simulator(system, context)
-    out_port = system.GetOutputPort("localization")
+    if not scenario_yaml:
+        return LocalizerConfig(), "default localizer config (no scenario in the log)"
+    try:
+        config = yaml_load_typed(schema=LocalizerConfig, data=scenario_yaml, child_name="localizer",
+                                 defaults=LocalizerConfig(), allow_schema_with_no_yaml=True)
+        return config, "the logged scenario's localizer config"
+    except Exception as e:  # an older/other scenario layout: fall back, and say so
+        return LocalizerConfig(), f"default localizer config (logged scenario unreadable: {str(e).splitlines()[0]})"
 
-    def localize(seg: Segmentation) -> Localization:
-        system.GetInputPort("segmentation").FixValue(context, seg)
-        system.ExecuteForcedEvents(context)
-        t_end = context.get_time() + 2.0
-        while out_port.Eval(context).capture_id != seg.capture_id and context.get_time() < t_end:
-            simulator.AdvanceTo(context.get_time() + 0.05)
-        return out_port.Eval(context)
 
-    return localize
+def default_localize_fn(config=None) -> Callable:
+    """``localize_segmentation(seg, config)`` of lapclip.systems.localizer.system (the SplineLocalizer's
+    pure logic), with a LocalizerConfig (default config when None)."""
+    from lapclip.systems.localizer.config import LocalizerConfig
+    from lapclip.systems.localizer.system import localize_segmentation
+
+    config = config or LocalizerConfig()
+    return lambda seg: localize_segmentation(seg, config)[0]
+
+
+def read_scenario_yaml(path: str | Path) -> str | None:
+    """The resolved scenario YAML logged on /scenario, or None."""
+    for m in iter_log(resolve_log_path(path), topics=[TOPIC_SCENARIO]):
+        return m.value.message
+    return None
 
 
 def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
@@ -306,7 +318,9 @@ def run_replay(args: argparse.Namespace, *, segment_fn: Callable | None = None,
     if segment_fn is None:
         segment_fn = default_segment_fn(args.weights)
     if localize_fn is None and not args.no_localize:
-        localize_fn = default_localize_fn()
+        config, note = localizer_config_from_scenario(read_scenario_yaml(args.log))
+        print(f"localizing with {note}")
+        localize_fn = default_localize_fn(config)
     if args.no_localize:
         localize_fn = None
     results = replay_captures(captures, segment_fn, localize_fn)

@@ -200,3 +200,32 @@ def test_sigkilled_writer_leaves_a_readable_file(tmp_path):
     msgs = list(iter_log(path, result=result))
     assert result.truncated and len(msgs) == n
     assert [m.sequence for m in msgs if m.topic == "/camera/points"] == list(range(n // 2 + n % 2))
+
+
+_INTERRUPTED = textwrap.dedent("""
+    import sys, time
+    from lapclip.systems.logger.mcap_log import McapLog
+    mlog = McapLog(sys.argv[1])
+    for i in range(10):
+        mlog.log_status(0.1 * i, "gate", f"step {i}")
+    print("ready", flush=True)
+    while True:  # the run is stopped by Ctrl-C here; close() runs at interpreter exit
+        time.sleep(0.01)
+""")
+
+
+def test_ctrl_c_closes_the_log_with_its_summary(tmp_path):
+    path = tmp_path / "interrupted.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _INTERRUPTED, str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+    assert proc.returncode != 0  # KeyboardInterrupt
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == 10
