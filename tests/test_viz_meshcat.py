@@ -11,7 +11,8 @@ from lapclip.systems.logger.fixtures import fake_localize, fake_segment, make_cl
 from lapclip.systems.types import NUM_CLASSES
 from lapclip.systems.viz.common import (CLASS_COLORS_HEX, CLASS_COLORS_RGB, UNKNOWN_COLOR_RGB, class_colors,
                                         sample_curve)
-from lapclip.systems.viz.meshcat_draw import (draw_clip, draw_cloud, draw_plan, draw_splines, draw_targets,
+from lapclip.systems.viz.meshcat_draw import (draw_clip, draw_cloud, draw_localization, draw_plan,
+                                              draw_segmentation, draw_splines, draw_targets, show_during,
                                               static_html_commands)
 
 
@@ -93,3 +94,21 @@ def test_sample_curve_accepts_arrays_and_spline_like_objects():
     np.testing.assert_allclose(pts[:, 0], np.linspace(0, 0.1, 11))
     with pytest.raises(TypeError, match="cannot sample"):
         sample_curve(object())
+
+
+def test_segmentation_localization_and_timed_visibility_in_a_recording():
+    meshcat = Meshcat()
+    cloud = make_cloud(2)
+    seg = fake_segment(cloud.points, 2)
+    meshcat.StartRecording(frames_per_second=10.0)
+    draw_segmentation(meshcat, "/rec/segmentation/2", seg)
+    draw_localization(meshcat, "/rec/localization/2", fake_localize(seg))
+    show_during(meshcat, "/rec/segmentation/2", 1.0, 2.0)
+    meshcat.StopRecording()
+    meshcat.PublishRecording()
+    commands = static_html_commands(meshcat.StaticHtml())
+    assert any(b"/rec/segmentation/2" in c and b"set_object" in c for c in commands)
+    assert any(b"/rec/localization/2/splines/cystic_duct" in c for c in commands)
+    assert any(b"/rec/localization/2/targets/cystic_artery/0/X_WT" in c for c in commands)
+    animation = [c for c in commands if b"set_animation" in c]
+    assert len(animation) == 1 and b"/rec/segmentation/2" in animation[0] and b"visible" in animation[0]

@@ -112,6 +112,30 @@ def draw_clip(meshcat: Meshcat, path: str, X_WT: RigidTransform, *, size=(0.009,
     meshcat.SetTransform(path, X_WT)
 
 
+def draw_segmentation(meshcat: Meshcat, path: str, seg, *, point_size: float = 0.002) -> None:
+    """Draw a types.Segmentation (points in C) in W, coloured by its predicted labels (seg.X_WC applied)."""
+    points_C = np.asarray(seg.points, dtype=float).reshape(-1, 3)
+    draw_cloud(meshcat, path, (seg.X_WC @ points_C.T).T if len(points_C) else points_C, seg.labels,
+               point_size=point_size)
+
+
+def draw_localization(meshcat: Meshcat, path: str, localization, *, n: int = 100) -> None:
+    """Draw a types.Localization: world-frame splines at ``path/splines`` and targets at ``path/targets``."""
+    draw_splines(meshcat, f"{path}/splines", localization.splines_W, n=n)
+    draw_targets(meshcat, f"{path}/targets", localization.targets)
+
+
+def show_during(meshcat: Meshcat, path: str, t_start_s: float, t_end_s: float | None = None) -> None:
+    """In a Meshcat recording (``meshcat.StartRecording()``), make ``path`` visible only from ``t_start_s``
+    until ``t_end_s`` (s of simulation time; None: to the end), e.g. one capture's cloud per path. Without a
+    recording only the current visibility (shown) is set."""
+    if t_start_s > 0:
+        meshcat.SetProperty(path, "visible", False, 0.0)
+    meshcat.SetProperty(path, "visible", True, t_start_s)
+    if t_end_s is not None:
+        meshcat.SetProperty(path, "visible", False, t_end_s)
+
+
 def static_html_commands(html: str) -> list[bytes]:
     """The Meshcat commands embedded in ``meshcat.StaticHtml()`` (msgpack bytes, one per command), e.g. to
     check that a path was drawn: ``any(b"/lapclip/cloud" in c for c in static_html_commands(html))``."""
