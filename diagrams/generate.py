@@ -181,7 +181,7 @@ class SampleGenerator:
 
             def add(sg):
                 _add_table(sg)
-                AddPhantomGeometry(sg, phantom, X_WP)
+                AddPhantomGeometry(sg, phantom, X_WP, proximity=False)
         self.renderer.set_scene(add)
         self._scene_key = key
 

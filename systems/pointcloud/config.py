@@ -5,7 +5,6 @@ All fields are plain (float, int, str, bool, list[float], nested dataclasses) so
 ``Scenario.camera`` and ``PreprocessConfig`` as ``Scenario.preprocess``. SI units throughout.
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 

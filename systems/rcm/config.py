@@ -3,7 +3,6 @@
 Plain dataclasses loadable by ``pydrake.common.yaml.yaml_load_typed``. SI units: m, rad, s.
 """
 
-from __future__ import annotations
 
 from dataclasses import dataclass, field
 
@@ -59,6 +58,8 @@ class PlannerConfig:
     # iteration) towards the middle of the joint range; resolves the redundant DoF away from limits.
     ik_centring_weight: float = 1e-3
     ik_centring_gain: float = 0.05
+    # Largest joint change (rad) between consecutive path samples; more means a configuration flip.
+    max_joint_step_rad: float = 0.3
     # Fraction of the Panda's joint velocity / acceleration limits given to toppra.
     velocity_margin: float = 0.8
     acceleration_margin: float = 0.8

@@ -1,0 +1,46 @@
+# lapclip: two set-up commands. Each creates/updates .venv (Python 3.11) and the pinned stack itself.
+#   make demo   the main job: the whole clipping procedure in simulation (writes out/demo/)
+#   make test   the whole test suite
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.lapclip-installed
+export DRAKE_DEPRECATION_RUNTIME_SEVERITY := error
+
+.PHONY: demo test test-fast bench train-data system-packages clean-venv
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (lapclip needs Python 3.11)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+
+# System packages: open3d needs libusb-1.0-0; `lapclip diagram --svg` needs graphviz's dot.
+system-packages:
+	@missing=""; \
+	dpkg -s libusb-1.0-0 >/dev/null 2>&1 || missing="$$missing libusb-1.0-0"; \
+	command -v dot >/dev/null 2>&1 || missing="$$missing graphviz"; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing system packages:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else echo "error: missing system packages:$$missing (install them: sudo apt-get install$$missing)"; exit 1; fi; \
+	fi
+
+$(STAMP): $(PY) pyproject.toml constraints.txt
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+demo: system-packages $(STAMP)
+	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo
+
+test: system-packages $(STAMP)
+	$(PY) -m pytest -q --durations=15
+
+test-fast: system-packages $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+bench: system-packages $(STAMP)
+	$(VENV)/bin/lapclip bench --json out/bench.json
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,209 @@
+"""Scenarios: one dataclass tree that configures the whole diagram, loaded with Drake's yaml_load_typed.
+
+``LoadScenario(filename=..., scenario_name=..., data=...)`` reads a named scenario from a YAML file
+(default: models/scenarios.yaml, which holds ``Sim``, ``Hardware`` and test scenarios built from YAML
+anchors) and then layers an inline YAML override string on top, as the MIT manipulation station does.
+
+Each stage keeps its own config dataclass beside its code (``lapclip.systems.<stage>.config``); this
+module nests them. Poses are given as position (m) and roll-pitch-yaw (degrees, as people write them in
+YAML) and converted to RigidTransforms by the helpers below. All other values are SI.
+"""
+
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.math import RigidTransform, RollPitchYaw
+
+from lapclip.models.robot import Q_HOME
+from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
+
+from ._stage_configs import (ControllerConfig, LocalizerConfig, LoggingConfig, OperatorConfig,
+                             PlannerConfig, SegmenterConfig)
+
+SCENARIOS_FILE = Path(__file__).resolve().parent.parent / "models" / "scenarios.yaml"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be loaded (unknown name, bad YAML, wrong field)."""
+
+
+@dataclass
+class RobotConfig:
+    """The Panda and its simulated joint-impedance stand-in."""
+
+    # Initial joint positions, rad (default: shaft through the Sim trocar, tip 5 cm inside).
+    q_home: list[float] = field(default_factory=lambda: [float(v) for v in Q_HOME])
+    # Gains of the InverseDynamicsController that stands in for the robot's own joint controller.
+    kp: float = 100.0
+    ki: float = 1.0
+    kd: float = 20.0
+
+
+@dataclass
+class TrocarConfig:
+    """The trocar: its remote centre of motion R in W. R's +z points along the insertion direction."""
+
+    # p_WR, m.
+    position: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.24])
+    # Orientation of R in W as roll, pitch, yaw in degrees (180 about x: +z points down).
+    rpy_deg: list[float] = field(default_factory=lambda: [180.0, 0.0, 0.0])
+
+
+@dataclass
+class PhantomConfig:
+    """Which phantom lies on the bench, and where (frame P in W)."""
+
+    # "phantom" (5 mm silicone-tube vessels) or "synthetic" (randomized anatomy) for procedural ones.
+    kind: str = "phantom"
+    # Seed of the procedural phantom builder.
+    seed: int = 0
+    # A user phantom directory (phantom.json + meshes); empty: build one procedurally from the seed.
+    directory: str = ""
+    # p_WP, m.
+    position: list[float] = field(default_factory=lambda: [0.55, 0.0, 0.0])
+    # Orientation of P in W, roll-pitch-yaw in degrees.
+    rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class HardwareConfig:
+    """The LCM interface of the real Panda (drake-franka-driver's contract)."""
+
+    # LCM URL; memq:// keeps traffic inside the process (tests).
+    lcm_url: str = "memq://"
+    # Channels of drake-franka-driver.
+    status_channel: str = "PANDA_STATUS"
+    command_channel: str = "PANDA_COMMAND"
+    # A status older than this is stale: the controller holds, s.
+    status_timeout_s: float = 0.1
+
+
+@dataclass
+class Scenario:
+    """Everything that configures one run of lapclip."""
+
+    # Seed of every random choice not seeded elsewhere.
+    random_seed: int = 0
+    # Upper bound on simulated time, s.
+    simulation_duration: float = 600.0
+    # Discrete time step of the MultibodyPlant, s (1 ms: the Panda's control rate).
+    time_step: float = 0.001
+    # Robot, trocar and phantom placement.
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    trocar: TrocarConfig = field(default_factory=TrocarConfig)
+    phantom: PhantomConfig = field(default_factory=PhantomConfig)
+    # The stages, in diagram order.
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
+
+
+def LoadScenario(*, filename: str | Path | None = None, scenario_name: str | None = None,
+                 data: str | None = None) -> Scenario:
+    """Loads a scenario: the named entry of ``filename`` (default models/scenarios.yaml), then ``data``.
+
+    Args:
+        filename: a YAML file of named scenarios; None uses the shipped models/scenarios.yaml when a
+            scenario_name is given, else starts from the dataclass defaults.
+        scenario_name: the top-level key to read (e.g. "Sim"); None reads the whole file as one scenario.
+        data: an inline YAML string layered on top (e.g. "{phantom: {seed: 3}}").
+
+    Raises:
+        ScenarioError: with one line saying what is wrong.
+    """
+    result = Scenario()
+    if filename is None and scenario_name is not None:
+        filename = SCENARIOS_FILE
+    if filename is not None:
+        path = Path(filename)
+        if not path.is_file():
+            raise ScenarioError(f"scenario file not found: {path}")
+        if scenario_name is not None:
+            names = ScenarioNames(path)
+            if scenario_name not in names:
+                raise ScenarioError(f"unknown scenario '{scenario_name}' in {path.name}; "
+                                    f"choose one of: {', '.join(names)}")
+        try:
+            result = yaml_load_typed(schema=Scenario, filename=str(path), child_name=scenario_name,
+                                     defaults=result, retain_map_defaults=True)
+        except Exception as e:  # Drake raises RuntimeError with a multi-line message.
+            raise ScenarioError(f"bad scenario {scenario_name or ''} in {path.name}: {_first_line(e)}")
+    if data:
+        try:
+            result = yaml_load_typed(schema=Scenario, data=data, defaults=result,
+                                     retain_map_defaults=True)
+        except Exception as e:
+            raise ScenarioError(f"bad scenario override: {_first_line(e)}")
+    _validate(result)
+    return result
+
+
+def ScenarioNames(filename: str | Path = SCENARIOS_FILE) -> list[str]:
+    """The named scenarios of a scenarios file, in file order."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(Path(filename).read_text())
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"bad YAML in {Path(filename).name}: {_first_line(e)}")
+    if not isinstance(doc, dict):
+        raise ScenarioError(f"{Path(filename).name} holds no named scenarios")
+    return [k for k in doc if not str(k).startswith("_")]
+
+
+def DumpScenario(scenario: Scenario) -> str:
+    """The fully resolved scenario as YAML (for `lapclip scenario --print` and the logs)."""
+    return yaml_dump_typed(scenario)
+
+
+def _first_line(e: Exception) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _validate(s: Scenario) -> None:
+    def vec(name, value, n):
+        if len(value) != n or not all(math.isfinite(v) for v in value):
+            raise ScenarioError(f"{name} needs {n} finite numbers, got {value}")
+
+    vec("robot.q_home", s.robot.q_home, 7)
+    vec("trocar.position", s.trocar.position, 3)
+    vec("trocar.rpy_deg", s.trocar.rpy_deg, 3)
+    vec("phantom.position", s.phantom.position, 3)
+    vec("phantom.rpy_deg", s.phantom.rpy_deg, 3)
+    if s.time_step <= 0:
+        raise ScenarioError(f"time_step must be positive, got {s.time_step}")
+    if s.phantom.kind not in ("phantom", "synthetic"):
+        raise ScenarioError(f"phantom.kind must be 'phantom' or 'synthetic', got '{s.phantom.kind}'")
+
+
+def PoseFromConfig(position, rpy_deg) -> RigidTransform:
+    """RigidTransform from a position (m) and roll-pitch-yaw (deg)."""
+    return RigidTransform(RollPitchYaw(np.radians(np.asarray(rpy_deg, float))),
+                          np.asarray(position, float))
+
+
+def X_WR(scenario: Scenario) -> RigidTransform:
+    """Pose of the RCM frame R in W."""
+    return PoseFromConfig(scenario.trocar.position, scenario.trocar.rpy_deg)
+
+
+def X_WP(scenario: Scenario) -> RigidTransform:
+    """Pose of the phantom frame P in W."""
+    return PoseFromConfig(scenario.phantom.position, scenario.phantom.rpy_deg)
+
+
+def replace(obj, **changes):
+    """dataclasses.replace, re-exported for scenario tweaks in scripts and tests."""
+    return dataclasses.replace(obj, **changes)

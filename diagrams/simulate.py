@@ -1,0 +1,105 @@
+"""`lapclip simulate` and `lapclip diagram`: the main job and the diagram picture."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import LoadScenario, Scenario
+
+
+def add_common_scenario_arguments(parser: argparse.ArgumentParser, default: str = "Sim") -> None:
+    parser.add_argument("--scenario", default=default, help=f"named scenario in models/scenarios.yaml (default {default})")
+    parser.add_argument("--scenario-file", default=None, help="another scenarios YAML file")
+    parser.add_argument("--set", dest="scenario_text", default=None,
+                        help="inline YAML override, e.g. '{phantom: {seed: 3}}'")
+    parser.add_argument("--phantom-seed", type=int, default=None, help="seed of the procedural phantom")
+    parser.add_argument("--phantom", dest="phantom_dir", default=None,
+                        help="a phantom directory (phantom.json + meshes) instead of a procedural one")
+
+
+def scenario_from_args(args) -> Scenario:
+    scenario = LoadScenario(filename=args.scenario_file, scenario_name=args.scenario, data=args.scenario_text)
+    if getattr(args, "phantom_seed", None) is not None:
+        scenario.phantom.seed = int(args.phantom_seed)
+    if getattr(args, "phantom_dir", None):
+        path = Path(args.phantom_dir)
+        if not (path / "phantom.json").is_file():
+            raise FileNotFoundError(f"no phantom.json in {path}")
+        scenario.phantom.directory = str(path)
+    return scenario
+
+
+def prepare_out_dir(out: str | Path) -> Path:
+    """Creates --out and checks it is writable (one clear error otherwise)."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".lapclip-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise PermissionError(f"cannot write to --out {path}: {e.strerror or e}") from None
+    return path
+
+
+def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_scenario_arguments(parser)
+    parser.add_argument("--phantoms", type=int, default=1,
+                        help="run this many novel phantoms (seeds phantom-seed, +1, ...) and summarize")
+    parser.add_argument("--out", default="out/simulate", help="output directory (default out/simulate)")
+    parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view")
+
+
+def run_simulate(args) -> int:
+    out = prepare_out_dir(args.out)
+    scenario = scenario_from_args(args)
+    from .procedure import RunProcedure, RunProcedures
+
+    meshcat = None
+    if args.meshcat:
+        from pydrake.geometry import StartMeshcat
+
+        meshcat = StartMeshcat()
+        print(f"Meshcat: {meshcat.web_url()}")
+    if args.phantoms > 1:
+        summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
+        return 0 if summary["clip_count"] > 0 else 1
+    report = RunProcedure(scenario, out_dir=out, meshcat=meshcat)
+    return 0 if report["clip_count"] > 0 else 1
+
+
+def add_diagram_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_scenario_arguments(parser)
+    parser.add_argument("--svg", required=True, help="write the picture to this SVG file")
+    parser.add_argument("--station-only", action="store_true", help="draw only the station")
+    parser.add_argument("--depth", type=int, default=1, help="how many levels of sub-diagrams to expand")
+
+
+def run_diagram(args) -> int:
+    import shutil
+    import subprocess
+
+    scenario = scenario_from_args(args)
+    if shutil.which("dot") is None:
+        raise RuntimeError("graphviz's `dot` is not installed (apt-get install graphviz)")
+    if args.station_only:
+        from .station import MakeStation
+
+        diagram = MakeStation(scenario)
+    else:
+        from .procedure import MakeClipPositioningDiagram
+
+        diagram = MakeClipPositioningDiagram(scenario).diagram
+    dot = diagram.GetGraphvizString(max_depth=args.depth)
+    out = Path(args.svg)
+    prepare_out_dir(out.parent if str(out.parent) else ".")
+    svg = subprocess.run(["dot", "-Tsvg"], input=dot.encode(), capture_output=True, check=True).stdout
+    out.write_bytes(svg)
+    print(f"wrote {out} ({len(svg) // 1024} KB)")
+    return 0

@@ -1,0 +1,239 @@
+"""The station: the simulated bench (or, with hardware=True, the real arm's interface).
+
+``MakeStation(scenario, meshcat=None, *, hardware=False)`` returns a Diagram whose ports are the
+contract of architecture.md, identical for both variants, so everything downstream is wired once:
+
+- input ``panda.position`` (7, rad): joint position command.
+- outputs ``panda.position_measured`` (7), ``panda.velocity_estimated`` (7), ``panda.state_estimated``
+  (14), ``panda.torque_external`` (7; zeros in simulation), ``camera.point_cloud`` (Drake PointCloud in the
+  camera frame C, with Zivid-like noise), ``camera.X_WC`` (RigidTransform);
+- simulation-only ground truth: ``camera.label_image`` (class ids per pixel, uint8 in an ImageLabel16I
+  image: see ``lapclip.systems.types.render_labels_to_classes``), ``camera.depth_image``,
+  ``query_object`` (SceneGraph), ``body_poses`` (MultibodyPlant).
+
+The simulated variant: a discrete MultibodyPlant (scenario.time_step, 1 ms) with the Panda (identified
+inertias), the clip applier welded to the flange, the table, the trocar marker and the phantom (anchored
+SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
+bench's Zivid One+ M class intrinsics; and a joint-impedance stand-in for the robot's controller
+(InverseDynamicsController on a plant of only the robot and tool, fed by a StateInterpolator).
+Contact is switched off (all collision pairs filtered): the clip applier meets soft tissue, which this
+rigid model cannot represent; clearance is checked geometrically by the planner instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import (CollisionFilterDeclaration, GeometrySet, MakeRenderEngineVtk,
+                              RenderEngineVtkParams, Role)
+from pydrake.geometry import ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, RenderCameraCore
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.perception import BaseField, Fields, PointCloud
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.controllers import InverseDynamicsController
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource, Demultiplexer, StateInterpolatorWithDiscreteDerivative
+from pydrake.systems.sensors import CameraInfo, ImageDepth32F, RgbdSensor
+
+from lapclip.models.robot import AddPandaWithTool, ConfigurePackageMap, MakePandaPlant, TABLE_URL, TROCAR_URL
+from lapclip.systems.pointcloud.camera import look_at_pose, render_intrinsics
+from lapclip.systems.pointcloud.noise import apply_depth_noise
+
+from .scenario import Scenario, X_WP, X_WR
+
+RENDERER = "vtk"
+
+
+@dataclass
+class StationParts:
+    """Handles into a built station, for tests and the procedure diagram (not needed to use the ports)."""
+
+    plant: object
+    scene_graph: object
+    panda: object
+    tool: object
+    camera_info: CameraInfo
+    X_WC: RigidTransform
+    phantom: object
+    clip_source_id: object  # SceneGraph source for clips placed during a run (see procedure.PlaceClip)
+
+
+def CameraInfoFromConfig(camera) -> CameraInfo:
+    """CameraInfo at the camera's render resolution (render_scale scales the intrinsics)."""
+    w, h, fx, fy, cx, cy = render_intrinsics(camera)
+    return CameraInfo(width=int(w), height=int(h), focal_x=fx, focal_y=fy, center_x=cx, center_y=cy)
+
+
+def CameraPose(scenario: Scenario) -> RigidTransform:
+    """X_WC of the bench camera (look-at from the scenario)."""
+    return look_at_pose(np.asarray(scenario.camera.position, float),
+                        np.asarray(scenario.camera.look_at, float))
+
+
+class NoisyDepthToCloud(LeafSystem):
+    """Back-projects a depth image into a PointCloud in the camera frame, with Zivid-like noise.
+
+    .. pydrake_system::
+
+        name: NoisyDepthToCloud
+        input_ports:
+        - depth_image
+        output_ports:
+        - point_cloud
+
+    The noise is seeded by (seed, the context's time in ms), so a capture is reproducible.
+    """
+
+    def __init__(self, camera_info: CameraInfo, noise_config, seed: int = 0):
+        super().__init__()
+        self._K = np.array([[camera_info.focal_x(), 0, camera_info.center_x()],
+                            [0, camera_info.focal_y(), camera_info.center_y()], [0, 0, 1.0]])
+        self._noise = noise_config
+        self._seed = int(seed)
+        self._depth_port = self.DeclareAbstractInputPort(
+            "depth_image", AbstractValue.Make(ImageDepth32F(camera_info.width(), camera_info.height())))
+        self.DeclareAbstractOutputPort("point_cloud", lambda: AbstractValue.Make(PointCloud(0)),
+                                       self._calc_cloud)
+
+    def _calc_cloud(self, context, output):
+        from lapclip.systems.pointcloud.camera import depth_to_points
+
+        depth = np.array(self._depth_port.Eval(context).data, copy=True)[..., 0]
+        rng = np.random.default_rng([self._seed, int(round(context.get_time() * 1000))])
+        noisy = apply_depth_noise(depth, self._K, self._noise, rng)
+        points, _ = depth_to_points(noisy, self._K)
+        cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
+        cloud.mutable_xyzs()[:] = points.T
+        output.set_value(cloud)
+
+
+def _add_camera(builder, scene_graph, scenario: Scenario, X_WC: RigidTransform):
+    info = CameraInfoFromConfig(scenario.camera)
+    core = RenderCameraCore(RENDERER, info, ClippingRange(0.05, 5.0), RigidTransform())
+    depth_camera = DepthRenderCamera(core, DepthRange(scenario.camera.depth_min, scenario.camera.depth_max))
+    color_camera = ColorRenderCamera(core, show_window=False)
+    sensor = builder.AddNamedSystem("camera", RgbdSensor(
+        parent_id=scene_graph.world_frame_id(), X_PB=X_WC, color_camera=color_camera,
+        depth_camera=depth_camera))
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    to_cloud = builder.AddNamedSystem("camera.to_cloud", NoisyDepthToCloud(
+        info, scenario.camera.noise, seed=scenario.random_seed))
+    builder.Connect(sensor.depth_image_32F_output_port(), to_cloud.get_input_port())
+    return sensor, to_cloud, info
+
+
+def _load_phantom(scenario: Scenario):
+    from lapclip.models.phantom.builder import build_phantom
+    from lapclip.models.phantom.phantom import load_phantom
+
+    if scenario.phantom.directory:
+        return load_phantom(scenario.phantom.directory)
+    return build_phantom(seed=scenario.phantom.seed, kind=scenario.phantom.kind)
+
+
+def _filter_all_collisions(scene_graph) -> None:
+    inspector = scene_graph.model_inspector()
+    ids = inspector.GetGeometryIds(GeometrySet(inspector.GetAllGeometryIds()), Role.kProximity)
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeWithin(GeometrySet(list(ids))))
+
+
+def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, phantom=None,
+                return_parts: bool = False):
+    """Builds the station Diagram (see the module docstring for its ports).
+
+    Args:
+        scenario: the resolved Scenario.
+        meshcat: a pydrake Meshcat to draw the scene in (simulation), or None.
+        hardware: False for the simulated bench; True for the real arm's LCM interface.
+        phantom: an already built/loaded Phantom to use instead of the scenario's.
+        return_parts: also return StationParts (plant, scene graph, camera info, ...).
+    """
+    if hardware:
+        raise NotImplementedError(
+            "the hardware station (LCM to drake-franka-driver) is not built yet; use the simulated station")
+    from lapclip.models.phantom.scene import AddPhantomGeometry
+
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(time_step=scenario.time_step, discrete_contact_approximation="lagged"), builder)
+    parser = Parser(plant)
+    ConfigurePackageMap(parser)
+    panda, tool = AddPandaWithTool(plant, parser)
+    (table,) = parser.AddModels(url=TABLE_URL)
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("table", table))
+    (trocar,) = parser.AddModels(url=TROCAR_URL)
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("trocar", trocar), X_WR(scenario))
+    plant.Finalize()
+    plant.SetDefaultPositions(panda, np.asarray(scenario.robot.q_home, float))
+
+    if phantom is None:
+        phantom = _load_phantom(scenario)
+    AddPhantomGeometry(scene_graph, phantom, X_WP(scenario))
+    clip_source_id = scene_graph.RegisterSource("placed_clips")
+    _filter_all_collisions(scene_graph)
+    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+
+    # The robot's joint controller stand-in: q command -> (q, v) desired -> inverse dynamics.
+    controller_plant, _, _ = MakePandaPlant()
+    interpolator = builder.AddNamedSystem("panda.interpolator", StateInterpolatorWithDiscreteDerivative(
+        7, scenario.time_step, suppress_initial_transient=True))
+    n = 7
+    robot = scenario.robot
+    controller = builder.AddNamedSystem("panda.controller", InverseDynamicsController(
+        controller_plant, kp=[robot.kp] * n, ki=[robot.ki] * n, kd=[robot.kd] * n,
+        has_reference_acceleration=False))
+    builder.Connect(interpolator.get_output_port(), controller.get_input_port_desired_state())
+    builder.Connect(plant.get_state_output_port(panda), controller.get_input_port_estimated_state())
+    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(panda))
+    builder.ExportInput(interpolator.get_input_port(), "panda.position")
+
+    demux = builder.AddNamedSystem("panda.demux", Demultiplexer([n, n]))
+    builder.Connect(plant.get_state_output_port(panda), demux.get_input_port())
+    builder.ExportOutput(demux.get_output_port(0), "panda.position_measured")
+    builder.ExportOutput(demux.get_output_port(1), "panda.velocity_estimated")
+    builder.ExportOutput(plant.get_state_output_port(panda), "panda.state_estimated")
+    zeros = builder.AddNamedSystem("panda.torque_external_zero", ConstantVectorSource(np.zeros(n)))
+    builder.ExportOutput(zeros.get_output_port(), "panda.torque_external")
+
+    X_WC = CameraPose(scenario)
+    sensor, to_cloud, info = _add_camera(builder, scene_graph, scenario, X_WC)
+    builder.ExportOutput(to_cloud.get_output_port(), "camera.point_cloud")
+    pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(X_WC)))
+    builder.ExportOutput(pose.get_output_port(), "camera.X_WC")
+    builder.ExportOutput(sensor.label_image_output_port(), "camera.label_image")
+    builder.ExportOutput(sensor.depth_image_32F_output_port(), "camera.depth_image")
+    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+    builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
+
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat,
+                                       MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
+    diagram = builder.Build()
+    diagram.set_name("station")
+    if return_parts:
+        return diagram, StationParts(plant, scene_graph, panda, tool, info, X_WC, phantom, clip_source_id)
+    return diagram
+
+
+def StationPortNames(diagram) -> tuple[list[str], list[str]]:
+    """(input names, output names) of a station diagram, for checks and docs."""
+    inputs = [diagram.get_input_port(i).get_name() for i in range(diagram.num_input_ports())]
+    outputs = [diagram.get_output_port(i).get_name() for i in range(diagram.num_output_ports())]
+    return inputs, outputs
+
+
+def HoldStill(station, scenario: Scenario, duration_s: float):
+    """Simulates the station alone with the command fixed at q_home; returns (simulator, context)."""
+    simulator = Simulator(station)
+    context = simulator.get_mutable_context()
+    station.GetInputPort("panda.position").FixValue(context, np.asarray(scenario.robot.q_home, float))
+    simulator.Initialize()
+    simulator.AdvanceTo(duration_s)
+    return simulator, context

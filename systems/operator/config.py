@@ -1,0 +1,35 @@
+"""Configuration of the operator gate and the operators that drive it."""
+
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ClipAdjustment:
+    """A scripted operator's adjustment of one target before approving it."""
+
+    # Vessel ("cystic_duct" or "cystic_artery") and target index (0, 1, 2 from the gallbladder neck).
+    vessel: str = "cystic_duct"
+    index: int = 0
+    # Signed move along the vessel's spline, m (positive: towards the common bile duct).
+    shift_m: float = 0.0
+
+
+@dataclass
+class OperatorConfig:
+    """Who approves the plans, and in which order the clips go on."""
+
+    # "scripted" (approves from this config; re-acquires when a spline is missing), "terminal"
+    # (prompts on stdin) or "meshcat" (buttons in the Meshcat page).
+    kind: str = "scripted"
+    # Clip order as "vessel:index" strings; empty: the paper's order, duct then artery, each from
+    # index 0 (gallbladder side) to 2.
+    order: list[str] = field(default_factory=list)
+    # Target adjustments applied before approval.
+    adjustments: list[ClipAdjustment] = field(default_factory=list)
+    # Re-acquisitions allowed per clip before the operator gives the clip up.
+    max_reacquisitions: int = 3
+    # Stop after this many clips (0: all six). Tests use 1 for a short run.
+    max_clips: int = 0
+    # Seconds the simulated operator takes to look at a plan before approving it (simulation time).
+    review_time_s: float = 0.05

@@ -1,0 +1,175 @@
+"""Operators: who decides at the gate. Pluggable; the gate asks, the operator answers.
+
+The gate asks three kinds of questions (see gate.py):
+- ``choose_next(remaining, localization)``: which clip next ("vessel", index), or None to finish;
+- ``review_target(target, localization)``: a Decision on the proposed clip target (approve it as is,
+  adjust it along its spline, re-acquire, skip the clip, abort);
+- ``review_plan(plan)``: a Decision on a planned motion (approve by its plan id, re-acquire, skip, abort);
+- ``close_clip(target)``: True to close the clip once the tip has reached the target.
+
+``ScriptedOperator`` answers from the scenario (the default in simulation), re-acquiring when a vessel's
+spline is missing, as the paper's operator did. ``TerminalOperator`` prompts on stdin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lapclip.systems.types import TARGETS_PER_VESSEL, VESSELS, ClipTarget, Localization, Plan
+
+from .config import OperatorConfig
+
+ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """An operator's answer.
+
+    Attributes:
+        action: one of ACTIONS.
+        plan_id: for "approve" of a plan: the exact plan id approved.
+        shift_m: for "adjust": signed move of the target along its spline, m.
+        note: free text for the log.
+    """
+
+    action: str
+    plan_id: str = ""
+    shift_m: float = 0.0
+    note: str = ""
+
+    def __post_init__(self):
+        if self.action not in ACTIONS:
+            raise ValueError(f"unknown operator action '{self.action}' (one of {', '.join(ACTIONS)})")
+
+
+def default_order() -> list[tuple[str, int]]:
+    """The paper's order: the duct's three clips from the gallbladder side, then the artery's."""
+    return [(v, i) for v in VESSELS for i in range(TARGETS_PER_VESSEL)]
+
+
+def parse_order(order: list[str]) -> list[tuple[str, int]]:
+    """["cystic_duct:0", ...] -> [("cystic_duct", 0), ...]; raises ValueError on a bad entry."""
+    result = []
+    for entry in order:
+        vessel, _, index = str(entry).partition(":")
+        if vessel not in VESSELS or not index.isdigit() or int(index) >= TARGETS_PER_VESSEL:
+            raise ValueError(f"bad clip '{entry}' in operator.order (use e.g. 'cystic_duct:0')")
+        result.append((vessel, int(index)))
+    return result
+
+
+class ScriptedOperator:
+    """Answers from the scenario's OperatorConfig: order, adjustments, re-acquire on a missing spline."""
+
+    def __init__(self, config: OperatorConfig | None = None):
+        self.config = config or OperatorConfig()
+        self._order = parse_order(self.config.order) if self.config.order else default_order()
+        if self.config.max_clips > 0:
+            self._order = self._order[: self.config.max_clips]
+        self._adjust = {(a.vessel, a.index): a.shift_m for a in self.config.adjustments}
+        self._adjusted: set[tuple[str, int]] = set()
+        self._reacquired: dict[tuple[str, int], int] = {}
+
+    @property
+    def order(self) -> list[tuple[str, int]]:
+        return list(self._order)
+
+    def choose_next(self, remaining, localization: Localization | None):
+        for clip in self._order:
+            if clip in remaining:
+                return clip
+        return None
+
+    def review_target(self, target: ClipTarget, localization: Localization | None) -> Decision:
+        key = (target.vessel, target.index)
+        if not target.found or not np.all(np.isfinite(target.p_W)):
+            n = self._reacquired.get(key, 0)
+            if n < self.config.max_reacquisitions:
+                self._reacquired[key] = n + 1
+                return Decision("reacquire", note=f"no spline for {target.vessel}: re-acquiring")
+            return Decision("skip", note=f"no spline for {target.vessel} after {n} re-acquisitions")
+        shift = self._adjust.get(key, 0.0)
+        if shift and key not in self._adjusted:
+            self._adjusted.add(key)
+            return Decision("adjust", shift_m=float(shift), note=f"scripted shift {shift * 1e3:+.1f} mm")
+        return Decision("approve", note="target accepted")
+
+    def review_plan(self, plan: Plan) -> Decision:
+        if not plan.ok:
+            return Decision("skip", note=f"plan rejected by verification: {plan.reason}")
+        return Decision("approve", plan_id=plan.plan_id, note="plan reviewed")
+
+    def close_clip(self, target: ClipTarget) -> bool:
+        return True
+
+
+class TerminalOperator:
+    """Prompts on stdin (a person at the console). Blocks the simulation while waiting."""
+
+    def __init__(self, config: OperatorConfig | None = None, stdin=None, stdout=None):
+        import sys
+
+        self._in = stdin or sys.stdin
+        self._out = stdout or sys.stdout
+        self._scripted = ScriptedOperator(config)
+
+    def _ask(self, prompt: str, choices: str) -> str:
+        while True:
+            self._out.write(f"{prompt} [{choices}] ")
+            self._out.flush()
+            line = self._in.readline()
+            if not line:
+                return "q"
+            answer = line.strip().lower()
+            if answer and answer[0] in choices:
+                return answer
+
+    @property
+    def order(self) -> list[tuple[str, int]]:
+        return self._scripted.order
+
+    def choose_next(self, remaining, localization):
+        return self._scripted.choose_next(remaining, localization)
+
+    def review_target(self, target: ClipTarget, localization) -> Decision:
+        p = target.p_W * 1e3
+        text = (f"{target.vessel} clip {target.index}: "
+                + (f"target at ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm" if target.found else "NO SPLINE")
+                + (f" [{'; '.join(target.flags)}]" if target.flags else ""))
+        answer = self._ask(text + " approve / adjust mm (e.g. 'm -2') / reacquire / skip / quit?", "amrsq")
+        if answer[0] == "a":
+            return Decision("approve") if target.found else Decision("reacquire")
+        if answer[0] == "m":
+            try:
+                return Decision("adjust", shift_m=float(answer.split()[1]) * 1e-3)
+            except (IndexError, ValueError):
+                return self.review_target(target, localization)
+        return {"r": Decision("reacquire"), "s": Decision("skip")}.get(answer[0], Decision("abort"))
+
+    def review_plan(self, plan: Plan) -> Decision:
+        if not plan.ok:
+            self._out.write(f"plan {plan.plan_id} failed verification: {plan.reason}\n")
+            return Decision("skip")
+        v = plan.verification
+        text = (f"plan {plan.plan_id}: {plan.duration_s:.1f} s, max RCM error "
+                f"{v.get('max_rcm_error_m', math.nan) * 1e3:.2f} mm. approve / reacquire / skip / quit?")
+        answer = self._ask(text, "arsq")
+        if answer[0] == "a":
+            return Decision("approve", plan_id=plan.plan_id)
+        return {"r": Decision("reacquire"), "s": Decision("skip")}.get(answer[0], Decision("abort"))
+
+    def close_clip(self, target: ClipTarget) -> bool:
+        return self._ask(f"close the clip on {target.vessel} {target.index}?", "yn")[0] == "y"
+
+
+def MakeOperator(config: OperatorConfig):
+    """The operator named by config.kind."""
+    if config.kind == "scripted":
+        return ScriptedOperator(config)
+    if config.kind == "terminal":
+        return TerminalOperator(config)
+    raise ValueError(f"unknown operator kind '{config.kind}' (scripted or terminal)")

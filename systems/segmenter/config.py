@@ -1,0 +1,93 @@
+"""Segmenter and training configs (Drake yaml_load_typed dataclasses; nested as Scenario.segmenter)."""
+
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class SegmenterConfig:
+    """How the diagram's Segmenter runs.
+
+    Nested by the lead as ``Scenario.segmenter``.
+    """
+
+    # Checkpoint file; a relative path is resolved against the package folder models/weights.
+    weights: str = "ptnet_phantom.pt"
+    # Expected network architecture ("ptnet" | "reference"); "" accepts whatever the checkpoint holds.
+    arch: str = ""
+    # torch intra-op threads used for inference (0 leaves torch's setting alone).
+    threads: int = 2
+    # How 7-class logits become the 3-way result: "logit" | "probability" (merged scores, as fine-tuning
+    # trained them), "raw_argmax" (the reference code's behaviour), "" = the checkpoint's training mode.
+    merge_mode: str = ""
+    # "cpu" or "cuda".
+    device: str = "cpu"
+    # Period at which the system checks its input for a new capture, seconds.
+    check_period_s: float = 0.01
+    # Use the cloud's ground-truth labels instead of the network (OracleSegmenter; tests and ablations).
+    use_ground_truth: bool = False
+
+
+@dataclass
+class AugmentConfig:
+    """Training augmentations (metric units; see augment.py for the semantics and the unit conversion)."""
+
+    # PointWOLF local deformation (ablation only).
+    pointwolf: bool = False
+    # RandomPatches: number of patches U{0..max_patches} and points per patch U{0..max_patch_points}.
+    max_patches: int = 30
+    max_patch_points: int = 200
+    # Per-axis rotation range, degrees (uniform in [-deg, +deg]).
+    rotate_deg: float = 90.0
+    # Shear: off-diagonal entries uniform in [-shear, shear].
+    shear: float = 0.3
+    # Stretch: diagonal entries uniform in [1 - stretch, 1 + stretch].
+    stretch: float = 0.3
+    # Jitter bound d_max, metres (VariableJitter draws d ~ U[0, d_max] per cloud).
+    jitter_m: float = 0.007
+    # True: VariableJitter; False: standard jitter with d = d_max.
+    variable_jitter: bool = True
+
+
+def pretrain_augment() -> AugmentConfig:
+    """The paper's pre-training set (RandomPatches on, 90 deg, 0.3, 0.3, d_max 0.04 units ~ 7 mm)."""
+    return AugmentConfig()
+
+
+def finetune_augment() -> AugmentConfig:
+    """The paper's weaker fine-tuning set (no RandomPatches, 45 deg, 0.2, 0.2, d_max 0.01 units ~ 1.8 mm)."""
+    return AugmentConfig(max_patches=0, max_patch_points=0, rotate_deg=45.0, shear=0.2, stretch=0.2,
+                         jitter_m=0.0018)
+
+
+@dataclass
+class TrainConfig:
+    """One training run (pretrain or finetune)."""
+
+    # "pretrain" (7 classes, weighted CE) or "finetune" (3 labels, merged loss).
+    stage: str = "pretrain"
+    # Network registry name: "ptnet" | "reference".
+    arch: str = "ptnet"
+    # Epochs, clouds per batch (per process), points per cloud (each cloud resampled to this many).
+    epochs: int = 30
+    batch: int = 8
+    points: int = 4096
+    # Adam learning rate at epoch 0 (lr_e = lr * lr_decay**e); 0 picks 5e-4 (pretrain) / 2.5e-4 (finetune).
+    lr: float = 0.0
+    lr_decay: float = 0.98
+    # Fraction of the clouds held out for validation (chosen by a seeded permutation).
+    hold_out: float = 0.1
+    # Seed of the split, the shuffling, the augmentations and the initialization.
+    seed: int = 0
+    # Fine-tuning merge of the 7 logits: "logit" (LogitMerging) | "probability" (ProbabilityMerging).
+    merge_mode: str = "logit"
+    # Fine-tuning: train only the head and this many finest up-sampling stages (-1 = the whole network).
+    finetune_up_stages: int = 3
+    # DataLoader worker processes (0 = load in the training process).
+    workers: int = 0
+    # torch intra-op threads per process (0 leaves torch's default).
+    threads: int = 1
+    # Stop after this many optimizer steps per epoch (0 = the whole epoch); for smoke tests.
+    max_steps_per_epoch: int = 0
+    # Augmentations; empty default picks the stage's paper set.
+    augment: AugmentConfig | None = None

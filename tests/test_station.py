@@ -1,0 +1,83 @@
+"""The simulated station: port names (the contract of architecture.md), holding still, the camera."""
+
+import numpy as np
+import pytest
+
+from lapclip.diagrams.scenario import LoadScenario, X_WP
+from lapclip.diagrams.station import HoldStill, MakeStation, StationPortNames
+from lapclip.systems.types import CLASS_RENDER_LABEL_OFFSET, render_labels_to_classes
+
+EXPECTED_OUTPUTS = ["panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",
+                    "panda.torque_external", "camera.point_cloud", "camera.X_WC"]
+SIM_ONLY_OUTPUTS = ["camera.label_image", "camera.depth_image", "query_object", "body_poses"]
+
+
+@pytest.fixture(scope="module")
+def station():
+    scenario = LoadScenario(scenario_name="Sim", data="{camera: {render_scale: 0.5}}")
+    diagram, parts = MakeStation(scenario, return_parts=True)
+    simulator, context = HoldStill(diagram, scenario, 0.5)
+    return scenario, diagram, parts, simulator, context
+
+
+def test_port_names_are_the_contract(station):
+    _, diagram, *_ = station
+    inputs, outputs = StationPortNames(diagram)
+    assert inputs == ["panda.position"]
+    assert outputs == EXPECTED_OUTPUTS + SIM_ONLY_OUTPUTS
+
+
+def test_hardware_variant_is_not_built_yet_but_says_so():
+    with pytest.raises(NotImplementedError, match="hardware station"):
+        MakeStation(LoadScenario(scenario_name="Hardware"), hardware=True)
+
+
+def test_holds_position_within_1_mrad(station):
+    scenario, diagram, _, simulator, context = station
+    q = diagram.GetOutputPort("panda.position_measured").Eval(context)
+    v = diagram.GetOutputPort("panda.velocity_estimated").Eval(context)
+    x = diagram.GetOutputPort("panda.state_estimated").Eval(context)
+    assert context.get_time() == pytest.approx(0.5)
+    assert np.max(np.abs(q - scenario.robot.q_home)) < 1e-3
+    assert np.max(np.abs(v)) < 1e-2
+    np.testing.assert_array_equal(x[:7], q)
+    np.testing.assert_array_equal(diagram.GetOutputPort("panda.torque_external").Eval(context), np.zeros(7))
+
+
+def test_follows_a_commanded_step(station):
+    scenario, diagram, *_ = station
+    from pydrake.systems.analysis import Simulator
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    q_cmd = np.asarray(scenario.robot.q_home) + np.array([0.05, 0, 0, 0, 0, 0, 0])
+    diagram.GetInputPort("panda.position").FixValue(context, q_cmd)
+    simulator.AdvanceTo(1.5)
+    q = diagram.GetOutputPort("panda.position_measured").Eval(context)
+    assert abs(q[0] - q_cmd[0]) < 5e-3
+
+
+def test_camera_cloud_lies_on_the_phantom_bench(station):
+    scenario, diagram, parts, _, context = station
+    cloud = diagram.GetOutputPort("camera.point_cloud").Eval(context)
+    X_WC = diagram.GetOutputPort("camera.X_WC").Eval(context)
+    assert cloud.size() > 10000
+    p_C = cloud.xyzs().T
+    assert np.all(np.isfinite(p_C))
+    p_W = X_WC.multiply(p_C.T).T
+    # Points near the phantom exist, and nothing lies below the table top.
+    p_P = X_WP(scenario).inverse().multiply(p_W.T).T
+    near = np.linalg.norm(p_P[:, :2] - [0.05, 0.0], axis=1) < 0.1
+    assert near.sum() > 1000
+    assert np.percentile(p_W[:, 2], 1) > -0.01
+    # Range about 1.3 m, as the bench's Zivid.
+    assert 1.1 < np.median(np.linalg.norm(p_C[near], axis=1)) < 1.5
+
+
+def test_label_image_shows_the_phantom_classes(station):
+    _, diagram, _, _, context = station
+    labels = render_labels_to_classes(diagram.GetOutputPort("camera.label_image").Eval(context).data)
+    present = set(np.unique(labels).tolist())
+    assert {0, 3, 5, 6} <= present  # background, gallbladder, duct, artery
+    raw = diagram.GetOutputPort("camera.label_image").Eval(context).data
+    assert np.any(raw == CLASS_RENDER_LABEL_OFFSET + 5)
