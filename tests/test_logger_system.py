@@ -27,8 +27,8 @@ def _fix_all(logger, context, capture_id=0, events=None, plan_id="plan-0"):
     logger.GetInputPort("plan").FixValue(context, make_plan(plan_id))
     logger.GetInputPort("operator_events").FixValue(context, events or [{"kind": "approve", "plan_id": plan_id}])
     logger.GetInputPort("placed_clips").FixValue(context, [RigidTransform([0.6, 0, 0.04])])
-    logger.GetInputPort("gate_status").FixValue(context, "hold")
-    logger.GetInputPort("controller_status").FixValue(context, {"phase": "hold"})
+    logger.GetInputPort("operator_gate_status").FixValue(context, "hold")
+    logger.GetInputPort("rcm_controller_status").FixValue(context, {"phase": "hold"})
     logger.GetInputPort("panda.state_estimated").FixValue(context, np.r_[np.linspace(0, 0.6, 7), np.zeros(7)])
     logger.GetInputPort("panda.position").FixValue(context, np.linspace(0, 0.6, 7))
 
@@ -52,7 +52,8 @@ def test_simulator_run_logs_periodic_joints_and_changes_once(tmp_path):
     assert counts["/panda/joint_states"] == 101 and counts["/panda/command"] == 101  # t = 0, 0.02, ..., 2.0
     assert counts["/camera/points"] == 2 and counts["/perception/segmentation"] == 2
     assert counts["/perception/localization"] == 2 and counts["/plan"] == 1
-    assert counts["/operator/events"] == 2 and counts["/status/gate"] == 1 and counts["/status/controller"] == 1
+    assert counts["/operator/events"] == 2
+    assert counts["/status/operator_gate"] == 1 and counts["/status/rcm_controller"] == 1
     assert counts["/scenario"] == 1
     events = [m for m in iter_log(path, topics=["/operator/events"])]
     assert [e.value["kind"] for e in events] == ["approve", "close"] and events[1].log_time_ns > 1_000_000_000
@@ -65,14 +66,14 @@ def test_unconnected_ports_are_skipped_and_forced_publish_works(tmp_path):
     logger = McapLogger(path, LoggingConfig(log_clouds=False))
     context = logger.CreateDefaultContext()
     logger.GetInputPort("cloud").FixValue(context, make_cloud(0))
-    logger.GetInputPort("gate_status").FixValue(context, "hold")
+    logger.GetInputPort("operator_gate_status").FixValue(context, "hold")
     logger.ForcedPublish(context)
     logger.ForcedPublish(context)  # nothing changed: nothing new
-    logger.GetInputPort("gate_status").FixValue(context, "approved plan-1")
+    logger.GetInputPort("operator_gate_status").FixValue(context, "approved plan-1")
     logger.ForcedPublish(context)
     logger.close()
     counts = Counter(m.topic for m in iter_log(path))
-    assert counts == {"/tf": 1, "/status/gate": 2}  # log_clouds=False: only the camera transform
+    assert counts == {"/tf": 1, "/status/operator_gate": 2}  # log_clouds=False: only the camera transform
 
 
 def _chain_urdf(n=7):

@@ -50,12 +50,14 @@ def test_draw_splines_targets_plan_clip(meshcat):
     draw_splines(meshcat, "/test/splines", loc.splines_W)
     draw_targets(meshcat, "/test/targets", loc.targets)
     draw_plan(meshcat, make_plan("p1"), "/test/plan")
+    draw_plan(meshcat, "/test/plan2", make_plan("p2", ok=False))  # the (meshcat, path, value) order works too
     draw_clip(meshcat, "/test/clips/0", RigidTransform([0.6, 0.0, 0.04]))
     assert _drawn(meshcat, "/test/splines/cystic_duct")
     assert not _drawn(meshcat, "/test/splines/cystic_artery")
     for i in range(3):
         assert _drawn(meshcat, f"/test/targets/cystic_duct/{i}/X_WT/z-axis")
         assert _drawn(meshcat, f"/test/targets/cystic_duct/{i}/point")
+    assert _drawn(meshcat, "/test/plan2/tip_path")
     assert _drawn(meshcat, "/test/plan/tip_path") and _drawn(meshcat, "/test/plan/X_WT_target/x-axis")
     assert _drawn(meshcat, "/test/clips/0")
     assert meshcat.HasPath("/test/targets/cystic_duct/2/X_WT")

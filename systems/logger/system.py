@@ -17,7 +17,8 @@ from lapclip.systems.logger.mcap_log import CAMERA_FRAME, WORLD_FRAME, McapLog, 
 
 log = logging.getLogger(__name__)
 
-DEFAULT_STATUS_STAGES = ("pointcloud", "segmenter", "localizer", "gate", "controller")
+# The stages whose status is logged, named as the diagram names their systems (procedure.py).
+DEFAULT_STATUS_STAGES = ("point_cloud_source", "segmenter", "spline_localizer", "operator_gate", "rcm_controller")
 
 
 def _clip_pose(clip) -> RigidTransform:
@@ -41,11 +42,11 @@ class McapLogger(LeafSystem):
         - plan
         - operator_events
         - placed_clips
-        - pointcloud_status
+        - point_cloud_source_status
         - segmenter_status
-        - localizer_status
-        - gate_status
-        - controller_status
+        - spline_localizer_status
+        - operator_gate_status
+        - rcm_controller_status
         - panda.state_estimated
         - panda.position
         output_ports:
@@ -210,7 +211,7 @@ class McapLogger(LeafSystem):
             if len(events) < self._n_events:  # a new list: start over
                 self._n_events = 0
             for event in events[self._n_events:]:
-                self._log.log_event(t, dict(event))
+                self._log.log_event(t, event)  # a dict (or a dataclass, logged by its fields)
             self._n_events = len(events)
         clips = self._value(self._clips_port, context)
         if clips is not None and len(clips) != self._n_clips:
