@@ -26,6 +26,9 @@ class SkeletonConfig:
     thickness_ratio_stop: float = 0.05
     # Spacing of the skeleton nodes along the contracted curve (binning by arc length), metres.
     node_spacing_m: float = 0.003
+    # Skeleton node positions: "contracted" (bin means of the contracted points) or "points" (bin means of
+    # the original points, binned by their skeleton arc length).
+    node_source: str = "contracted"
     # Points farther than this from every other point's component are dropped as outliers, metres.
     component_gap_m: float = 0.015
     # A region shorter than this along its curve is a blob, not a vessel, metres.

@@ -10,7 +10,7 @@ The pipeline is deterministic (no random starts anywhere):
    point from the mean of its neighbours, in metres, and every weight below is dimensionless and the
    result scale-free). Each iteration solves the weighted least squares
    ``[W_L L; W_H] P' = [0; W_H P]`` (through its sparse normal equations) with Cao et al.'s schedule:
-   ``W_L <- s_L W_L`` per iteration and ``W_H,i = sqrt(A_i^0 / A_i^t)``, where the local area
+   ``W_L <- s_L W_L`` per iteration and ``W_H,i = sqrt(A_i^0 / A_i^t)`` (clipped to [1, max]), where the local area
    ``A_i = sqrt(l1 l2)`` comes from the two largest eigenvalues of the covariance of point i's kNN
    neighbourhood (fixed connectivity, current positions). It stops when the mean local thickness
    ``sqrt(l0 + l1)`` has fallen to ``thickness_ratio_stop`` of its start (the point-cloud analogue of
@@ -163,7 +163,9 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
     LtL = (L.T @ L).tocsc()
     ev0 = _local_eigenvalues(P, nbr)
     area0 = np.sqrt(ev0[:, 1] * ev0[:, 2]) + 1e-18
-    thick0 = float(np.mean(np.sqrt(ev0[:, 0] + ev0[:, 1]))) + 1e-18
+    thick0 = float(np.mean(np.sqrt(ev0[:, 0] + ev0[:, 1])))
+    if thick0 < 1e-6:  # already a thin curve (e.g. collinear points): nothing to contract
+        return P.copy(), 0, 0.0
     w_l = config.laplacian_weight_init
     w_h = np.ones(n)
     Q = P.copy()
@@ -179,7 +181,7 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
         if ratio <= config.thickness_ratio_stop:
             break
         area = np.sqrt(ev[:, 1] * ev[:, 2]) + 1e-18
-        w_h = np.minimum(np.sqrt(area0 / area), config.attraction_weight_max)
+        w_h = np.clip(np.sqrt(area0 / area), 1.0, config.attraction_weight_max)
         w_l = min(w_l * config.laplacian_weight_growth, config.laplacian_weight_max)
     return Q, it, ratio
 
@@ -217,6 +219,8 @@ def order_along_curve(Q: np.ndarray) -> tuple[np.ndarray, float]:
     b = int(np.argmax(da))
     path = [b]
     while path[-1] != a:
+        if pred[path[-1]] < 0:
+            raise RuntimeError("minimum spanning tree is not connected")
         path.append(int(pred[path[-1]]))
     V = Q[path[::-1]]
     if len(V) >= 5:  # smooth the zig-zag of the tree path, keep its ends
@@ -288,13 +292,13 @@ def extract_skeleton(points: np.ndarray, config: SkeletonConfig | None = None,
         s, path_len = order_along_curve(Q)
         if not np.all(np.isfinite(s)) or path_len < 0.5 * extent:
             raise RuntimeError(f"contracted path {path_len * 1e3:.1f} mm < half the extent")
-    except (RuntimeError, FloatingPointError, ValueError, np.linalg.LinAlgError) as e:
+    except (RuntimeError, FloatingPointError, ValueError, IndexError, np.linalg.LinAlgError) as e:
         log.debug("contraction degenerated (%s); principal-axis fallback", e)
         notes.append(f"contraction degenerated ({e}); principal-axis fallback")
         method, Q, s, ratio = "pca", P, proj - proj.min(), float("nan")
     length = float(s.max() - s.min())
     if length < config.min_length_m:
         return fail(f"region is a blob ({length * 1e3:.1f} mm along its skeleton), no spline")
-    nodes = bin_nodes(Q, s, config.node_spacing_m)
+    nodes = bin_nodes(Q if config.node_source == 'contracted' else P, s, config.node_spacing_m)
     return Skeleton(nodes=nodes, points=P, arc_s=s - s.min(), contracted=Q, method=method,
                     iterations=iterations, thickness_ratio=ratio, length_m=length, notes=tuple(notes))
