@@ -1,0 +1,204 @@
+"""Register a Phantom's geometry with a SceneGraph (anchored, its own source).
+
+Each phantom mesh becomes one anchored OBJ Mesh with illustration (a colour per class) and perception
+properties; its perception label is ``RenderLabel(CLASS_RENDER_LABEL_OFFSET + class id)`` with the
+class from the mesh key (liver/other -> 0, gallbladder -> 3, fat -> 4, cystic_duct -> 5,
+cystic_artery -> 6). The target classes 1/2 are not rendered: the camera code assigns them per point by
+arc length along the centreline (Phantom.in_target_region).
+
+Proximity: Drake treats a Mesh's proximity geometry as its convex hull, which would fill Calot's
+triangle, so proximity goes on primitive approximations only: capsule chains along the vessels, one
+ellipsoid (principal axes of the vertices) per liver, gallbladder and fat mesh, and small spheres
+covering each connected part of the ``other`` meshes (ring, grasper, clips), which leaves the ring's
+hole free.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydrake.common import MemoryFile
+from pydrake.geometry import (Box, Capsule, Ellipsoid, GeometryInstance, IllustrationProperties, InMemoryMesh,
+                              Mesh, PerceptionProperties, ProximityProperties, RenderLabel, Rgba, SceneGraph,
+                              Sphere)
+from pydrake.math import RigidTransform, RotationMatrix
+
+from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported for the lead)
+from lapclip.models.phantom.mesh import TriMesh, obj_text
+from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom
+from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
+
+# Display colours (RGBA) per mesh key.
+MESH_KEY_COLOUR = {
+    "liver": (0.50, 0.14, 0.12, 1.0),
+    "gallbladder": (0.42, 0.58, 0.30, 1.0),
+    "fat": (0.95, 0.85, 0.50, 1.0),
+    "cystic_duct": (0.88, 0.86, 0.74, 1.0),
+    "cystic_artery": (0.80, 0.22, 0.22, 1.0),
+    "other": (0.62, 0.63, 0.66, 1.0),
+}
+TABLE_COLOUR = (0.35, 0.36, 0.38, 1.0)
+# Capsules along a vessel span this many centreline samples each.
+CAPSULE_STRIDE = 3
+
+
+def class_render_label(class_id: int) -> RenderLabel:
+    """The perception label of geometry of class ``class_id``."""
+    return RenderLabel(CLASS_RENDER_LABEL_OFFSET + int(class_id))
+
+
+def _mesh_shape(mesh: TriMesh, mesh_dir: Path | None) -> Mesh:
+    if mesh_dir is not None:
+        path = Path(mesh_dir) / f"{mesh.name}.obj"
+        if path.is_file():
+            return Mesh(str(path.resolve()))
+    contents = MemoryFile(obj_text(mesh), ".obj", f"{mesh.name}.obj")
+    return Mesh(InMemoryMesh(mesh_file=contents))
+
+
+def _pose(R: np.ndarray, p: np.ndarray) -> RigidTransform:
+    return RigidTransform(RotationMatrix(np.asarray(R, float)), np.asarray(p, float))
+
+
+def _frame_z(axis: np.ndarray) -> np.ndarray:
+    """A rotation whose z column is ``axis``."""
+    z = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def vessel_capsules(centreline: np.ndarray, radius: float, stride: int = CAPSULE_STRIDE) -> list[tuple]:
+    """Capsules (shape, R_PG, p_PG) covering a vessel: one per ``stride`` centreline segments."""
+    idx = list(range(0, len(centreline) - 1, stride)) + [len(centreline) - 1]
+    out = []
+    for a, b in zip(idx[:-1], idx[1:]):
+        pa, pb = centreline[a], centreline[b]
+        d = pb - pa
+        length = float(np.linalg.norm(d))
+        if length < 1e-9:
+            continue
+        out.append((Capsule(radius, length), _frame_z(d), 0.5 * (pa + pb)))
+    return out
+
+
+def ellipsoid_fit(vertices: np.ndarray) -> tuple:
+    """An ellipsoid (shape, R_PG, p_PG) along the principal axes, spanning the vertices' extent."""
+    centre = vertices.mean(axis=0)
+    _, _, vt = np.linalg.svd(vertices - centre, full_matrices=False)
+    R = vt.T
+    if np.linalg.det(R) < 0:
+        R[:, 2] *= -1.0
+    local = (vertices - centre) @ R
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    semi = np.maximum(0.5 * (hi - lo), 1e-4)
+    return Ellipsoid(*semi), R, centre + R @ (0.5 * (hi + lo))
+
+
+def _components(mesh: TriMesh) -> list[np.ndarray]:
+    """Vertex index arrays of the connected components (by shared faces)."""
+    parent = np.arange(len(mesh.vertices))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b, c in mesh.faces:
+        ra, rb, rc = find(a), find(b), find(c)
+        parent[rb] = ra
+        parent[find(rc)] = ra
+    roots = np.array([find(i) for i in range(len(parent))])
+    used = np.unique(mesh.faces)
+    return [used[roots[used] == r] for r in np.unique(roots[used])]
+
+
+def sphere_cover(mesh: TriMesh) -> list[tuple]:
+    """Spheres (shape, R, p) covering each connected part of a mesh: cells of twice the part's
+    smallest half-extent (at least 3 mm), one sphere per occupied cell."""
+    out = []
+    for comp in _components(mesh):
+        v = mesh.vertices[comp]
+        centre = v.mean(axis=0)
+        _, _, vt = np.linalg.svd(v - centre, full_matrices=False)
+        local = (v - centre) @ vt.T
+        half = 0.5 * (local.max(axis=0) - local.min(axis=0))
+        cell = max(2.0 * float(half.min()), 0.003)
+        keys = np.floor(local / cell).astype(np.int64)
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
+        for k in range(inv.max() + 1):
+            pts = v[inv.ravel() == k]
+            c = pts.mean(axis=0)
+            r = max(float(np.max(np.linalg.norm(pts - c, axis=1))), 5e-4)
+            out.append((Sphere(r), np.eye(3), c))
+    return out
+
+
+def proximity_primitives(phantom: Phantom, key: str, mesh: TriMesh) -> list[tuple]:
+    """The primitive approximations (shape, R_PG, p_PG) used for a phantom mesh's proximity role."""
+    if key in phantom.vessels:
+        v = phantom.vessels[key]
+        return vessel_capsules(v.centreline, v.radius)
+    if key in ("liver", "gallbladder", "fat"):
+        return [ellipsoid_fit(mesh.vertices)]
+    return sphere_cover(mesh)
+
+
+def AddPhantomGeometry(scene_graph: SceneGraph, phantom: Phantom, X_WP: RigidTransform, *,
+                       source_name: str = "phantom", mesh_dir: Path | None = None, proximity: bool = True,
+                       add_table: bool = False, table_size: tuple = (1.2, 1.2, 0.02)) -> dict[int, list]:
+    """Register the phantom as anchored geometry of a new SceneGraph source.
+
+    Args:
+        scene_graph: a SceneGraph (not yet used in a built Diagram context).
+        phantom: the Phantom (meshes in P).
+        X_WP: pose of the phantom frame P in the world.
+        source_name: name of the new geometry source (must be unused).
+        mesh_dir: a directory holding ``<mesh name>.obj`` files (e.g. the phantom's own directory); a
+            mesh without a file there (or every mesh when None) is passed to Drake in memory as OBJ
+            text, so nothing has to be written to disk.
+        proximity: also register the primitive approximations with a proximity role.
+        add_table: also add the table top (a box whose top face is the plane z = 0 of P, class 0).
+        table_size: the table box (x, y, z) size, m.
+    Returns:
+        class id -> list of GeometryId (perception/illustration meshes and proximity primitives).
+    """
+    source_id = scene_graph.RegisterSource(source_name)
+    ids: dict[int, list] = {}
+    if mesh_dir is None and phantom.source_dir is not None:
+        mesh_dir = phantom.source_dir
+    for key in MESH_KEYS:
+        cls = MESH_KEY_CLASS[key]
+        for mesh in phantom.meshes.get(key, []):
+            name = f"{source_name}/{key}/{mesh.name}"
+            inst = GeometryInstance(X_WP, _mesh_shape(mesh, mesh_dir), name)
+            _add_visual_roles(inst, MESH_KEY_COLOUR[key], cls)
+            ids.setdefault(cls, []).append(scene_graph.RegisterAnchoredGeometry(source_id, inst))
+            if not proximity:
+                continue
+            for i, (shape, R, p) in enumerate(proximity_primitives(phantom, key, mesh)):
+                pinst = GeometryInstance(X_WP @ _pose(R, p), shape, f"{name}/proximity_{i}")
+                pinst.set_proximity_properties(ProximityProperties())
+                ids[cls].append(scene_graph.RegisterAnchoredGeometry(source_id, pinst))
+    if add_table:
+        size = np.asarray(table_size, float)
+        inst = GeometryInstance(X_WP @ RigidTransform([0.0, 0.0, -0.5 * size[2]]), Box(*size),
+                                f"{source_name}/table")
+        _add_visual_roles(inst, TABLE_COLOUR, BACKGROUND)
+        if proximity:
+            inst.set_proximity_properties(ProximityProperties())
+        ids.setdefault(BACKGROUND, []).append(scene_graph.RegisterAnchoredGeometry(source_id, inst))
+    return ids
+
+
+def _add_visual_roles(inst: GeometryInstance, rgba: tuple, class_id: int) -> None:
+    illus = IllustrationProperties()
+    illus.AddProperty("phong", "diffuse", Rgba(*rgba))
+    inst.set_illustration_properties(illus)
+    perc = PerceptionProperties()
+    perc.AddProperty("phong", "diffuse", Rgba(*rgba))
+    perc.AddProperty("label", "id", class_render_label(class_id))
+    inst.set_perception_properties(perc)
