@@ -118,3 +118,25 @@ def test_config_loads_from_yaml():
     config = yaml_load_typed(schema=LoggingConfig, data="{joint_rate_hz: 25.0, log_clouds: false}",
                              defaults=LoggingConfig())
     assert config.joint_rate_hz == 25.0 and config.log_clouds is False and config.chunk_size_bytes == 262144
+
+
+def test_status_ports_connect_to_string_and_dict_outputs(tmp_path):
+    from pydrake.common.value import AbstractValue
+    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+    class Stage(LeafSystem):
+        def __init__(self, value):
+            super().__init__()
+            self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(value),
+                                           lambda context, out: out.set_value(value))
+
+    builder = DiagramBuilder()
+    logger = builder.AddSystem(McapLogger(tmp_path / "log.mcap", status_stages={"a": "", "b": {}}))
+    builder.Connect(builder.AddSystem(Stage("ready")).get_output_port(), logger.GetInputPort("a_status"))
+    builder.Connect(builder.AddSystem(Stage({"phase": "hold"})).get_output_port(), logger.GetInputPort("b_status"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    simulator.AdvanceTo(0.1)
+    logger.close()
+    statuses = {m.topic: m.value for m in iter_log(tmp_path / "log.mcap")}
+    assert statuses == {"/status/a": {"stage": "a", "status": "ready"}, "/status/b": {"stage": "b", "phase": "hold"}}

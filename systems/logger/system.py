@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
@@ -17,8 +17,11 @@ from lapclip.systems.logger.mcap_log import CAMERA_FRAME, WORLD_FRAME, McapLog, 
 
 log = logging.getLogger(__name__)
 
-# The stages whose status is logged, named as the diagram names their systems (procedure.py).
-DEFAULT_STATUS_STAGES = ("point_cloud_source", "segmenter", "spline_localizer", "operator_gate", "rcm_controller")
+# The stages whose status is logged, named as the diagram names their systems (procedure.py), each with an
+# example of its status value: the input port's type must match the output's ("" -> std::string; a dict
+# -> a Python object).
+DEFAULT_STATUS_STAGES = {"point_cloud_source": "", "segmenter": "", "spline_localizer": "", "operator_gate": "",
+                         "rcm_controller": {}}
 
 
 def _clip_pose(clip) -> RigidTransform:
@@ -77,12 +80,13 @@ class McapLogger(LeafSystem):
         tf_frames: names of plant frames to put on /tf as world -> frame (e.g. "panda_link1" ... "tip").
         X_WR: the trocar/RCM pose, logged as world -> rcm.
         scenario_yaml: the resolved scenario, logged once at t = 0 on /scenario.
-        status_stages: which ``<stage>_status`` ports to declare.
+        status_stages: which ``<stage>_status`` ports to declare: names (string statuses), or a mapping from
+            name to an example status value that sets the port's type ("" for std::string, {} for a dict).
     """
 
     def __init__(self, log: McapLog | str | Path, config: LoggingConfig | None = None, *, plant=None,
                  tf_frames: Sequence[str] = (), X_WR: RigidTransform | None = None, scenario_yaml: str = "",
-                 status_stages: Sequence[str] = DEFAULT_STATUS_STAGES):
+                 status_stages: Sequence[str] | Mapping[str, object] = DEFAULT_STATUS_STAGES):
         super().__init__()
         self._config = config or LoggingConfig()
         c = self._config
@@ -115,7 +119,10 @@ class McapLogger(LeafSystem):
         self._plan_port = abstract("plan")
         self._events_port = abstract("operator_events")
         self._clips_port = abstract("placed_clips")
-        self._status_ports = {stage: abstract(f"{stage}_status") for stage in status_stages}
+        if not isinstance(status_stages, Mapping):
+            status_stages = {stage: "" for stage in status_stages}
+        self._status_ports = {stage: self.DeclareAbstractInputPort(f"{stage}_status", AbstractValue.Make(example))
+                              for stage, example in status_stages.items()}
         self._state_port = self.DeclareVectorInputPort("panda.state_estimated", 14)
         self._position_port = self.DeclareVectorInputPort("panda.position", 7)
         # The status reflects the writer, not the Context: recompute it whenever time advances.
