@@ -96,7 +96,12 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     source = builder.AddNamedSystem("point_cloud_source", PointCloudSource(scenario.preprocess))
     builder.Connect(station.GetOutputPort("camera.point_cloud"), source.GetInputPort("point_cloud"))
     builder.Connect(station.GetOutputPort("camera.X_WC"), source.GetInputPort("X_WC"))
-    segmenter = builder.AddNamedSystem("segmenter", SegmenterSystem(scenario.segmenter))
+    oracle = None
+    if scenario.segmenter.use_ground_truth:
+        from .ground_truth import GeometricOracle
+
+        oracle = GeometricOracle(parts.phantom, X_WP(scenario))
+    segmenter = builder.AddNamedSystem("segmenter", SegmenterSystem(scenario.segmenter, segmenter=oracle))
     builder.Connect(source.GetOutputPort("cloud"), segmenter.GetInputPort("cloud"))
     localizer = builder.AddNamedSystem("spline_localizer", SplineLocalizer(scenario.localizer))
     builder.Connect(segmenter.GetOutputPort("segmentation"), localizer.GetInputPort("segmentation"))
