@@ -140,3 +140,13 @@ def test_status_ports_connect_to_string_and_dict_outputs(tmp_path):
     logger.close()
     statuses = {m.topic: m.value for m in iter_log(tmp_path / "log.mcap")}
     assert statuses == {"/status/a": {"stage": "a", "status": "ready"}, "/status/b": {"stage": "b", "phase": "hold"}}
+
+
+def test_placed_clips_accept_transforms_objects_and_dicts():
+    from types import SimpleNamespace
+
+    from lapclip.systems.logger.system import _clip_pose
+
+    X = RigidTransform([0.6, 0.01, 0.04])
+    for clip in (X, SimpleNamespace(X_WT=X), {"X_WT": X.GetAsMatrix4()}, {"X_WT": X}):
+        np.testing.assert_allclose(_clip_pose(clip).GetAsMatrix4(), X.GetAsMatrix4())

@@ -38,12 +38,14 @@ topic                          schema (encoding)           content
 
 Interrupted runs: messages are collected into chunks of about ``chunk_size`` bytes; each full chunk is
 written and the file flushed at once, and the open chunk is also closed and flushed when
-``flush_interval_s`` of wall-clock time passed since the last flush. A process killed at any point
-(SIGKILL, Ctrl-C, an exception) thus leaves a file whose records up to the last flushed chunk are intact;
-only the summary (index, statistics) and the footer are missing. Such a file is read sequentially with
-mcap's non-seeking reader (``mcap.reader.NonSeekingReader``), which stops with ``mcap.exceptions.EndOfFile``
-(or ``struct.error`` when the cut falls inside a record header) at the cut; ``iter_log`` below does exactly that and reports the truncation instead of raising.
-Foxglove and ``mcap recover`` also open such files.
+``flush_interval_s`` of wall-clock time passed since the last flush. A run ended by Ctrl-C or an exception
+closes the log (the caller's ``finally``, or this module's atexit hook), so the file is complete with its
+summary. A process killed outright (SIGKILL, power loss) leaves a file whose records up to the last flushed
+chunk are intact; only the summary (index, statistics) and the footer are missing. Such a file is read
+sequentially with mcap's non-seeking reader (``mcap.reader.NonSeekingReader``), which stops at the cut
+with ``mcap.exceptions.EndOfFile`` (or ``struct.error`` when the cut falls inside a record header);
+``iter_log`` below does exactly that and reports the truncation instead of raising. Foxglove and
+``mcap recover`` also open such files.
 """
 
 from __future__ import annotations
@@ -430,7 +432,8 @@ class McapLog:
                    schema_name: str = "lapclip.Json"):
         """Write a JSON object on ``topic`` (numpy arrays and RigidTransforms converted; NaN -> null)."""
         cid = self._channel(topic, "json", schema_name,
-                            lambda: self._writer.register_schema(schema_name, "jsonschema", _json_schema(schema_name)))
+                            lambda: self._writer.register_schema(schema_name, "jsonschema",
+                                                                 _json_schema(schema_name)))
         self._add(cid, topic, json.dumps(_jsonable(obj)).encode(), t_s, publish_t_s, sequence)
 
     def flush(self):

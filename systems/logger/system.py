@@ -25,7 +25,8 @@ DEFAULT_STATUS_STAGES = {"point_cloud_source": "", "segmenter": "", "spline_loca
 
 
 def _clip_pose(clip) -> RigidTransform:
-    """A placed clip given as a RigidTransform, an object with ``X_WT`` or a dict with "X_WT" (4x4 or RigidTransform)."""
+    """A placed clip as a RigidTransform X_WT, an object with ``X_WT``, or a dict with "X_WT" (4x4 or
+    RigidTransform)."""
     X = clip.get("X_WT") if isinstance(clip, dict) else getattr(clip, "X_WT", clip)
     if isinstance(X, RigidTransform):
         return X
@@ -103,7 +104,8 @@ class McapLogger(LeafSystem):
         self._tf_frames = list(tf_frames)
         if plant is not None:
             if plant.num_positions() != 7:
-                raise ValueError(f"the logger's plant must have the Panda's 7 positions, it has {plant.num_positions()}")
+                raise ValueError(f"the logger's plant must have the Panda's 7 positions, "
+                                 f"it has {plant.num_positions()}")
             self._plant_context = plant.CreateDefaultContext()
             self._frames = [plant.GetFrameByName(name) for name in self._tf_frames]
         elif self._tf_frames:
