@@ -23,9 +23,9 @@ class QpConfig:
     # Fraction of the lateral RCM error removed per control step (0..1].
     rcm_gain: float = 0.2
     # OSQP absolute / relative tolerances and iteration cap.
-    eps_abs: float = 1e-7
-    eps_rel: float = 1e-7
-    max_iter: int = 200
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 1000
 
 
 @dataclass

@@ -92,6 +92,17 @@ class RcmKinematics:
         return RcmState(q=np.array(q, float), R_WT=R_WS @ self.R_ST, p_WT=p_WS + p_SoTo_W, J_T=J_T,
                         n_W=n, lam=lam, e_W=e, J_P=J_P, B=lateral_basis(n))
 
+    def tip_and_rcm(self, q: np.ndarray):
+        """(R_WT (3, 3), p_WT (3,), RCM error m) at q (7,), from one pose evaluation."""
+        self.plant.SetPositions(self.context, q)
+        X_WS = self.frame_S.CalcPoseInWorld(self.context)
+        R_WS = X_WS.rotation().matrix()
+        p_WS = X_WS.translation()
+        n = R_WS[:, 2]
+        d = self.p_WC - p_WS
+        e = d - (d @ n) * n
+        return R_WS @ self.R_ST, p_WS + R_WS @ self.p_ST, float(np.sqrt(e @ e))
+
     def rcm_error(self, q: np.ndarray) -> float:
         """Distance (m) from the trocar point to the shaft axis at q."""
         self.plant.SetPositions(self.context, q)

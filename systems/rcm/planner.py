@@ -93,14 +93,26 @@ class ClipPlanner:
         self.R_WR = X_WR.rotation().matrix()
         self.p_WR = X_WR.translation().copy()
         c = self.config
-        # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
-        self.ik_qp = RcmQp(limits.q_min + c.joint_limit_margin_rad, limits.q_max - c.joint_limit_margin_rad,
-                           np.full(7, 0.3), dt=1.0, task_weight=c.qp.task_weight, eps=1e-8,
-                           centring_weight=c.ik_centring_weight, centring_gain=c.ik_centring_gain,
-                           rcm_gain=1.0,
-                           eps_abs=1e-9, eps_rel=1e-9, max_iter=400)
+        self.ik_qp = self._make_ik_qp()
         self.ptsd_limits = ptsd_limits_from_config(self.config)
         self._q_centre = 0.5 * (np.asarray(limits.q_min) + np.asarray(limits.q_max))
+        self._toppra_limits = None
+
+    def _make_ik_qp(self) -> RcmQp:
+        # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
+        c, lim = self.config, self.limits
+        return RcmQp(np.asarray(lim.q_min) + c.joint_limit_margin_rad,
+                     np.asarray(lim.q_max) - c.joint_limit_margin_rad, np.full(7, 0.3), dt=1.0,
+                     task_weight=c.qp.task_weight, eps=1e-8, centring_weight=c.ik_centring_weight,
+                     centring_gain=c.ik_centring_gain, rcm_gain=1.0, eps_abs=1e-9, eps_rel=1e-9,
+                     max_iter=400)
+
+    def _reset_ik(self):
+        """A fresh OSQP workspace per plan, so a plan does not depend on the previous one (warm start,
+        adapted rho): plans are deterministic given their inputs."""
+        q_min, q_max = self.ik_qp.q_min, self.ik_qp.q_max
+        self.ik_qp = self._make_ik_qp()
+        self.ik_qp.q_min, self.ik_qp.q_max = q_min, q_max
 
     # ----------------------------------------------------------------------------------------- helpers
     def ptsd_of(self, R_WT: np.ndarray, p_WT: np.ndarray, ptsd_ref=None):
@@ -256,9 +268,13 @@ class ClipPlanner:
         import toppra.constraint as constraint
 
         c = self.config
-        lim = self.limits
-        vlim = np.vstack((-lim.v_max, lim.v_max)).T * c.velocity_margin
-        alim = np.vstack((-lim.a_max, lim.a_max)).T * c.acceleration_margin
+        self._reset_ik()
+        if self._toppra_limits is None:     # built once: their constructors format long strings
+            lim = self.limits
+            vlim = np.vstack((-lim.v_max, lim.v_max)).T * c.velocity_margin
+            alim = np.vstack((-lim.a_max, lim.a_max)).T * c.acceleration_margin
+            self._toppra_limits = [constraint.JointVelocityConstraint(vlim),
+                                   constraint.JointAccelerationConstraint(alim)]
         q = q0
         t_all, q_all, qd_all, qdd_all, ph_all = [], [], [], [], []
         t_offset = 0.0
@@ -272,7 +288,13 @@ class ClipPlanner:
             p_path = [self.pose_of(samples[0])[1]]
             for x in samples[1:]:
                 R_d, p_d = self.pose_of(x)
+                q_prev = q
                 q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d)
+                jump = float(np.max(np.abs(q - q_prev)))
+                if jump > c.max_joint_step_rad:
+                    return failed_plan(f"unreachable: the joint path jumps {math.degrees(jump):.0f} deg in the "
+                                       f"{name} phase at depth {x[3] * 1e3:.1f} mm (joint limits force a "
+                                       "configuration change)", X_reached, vessel, index, plan_id)
                 max_ik_err = max(max_ik_err, e_p)
                 if e_p > c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.2 * c.max_rcm_error_m:
                     return failed_plan(f"unreachable: {name} pose at depth {x[3] * 1e3:.1f} mm has no joint "
@@ -297,8 +319,7 @@ class ClipPlanner:
                 sd = v / dp[k] if dp[k] > 1e-12 else np.inf
                 return min(sd, sd_rot, 1e3)
 
-            cons = [constraint.JointVelocityConstraint(vlim), constraint.JointAccelerationConstraint(alim),
-                    _PathSpeedConstraint(sd_max, 7)]
+            cons = self._toppra_limits + [_PathSpeedConstraint(sd_max, 7)]
             grid = np.linspace(0.0, 1.0, c.toppra_gridpoints)
             inst = algo.TOPPRA(cons, path, gridpoints=grid, parametrizer="ParametrizeSpline")
             traj = inst.compute_trajectory(0.0, 0.0)
@@ -341,11 +362,7 @@ class ClipPlanner:
         R_WT = np.zeros((K, 3, 3))
         rcm = np.zeros(K)
         for k in range(K):
-            st_q = Q[k]
-            X = self.kin.X_WT(st_q)
-            p_WT[k] = X.translation()
-            R_WT[k] = X.rotation().matrix()
-            rcm[k] = self.kin.rcm_error(st_q)
+            R_WT[k], p_WT[k], rcm[k] = self.kin.tip_and_rcm(Q[k])
         # The last sample is the exact clip pose (its joint solution is within ik_tol of it).
         p_WT[-1] = X_reached.translation()
         R_WT[-1] = X_reached.rotation().matrix()

@@ -181,7 +181,7 @@ def _pan_for(w: np.ndarray, q: np.ndarray) -> float:
 
 def pose_to_ptsd(R_RT: np.ndarray, p_RT: np.ndarray, offset_T: np.ndarray | None = None,
                  ptsd_ref: np.ndarray | None = None, sing_tol: float = 1e-6,
-                 iterations: int = 8) -> tuple[np.ndarray, float]:
+                 iterations: int = 30) -> tuple[np.ndarray, float]:
     """Nearest ptsd (4,) for a desired tip pose in R; returns (ptsd, shaft misalignment angle, rad).
 
     Position is matched exactly (the tip must lie at ``p_RT``); the shaft direction is then fixed by the

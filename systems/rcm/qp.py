@@ -21,9 +21,6 @@ import scipy.sparse as sp
 
 from lapclip.systems.rcm.ptsd import skew
 
-_E_X = np.array([1.0, 0.0, 0.0])
-_E_Y = np.array([0.0, 1.0, 0.0])
-
 
 def rcm_point_error(p_WS: np.ndarray, n_W: np.ndarray, p_WC: np.ndarray):
     """Closest shaft point to the trocar point.
@@ -44,11 +41,15 @@ def rcm_point_error(p_WS: np.ndarray, n_W: np.ndarray, p_WC: np.ndarray):
 
 def lateral_basis(n_W: np.ndarray) -> np.ndarray:
     """(2, 3) orthonormal rows perpendicular to the unit vector n (3,)."""
-    aux = _E_X if abs(n_W[0]) < 0.9 else _E_Y
-    b1 = np.cross(n_W, aux)
-    b1 /= np.linalg.norm(b1)
-    b2 = np.cross(n_W, b1)
-    return np.vstack((b1, b2))
+    x, y, z = float(n_W[0]), float(n_W[1]), float(n_W[2])
+    if abs(x) < 0.9:        # b1 = n x e_x
+        b1 = (0.0, z, -y)
+    else:                   # b1 = n x e_y
+        b1 = (-z, 0.0, x)
+    s = 1.0 / (b1[0] ** 2 + b1[1] ** 2 + b1[2] ** 2) ** 0.5
+    b1 = (b1[0] * s, b1[1] * s, b1[2] * s)
+    b2 = (y * b1[2] - z * b1[1], z * b1[0] - x * b1[2], x * b1[1] - y * b1[0])   # n x b1
+    return np.array((b1, b2))
 
 
 def shaft_point_jacobian(J_S: np.ndarray, lam: float, n_W: np.ndarray) -> np.ndarray:
@@ -81,7 +82,7 @@ class RcmQp:
 
     def __init__(self, q_min, q_max, v_max, dt: float = 1e-3, task_weight=None, eps: float = 1e-6,
                  centring_weight: float = 1e-3, centring_gain: float = 1.0, rcm_gain: float = 0.2,
-                 eps_abs: float = 1e-7, eps_rel: float = 1e-7, max_iter: int = 200):
+                 eps_abs: float = 1e-6, eps_rel: float = 1e-6, max_iter: int = 1000):
         self.q_min = np.asarray(q_min, float)
         self.q_max = np.asarray(q_max, float)
         self.v_max = np.asarray(v_max, float)
@@ -104,8 +105,14 @@ class RcmQp:
                            verbose=False, warm_starting=True, polishing=False, eps_abs=eps_abs,
                            eps_rel=eps_rel, max_iter=max_iter, check_termination=5,
                            adaptive_rho=True, scaling=10)
-        self._Ax = np.empty(A0.nnz)
-        self._ones_cols = np.ones(n)
+        self._Ax = np.ones(A0.nnz)
+        self._P_flat = self._P_order[0] * n + self._P_order[1]
+        self._P_diag = np.flatnonzero(self._P_order[0] == self._P_order[1])
+        self._sqrtQ = np.sqrt(self.Q)[:, None]
+        self._q_mid = 0.5 * (self.q_min + self.q_max)
+        self._neg_v_max = -self.v_max
+        self._l = np.zeros(self._n_con)
+        self._u = np.zeros(self._n_con)
         self.last_status = "not solved"
         self.last_iter = 0
 
@@ -119,15 +126,25 @@ class RcmQp:
                 cols.append(j)
         return np.array(rows), np.array(cols)
 
+    def _bounds_into(self, q, lo, hi):
+        np.subtract(self.q_min, q, out=lo)
+        lo *= 1.0 / self.dt
+        np.maximum(lo, self._neg_v_max, out=lo)
+        np.minimum(lo, self.v_max, out=lo)
+        np.subtract(self.q_max, q, out=hi)
+        hi *= 1.0 / self.dt
+        np.minimum(hi, self.v_max, out=hi)
+        np.maximum(hi, self._neg_v_max, out=hi)
+
     def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Joint-velocity bounds (n,), (n,) combining speed limits and position limits over one step.
 
         The position terms are clipped into the speed range first, so a q outside its limits gives the
         fastest velocity back towards the range instead of an infeasible problem.
         """
-        lo_pos = np.clip((self.q_min - q) / self.dt, -self.v_max, self.v_max)
-        hi_pos = np.clip((self.q_max - q) / self.dt, -self.v_max, self.v_max)
-        return np.maximum(-self.v_max, lo_pos), np.minimum(self.v_max, hi_pos)
+        lo, hi = np.empty(self.n), np.empty(self.n)
+        self._bounds_into(np.asarray(q, float), lo, hi)
+        return lo, hi
 
     def solve(self, J_T: np.ndarray, V_des: np.ndarray, J_P: np.ndarray, B: np.ndarray,
               e: np.ndarray, q: np.ndarray, q_nominal: np.ndarray | None = None,
@@ -147,26 +164,23 @@ class RcmQp:
         Returns:
             (v, status): v (n,) rad/s (None when the solver failed), status the OSQP status string.
         """
-        n = self.n
         w_c = self.w_c if centring_weight is None else float(centring_weight)
-        QJ = J_T * self.Q[:, None]
-        H = J_T.T @ QJ
-        H[np.diag_indices(n)] += self.eps + w_c
+        Js = J_T * self._sqrtQ                          # (6, n), rows scaled by sqrt(Q)
+        Px = np.take(Js.T @ Js, self._P_flat)           # upper triangle in CSC order
+        Px[self._P_diag] += self.eps + w_c
         if q_nominal is None:
-            q_nominal = 0.5 * (self.q_min + self.q_max)
-        v_c = self.k_c * (q_nominal - q)
-        g = -(QJ.T @ V_des) - w_c * v_c
+            q_nominal = self._q_mid
+        g = (J_T.T @ (self.Q * V_des)) + (w_c * self.k_c) * (q_nominal - q)
+        np.negative(g, out=g)
         BJ = B @ J_P                                    # (2, n)
-        rhs = self.k_rcm * (B @ e) / self.dt
-        # A in CSC: each column j holds [BJ[0, j], BJ[1, j], 1].
-        Ax = self._Ax
+        Ax = self._Ax                                   # CSC column j: [BJ[0, j], BJ[1, j], 1]
         Ax[0::3] = BJ[0]
         Ax[1::3] = BJ[1]
-        Ax[2::3] = 1.0
-        lo, hi = self.bounds(q)
-        l = np.concatenate((rhs, lo))
-        u = np.concatenate((rhs, hi))
-        Px = H[self._P_order]
+        l, u = self._l, self._u
+        np.dot(B, e, out=l[:2])
+        l[:2] *= self.k_rcm / self.dt
+        u[:2] = l[:2]
+        self._bounds_into(q, l[2:], u[2:])
         self._solver.update(Px=Px, Ax=Ax, q=g, l=l, u=u)
         res = self._solver.solve(raise_error=False)
         status = res.info.status
@@ -174,4 +188,4 @@ class RcmQp:
         self.last_iter = res.info.iter
         if status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(res.x)):
             return None, status
-        return res.x, status
+        return np.array(res.x), status

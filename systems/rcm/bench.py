@@ -1,0 +1,144 @@
+"""Speed figures of the RCM stage and the reachability check of typical clip targets.
+
+``bench_rcm()`` measures, on the Sim bench layout (trocar at W (0.60, 0, 0.24), pointing down):
+- qp_solve_ms_p50: one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
+  sequence of problems of a real plan execution;
+- controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
+- plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+from lapclip.systems.rcm.ptsd import rot_x
+
+# The Sim bench trocar (bench layout): p_WR = (0.60, 0, 0.24), R_WR = RotX(pi).
+SIM_X_WR = RigidTransform(RotationMatrix(rot_x(np.pi)), [0.60, 0.0, 0.24])
+
+# Six typical clip points in W (3 on the duct at y > 0, 3 on the artery at y < 0), metres.
+TYPICAL_POINTS_W = np.array([
+    [0.56, 0.03, 0.05], [0.60, 0.03, 0.04], [0.64, 0.03, 0.03],
+    [0.56, -0.03, 0.05], [0.60, -0.03, 0.04], [0.64, -0.03, 0.03],
+])
+
+
+def clip_pose_through_trocar(p_WT: np.ndarray, jaw_normal_W: np.ndarray, X_WR: RigidTransform) -> RigidTransform:
+    """Clip pose X_WT at p_WT (3,) with T_z along the line from the trocar through p_WT and T_y (the jaw
+    normal, i.e. the vessel direction) as close as possible to jaw_normal_W (3,)."""
+    p = np.asarray(p_WT, float)
+    z = p - X_WR.translation()
+    z /= np.linalg.norm(z)
+    y = np.asarray(jaw_normal_W, float) - z * (z @ jaw_normal_W)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return RigidTransform(RotationMatrix(np.column_stack((x, y, z))), p)
+
+
+def typical_targets(X_WR: RigidTransform = SIM_X_WR):
+    """[(name, X_WT)] for the six typical points, each with the jaw normal along W x (vessel along x,
+    the phantom's course) and along W y."""
+    out = []
+    for i, p in enumerate(TYPICAL_POINTS_W):
+        for axis_name, axis in (("x", (1.0, 0.0, 0.0)), ("y", (0.0, 1.0, 0.0))):
+            out.append((f"p{i} {np.round(p, 3).tolist()} normal {axis_name}",
+                        clip_pose_through_trocar(p, np.array(axis), X_WR)))
+    return out
+
+
+def reachability_report(planner=None, q_start=None, X_WR: RigidTransform = SIM_X_WR) -> list[dict]:
+    """Plans each typical target from q_start (default Q_HOME); returns [{name, ok, reason, plan_ms}]."""
+    from lapclip.models.robot import MakePandaPlant, Q_HOME
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    if planner is None:
+        plant, _, _ = MakePandaPlant()
+        planner = ClipPlanner(plant, X_WR)
+    q_start = Q_HOME if q_start is None else q_start
+    rows = []
+    for name, X in typical_targets(X_WR):
+        t0 = time.perf_counter()
+        plan = planner.plan_clip(q_start, X)
+        rows.append({"name": name, "ok": plan.ok, "reason": plan.reason,
+                     "plan_ms": (time.perf_counter() - t0) * 1e3,
+                     "duration_s": plan.duration_s})
+    return rows
+
+
+def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
+    """{qp_solve_ms_p50, controller_step_ms_p50, plan_ms_p50, ...} on the Sim bench (see module doc).
+
+    Args:
+        repeats: plans per reachable typical target.
+        steps: controller steps timed (at 1 kHz: seconds of plan execution x 1000).
+    """
+    from lapclip.models.robot import MakePandaPlant, Q_HOME
+    from lapclip.systems.rcm.controller import ControllerMemory, RcmTracker
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(plant, SIM_X_WR)
+    plan_ms, plans = [], []
+    for _, X in typical_targets():
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            plan = planner.plan_clip(Q_HOME, X)
+            dt = (time.perf_counter() - t0) * 1e3
+            if not plan.ok:
+                break
+            plan_ms.append(dt)
+        else:
+            plans.append(plan)
+    out = {"qp_solve_ms_p50": None, "controller_step_ms_p50": None, "plan_ms_p50": None,
+           "plan_ms_p90": None, "plans_ok": len(plans), "plans_tried": len(typical_targets())}
+    if plan_ms:
+        out["plan_ms_p50"] = float(np.percentile(plan_ms, 50))
+        out["plan_ms_p90"] = float(np.percentile(plan_ms, 90))
+    if not plans:
+        return out
+    # Controller: step through the first plan with an ideal position follower, timing each step and
+    # recording each QP's inputs.
+    cplant, _, _ = MakePandaPlant()
+    tracker = RcmTracker(cplant, SIM_X_WR.translation())
+    plan = plans[0]
+    m = ControllerMemory()
+    x = np.concatenate((Q_HOME, np.zeros(7)))
+    period = tracker.config.period_s
+    qp_inputs = []
+    orig_solve = tracker.qp.solve
+
+    def recording_solve(*args, **kwargs):
+        qp_inputs.append((args, kwargs))
+        return orig_solve(*args, **kwargs)
+
+    tracker.qp.solve = recording_solve
+    step_ms = []
+    for k in range(min(steps, int(plan.duration_s / period))):
+        t0 = time.perf_counter()
+        tracker.step(m, k * period, x, plan)
+        step_ms.append((time.perf_counter() - t0) * 1e3)
+        x = np.concatenate((m.q_cmd, np.zeros(7)))
+    tracker.qp.solve = orig_solve
+    out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
+    out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))
+    qp_ms, osqp_iter = [], []
+    for args, kwargs in qp_inputs:
+        t0 = time.perf_counter()
+        orig_solve(*args, **kwargs)
+        qp_ms.append((time.perf_counter() - t0) * 1e3)
+        osqp_iter.append(tracker.qp.last_iter)
+    out["qp_solve_ms_p50"] = float(np.percentile(qp_ms[10:], 50))
+    out["qp_osqp_iterations_p50"] = float(np.percentile(osqp_iter, 50))
+    out["controller_final_mode"] = m.mode
+    return out
+
+
+if __name__ == "__main__":   # pragma: no cover - manual run
+    import json
+
+    print(json.dumps(bench_rcm(), indent=1))
+    for row in reachability_report():
+        print(row)

@@ -1,0 +1,173 @@
+"""Clip planner: phases, RCM-respecting joint paths, time scaling, verification and rejection."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+
+from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
+from lapclip.systems.rcm.bench import SIM_X_WR, TYPICAL_POINTS_W, clip_pose_through_trocar, typical_targets
+from lapclip.systems.rcm.config import PlannerConfig
+from lapclip.systems.rcm.planner import ClipPlanner, plan_clip, plan_retract
+
+Y = np.array([0.0, 1.0, 0.0])
+LIM = PandaLimits()
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return MakePandaPlant()[0]
+
+
+@pytest.fixture(scope="module")
+def planner(plant):
+    return ClipPlanner(plant, SIM_X_WR)
+
+
+@pytest.fixture(scope="module")
+def target():
+    # Jaw normal along W y: reachable from Q_HOME (see test_typical_targets_reachability).
+    return clip_pose_through_trocar(np.array([0.60, 0.02, 0.04]), Y, SIM_X_WR)
+
+
+@pytest.fixture(scope="module")
+def good_plan(planner, target):
+    return planner.plan_clip(Q_HOME, target, vessel="cystic_duct", index=1)
+
+
+def test_plan_reaches_target_through_the_trocar(planner, good_plan, target):
+    plan = good_plan
+    assert plan.ok, plan.reason
+    c = planner.config
+    # Phases in order, each present.
+    names = [str(p) for p in plan.phase]
+    order = [names.index(n) for n in ("approach", "align", "insert")]
+    assert order == sorted(order)
+    assert names[-1] == "insert"
+    # Ends at the target (the tip pose of the last joint sample).
+    R, p, rcm = planner.kin.tip_and_rcm(plan.q[-1])
+    assert np.linalg.norm(p - target.translation()) < 0.1e-3
+    assert plan.t_insert_end_s == pytest.approx(plan.duration_s)
+    # Verified against the true limits.
+    v = plan.verification
+    assert v["max_rcm_error_m"] <= c.max_rcm_error_m
+    assert v["max_velocity_ratio"] <= 1.0 and v["max_acceleration_ratio"] <= 1.0
+    assert v["min_joint_limit_margin_rad"] > 0.0
+    # Independent check of the stored samples: RCM at every sample, finite-difference speeds.
+    errs = [planner.kin.tip_and_rcm(q)[2] for q in plan.q]
+    assert max(errs) <= 0.5e-3
+    qd = np.diff(plan.q, axis=0) / np.diff(plan.t_s)[:, None]
+    assert np.all(np.abs(qd) <= LIM.v_max)
+    np.testing.assert_allclose(plan.q[0], Q_HOME)
+    # Spin is finished before insertion: during "insert" the tip moves along the shaft only.
+    ins = np.array([n == "insert" for n in names])
+    R_ins = plan.R_WT[ins]
+    assert np.max(np.abs(R_ins - R_ins[-1])) < 1e-3
+    # Slow near tissue: the insertion (all within 3 cm of the target) keeps the near-tissue speed.
+    speed = np.linalg.norm(np.diff(plan.p_WT[ins], axis=0), axis=1) / np.diff(plan.t_s[ins])
+    assert speed.max() <= 1.2 * c.tip_speed_near_tissue
+    # Depth of the waypoint: the insertion starts standoff_m before the target.
+    d0 = np.linalg.norm(plan.p_WT[ins][0] - target.translation())
+    assert d0 == pytest.approx(c.standoff_m, abs=1e-3)
+
+
+def test_plan_is_deterministic_and_ids_differ(planner, target, good_plan):
+    again = planner.plan_clip(Q_HOME, target, vessel="cystic_duct", index=1)
+    assert again.plan_id == good_plan.plan_id
+    np.testing.assert_array_equal(again.q, good_plan.q)
+    other = planner.plan_clip(Q_HOME, clip_pose_through_trocar(np.array([0.60, -0.02, 0.04]), Y, SIM_X_WR))
+    assert other.ok and other.plan_id != good_plan.plan_id
+
+
+def test_functional_form_builds_a_planner(plant, target):
+    plan = plan_clip(plant, Q_HOME, target, SIM_X_WR, PlannerConfig())
+    assert plan.ok, plan.reason
+    assert plan_clip(plant, Q_HOME, target).reason.startswith("X_WR")
+
+
+def test_bad_input_gives_reasons_not_exceptions(planner, target):
+    nan_pose = RigidTransform(target.rotation(), np.array([np.nan, 0.0, 0.04]))
+    cases = {
+        "NaN": planner.plan_clip(Q_HOME, nan_pose),
+        "behind the trocar": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(), [0.6, 0.0, 0.30])),
+        "ptsd limits": planner.plan_clip(Q_HOME, clip_pose_through_trocar(np.array([0.6, 0.0, -0.10]), Y,
+                                                                          SIM_X_WR)),
+        "off the line through": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(), [0.65, 0.0, 0.04])),
+        "trocar (RCM error": planner.plan_clip(Q_HOME + 0.05, target),
+        "7 finite": planner.plan_clip(np.array([np.nan] * 7), target),
+        "RigidTransform": planner.plan_clip(Q_HOME, "not a pose"),
+    }
+    for needle, plan in cases.items():
+        assert not plan.ok
+        assert needle in plan.reason, (needle, plan.reason)
+        assert len(plan.t_s) == 0 and plan.q.shape == (0, 7)
+
+
+def test_verification_catches_joint_limit(plant, target):
+    # Limits tighter than the motion needs (joint 1 may not move) and no margin in the IK box: the
+    # joint path is still planned inside the real box, so lower the verified limit only.
+    class Tight:
+        def __init__(self, q_min, q_max):
+            self.q_min, self.q_max, self.v_max, self.a_max = q_min, q_max, LIM.v_max, LIM.a_max
+
+    planner = ClipPlanner(plant, SIM_X_WR, limits=LIM)
+    plan = planner.plan_clip(Q_HOME, target)
+    assert plan.ok
+    moved = np.argmax(np.ptp(plan.q, axis=0))
+    q_max = LIM.q_max.copy()
+    q_max[moved] = plan.q[:, moved].max() - 0.01
+    tight = ClipPlanner(plant, SIM_X_WR, limits=Tight(LIM.q_min.copy(), q_max))
+    tight.ik_qp.q_max = LIM.q_max.copy()   # let the path cross the (pretend) limit
+    tight.ik_qp.q_min = LIM.q_min.copy()
+    bad = tight.plan_clip(Q_HOME, target)
+    assert not bad.ok
+    assert f"joint limit exceeded: panda_joint{moved + 1}" in bad.reason
+
+
+def test_verification_catches_velocity_and_acceleration(plant, target):
+    fast = PlannerConfig(velocity_margin=3.0, acceleration_margin=3.0, tip_speed_max=10.0,
+                         tip_speed_near_tissue=10.0, tip_angular_speed_max=100.0)
+    plan = ClipPlanner(plant, SIM_X_WR, fast).plan_clip(Q_HOME, target)
+    assert not plan.ok
+    assert "limit exceeded" in plan.reason and ("velocity" in plan.reason or "acceleration" in plan.reason)
+
+
+def test_verification_catches_collision_with_fake_scene(planner, target):
+    # Fake scene: a tissue surface at z = 0.06 m in W; clearance = tip height above it.
+    def scene_query(q):
+        return planner.kin.tip_and_rcm(q)[1][2] - 0.06
+
+    plan = planner.plan_clip(Q_HOME, target, scene_query)
+    assert not plan.ok
+    assert "collision" in plan.reason and "insert" in plan.reason
+    assert plan.verification["min_clearance_m"] < 0.0
+    clear = planner.plan_clip(Q_HOME, target, lambda q: 0.01)
+    assert clear.ok and clear.verification["min_clearance_m"] == pytest.approx(0.01)
+    nan_scene = planner.plan_clip(Q_HOME, target, lambda q: float("nan"))
+    assert not nan_scene.ok and "collision" in nan_scene.reason
+
+
+def test_retract_plan(planner, good_plan):
+    plan = plan_retract(planner, good_plan.q[-1], vessel="cystic_duct", index=1)
+    assert plan.ok, plan.reason
+    assert set(plan.phase) == {"retract"}
+    _, p_end, _ = planner.kin.tip_and_rcm(plan.q[-1])
+    depth_end = np.linalg.norm(p_end - SIM_X_WR.translation())
+    assert depth_end == pytest.approx(planner.config.retract_depth_m, abs=1e-4)
+    assert plan.verification["max_rcm_error_m"] <= 0.5e-3
+    assert not planner.plan_retract(good_plan.q[-1], depth_m=0.5).ok      # deeper, not a retraction
+
+
+def test_typical_targets_reachability(planner):
+    """The six typical targets with the jaw normal along W y are reachable from Q_HOME. With the normal
+    along W x (vessels along the phantom's x axis) the current tool mounting cannot reach them: this
+    test documents it and fails if that changes, so the report stays true."""
+    rows = {}
+    for name, X in typical_targets():
+        rows[name] = planner.plan_clip(Q_HOME, X)
+    assert len(rows) == 2 * len(TYPICAL_POINTS_W)
+    for name, plan in rows.items():
+        if name.endswith("normal y"):
+            assert plan.ok, (name, plan.reason)
+            assert plan.duration_s < 15.0
+        else:
+            assert not plan.ok and "unreachable" in plan.reason, (name, plan.reason)
