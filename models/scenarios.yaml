@@ -21,6 +21,9 @@ _bench: &bench
   camera:
     position: [1.50, 0.25, 0.95]
     look_at: [0.60, 0.0, 0.04]
+    # Half the Zivid's resolution: ~1 mm pixel footprint at 1.3 m, well below the 3 mm voxel grid,
+    # and a quarter of the rendering and noise cost.
+    render_scale: 0.5
 
 # Everything at its default value.
 Defaults: {}

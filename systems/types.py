@@ -7,6 +7,11 @@ port, and reading the output.
 Conventions (architecture.md): SI units (metres, radians, seconds); monogram frame names (``X_WC`` is
 the pose of the camera frame C in the world W). Shapes stay fixed when something is missing: arrays
 are NaN-filled and a ``reason`` string says why.
+
+Values on ports are immutable by convention: a stage makes a new value instead of changing one it
+received. Drake copies abstract state and port values (deepcopy for Python objects) on every update;
+the value classes below therefore share themselves on deepcopy (``_Immutable``), which keeps a 1 kHz
+loop from copying plans and clouds thousands of times a second.
 """
 
 from __future__ import annotations
@@ -35,6 +40,13 @@ VESSEL_TARGET_LABEL = {"cystic_duct": TARGET_DUCT, "cystic_artery": TARGET_ARTER
 TARGETS_PER_VESSEL = 3
 
 
+class _Immutable:
+    """Mixin: deepcopy returns the object itself (values on ports are never mutated in place)."""
+
+    def __deepcopy__(self, memo):
+        return self
+
+
 def to_three_labels(labels: np.ndarray) -> np.ndarray:
     """Map 7-class labels onto the 3-label view of phantom/real data (0 background, 1 duct, 2 artery)."""
     labels = np.asarray(labels)
@@ -45,7 +57,7 @@ def to_three_labels(labels: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class Cloud:
+class Cloud(_Immutable):
     """A (usually preprocessed) point cloud in the camera frame C.
 
     Attributes:
@@ -70,7 +82,7 @@ class Cloud:
 
 
 @dataclass
-class Segmentation:
+class Segmentation(_Immutable):
     """Per-point result of the segmenter, in the camera frame C.
 
     Attributes:
@@ -99,7 +111,7 @@ class Segmentation:
 
 
 @dataclass
-class ClipTarget:
+class ClipTarget(_Immutable):
     """One clip target on a vessel, with the full clip pose.
 
     Attributes:
@@ -127,7 +139,7 @@ class ClipTarget:
 
 
 @dataclass
-class VesselStatus:
+class VesselStatus(_Immutable):
     """What the localizer found for one vessel."""
 
     vessel: str
@@ -138,7 +150,7 @@ class VesselStatus:
 
 
 @dataclass
-class Localization:
+class Localization(_Immutable):
     """Output of the spline localizer for one capture.
 
     Attributes:
@@ -170,7 +182,7 @@ def render_labels_to_classes(label_image: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class Plan:
+class Plan(_Immutable):
     """A planned, verified clip motion, as the operator reviews it and the controller executes it.
 
     Attributes:

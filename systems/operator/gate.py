@@ -66,6 +66,12 @@ class GateState:
     mode_since: float = 0.0
     reason: str = ""
 
+    def __deepcopy__(self, memo):
+        # Drake clones abstract state on every update: copy the containers, share the (immutable) values.
+        other = copy.copy(self)
+        other.remaining, other.records, other.events = list(self.remaining), list(self.records), list(self.events)
+        return other
+
 
 class OperatorGate(LeafSystem):
     """Runs the procedure; forwards only approved plans.
