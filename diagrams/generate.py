@@ -326,7 +326,9 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
             account(_make_one(job))
     else:
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["lapclip.diagrams.generate"])
+        ctx.set_forkserver_preload(["lapclip.systems.pointcloud.camera",
+                                    "lapclip.systems.pointcloud.preprocess",
+                                    "lapclip.models.phantom.scene"])
         with ctx.Pool(workers, initializer=_init_worker,
                       initargs=(kind, phantom_dir, scene, True)) as pool:
             for result in pool.imap_unordered(_make_one, jobs):

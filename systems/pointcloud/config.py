@@ -84,10 +84,13 @@ class PreprocessConfig:
     # patch that 50 raw Zivid points cover; measured: all vessel voxels kept, ~88 % of outlier voxels
     # removed (50 raw-point neighbours: 100 %).
     outlier_neighbors_prevoxel: int = 12
-    # RANSAC plane (table) removal: inlier distance (m), points per hypothesis, iterations (reference
+    # RANSAC plane (table) removal: removal distance (m), points per hypothesis, iterations (reference
     # values: 0.01 m, 10, 1000); remove_plane False skips it.
     remove_plane: bool = True
     plane_distance: float = 0.01
+    # RANSAC inlier band used to *fit* the plane, m (tight: the camera is precise and the table flat);
+    # points within plane_distance of the fitted plane are then removed.
+    plane_fit_distance: float = 0.002
     plane_ransac_n: int = 10
     plane_iterations: int = 1000
     # A plane is removed only if its normal is within this angle of W's +z (the table), degrees, and it

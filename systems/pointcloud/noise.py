@@ -48,18 +48,29 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (H, W) float32 in [0, 1]; 0 where the normal cannot be estimated (image border, missing
         neighbours).
     """
-    rays = _rays(depth.shape, K)
-    P = rays * depth[..., None]
-    du = np.full_like(P, np.nan)
-    dv = np.full_like(P, np.nan)
-    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dv[1:-1, :] = P[2:, :] - P[:-2, :]
-    n = np.cross(du, dv)
-    nn = np.linalg.norm(n, axis=-1)
-    rn = np.linalg.norm(rays, axis=-1)
+    h, w = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = np.asarray(depth, np.float32)
+    u = ((np.arange(w, dtype=np.float32) - cx) / fx)[None, :]
+    v = ((np.arange(h, dtype=np.float32) - cy) / fy)[:, None]
+    X, Y = u * z, v * z
+    c = np.zeros((h, w), np.float32)
+    # central differences along image columns (a) and rows (b), interior pixels only
+    ax = X[1:-1, 2:] - X[1:-1, :-2]
+    ay = Y[1:-1, 2:] - Y[1:-1, :-2]
+    az = z[1:-1, 2:] - z[1:-1, :-2]
+    bx = X[2:, 1:-1] - X[:-2, 1:-1]
+    by = Y[2:, 1:-1] - Y[:-2, 1:-1]
+    bz = z[2:, 1:-1] - z[:-2, 1:-1]
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    ru, rv = np.broadcast_to(u[:, 1:-1], nx.shape), np.broadcast_to(v[1:-1, :], nx.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
-        c = np.abs(np.einsum("hwk,hwk->hw", n, rays)) / (nn * rn)
-    return np.nan_to_num(c, nan=0.0).astype(np.float32)
+        dot = np.abs(nx * ru + ny * rv + nz)
+        norm = np.sqrt((nx * nx + ny * ny + nz * nz) * (ru * ru + rv * rv + 1.0))
+        c[1:-1, 1:-1] = dot / norm
+    return np.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def apply_depth_noise(depth: np.ndarray, K: np.ndarray, config: NoiseConfig,

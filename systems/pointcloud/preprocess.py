@@ -22,7 +22,11 @@ So steps 2-4 equal the reference's voxel grid of the points that survive the fil
 filters' decisions are taken per pre-voxel rather than per raw point. ``prevoxel_size = 0`` runs the
 reference order on raw points.
 
-The table plane is removed only if its normal is within ``plane_max_tilt_deg`` of W's +z and it holds
+The table plane is *fitted* with a tight RANSAC band (``plane_fit_distance``, 2 mm: the camera is
+precise to 0.1 mm and the table is flat) and the points within ``plane_distance`` (the reference's
+10 mm) of it are *removed*. With the reference's single 10 mm band for both, RANSAC on our low, flat
+synthetic livers preferred planes tilted 2-7 deg that cut through table and liver 1-5 cm above the
+table (measured), stripping low vessels. The table plane is removed only if its normal is within ``plane_max_tilt_deg`` of W's +z and it holds
 at least ``plane_min_fraction`` of the points, so a scene without a visible table keeps its largest
 flat organ. RANSAC is made deterministic by seeding open3d's RNG (``open3d.utility.random.seed``).
 """
@@ -80,8 +84,15 @@ def _voxel_reduce(points: np.ndarray, weights: np.ndarray | None, label_counts: 
     ijk -= ijk.min(axis=0)
     dims = ijk.max(axis=0) + 1
     key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    uniq, inv = np.unique(key, return_inverse=True)
-    v = len(uniq)
+    n_cells = int(dims[0] * dims[1] * dims[2])
+    if n_cells <= max(4 * len(key), 1 << 22):  # dense grid: no sort needed, same key order
+        occupied = np.bincount(key, minlength=n_cells) > 0
+        remap = np.cumsum(occupied) - 1
+        inv = remap[key]
+        v = int(occupied.sum())
+    else:
+        _, inv = np.unique(key, return_inverse=True)
+        v = int(inv.max()) + 1
     if weights is None:
         w = np.bincount(inv, minlength=v).astype(np.float64)
         sums = np.stack([np.bincount(inv, weights=points[:, k], minlength=v) for k in range(3)], axis=1)
@@ -137,12 +148,32 @@ def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: floa
     return mask
 
 
+def refine_plane(points: np.ndarray, plane: np.ndarray, distance: float, steps: int = 4) -> np.ndarray:
+    """Refit a RANSAC plane (4,) to its inliers by least squares, shrinking the inlier band from
+    ``distance`` to ``distance / 16`` over ``steps`` (so a plane that a thick band let tilt across
+    the table and a low organ settles on the dominant flat surface, the table). Returns (4,) with a
+    unit normal."""
+    plane = plane / max(np.linalg.norm(plane[:3]), 1e-12)
+    for k in range(steps):
+        band = distance / (2.0 ** (k * 4 / max(steps - 1, 1)))
+        inl = points[np.abs(points @ plane[:3] + plane[3]) <= band]
+        if len(inl) < 3:
+            break
+        c = inl.mean(axis=0)
+        n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
+        if n @ plane[:3] < 0:
+            n = -n
+        plane = np.r_[n, -n @ c]
+    return plane
+
+
 def fit_table_plane(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConfig):
     """RANSAC plane of the table: (4,) plane (a, b, c, d) in C with unit normal, or None.
 
     open3d's segment_plane runs on a seeded random subset of at most ``plane_sample_points`` points
     (its cost is points x iterations; the plane of a table that fills a good part of the view is
-    found as well from a few thousand points). The plane is refused (None) when its normal is more
+    found as well from a few thousand points), then refined on all points by :func:`refine_plane`.
+    The plane is refused (None) when its normal is more
     than ``plane_max_tilt_deg`` from W's +z.
     """
     if not config.remove_plane or len(points_C) < max(config.plane_ransac_n, 3) * 2:
@@ -154,11 +185,11 @@ def fit_table_plane(points_C: np.ndarray, X_WC: RigidTransform, config: Preproce
         pts = pts[np.sort(rng.choice(len(pts), config.plane_sample_points, replace=False))]
     o3d.utility.random.seed(int(config.seed))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    plane, _ = pcd.segment_plane(distance_threshold=float(config.plane_distance),
+    plane, _ = pcd.segment_plane(distance_threshold=float(config.plane_fit_distance),
                                  ransac_n=int(config.plane_ransac_n),
                                  num_iterations=int(config.plane_iterations))
-    plane = np.asarray(plane, np.float64)
-    plane /= max(np.linalg.norm(plane[:3]), 1e-12)
+    plane = refine_plane(np.asarray(points_C, np.float64), np.asarray(plane, np.float64),
+                         config.plane_fit_distance)
     n_W = X_WC.rotation().matrix() @ plane[:3]
     tilt = np.degrees(np.arccos(min(1.0, abs(n_W[2]))))
     if tilt > config.plane_max_tilt_deg:
