@@ -1,0 +1,15 @@
+"""RCM motion through the trocar: ptsd task space, clip planning with toppra, the 1 kHz diff-IK QP controller.
+
+Modules:
+    ptsd: pure numpy ptsd (pan, tilt, spin, depth) <-> tip pose / twist maps about an RCM frame R.
+    qp: ``RcmQp``, the joint-velocity QP (osqp, fixed sparsity, updated in place, warm-started).
+    kinematics: ``RcmKinematics`` (Jacobians and RCM error from a cached plant context).
+    planner: ``ClipPlanner`` / ``plan_clip`` / ``plan_retract`` -> ``lapclip.systems.types.Plan``.
+    controller: ``RcmController`` LeafSystem and its pure logic ``RcmTracker``.
+    config: ``PlannerConfig`` (Scenario.planner) and ``ControllerConfig`` (Scenario.controller).
+    bench: ``bench_rcm()`` speed figures and ``reachability_report()``.
+"""
+
+from lapclip.systems.rcm.config import ControllerConfig, PlannerConfig
+
+__all__ = ["ControllerConfig", "PlannerConfig"]
