@@ -165,8 +165,8 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     elevation = np.radians(np.clip(25.0 + 0.5 * y_deg, 5.0, 55.0))
     roll = np.radians(x_deg)
     R_PG = _rot_z(azimuth) @ _rot_y(-elevation) @ _rot_x(roll)
-    half_len = 0.5 * _u(rng, (0.07, 0.09))
-    radius = _u(rng, (0.017, 0.023))
+    half_len = 0.5 * _u(rng, (0.08, 0.10))
+    radius = _u(rng, (0.020, 0.026))
     flat = _u(rng, (0.75, 0.95))
     x_neck = -half_len + 0.009  # body-frame x of the neck point (9 mm from the neck tip)
     p_PG = neck - R_PG @ np.array([x_neck, 0.0, 0.0])
@@ -339,7 +339,7 @@ def _fat_blob(rng, vessels: dict[str, Vessel], targets: dict[str, np.ndarray], n
     s = centreline_arclength(v)
     s_t = s[int(np.argmin(np.linalg.norm(v.centreline - targets[vname], axis=1)))]
     where = rng.choice(3)
-    size = np.array([_u(rng, (0.007, 0.014)), _u(rng, (0.007, 0.014)), _u(rng, (0.004, 0.008))])
+    size = np.array([_u(rng, (0.008, 0.018)), _u(rng, (0.008, 0.018)), _u(rng, (0.004, 0.009))])
     if where == 0:  # under the target region
         sp = s_t + _u(rng, (-0.025, 0.025))
         p = point_at_arclength(v, sp)

@@ -17,14 +17,14 @@ class PhantomBuilderConfig:
     phantom_diameter: float = 0.005
     # Straight-line reach of a vessel along +x of P from its start, uniform range, m (the curve is
     # longer; accepted centreline lengths are vessel_length_limits).
-    vessel_reach: list[float] = field(default_factory=lambda: [0.080, 0.100])
+    vessel_reach: list[float] = field(default_factory=lambda: [0.085, 0.105])
     # Accepted centreline arc length range, m (well over the 60 mm target region).
     vessel_length_limits: list[float] = field(default_factory=lambda: [0.080, 0.125])
     # Height of a vessel's far (common-bile-duct) end above the table, uniform range, m.
     vessel_end_height: list[float] = field(default_factory=lambda: [0.024, 0.036])
     # Lateral spread of a vessel's far end from the x axis of P (duct on one side, artery on the
     # other), uniform range, m.
-    vessel_end_spread: list[float] = field(default_factory=lambda: [0.014, 0.032])
+    vessel_end_spread: list[float] = field(default_factory=lambda: [0.022, 0.042])
     # Gallbladder neck position in P (architecture.md: about (0, 0, 0.05)), m.
     neck_p_P: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.05])
     # Reference neck-pose ranges, degrees: z ~ U[0, 90]; x ~ U[-10, 10] + (z / 90) U[-70, 70];

@@ -10,6 +10,7 @@ counter-clockwise seen from outside, so that the face normal ``(b - a) x (c - a)
 from __future__ import annotations
 
 import functools
+import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -283,7 +284,9 @@ def check_mesh(mesh: TriMesh, label: str, *, closed: bool = False, min_area: flo
         raise MeshError(f"{label}: mesh has NaN or infinite vertex coordinates")
     if f.min() < 0 or f.max() >= len(v):
         raise MeshError(f"{label}: face index out of range (0..{len(v) - 1})")
-    extent = v[np.unique(f)].max(axis=0) - v[np.unique(f)].min(axis=0)
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    extent = v[used].max(axis=0) - v[used].min(axis=0)
     if np.sort(extent)[1] < 1e-6:
         raise MeshError(f"{label}: degenerate mesh (extent {extent.round(6).tolist()} m)")
     areas = 0.5 * np.linalg.norm(mesh.face_normals, axis=1)
@@ -293,22 +296,23 @@ def check_mesh(mesh: TriMesh, label: str, *, closed: bool = False, min_area: flo
     if n_bad == len(f):
         raise MeshError(f"{label}: degenerate mesh (all triangles have zero area)")
     if closed:
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        directed, counts = np.unique(e, axis=0, return_counts=True)
-        if np.any(counts > 1):
+        a = f.ravel()
+        b = f[:, [1, 2, 0]].ravel()
+        n = np.int64(len(v))
+        key = np.sort(a * n + b)
+        if np.any(key[1:] == key[:-1]):
             raise MeshError(f"{label}: inconsistent winding (a directed edge is used twice)")
-        rev = directed[:, ::-1]
-        # Every directed edge must have its reverse: sort both and compare.
-        key = directed[:, 0] * (len(v) + 1) + directed[:, 1]
-        rkey = np.sort(rev[:, 0] * (len(v) + 1) + rev[:, 1])
-        if not np.array_equal(np.sort(key), rkey):
+        # Every directed edge must have its reverse.
+        if not np.array_equal(key, np.sort(b * n + a)):
             raise MeshError(f"{label}: mesh is not closed (boundary edges)")
         if mesh.volume <= 0.0:
             raise MeshError(f"{label}: normals point inwards (negative enclosed volume)")
 
 
 def _plane_basis(d: np.ndarray) -> np.ndarray:
-    d = d / np.linalg.norm(d)
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    if d[0] == 0.0 and d[1] == 0.0:
+        return np.array([[1.0, 0.0, 0.0], [0.0, np.sign(d[2]), 0.0]])
     helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(d, helper)
     e1 /= np.linalg.norm(e1)
@@ -366,6 +370,12 @@ def ray_hits(origins: np.ndarray, direction: np.ndarray | None, mesh: TriMesh, *
         behind = (vdepth[f] <= 1e-9).any(axis=1)
         lo[behind] = -np.inf
         hi[behind] = np.inf
+    # Keep only faces overlapping the origins' bounding box, then test pairs.
+    olo, ohi = o2.min(axis=0), o2.max(axis=0)
+    keep = np.nonzero(np.all(hi >= olo, axis=1) & np.all(lo <= ohi, axis=1))[0]
+    if len(keep) == 0:
+        return np.zeros(len(o), np.int64)
+    f, lo, hi = f[keep], lo[keep], hi[keep]
     inside = ((o2[:, None, 0] >= lo[None, :, 0]) & (o2[:, None, 0] <= hi[None, :, 0]) &
               (o2[:, None, 1] >= lo[None, :, 1]) & (o2[:, None, 1] <= hi[None, :, 1]))
     ri, fi = np.nonzero(inside)
@@ -416,32 +426,47 @@ def write_obj(mesh: TriMesh, path: Path) -> None:
 
 
 def read_obj(path: Path) -> TriMesh:
-    """Read the vertices and faces of an OBJ file (polygons are fan-triangulated)."""
+    """Read the vertices and faces of an OBJ file (polygons are fan-triangulated; other records are
+    ignored)."""
     path = Path(path)
-    verts, faces = [], []
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise MeshError(f"{path}: cannot read OBJ ({e})") from None
-    for lineno, line in enumerate(text.splitlines(), 1):
-        if line.startswith("v "):
-            parts = line.split()
-            try:
-                verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
-            except (IndexError, ValueError):
-                raise MeshError(f"{path}:{lineno}: bad vertex line") from None
-        elif line.startswith("f "):
-            try:
-                idx = [int(tok.split("/")[0]) for tok in line.split()[1:]]
-            except ValueError:
-                raise MeshError(f"{path}:{lineno}: bad face line") from None
+    lines = text.splitlines()
+    v_lines = [ln for ln in lines if ln.startswith("v ")]
+    f_lines = [ln for ln in lines if ln.startswith("f ")]
+    try:
+        flat = " ".join(ln[2:] for ln in v_lines).split()
+        if len(flat) == 3 * len(v_lines):
+            verts = np.array(flat, float).reshape(-1, 3)
+        else:  # vertex colours or weights after x y z
+            rows = [ln.split()[1:4] for ln in v_lines]
+            if any(len(r) != 3 for r in rows):
+                raise ValueError
+            verts = np.array(rows, float).reshape(-1, 3)
+    except ValueError:
+        raise MeshError(f"{path}: bad vertex line (expected 'v x y z')") from None
+    # Fast path: all faces are triangles ("f a b c", "f a//n ...", "f a/t/n ...").
+    tokens = re.sub(r"/\S*", "", "\n".join(f_lines)).split()
+    if len(tokens) == 4 * len(f_lines) and all(t == "f" for t in tokens[::4]):
+        try:
+            idx = np.array(tokens, dtype=object).reshape(-1, 4)[:, 1:].astype(np.int64)
+        except ValueError:
+            raise MeshError(f"{path}: bad face line (expected 'f a b c')") from None
+        idx = np.where(idx > 0, idx - 1, len(verts) + idx)
+        return TriMesh(verts, idx, path.stem)
+    faces = []
+    try:
+        for ln in f_lines:
+            idx = [int(tok.partition("/")[0]) for tok in ln.split()[1:]]
             if len(idx) < 3:
-                raise MeshError(f"{path}:{lineno}: face with fewer than 3 vertices")
+                raise MeshError(f"{path}: face with fewer than 3 vertices ({ln.strip()!r})")
             idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
-            for k in range(1, len(idx) - 1):
-                faces.append([idx[0], idx[k], idx[k + 1]])
-    return TriMesh(np.array(verts, float).reshape(-1, 3), np.array(faces, np.int64).reshape(-1, 3),
-                   path.stem)
+            faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
+    except ValueError:
+        raise MeshError(f"{path}: bad face line (expected 'f a b c')") from None
+    return TriMesh(verts, np.array(faces, np.int64).reshape(-1, 3), path.stem)
 
 
 _PLY_TYPES = {"char": "b", "int8": "b", "uchar": "B", "uint8": "B", "short": "h", "int16": "h",

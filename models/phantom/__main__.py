@@ -1,0 +1,5 @@
+import sys
+
+from lapclip.models.phantom.cli import main
+
+sys.exit(main())
