@@ -124,3 +124,34 @@ def test_validate_config_rejects_bad_settings():
 def test_bench_reports_per_region_time():
     out = bench_localizer(repeats=1, n_regions=2)
     assert out["localizer_ms_p50"] > 0 and out["localizer_region_points"] >= 15
+
+
+def test_tube_fit_removes_the_bias_of_an_unevenly_visible_arc():
+    # one flank of the vessel hidden (as by the liver or a drop-out): the visible arc's centroid moves
+    # sideways; a single view offset keeps that lateral bias, the tube fit does not
+    curve, u = CURVES["straight"]
+    pts_W, centre_W = syn.tube_surface(curve, u, radius=0.0025, p_W_camera=syn.BENCH_CAMERA_W, voxel=0.0015,
+                                       seed=0)
+    t = (centre_W[-1] - centre_W[0]) / np.linalg.norm(centre_W[-1] - centre_W[0])
+    foot = centre_W[0] + np.outer((pts_W - centre_W[0]) @ t, t)
+    v = foot - syn.BENCH_CAMERA_W
+    v -= np.outer(v @ t, t)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    across = np.cross(t, v)
+    keep = np.sum((pts_W - foot) * across, axis=1) > -0.0008  # drop one flank
+    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    pts_C = X_WC.inverse().multiply(pts_W[keep].T).T
+    err = {}
+    for mode in ("view", "tube"):
+        r = localize_vessel(pts_C, X_WC, "cystic_duct", LocalizerConfig(surface_correction=mode))
+        err[mode] = r.spline_W.distance(trimmed(centre_W)).mean()
+    assert err["tube"] < 0.2e-3 < err["view"], err
+
+
+def test_sparse_region_ends_are_not_shortened():
+    pts_C, X_WC, centre_W = region("straight", seed=0)
+    sparse = pts_C[::2]  # ~50 points, as the phantom's 1.3 m view gives
+    r = localize_vessel(sparse, X_WC, "cystic_duct")
+    true_len = np.sum(np.linalg.norm(np.diff(centre_W, axis=0), axis=1))
+    assert r.spline_W.length > true_len - 0.006
+    assert r.spline_W.distance(trimmed(centre_W)).mean() < 0.0003

@@ -10,8 +10,9 @@ from dataclasses import dataclass, field
 class SkeletonConfig:
     """Laplacian-based contraction (Cao et al. 2010) and skeleton node sampling."""
 
-    # Neighbours per point of the kNN graph that defines the point-cloud Laplacian.
-    knn: int = 8
+    # Neighbours per point of the kNN graph that defines the point-cloud Laplacian (6: least end
+    # shrinkage on the sparse ~50-point phantom regions; 8-12 shorten and bend them more).
+    knn: int = 6
     # Initial Laplacian (contraction) weight W_L (dimensionless: the Laplacian is row-normalised).
     laplacian_weight_init: float = 1.0
     # Factor s_L by which W_L grows per iteration (Cao et al. use 2-3).
@@ -51,10 +52,15 @@ class LocalizerConfig:
     smoothing_per_point_m2: float = 1.0e-7
     # Arc-length fractions of the three targets per vessel, from the gallbladder neck.
     fractions: list[float] = field(default_factory=lambda: [0.35, 0.5, 0.65])
-    # Surface-to-centreline correction: "view" (shift along the viewing ray by the depth offset fitted
-    # from the points and the vessel radius), "view_fixed" (shift by 2/pi * radius, the centroid of a
-    # visible half circle), or "none".
-    surface_correction: str = "view"
+    # Surface-to-centreline correction: "tube" (fit a tube of radius vessel_radius_m to the points:
+    # offsets along the viewing ray and across it, polynomials along the vessel), "view" (one shift
+    # along the viewing ray, fitted from the points and the radius), "view_fixed" (shift by
+    # 2/pi * radius, the centroid of a visible half circle), or "none".
+    surface_correction: str = "tube"
+    # Degree of the along-vessel polynomials of the "tube" correction's offsets.
+    tube_degree: int = 3
+    # Huber threshold of the tube fit's radial residuals, metres (flying pixels, other outliers).
+    tube_huber_m: float = 0.0005
     # Vessel radius assumed for the correction, metres (5 mm tubes of the phantom).
     vessel_radius_m: float = 0.0025
     # Unit vector in W along the vessels' course, from the gallbladder neck towards the common bile duct.

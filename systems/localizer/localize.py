@@ -9,11 +9,14 @@ towards the camera. The centre is displaced from it along the viewing ray projec
 vessel's normal plane, ``v_perp = normalise(v - (v . t) t)`` with ``v`` the unit ray from the camera
 centre through the node and ``t`` the spline tangent there. Modes (``LocalizerConfig.surface_correction``):
 
-* "view": the offset delta in [0, r] (r = ``vessel_radius_m``) is fitted to the region's points: the
-  delta minimising ``sum_i (|q_i - delta v_perp,i| - r)^2``, where ``q_i`` is point i's offset from its
-  foot on the surface spline, i.e. the points lie on a tube of radius r around the corrected curve
-  (grid search on 41 values then a parabolic refinement). For a fully visible upper half circle it is
-  2r/pi; voxelisation and grazing rays make it smaller, occlusion larger, hence the fit.
+* "tube" (default): a tube of radius r around the corrected curve is fitted to the points: offsets
+  along ``v_perp`` and across it (``w = t x v_perp``), each a polynomial of degree ``tube_degree`` in
+  the arc length (:func:`fit_tube_offsets`). This also removes a lateral bias of the skeleton where
+  the visible arc is uneven (occlusion, drop-outs, voxel aliasing).
+* "view": the offset delta in [0, r] (r = ``vessel_radius_m``) is fitted to the region's points so that
+  they lie on a tube of radius r around the corrected curve (:func:`fit_surface_offset`). For a fully
+  visible upper half circle it is 2r/pi; when only the top of the vessel is seen (a vessel lying on
+  the liver, grazing rays dropped) it approaches r, hence the fit.
 * "view_fixed": delta = 2r/pi (the centroid of a visible half circle).
 * "none": no correction; the targets lie on the surface skeleton.
 
@@ -37,7 +40,7 @@ from lapclip.systems.types import ClipTarget, VesselStatus
 
 log = logging.getLogger(__name__)
 
-SURFACE_CORRECTIONS = ("view", "view_fixed", "none")
+SURFACE_CORRECTIONS = ("tube", "view", "view_fixed", "none")
 
 
 @dataclass
@@ -79,6 +82,8 @@ def validate_config(config: LocalizerConfig) -> None:
         raise ValueError(f"localizer.p_WR must be a finite 3-vector, got {config.p_WR}")
     if any(not 0.0 <= f <= 1.0 for f in config.fractions):
         raise ValueError(f"localizer.fractions must lie in [0, 1], got {config.fractions}")
+    if not 0 <= config.tube_degree <= 6:
+        raise ValueError(f"localizer.tube_degree must be in 0..6, got {config.tube_degree}")
     if config.min_points < 4:
         raise ValueError(f"localizer.min_points must be >= 4, got {config.min_points}")
     if config.vessel_radius_m < 0 or config.smoothing_per_point_m2 < 0:
@@ -94,23 +99,81 @@ def _view_perp(spline_C: VesselSpline, s: np.ndarray, p_C: np.ndarray) -> np.nda
 
 
 def fit_surface_offset(surface_C: VesselSpline, points_C: np.ndarray, radius: float) -> float:
-    """Fitted offset delta in [0, radius] from the surface skeleton to the centreline (module doc)."""
+    """Fitted offset delta in [0, radius] from the surface skeleton to the centreline (module doc).
+
+    Each point i, with offset (a_i along v_perp, b_i across) from its foot on the surface spline, lies
+    on the circle of radius r around the centre when ``delta_i = a_i + sqrt(r^2 - b_i^2)``. Points near
+    the silhouette (|b_i| -> r) are ill-conditioned, so delta is the weighted mean of the delta_i of
+    points with |b_i| < 0.9 r with weights cos^2(phi_i) = 1 - (b_i / r)^2.
+    """
     if radius <= 0 or len(points_C) == 0:
         return 0.0
     s, foot, _ = surface_C.closest(points_C, newton_steps=3)
     q = points_C - foot
     vp = _view_perp(surface_C, s, foot)
-    deltas = np.linspace(0.0, radius, 41)
-    r = np.linalg.norm(q[None, :, :] - deltas[:, None, None] * vp[None], axis=2)  # (41, N)
-    cost = np.sum((r - radius) ** 2, axis=1)
-    j = int(np.argmin(cost))
-    if 0 < j < len(deltas) - 1:  # parabolic refinement through the neighbours
-        c0, c1, c2 = cost[j - 1], cost[j], cost[j + 1]
-        den = c0 - 2 * c1 + c2
-        h = deltas[1] - deltas[0]
-        if den > 0:
-            return float(np.clip(deltas[j] + 0.5 * h * (c0 - c2) / den, 0.0, radius))
-    return float(deltas[j])
+    across = np.cross(surface_C.tangent(s), vp)
+    a = np.sum(q * vp, axis=1)
+    b = np.sum(q * across, axis=1)
+    ok = np.abs(b) < 0.9 * radius
+    if not ok.any():
+        return 2.0 * radius / np.pi
+    w = 1.0 - (b[ok] / radius) ** 2
+    delta_i = a[ok] + np.sqrt(radius * radius - b[ok] ** 2)
+    return float(np.clip(np.sum(w * delta_i) / np.sum(w), 0.0, radius))
+
+
+def _frame_offsets(surface_C: VesselSpline, points_C: np.ndarray):
+    """Per point: arc length s, foot, and the offset from the foot along v_perp (a) and across (b)."""
+    s, foot, _ = surface_C.closest(points_C, newton_steps=3)
+    q = points_C - foot
+    vp = _view_perp(surface_C, s, foot)
+    across = np.cross(surface_C.tangent(s), vp)
+    return s, np.sum(q * vp, axis=1), np.sum(q * across, axis=1)
+
+
+def _legendre_basis(x: np.ndarray, degree: int) -> np.ndarray:
+    """(K, degree + 1) Legendre polynomials at x in [-1, 1]."""
+    return np.polynomial.legendre.legvander(np.clip(x, -1.0, 1.0), degree)
+
+
+def fit_tube_offsets(surface_C: VesselSpline, points_C: np.ndarray, radius: float, degree: int = 3,
+                     huber_m: float = 0.0005, iterations: int = 8):
+    """Centreline offsets from the surface skeleton by fitting a tube of known radius to the points.
+
+    The centre at arc length s is ``S(s) + alpha(s) v_perp(s) + beta(s) w(s)`` (w = t x v_perp, across
+    the view), with alpha and beta Legendre polynomials of ``degree`` in the normalised arc length.
+    Gauss-Newton (Levenberg-damped, Huber-reweighted) on the residuals ``|(a_i, b_i) - (alpha, beta)(s_i)|
+    - r`` of every point, started from alpha = :func:`fit_surface_offset`, beta = 0. Unlike a single
+    view offset this absorbs a skeleton bent by an uneven visible arc (occlusion, drop-outs, voxel
+    aliasing). Returns a function s (K,) -> (alpha (K,), beta (K,)) in metres.
+    """
+    s, a, b = _frame_offsets(surface_C, points_C)
+    L = max(surface_C.length, 1e-9)
+    B = _legendre_basis(2.0 * s / L - 1.0, degree)  # (N, m)
+    m = B.shape[1]
+    x = np.zeros(2 * m)
+    x[0] = fit_surface_offset(surface_C, points_C, radius)
+    lam = 1e-3
+    for _ in range(iterations):
+        al, be = B @ x[:m], B @ x[m:]
+        da, db = a - al, b - be
+        rho = np.maximum(np.hypot(da, db), 1e-9)
+        res = rho - radius
+        w = np.minimum(1.0, huber_m / np.maximum(np.abs(res), 1e-12))
+        J = np.hstack([-(da / rho)[:, None] * B, -(db / rho)[:, None] * B])  # d res / d x
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * res)
+        step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+        x = x + step
+        if np.max(np.abs(step)) < 1e-7:
+            break
+    cx_a, cx_b = x[:m].copy(), x[m:].copy()
+
+    def offsets(s_query):
+        Bq = _legendre_basis(2.0 * np.asarray(s_query, float) / L - 1.0, degree)
+        return np.clip(Bq @ cx_a, -radius, 2 * radius), np.clip(Bq @ cx_b, -radius, radius)
+
+    return offsets
 
 
 def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
@@ -150,6 +213,18 @@ def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
         if mode == "none" or radius <= 0:
             delta, spline_C = 0.0, surface
             corr_flag = "surface skeleton, not corrected to the centreline"
+        elif mode == "tube":
+            offsets = fit_tube_offsets(surface, sk.points, radius, config.tube_degree, config.tube_huber_m)
+            s_n = np.linspace(0.0, surface.length, max(len(sk.nodes), 4))
+            foot = surface.point(s_n)
+            vp = _view_perp(surface, s_n, foot)
+            across = np.cross(surface.tangent(s_n), vp)
+            al, be = offsets(s_n)
+            moved = foot + al[:, None] * vp + be[:, None] * across
+            spline_C = fit_vessel_spline(moved, config.smoothing_per_point_m2, "C", course_C)
+            delta = float(np.mean(al))
+            corr_flag = (f"corrected to the centreline by a {radius * 1e3:.2f} mm tube fit "
+                         f"(mean {delta * 1e3:.2f} mm along the view)")
         else:
             delta = (fit_surface_offset(surface, sk.points, radius) if mode == "view"
                      else 2.0 * radius / np.pi)

@@ -21,8 +21,8 @@ The pipeline is deterministic (no random starts anywhere):
 4. :func:`bin_nodes` samples skeleton nodes by binning the arc length (``node_spacing_m``); a node is
    the mean of the contracted points in its bin (deterministic, unlike a random-start FPS). The nodes
    lie on the centroid of the *visible* cross-section (the upper surface of a vessel), not on its
-   centreline; :mod:`localize` corrects that. Contraction shortens a region by about one node
-   spacing at each end.
+   centreline; :mod:`localize` corrects that. Contraction shortens a region at its ends (most where the
+   points are sparse); :func:`extend_ends` prolongs the chain to the farthest points.
 
 Fallback: when the contraction degenerates (a failed solve, non-finite values, or a diameter path
 shorter than half the region's principal extent), the arc length is the projection of the points
@@ -248,6 +248,29 @@ def bin_nodes(P: np.ndarray, s: np.ndarray, spacing: float) -> np.ndarray:
     return sums[nz] / counts[nz, None]
 
 
+def extend_ends(nodes: np.ndarray, P: np.ndarray, s: np.ndarray, spacing: float) -> np.ndarray:
+    """Undo the contraction's shortening: prolong the node chain (M, 3) straight along its end
+    directions up to the farthest projection of the region's points P (N, 3) there.
+
+    Only points in the first / last quarter of the arc length ``s`` (N,) count for each end, and an
+    end moves only when the points reach more than a quarter node spacing beyond it.
+    """
+    if len(nodes) < 3:
+        return nodes
+    L = float(s.max())
+    out = [nodes]
+    for end in (0, 1):
+        chain = nodes if end == 0 else nodes[::-1]
+        t = chain[0] - chain[2]
+        t /= max(np.linalg.norm(t), 1e-12)
+        near = P[s <= 0.25 * L] if end == 0 else P[s >= 0.75 * L]
+        e = float(np.max((near - chain[0]) @ t)) if len(near) else 0.0
+        if e > 0.25 * spacing:
+            new = chain[0] + e * t
+            out = [new[None], *out] if end == 0 else [*out, new[None]]
+    return np.concatenate(out, axis=0)
+
+
 def extract_skeleton(points: np.ndarray, config: SkeletonConfig | None = None,
                      min_points: int = 15) -> Skeleton:
     """Skeleton of a target region (module docstring). Never raises for bad input.
@@ -299,6 +322,7 @@ def extract_skeleton(points: np.ndarray, config: SkeletonConfig | None = None,
     length = float(s.max() - s.min())
     if length < config.min_length_m:
         return fail(f"region is a blob ({length * 1e3:.1f} mm along its skeleton), no spline")
-    nodes = bin_nodes(Q if config.node_source == 'contracted' else P, s, config.node_spacing_m)
+    nodes = bin_nodes(Q if config.node_source == "contracted" else P, s, config.node_spacing_m)
+    nodes = extend_ends(nodes, P, s - s.min(), config.node_spacing_m)
     return Skeleton(nodes=nodes, points=P, arc_s=s - s.min(), contracted=Q, method=method,
                     iterations=iterations, thickness_ratio=ratio, length_m=length, notes=tuple(notes))
