@@ -134,7 +134,9 @@ def test_round_trip_write_load(tmp_path, phantoms):
         np.testing.assert_array_equal(p.vessels[name].centreline, q.vessels[name].centreline)
         assert p.vessels[name].radius == q.vessels[name].radius
         np.testing.assert_array_equal(p.target_centres[name], q.target_centres[name])
-    assert [(c.vessel, c.fraction, c.mesh) for c in p.clips] == [(c.vessel, c.fraction, c.mesh) for c in q.clips]
+    def clips(ph):
+        return [(c.vessel, c.fraction, c.mesh, c.X_PClip.tolist()) for c in ph.clips]
+    assert clips(p) == clips(q)
     # Writing the loaded phantom again reproduces the files byte for byte.
     write_phantom(q, tmp_path / "again")
     assert _files(tmp_path / "again")["phantom.json"] == _files(tmp_path)["phantom.json"]
@@ -284,3 +286,43 @@ def test_build_is_fast():
         build_phantom(200 + s, "synthetic")
     per = (time.perf_counter() - t0) / 5
     assert per < 0.3, f"{per * 1e3:.0f} ms per phantom"
+
+
+def test_add_bench_items_to_a_user_phantom(phantoms):
+    from lapclip.models.phantom.builder import add_bench_items
+    from lapclip.models.phantom.phantom import point_at_arclength, project_to_centreline
+    p = phantoms[("synthetic", 3)]
+    bare = Phantom({k: v for k, v in p.meshes.items() if k != "other"}, p.vessels, dict(p.target_centres))
+    q = add_bench_items(bare, seed=1, n_clips=4)
+    names = [m.name for m in q.meshes["other"]]
+    assert names == ["grasper", "ring", "clip", "clip_1", "clip_2", "clip_3"]
+    assert set(q.bench) == {"ring", "grasper"} and "other" not in bare.meshes
+    ring = q.meshes["other"][1]
+    np.testing.assert_allclose(ring.vertices.mean(axis=0), [0.05, 0.0, 0.24], atol=1e-6)
+    # The grasper's jaws reach the gallbladder near the duct's start.
+    g = q.meshes["other"][0]
+    gb = p.meshes["gallbladder"][0]
+    d = np.min(np.linalg.norm(g.vertices[:, None] - gb.vertices[None, ::4], axis=-1))
+    assert d < 0.006
+    assert np.min(np.linalg.norm(g.vertices - p.vessels["cystic_duct"].centreline[0], axis=1)) < 0.03
+    # Clips sit on the vessel at their fractions, duct first.
+    assert [c.vessel for c in q.clips] == ["cystic_duct"] * 3 + ["cystic_artery"]
+    for c in q.clips:
+        v = q.vessels[c.vessel]
+        expected = point_at_arclength(v, c.fraction * v.length)
+        np.testing.assert_allclose(c.X_PClip[:3, 3], expected, atol=1e-5)
+        _, dist = project_to_centreline(v, c.X_PClip[:3, 3][None])
+        assert dist[0] < 1e-5
+    # Items already there are not added twice.
+    assert [m.name for m in add_bench_items(q).meshes["other"]] == names
+
+
+def test_cli_writes_a_phantom_directory(tmp_path, capsys):
+    from lapclip.models.phantom.cli import main
+    assert main(["--seed", "5", "--kind", "synthetic", "--out", str(tmp_path / "p"), "--clips", "2"]) == 0
+    q = load_phantom(tmp_path / "p")
+    assert q.seed == 5 and q.kind == "synthetic" and len(q.clips) == 2
+    assert "phantom.json" in capsys.readouterr().out
+    assert main(["--seed", "-1", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seed" in err[0]

@@ -259,7 +259,9 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     other = []
     bench: dict[str, list[str]] = {}
     if cfg.grasper:
-        grasper = _grasper(rng, gb, x_neck + 0.014)
+        x_g = x_neck + 0.014
+        q = gb.p_PG + gb.R_PG @ np.array([x_g, 0.0, 0.0])
+        grasper = _grasper(rng, q, gb.R_PG[:, 0], gb.cross_radius(x_g))
         other.append(grasper)
         occluders.append(grasper)
         bench["grasper"] = [f"{grasper.name}.obj"]
@@ -274,13 +276,13 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
 
     if n_clips is None:
         n_clips = int(rng.integers(cfg.clip_count[0], cfg.clip_count[1] + 1))
-    order = ["cystic_duct", "cystic_artery"] if rng.uniform() < 0.5 else ["cystic_duct", "cystic_artery"][::-1]
+    order = ["cystic_duct", "cystic_artery"]
+    if rng.uniform() < 0.5:
+        order.reverse()
     slots = [(v, f) for v in order for f in cfg.clip_fractions]
     clips = []
     for i, (vname, frac) in enumerate(slots[:n_clips]):
-        X = placed_clip_pose(vessels[vname], frac, np.asarray(cfg.trocar_p_P, float))
-        mesh = clip_mesh(width=1.2 * vessels[vname].radius + 0.0016, name=f"clip_{i}").transformed(
-            X[:3, :3], X[:3, 3])
+        mesh, X = _placed_clip(vessels[vname], frac, cfg, f"clip_{i}")
         other.append(mesh)
         clips.append(PlacedClip(vname, frac, X, f"clip_{i}.obj"))
 
@@ -356,14 +358,19 @@ def _fat_blob(rng, vessels: dict[str, Vessel], targets: dict[str, np.ndarray], n
     return _blob(rng, size, R, p, 0.0012, (0.01, 0.03), 2, name)
 
 
-def _grasper(rng, gb: _Gallbladder, x_local: float) -> TriMesh:
-    """A 5 mm grasper rod from up and behind, with two jaws clamping the gallbladder at body x."""
-    q = gb.p_PG + gb.R_PG @ np.array([x_local, 0.0, 0.0])
-    r_c = gb.cross_radius(x_local)
+def _grasper(rng, q: np.ndarray, axis: np.ndarray, r_c: float) -> TriMesh:
+    """A 5 mm grasper rod from up and behind (-x, -y of P), with two jaws clamping the gallbladder.
+
+    Args:
+        q: (3,) centre of the clamped gallbladder cross-section, P.
+        axis: (3,) unit gallbladder axis (neck towards fundus) at q.
+        r_c: cross-section radius there, m.
+    """
     g = _rot_z(np.radians(rng.uniform(-30.0, 30.0))) @ np.array([-0.45, -0.45, 0.77])
     g /= np.linalg.norm(g)
-    axis = gb.R_PG[:, 0]
     e = np.cross(axis, g)
+    if np.linalg.norm(e) < 1e-6:
+        e = np.cross([1.0, 0.0, 0.0], g)
     e /= np.linalg.norm(e)
     b = np.cross(g, e)
     R = np.stack([e, b, g], axis=1)  # jaw frame: x across the clamp, z along the rod
@@ -374,6 +381,79 @@ def _grasper(rng, gb: _Gallbladder, x_local: float) -> TriMesh:
                                                        + sx * e * (0.9 * r_c + 0.00075))
             for sx in (-1, 1)]
     return merge([rod] + jaws, "grasper")
+
+
+def _unique_name(name: str, taken: set[str]) -> str:
+    out, k = name, 1
+    while out in taken:
+        out, k = f"{name}_{k}", k + 1
+    taken.add(out)
+    return out
+
+
+def add_bench_items(phantom: Phantom, *, seed: int = 0, ring: bool = True, grasper: bool = True,
+                    n_clips: int = 0, config: PhantomBuilderConfig | None = None) -> Phantom:
+    """A copy of a phantom with the bench items it lacks: RCM ring, grasper, placed clips (class 0).
+
+    Meant for user phantoms (procedural ones already have them). The grasper clamps the gallbladder
+    14 mm from the cystic duct's start, across the gallbladder's principal axis (skipped without a
+    gallbladder mesh); the ring is centred on config.trocar_p_P; clips go at config.clip_fractions,
+    duct first. Items already listed in ``phantom.bench`` are not added again.
+
+    Args:
+        phantom: the phantom (not modified).
+        seed: seed of the grasper's random rod direction.
+        ring, grasper: add these items.
+        n_clips: number of placed clips to add (0..6).
+        config: builder config (trocar point, ring radii, clip fractions).
+    """
+    cfg = config or PhantomBuilderConfig()
+    rng = np.random.default_rng([seed, 7919])
+    other = list(phantom.meshes.get("other", []))
+    taken = {m.name for _, m in phantom.meshes_flat()}
+    bench = {k: list(v) for k, v in phantom.bench.items()}
+    clips = list(phantom.clips)
+    if grasper and "grasper" not in bench and phantom.meshes.get("gallbladder"):
+        gbv = np.concatenate([m.vertices for m in phantom.meshes["gallbladder"]])
+        neck = phantom.vessels["cystic_duct"].centreline[0]
+        centre = gbv.mean(axis=0)
+        _, _, vt = np.linalg.svd(gbv - centre, full_matrices=False)
+        axis = vt[0] if vt[0] @ (centre - neck) > 0 else -vt[0]
+        x_neck = (neck - centre) @ axis
+        q = centre + axis * (x_neck + 0.014)
+        rel = gbv - centre
+        along = rel @ axis
+        near = np.abs(along - (x_neck + 0.014)) < 0.004
+        if near.sum() >= 3:
+            radial = rel[near] - np.outer(along[near], axis)
+            r_c = float(np.median(np.linalg.norm(radial, axis=1)))
+            m = _grasper(rng, q, axis, r_c)
+            m.name = _unique_name("grasper", taken)
+            other.append(m.rounded())
+            bench["grasper"] = [f"{m.name}.obj"]
+    if ring and "ring" not in bench:
+        m = torus(cfg.ring_radii[0], cfg.ring_radii[1], name=_unique_name("ring", taken)).transformed(
+            np.eye(3), np.asarray(cfg.trocar_p_P, float))
+        other.append(m.rounded())
+        bench["ring"] = [f"{m.name}.obj"]
+    slots = [(v, f) for v in ("cystic_duct", "cystic_artery") for f in cfg.clip_fractions]
+    for vname, frac in slots[:n_clips]:
+        mesh, X = _placed_clip(phantom.vessels[vname], frac, cfg, _unique_name("clip", taken))
+        other.append(mesh)
+        clips.append(PlacedClip(vname, frac, X, f"{mesh.name}.obj"))
+    meshes = dict(phantom.meshes)
+    meshes["other"] = other
+    return Phantom(meshes=meshes, vessels=phantom.vessels, target_centres=dict(phantom.target_centres),
+                   seed=phantom.seed, kind=phantom.kind, generator_version=phantom.generator_version,
+                   clips=clips, bench=bench, source_dir=phantom.source_dir, info=dict(phantom.info))
+
+
+def _placed_clip(vessel: Vessel, fraction: float, cfg: PhantomBuilderConfig,
+                 name: str) -> tuple[TriMesh, np.ndarray]:
+    """A closed clip's mesh (in P) and pose X_PClip on a vessel: legs squeezed to 60 % of its diameter."""
+    X = placed_clip_pose(vessel, fraction, np.asarray(cfg.trocar_p_P, float))
+    mesh = clip_mesh(width=1.2 * vessel.radius + 0.0016, name=name).transformed(X[:3, :3], X[:3, 3])
+    return mesh.rounded(), X
 
 
 def placed_clip_pose(vessel: Vessel, fraction: float, trocar_p_P: np.ndarray) -> np.ndarray:
