@@ -292,6 +292,9 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
                 if event["type"] == "close":
                     X_WT = parts.plant.CalcRelativeTransform(plant_context, parts.plant.world_frame(), tip)
                     result = evaluate_clip(X_WT, centrelines[event["vessel"]])
+                    record = next(r for r in built.gate.records(gate_context)
+                                  if (r.vessel, r.index) == (event["vessel"], event["index"]))
+                    result.update(_diagnose(record.target, X_WT, centrelines[event["vessel"]]))
                     evaluations[(event["vessel"], event["index"])] = result
                     PlaceClip(parts.scene_graph, sg_context, parts.clip_source_id, X_WT,
                               f"clip_{event['vessel']}_{event['index']}")
@@ -352,6 +355,23 @@ def _draw_perception(meshcat, built, root, drawn_capture: int) -> int:
     return seg.capture_id
 
 
+def _diagnose(target, X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
+    """Splits a clip's error: localization (target vs true centreline) and tracking (tip vs target)."""
+    if target is None or not np.all(np.isfinite(target.p_W)):
+        return {}
+    dense = _densify(centreline_W)
+    return {"target_error_m": float(np.min(np.linalg.norm(dense - target.p_W, axis=1))),
+            "tip_error_m": float(np.linalg.norm(X_WT.translation() - target.p_W))}
+
+
+def _densify(polyline: np.ndarray, step: float = 1e-4) -> np.ndarray:
+    out = [polyline[:1]]
+    for a, b in zip(polyline[:-1], polyline[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    return np.vstack(out)
+
+
 def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *, sim_s, wall_s) -> dict:
     clips = []
     for record in built.gate.records(gate_context):
@@ -364,6 +384,8 @@ def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *,
             "angle_error_deg": _num(ev["angle_error_deg"]) if ev else None,
             "rcm_max_error_mm": _num(rcm, 1e3),
             "reacquisitions": int(record.reacquisitions),
+            "target_error_mm": _num(ev.get("target_error_m"), 1e3) if ev else None,
+            "tip_error_mm": _num(ev.get("tip_error_m"), 1e3) if ev else None,
             "note": record.reason or (ev["reason"] if ev else record.status),
         })
     return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),
