@@ -81,12 +81,20 @@ def test_refuses_unverified_or_misplaced_plans(tracker, plan):
     m = ControllerMemory()
     bad = dataclasses.replace(plan, plan_id="bad", ok=False, reason="RCM error 0.9 mm")
     tracker.step(m, 0.0, _x(Q_HOME), bad)
-    assert m.mode == IDLE and "not verified" in m.reason
+    assert m.mode == HOLD and "not verified" in m.reason
+    st = m.status()
+    assert st["holding"] and st["plan_id"] == "bad" and st["refused_plan_id"] == "bad"
     np.testing.assert_array_equal(m.q_cmd, Q_HOME)
     far = dataclasses.replace(plan, plan_id="far")
     m2 = ControllerMemory()
     tracker.step(m2, 0.0, _x(Q_HOME + 0.1), far)
-    assert m2.mode == IDLE and "starts" in m2.reason
+    assert m2.mode == HOLD and "starts" in m2.reason
+    # Measured state drifted away from the held command while idle: refuse (no jump at start).
+    m4 = ControllerMemory()
+    tracker.step(m4, 0.0, _x(Q_HOME + 0.1), None)
+    tracker.step(m4, DT, _x(Q_HOME), dataclasses.replace(plan, plan_id="drift"))
+    assert m4.mode == HOLD and "held command" in m4.reason
+    np.testing.assert_array_equal(m4.q_cmd, Q_HOME + 0.1)
     m3 = ControllerMemory()
     tracker.step(m3, 0.0, _x(Q_HOME), "a string")
     assert m3.mode != EXECUTING and "not a Plan" in m3.reason
@@ -104,6 +112,7 @@ def test_executes_with_bounded_steps_and_holds_when_withdrawn(tracker, plan):
     assert 0.0 < m.progress < 1.0
     assert max_step <= DT * (1 + 1e-9)
     assert m.rcm_error_m < 1e-5 and m.tracking_error_m < 1e-4
+    assert m.max_rcm_error_m < 1e-4 and not m.status()["holding"]
     assert np.max(np.abs(m.q_cmd - Q_HOME)) > 0.01    # it moved
     # Withdrawn (plan None): hold the last command, forever.
     q_hold = m.q_cmd.copy()
@@ -283,6 +292,7 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
     sim.AdvanceTo(plan.duration_s + 0.5)
     status = ctrl.GetOutputPort("status").Eval(ctrl.GetMyContextFromRoot(root))
     assert status["done_plan_id"] == plan.plan_id, status
+    assert 0.0 < status["max_rcm_error_m"] <= 0.5e-3      # the controller's own measured figure
     _, p, _ = kin.tip_and_rcm(arm.GetPositions(arm_ctx))
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
     assert worst["rcm"] <= 0.5e-3

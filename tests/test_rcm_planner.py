@@ -171,3 +171,36 @@ def test_typical_targets_reachability(planner):
             assert plan.duration_s < 15.0
         else:
             assert not plan.ok and "unreachable" in plan.reason, (name, plan.reason)
+
+
+def test_trocar_frame_orientation_does_not_change_the_motion(plant, target):
+    """R's orientation only changes the ptsd coordinates: a trocar frame yawed about its axis and
+    tilted by 0.15 rad gives a plan that reaches the same clip pose through the same point."""
+    from pydrake.math import RotationMatrix
+
+    from lapclip.systems.rcm.ptsd import rot_y, rot_z
+
+    R = SIM_X_WR.rotation().matrix() @ rot_z(0.7) @ rot_y(0.15)
+    X_WR = RigidTransform(RotationMatrix(R), SIM_X_WR.translation())
+    planner = ClipPlanner(plant, X_WR)
+    plan = planner.plan_clip(Q_HOME, target)
+    assert plan.ok, plan.reason
+    _, p, rcm = planner.kin.tip_and_rcm(plan.q[-1])
+    assert np.linalg.norm(p - target.translation()) < 0.1e-3 and rcm < 1e-5
+
+
+def test_reach_cli_hook(tmp_path, capsys):
+    import argparse
+    import json
+
+    from lapclip.systems.rcm.bench import add_reach_arguments, run_reach
+
+    parser = argparse.ArgumentParser()
+    add_reach_arguments(parser)
+    out = tmp_path / "reach.json"
+    rc = run_reach(parser.parse_args(["--json", str(out)]))
+    rows = json.loads(out.read_text())
+    assert len(rows) == 12 and sum(r["ok"] for r in rows) >= 6
+    assert rc == (0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in "xy") else 1)
+    assert "normal y" in capsys.readouterr().out
+    assert run_reach(parser.parse_args(["--json", str(tmp_path / "missing" / "r.json")])) == 2

@@ -41,6 +41,8 @@ class ControllerMemory:
         phase: current plan phase ("" when none).
         progress: fraction of the plan's duration elapsed (0..1).
         rcm_error_m, tracking_error_m, tracking_error_rad: at the last step (commanded configuration).
+        rcm_error_measured_m: RCM error of the measured configuration at the last step (m).
+        max_rcm_error_m: largest measured RCM error since the current plan started (m).
         solver: last QP status.
         q_meas_last: (7,) last measured q (stale detection); stale_count: unchanged steps.
     """
@@ -62,6 +64,8 @@ class ControllerMemory:
     solver: str = "not run"
     q_meas_last: np.ndarray = field(default_factory=lambda: np.full(7, np.nan))
     stale_count: int = 0
+    rcm_error_measured_m: float = float("nan")
+    max_rcm_error_m: float = float("nan")
 
     def __deepcopy__(self, memo):
         # Drake clones abstract state often; share the (immutable) plan, copy the small fields.
@@ -74,7 +78,9 @@ class ControllerMemory:
         """The status dict published on the ``status`` port."""
         return {"mode": self.mode, "phase": self.phase or self.mode, "plan_id": self.plan_id,
                 "progress": self.progress, "done": self.mode == DONE, "done_plan_id": self.done_plan_id,
-                "rcm_error_m": self.rcm_error_m, "tracking_error_m": self.tracking_error_m,
+                "holding": self.mode in (HOLD, FAULT), "refused_plan_id": self.refused_plan_id,
+                "rcm_error_m": self.rcm_error_m, "rcm_error_measured_m": self.rcm_error_measured_m,
+                "max_rcm_error_m": self.max_rcm_error_m, "tracking_error_m": self.tracking_error_m,
                 "tracking_error_rad": self.tracking_error_rad, "solver": self.solver,
                 "reason": self.reason}
 
@@ -152,12 +158,24 @@ class RcmTracker:
         elif not np.all(np.isfinite(plan.q)):
             why = f"plan {plan.plan_id} has NaN joint positions"
         else:
+            tol = self.config.max_plan_start_deviation_rad
             dev = float(np.max(np.abs(plan.q[0] - q_meas)))
-            if dev > self.config.max_plan_start_deviation_rad:
+            held = float(np.max(np.abs(q_meas - m.q_cmd)))
+            if dev > tol:
                 why = (f"plan {plan.plan_id} starts {np.degrees(dev):.1f} deg from the measured "
-                       f"configuration (max {np.degrees(self.config.max_plan_start_deviation_rad):.1f} deg)")
+                       f"configuration (max {np.degrees(tol):.1f} deg)")
+            elif held > tol:
+                why = (f"measured state is {np.degrees(held):.1f} deg from the held command: not starting "
+                       f"plan {plan.plan_id}")
         if why:
+            # Refused: hold, and say so for this plan id (the gate watches plan_id + holding).
             m.refused_plan_id = plan.plan_id
+            m.plan = None
+            m.plan_id = plan.plan_id
+            m.phase = ""
+            m.progress = 0.0
+            log.warning("RcmController refuses: %s", why)
+            m.mode = HOLD
             m.reason = why
             return m
         m.plan = plan
@@ -167,6 +185,7 @@ class RcmTracker:
         m.reason = ""
         m.progress = 0.0
         m.stale_count = 0
+        m.max_rcm_error_m = 0.0
         return m
 
     def step(self, m: ControllerMemory, t: float, x: np.ndarray, plan) -> ControllerMemory:
@@ -218,11 +237,13 @@ class RcmTracker:
                 return m
         elif plan_id != m.plan_id:
             m.reason = f"plan {plan_id} waits: {m.plan_id} is executing"
-        return self._track(m, t)
+        return self._track(m, t, q_meas)
 
-    def _track(self, m: ControllerMemory, t: float) -> ControllerMemory:
+    def _track(self, m: ControllerMemory, t: float, q_meas: np.ndarray) -> ControllerMemory:
         c = self.config
         plan = m.plan
+        m.rcm_error_measured_m = self.kin.tip_and_rcm(q_meas)[2]
+        m.max_rcm_error_m = max(m.max_rcm_error_m, m.rcm_error_measured_m)
         tau = t - m.t_start
         q_ref, p_ref, R_ref, V_ff, phase = plan_reference(plan, tau)
         st = self.kin.evaluate(m.q_cmd)
@@ -274,8 +295,10 @@ class RcmController(LeafSystem):
       and its first sample matches the measured configuration.
     - ``panda.position``: (7,) commanded joint positions (rad), latched from the measured state at
       initialization, then ``q_cmd += v dt`` with |v| <= v_max.
-    - ``status``: abstract dict (mode, phase, plan_id, progress, done, done_plan_id, rcm_error_m,
-      tracking_error_m, tracking_error_rad, solver, reason).
+    - ``status``: abstract dict (mode, phase, plan_id, progress, done, done_plan_id, holding,
+      refused_plan_id, rcm_error_m (commanded), rcm_error_measured_m, max_rcm_error_m (measured, since
+      the plan started), tracking_error_m, tracking_error_rad, solver, reason). A refused plan shows as
+      ``plan_id`` = its id with ``holding`` True and the reason.
 
     On a QP failure, a stale or jumping measured state or an RCM error above the threshold it holds the
     last command and reports why (mode "fault"); a new plan id is needed to move again.
