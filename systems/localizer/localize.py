@@ -203,6 +203,9 @@ def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
                                   VesselStatus(vessel, False, n, float("nan"), f"{vessel}: {reason}"),
                                   skeleton=skeleton, elapsed_s=time.perf_counter() - t0)
 
+    if not np.isfinite(radius):
+        radius = config.vessel_radius_m
+    notes_extra: list[str] = []
     sk = extract_skeleton(pts, config.skeleton, config.min_points)
     n = len(sk.points)
     if not sk.ok:
@@ -214,7 +217,12 @@ def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
             delta, spline_C = 0.0, surface
             corr_flag = "surface skeleton, not corrected to the centreline"
         elif mode == "tube":
-            offsets = fit_tube_offsets(surface, sk.points, radius, config.tube_degree, config.tube_huber_m)
+            try:
+                offsets = fit_tube_offsets(surface, sk.points, radius, config.tube_degree, config.tube_huber_m)
+            except np.linalg.LinAlgError:  # too few points to pin the polynomials: one view offset
+                d0 = fit_surface_offset(surface, sk.points, radius)
+                offsets = lambda s_q: (np.full(len(s_q), d0), np.zeros(len(s_q)))  # noqa: E731
+                notes_extra.append("tube fit singular; single view offset")
             s_n = np.linspace(0.0, surface.length, max(len(sk.nodes), 4))
             foot = surface.point(s_n)
             vp = _view_perp(surface, s_n, foot)
@@ -238,7 +246,7 @@ def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
     except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as e:
         return not_found(f"spline fit failed ({e})", n, sk)
     targets = make_targets(spline_W, vessel, fractions, p_WR, config.min_clip_angle_rad, (corr_flag,))
-    notes = sk.notes + ((f"skeleton by {sk.method}",) if sk.method != "laplacian" else ())
+    notes = sk.notes + ((f"skeleton by {sk.method}",) if sk.method != "laplacian" else ()) + tuple(notes_extra)
     status = VesselStatus(vessel, True, n, surface.residual_m, "")
     return VesselLocalization(vessel, spline_C, spline_W, surface, targets, status, delta, sk,
                               time.perf_counter() - t0, notes)

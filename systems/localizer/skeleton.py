@@ -107,7 +107,8 @@ def keep_main_components(P: np.ndarray, gap_m: float) -> tuple[np.ndarray, int]:
     of the largest one's points; returns the kept points and how many were dropped."""
     if len(P) < 2:
         return P, 0
-    G = cKDTree(P).sparse_distance_matrix(cKDTree(P), gap_m, output_type="coo_matrix")
+    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
+    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
     n_comp, lab = connected_components(G, directed=False)
     if n_comp == 1:
         return P, 0

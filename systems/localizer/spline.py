@@ -21,8 +21,11 @@ import warnings
 import numpy as np
 from pydrake.math import RigidTransform
 from scipy.interpolate import BSpline, splprep
+from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
+
+_GAUSS5 = np.polynomial.legendre.leggauss(5)
 
 
 class VesselSpline:
@@ -52,7 +55,7 @@ class VesselSpline:
         self._d2 = bspline.derivative(2) if k >= 2 else None
         # Arc-length table: Gauss-Legendre (5 nodes) per table interval of the speed |C'(u)|.
         u = np.linspace(self.u0, self.u1, self._TABLE + 1)
-        g, gw = np.polynomial.legendre.leggauss(5)
+        g, gw = _GAUSS5
         h = np.diff(u)
         uq = (u[:-1, None] + 0.5 * h[:, None] * (g[None, :] + 1.0)).ravel()
         speed = np.linalg.norm(self._d1(uq), axis=1).reshape(len(h), 5)
@@ -60,6 +63,7 @@ class VesselSpline:
         self._u_tab = u
         self._s_tab = np.concatenate([[0.0], np.cumsum(ds)])
         self._p_tab = bspline(u)
+        self._tree = None  # KD-tree of the table points, built on the first closest-point query
 
     # -- basic properties ------------------------------------------------------------------------
     @property
@@ -101,12 +105,10 @@ class VesselSpline:
             (s (K,) arc lengths, foot points (K, 3), distances (K,)), metres.
         """
         P = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        ug, G = self._u_tab, self._p_tab
-        # nearest dense sample, in chunks to bound memory
-        idx = np.empty(len(P), dtype=np.int64)
-        for i in range(0, len(P), 256):
-            d2 = np.sum((P[i:i + 256, None, :] - G[None]) ** 2, axis=2)
-            idx[i:i + 256] = np.argmin(d2, axis=1)
+        ug = self._u_tab
+        if self._tree is None:
+            self._tree = cKDTree(self._p_tab)
+        _, idx = self._tree.query(P)
         u = ug[idx]
         du_max = ug[1] - ug[0]
         for _ in range(newton_steps):
