@@ -1,0 +1,86 @@
+"""Segmenter checkpoints: save, load, and check what they hold.
+
+A checkpoint is a ``torch.save`` dict:
+``{"format": "lapclip-segmenter/1", "arch": str, "num_classes": int, "config": dict (network kwargs and
+the TrainConfig as a dict), "state_dict": {name: tensor} (fp16 floats when compact), "class_weights":
+list[float] | None, "merge_mode": str ("logit" | "probability" | "none"), "train_info": dict}``.
+Training resume state (optimizer, epoch, log) lives in a separate ``last.pt`` written by train.py.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from .networks import NETWORKS, make_network
+
+FORMAT = "lapclip-segmenter/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, or does not match what the caller needs (one line)."""
+
+
+def state_dict_fp16(model: torch.nn.Module) -> dict:
+    return {k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
+            for k, v in model.state_dict().items()}
+
+
+def save_checkpoint(path, model: torch.nn.Module, *, num_classes: int, config: dict | None = None,
+                    class_weights=None, merge_mode: str = "logit", train_info: dict | None = None,
+                    compact: bool = True) -> Path:
+    """Write a checkpoint atomically (temporary file + rename). Returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sd = state_dict_fp16(model) if compact else {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    ckpt = {"format": FORMAT, "arch": model.arch, "num_classes": int(num_classes), "config": dict(config or {}),
+            "state_dict": sd,
+            "class_weights": None if class_weights is None else [float(w) for w in class_weights],
+            "merge_mode": merge_mode, "train_info": dict(train_info or {})}
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file for the user
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a lapclip segmenter checkpoint (format {FORMAT!r} expected)")
+    return ckpt
+
+
+def load_checkpoint(path, *, arch: str | None = None, num_classes: int | None = None,
+                    device: str = "cpu") -> tuple[torch.nn.Module, dict]:
+    """Build the network a checkpoint describes and load its weights (fp32, eval mode).
+
+    Args:
+        path: checkpoint file.
+        arch: required architecture, or None/"" to accept any.
+        num_classes: required class count, or None to accept any.
+    Raises:
+        CheckpointError on a missing/unreadable file or an architecture/class-count mismatch.
+    """
+    ckpt = read_checkpoint(path)
+    if ckpt["arch"] not in NETWORKS:
+        raise CheckpointError(f"{path}: unknown architecture {ckpt['arch']!r}")
+    if arch and ckpt["arch"] != arch:
+        raise CheckpointError(f"{path}: checkpoint holds a {ckpt['arch']!r} network, {arch!r} was asked for")
+    if num_classes is not None and ckpt["num_classes"] != num_classes:
+        raise CheckpointError(f"{path}: checkpoint has {ckpt['num_classes']} classes, {num_classes} expected")
+    model = make_network(ckpt["arch"], ckpt["num_classes"])
+    sd = {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+    try:
+        model.load_state_dict(sd)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise CheckpointError(f"{path}: weights do not fit the {ckpt['arch']!r} network ({first})") from None
+    model.to(device).eval()
+    return model, ckpt

@@ -1,0 +1,152 @@
+"""Perception metrics on a dataset (``lapclip evaluate``).
+
+IoU rule (architecture.md "Metrics"): IoU is computed **per cloud**; a class absent from both the
+prediction and the reference of a cloud is **ignored** (NaN, left out of that cloud's mean). A cloud's
+mIoU is the mean over the remaining classes {0, 1, 2} (3-label view), its target mIoU the mean over the
+remaining classes of {1, 2}; the dataset figures are means over clouds (clouds where both target classes
+are absent are left out of the target mean). The reference code instead pooled points per batch and
+scored an empty class 0; ``pooled_*`` figures are reported too for comparison.
+
+Spline metrics (spline_found_rate, chamfer_mm, success_rate, per_target) come from
+``lapclip.systems.localizer.metrics.localize_and_score``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lapclip.systems.types import to_three_labels
+
+log = logging.getLogger(__name__)
+
+
+def cloud_iou(pred, ref, num_classes: int = 3) -> np.ndarray:
+    """Per-class IoU of one cloud, NaN for a class absent from both prediction and reference.
+
+    Args:
+        pred, ref: (N,) integer labels.
+    Returns:
+        (num_classes,) float64.
+    """
+    pred = np.asarray(pred, np.int64).ravel()
+    ref = np.asarray(ref, np.int64).ravel()
+    out = np.full(num_classes, np.nan)
+    for c in range(num_classes):
+        p, r = pred == c, ref == c
+        union = np.count_nonzero(p | r)
+        if union:
+            out[c] = np.count_nonzero(p & r) / union
+    return out
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else float("nan")
+
+
+def cloud_miou(pred, ref, num_classes: int = 3, target_classes=(1, 2)) -> tuple[float, float]:
+    """(mIoU, target mIoU) of one cloud with the ignore-empty rule (NaN when nothing is left)."""
+    iou = cloud_iou(pred, ref, num_classes)
+    return _nanmean(iou), _nanmean(iou[list(target_classes)])
+
+
+def dataset_miou(preds, refs, num_classes: int = 3, target_classes=(1, 2)) -> dict:
+    """Mean over clouds of the per-cloud figures, plus the reference's pooled convention."""
+    per = [cloud_miou(p, r, num_classes, target_classes) for p, r in zip(preds, refs)]
+    inter = np.zeros(num_classes)
+    union = np.zeros(num_classes)
+    for p, r in zip(preds, refs):
+        p = np.asarray(p, np.int64).ravel()
+        r = np.asarray(r, np.int64).ravel()
+        for c in range(num_classes):
+            inter[c] += np.count_nonzero((p == c) & (r == c))
+            union[c] += np.count_nonzero((p == c) | (r == c))
+    pooled = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    return {"miou": _nanmean([m for m, _ in per]), "target_miou": _nanmean([t for _, t in per]),
+            "pooled_miou": float(pooled.mean()), "pooled_target_miou": float(pooled[list(target_classes)].mean())}
+
+
+def _null(x):
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
+
+
+def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, spline_metrics: bool = True,
+                     progress: bool = False) -> dict:
+    """Segment every sample of a folder and compute the architecture.md evaluate JSON.
+
+    Args:
+        data_dir: folder of sample_*.npz files.
+        weights: checkpoint (default: the shipped weights); ignored when ``segmenter`` is given.
+        segmenter: an object with ``segment(points_C) -> Segmentation`` (e.g. Segmenter, OracleSegmenter).
+        limit: evaluate only the first ``limit`` clouds (0 = all).
+        spline_metrics: also run the localizer's scoring (found rate, chamfer, success).
+    Returns:
+        {"n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
+         "per_target", plus "pooled_miou", "pooled_target_miou", "segmenter_ms_mean", "model_id"}.
+    """
+    from lapclip.systems.pointcloud.samples import load_sample, sample_paths
+
+    from .segmenter import Segmenter
+
+    paths = sample_paths(data_dir)
+    if not paths:
+        raise FileNotFoundError(f"{data_dir}: no sample_*.npz files")
+    if limit:
+        paths = paths[:limit]
+    seg = segmenter or Segmenter(weights=weights)
+    score = None
+    if spline_metrics:
+        try:
+            from lapclip.systems.localizer.metrics import localize_and_score as score
+        except ImportError:
+            log.warning("lapclip.systems.localizer.metrics not available: spline metrics left null")
+    preds, refs, per_target, times = [], [], [], []
+    it = paths
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(paths, desc="evaluate", unit="cloud")
+    model_id = ""
+    for path in it:
+        sample = load_sample(path)
+        t0 = time.perf_counter()
+        result = seg.segment(sample["points"], labels=sample["labels"]) if getattr(seg, "needs_labels", False) \
+            else seg.segment(sample["points"])
+        times.append(time.perf_counter() - t0)
+        model_id = result.model_id
+        ref = to_three_labels(sample["labels"])
+        pred = result.labels if result.ok else np.zeros(len(ref), np.uint8)
+        preds.append(pred)
+        refs.append(ref)
+        if score is not None:
+            for t in score(sample["points"], pred, sample):
+                t = dict(t)
+                t["sample"] = Path(path).name
+                per_target.append({k: (_null(v) if isinstance(v, float) else v) for k, v in t.items()})
+    m = dataset_miou(preds, refs)
+    out = {"n_clouds": len(paths), "miou": _null(m["miou"]), "target_miou": _null(m["target_miou"]),
+           "spline_found_rate": None, "chamfer_mm": None, "success_rate": None, "per_target": per_target,
+           "pooled_miou": m["pooled_miou"], "pooled_target_miou": m["pooled_target_miou"],
+           "iou_rule": "per cloud; a class absent from prediction and reference is ignored",
+           "segmenter_ms_mean": 1e3 * float(np.mean(times)), "model_id": model_id}
+    if score is not None:
+        scored = [t for t in per_target if t.get("reference_found", True)]
+        if scored:
+            out["spline_found_rate"] = float(np.mean([bool(t["found"]) for t in scored]))
+            ch = [t["chamfer_mm"] for t in scored if t.get("chamfer_mm") is not None]
+            out["chamfer_mm"] = float(np.mean(ch)) if ch else None
+            out["success_rate"] = float(np.mean([bool(t["success"]) for t in scored]))
+    return out
+
+
+def write_json(path, data: dict) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path

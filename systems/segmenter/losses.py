@@ -1,0 +1,102 @@
+"""Losses and the merged 3-way scores used by fine-tuning and inference.
+
+A 7-output network (architecture.md classes) is fine-tuned on 3-label data (0 background, 1 target duct,
+2 target artery) by merging the background-like classes {0, 3, 4, 5, 6} into one logit:
+
+- ``"logit"`` (LogitMerging, the paper's default): merged = sum of the merged classes' raw logits.
+- ``"probability"`` (ProbabilityMerging): merged = logsumexp of them, i.e. their probabilities are summed.
+
+Inference uses the same merged 3-way scores (``merged_scores``) the fine-tuning trained, so training and
+inference agree (the reference code inferred with a raw 7-way argmax and then mapped labels >= 3 to 0;
+that behaviour is available as mode ``"raw_argmax"``). A network with 3 outputs needs no merging
+(mode ``"none"``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+MERGED_CLASSES = (0, 3, 4, 5, 6)
+KEPT_CLASSES = (1, 2)
+MERGE_MODES = ("logit", "probability", "raw_argmax", "none")
+
+
+def class_weights(counts) -> torch.Tensor:
+    """Inverse-frequency class weights, normalized to sum 1: w = (1/freq) / sum(1/freq).
+
+    Args:
+        counts: (C,) point counts per class over the TRAINING split only. Classes with zero count get
+            weight 0 (they cannot occur in the targets anyway).
+    Returns:
+        (C,) float32 weights.
+    """
+    c = torch.as_tensor(np.asarray(counts, dtype=np.float64))
+    freq = c / c.sum().clamp_min(1.0)
+    w = torch.where(c > 0, 1.0 / freq.clamp_min(1e-300), torch.zeros_like(freq))
+    return (w / w.sum().clamp_min(1e-300)).to(torch.float32)
+
+
+def merge_logits(logits: torch.Tensor, mode: str = "logit") -> torch.Tensor:
+    """Merge 7-class logits (..., 7) into 3-way logits (..., 3) = [background, target duct, target artery].
+
+    Args:
+        logits: (..., 7) raw network outputs.
+        mode: "logit" (sum of merged logits) or "probability" (logsumexp of merged logits).
+    """
+    if logits.shape[-1] != 7:
+        raise ValueError(f"merge_logits: expected 7 classes, got {logits.shape[-1]}")
+    merged = logits[..., list(MERGED_CLASSES)]
+    if mode == "logit":
+        bg = merged.sum(-1, keepdim=True)
+    elif mode == "probability":
+        bg = torch.logsumexp(merged, -1, keepdim=True)
+    else:
+        raise ValueError(f"merge_logits: unknown mode {mode!r} (logit | probability)")
+    return torch.cat([bg, logits[..., list(KEPT_CLASSES)]], -1)
+
+
+def weighted_ce(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """Class-weighted cross entropy, mean over points normalized by the summed target weights (as torch).
+
+    Args:
+        logits: (B, N, C). labels: (B, N) int64. weights: (C,) or None.
+    """
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), weight=weights)
+
+
+def finetune_loss(logits: torch.Tensor, labels3: torch.Tensor, weights3: torch.Tensor | None,
+                  mode: str = "logit") -> torch.Tensor:
+    """Weighted CE of the merged 3-way logits against 3-label targets (labels in {0, 1, 2})."""
+    if logits.shape[-1] == 3:
+        return weighted_ce(logits, labels3, weights3)
+    return weighted_ce(merge_logits(logits, mode), labels3, weights3)
+
+
+def merged_scores(logits: torch.Tensor, mode: str = "logit") -> tuple[torch.Tensor, torch.Tensor]:
+    """3-way per-point probabilities and labels for inference.
+
+    Args:
+        logits: (..., 7) or (..., 3) raw outputs.
+        mode: "logit" | "probability": softmax of the merged logits (matches fine-tuning);
+            "raw_argmax": the reference's behaviour: labels = argmax of the raw 7 logits with >= 3 -> 0,
+            scores = the 7-way softmax with classes {0, 3..6} summed;
+            "none": the network already has 3 outputs.
+    Returns:
+        scores (..., 3) float32 probabilities, labels (...,) int64 in {0, 1, 2}.
+    """
+    C = logits.shape[-1]
+    if mode == "none" or C == 3:
+        if C != 3:
+            raise ValueError(f"merged_scores: mode 'none' needs 3 outputs, got {C}")
+        p = torch.softmax(logits, -1)
+        return p, p.argmax(-1)
+    if mode == "raw_argmax":
+        p7 = torch.softmax(logits, -1)
+        lab = p7.argmax(-1)
+        lab = torch.where(lab >= 3, torch.zeros_like(lab), lab)
+        p = torch.stack([p7[..., list(MERGED_CLASSES)].sum(-1), p7[..., 1], p7[..., 2]], -1)
+        return p, lab
+    p = torch.softmax(merge_logits(logits, mode), -1)
+    return p, p.argmax(-1)

@@ -1,0 +1,297 @@
+"""Point-cloud operators in plain torch (CPU and CUDA alike): kNN, farthest-point sampling, scatter, interpolation.
+
+Batching convention: **padded fixed-N batches**. A batch is a dense tensor ``pos`` of shape (B, N, 3) and
+features (B, N, C); every cloud of a batch has the same number of points N (the training dataset resamples
+each cloud to N points; at inference a batch holds one cloud of any N). Sub-sampled levels keep a fixed
+count M = ceil(N * ratio) per cloud, so all neighbourhood structures are dense index tensors (B, M, k) and
+"scatter over a neighbourhood" becomes a gather plus a reduction over the k axis. This avoids the packed
+``offset`` bookkeeping and keeps every operator vectorized over the batch.
+
+``scatter_max`` / ``scatter_mean`` (torch.scatter_reduce) are provided for packed data (e.g. voxel grids).
+
+Everything here is deterministic: no random starts, ties broken by index.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+# Largest number of distance entries computed at once by knn (B * chunk * N); bounds memory (~64 MB fp32).
+KNN_CHUNK_ELEMENTS = 16_000_000
+
+
+def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather per-cloud rows.
+
+    Args:
+        x: (B, N, C) values.
+        idx: (B, ...) int64 indices into N.
+    Returns:
+        (B, ..., C) gathered values.
+    """
+    B, N, C = x.shape
+    off = (torch.arange(B, device=x.device) * N).view(B, *([1] * (idx.dim() - 1)))
+    # index_select on the flattened batch is several times faster on CPU than gather with an expanded index.
+    return torch.index_select(x.reshape(B * N, C), 0, (idx + off).reshape(-1)).reshape(*idx.shape, C)
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, chunk_elements: int = KNN_CHUNK_ELEMENTS
+        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """k nearest neighbours of each query point among the reference points of the same cloud.
+
+    Args:
+        query: (B, M, 3) positions.
+        ref: (B, N, 3) positions, N >= k.
+        k: number of neighbours.
+        chunk_elements: the query axis is split so that at most this many distances exist at once.
+    Returns:
+        idx (B, M, k) int64 indices into ref, nearest first; dist2 (B, M, k) squared distances.
+    """
+    B, M, _ = query.shape
+    N = ref.shape[1]
+    if k > N:
+        raise ValueError(f"knn: k = {k} > {N} reference points")
+    step = max(1, chunk_elements // max(1, B * N))
+    idx_parts, d_parts = [], []
+    ref_sq = (ref * ref).sum(-1)  # (B, N)
+    for s in range(0, M, step):
+        q = query[:, s:s + step]
+        # |q - r|^2 = |q|^2 - 2 q.r + |r|^2 via one batched matmul (what cdist does for large inputs).
+        d2 = (q * q).sum(-1, keepdim=True) - 2.0 * torch.bmm(q, ref.transpose(1, 2)) + ref_sq.unsqueeze(1)
+        d, i = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+        idx_parts.append(i)
+        d_parts.append(d.clamp_min(0.0))
+    return torch.cat(idx_parts, 1), torch.cat(d_parts, 1)
+
+
+def knn_graph(pos: torch.Tensor, k: int, *, self_loop: bool = True) -> torch.Tensor:
+    """Neighbourhood of every point of a cloud.
+
+    Args:
+        pos: (B, N, 3).
+        k: neighbours other than the point itself.
+        self_loop: prepend the point itself (index column 0), giving k + 1 columns.
+    Returns:
+        (B, N, k + 1) or (B, N, k) int64 indices.
+    """
+    N = pos.shape[1]
+    kk = min(k + 1, N)
+    idx, _ = knn(pos, pos, kk)
+    # Column 0 is the point itself (distance 0) unless duplicates exist; force it, drop it from the rest.
+    self_idx = torch.arange(N, device=pos.device).view(1, N, 1).expand(pos.shape[0], N, 1)
+    is_self = idx == self_idx
+    # Keep the k nearest columns that are not the point itself.
+    order = torch.argsort(is_self.to(torch.int8), dim=-1, stable=True)
+    others = torch.gather(idx, -1, order)[..., : kk - 1]
+    if kk - 1 < k:  # tiny clouds: repeat the nearest neighbour
+        pad = others[..., :1].expand(-1, -1, k - (kk - 1)) if kk > 1 else self_idx.expand(-1, -1, k)
+        others = torch.cat([others, pad], -1)
+    return torch.cat([self_idx, others], -1) if self_loop else others
+
+
+def farthest_point_sample(pos: torch.Tensor, m: int) -> torch.Tensor:
+    """Farthest-point sampling, vectorized over the batch (the loop runs over the m samples only).
+
+    Deterministic: the first sample is the point farthest from the cloud's centroid; ties go to the lower index.
+
+    Args:
+        pos: (B, N, 3).
+        m: samples per cloud, 1 <= m <= N.
+    Returns:
+        (B, m) int64 indices.
+    """
+    B, N, _ = pos.shape
+    if not 1 <= m <= N:
+        raise ValueError(f"farthest_point_sample: m = {m} not in [1, {N}]")
+    out = torch.empty(B, m, dtype=torch.long, device=pos.device)
+    centroid = pos.mean(1, keepdim=True)
+    cur = ((pos - centroid) ** 2).sum(-1).argmax(-1)  # (B,)
+    mind = torch.full((B, N), float("inf"), device=pos.device, dtype=pos.dtype)
+    ar = torch.arange(B, device=pos.device)
+    for i in range(m):
+        out[:, i] = cur
+        d = ((pos - pos[ar, cur].unsqueeze(1)) ** 2).sum(-1)
+        mind = torch.minimum(mind, d)
+        cur = mind.argmax(-1)
+    return out
+
+
+def morton_codes(pos: torch.Tensor, bits: int = 10) -> torch.Tensor:
+    """Z-order (Morton) code of each point in its cloud's bounding box.
+
+    Args:
+        pos: (B, N, 3).
+        bits: bits per axis (<= 20).
+    Returns:
+        (B, N) int64 codes.
+    """
+    lo = pos.amin(1, keepdim=True)
+    span = (pos.amax(1, keepdim=True) - lo).amax(-1, keepdim=True).clamp_min(1e-9)
+    q = ((pos - lo) / span * (2 ** bits - 1)).round().to(torch.long).clamp(0, 2 ** bits - 1)
+    code = torch.zeros(pos.shape[:2], dtype=torch.long, device=pos.device)
+    for b in range(bits):
+        for a in range(3):
+            code |= ((q[..., a] >> b) & 1) << (3 * b + a)
+    return code
+
+
+def morton_subsample(pos: torch.Tensor, m: int) -> torch.Tensor:
+    """Deterministic, spatially even sub-sampling: sort by Morton code and take m evenly strided points.
+
+    A cheap stand-in for farthest-point sampling at full resolution (O(N log N), no loop over samples).
+
+    Args:
+        pos: (B, N, 3).
+        m: samples per cloud, 1 <= m <= N.
+    Returns:
+        (B, m) int64 indices.
+    """
+    N = pos.shape[1]
+    if not 1 <= m <= N:
+        raise ValueError(f"morton_subsample: m = {m} not in [1, {N}]")
+    order = torch.argsort(morton_codes(pos), dim=1, stable=True)
+    pick = torch.floor((torch.arange(m, device=pos.device, dtype=torch.float64) + 0.5) * (N / m)).to(torch.long)
+    return order[:, pick.clamp_max(N - 1)]
+
+
+def subsample_count(n: int, ratio: float) -> int:
+    """Points kept when sub-sampling n points by ratio (at least 1)."""
+    return max(1, int(math.ceil(n * ratio)))
+
+
+def scatter_max(src: torch.Tensor, index: torch.Tensor, dim_size: int) -> torch.Tensor:
+    """Max of the rows of src that share an index (packed data).
+
+    Args:
+        src: (P, C) values.
+        index: (P,) int64 target rows in [0, dim_size).
+        dim_size: output rows.
+    Returns:
+        (dim_size, C); rows that receive nothing are 0.
+    """
+    out = torch.zeros(dim_size, src.shape[1], dtype=src.dtype, device=src.device)
+    return out.scatter_reduce(0, index.unsqueeze(1).expand_as(src), src, reduce="amax", include_self=False)
+
+
+def scatter_mean(src: torch.Tensor, index: torch.Tensor, dim_size: int) -> torch.Tensor:
+    """Mean of the rows of src that share an index (packed data); (dim_size, C), empty rows 0."""
+    out = torch.zeros(dim_size, src.shape[1], dtype=src.dtype, device=src.device)
+    return out.scatter_reduce(0, index.unsqueeze(1).expand_as(src), src, reduce="mean", include_self=False)
+
+
+def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tensor, k: int = 3,
+                    approximate: bool = False) -> torch.Tensor:
+    """Inverse-squared-distance interpolation of features from a sub-sampled level (as PyG's knn_interpolate).
+
+    Args:
+        x_sub: (B, M, C) features at pos_sub.
+        pos_sub: (B, M, 3).
+        pos: (B, N, 3) where features are wanted.
+        k: neighbours used (clamped to M).
+    Returns:
+        (B, N, C).
+    """
+    k = min(k, pos_sub.shape[1])
+    idx, d2 = serial_knn(pos, pos_sub, k) if approximate else knn(pos, pos_sub, k)
+    w = 1.0 / d2.clamp_min(1e-16)
+    w = w / w.sum(-1, keepdim=True)
+    return (index_points(x_sub, idx) * w.unsqueeze(-1)).sum(-2)
+
+
+def voxel_grid_sample(points: torch.Tensor, size: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Voxel-grid average of one packed cloud (grid anchored at the min corner, as PyG GridSampling).
+
+    Args:
+        points: (P, 3).
+        size: voxel edge, same unit as points.
+    Returns:
+        centres (V, 3) mean position per occupied voxel, and voxel (P,) int64 voxel id of each point.
+    """
+    q = torch.floor((points - points.amin(0)) / size).to(torch.long)
+    _, voxel = torch.unique(q, dim=0, return_inverse=True)
+    V = int(voxel.max()) + 1 if len(voxel) else 0
+    return scatter_mean(points, voxel, V), voxel
+
+
+def _morton_from_grid(pos: torch.Tensor, lo: torch.Tensor, span: torch.Tensor, bits: int) -> torch.Tensor:
+    q = ((pos - lo) / span * (2 ** bits - 1)).round().to(torch.long).clamp(0, 2 ** bits - 1)
+    code = torch.zeros(pos.shape[:2], dtype=torch.long, device=pos.device)
+    for b in range(bits):
+        for a in range(3):
+            code |= ((q[..., a] >> b) & 1) << (3 * b + a)
+    return code
+
+
+# Offsets (fractions of the bounding-box span) of the serialization grids used by serial_knn. Non-dyadic,
+# so the Z-curve's block boundaries of one grid fall inside blocks of the other.
+SERIAL_SHIFTS = (0.0, 1.0 / 3.0)  # exactly two curves
+
+
+def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 16, bits: int = 10
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Approximate kNN through space-filling-curve serialization (the idea behind PTv3's serialized neighbours).
+
+    The reference points are sorted along Z-order curves of two shifted grids; each query takes the
+    ``window`` reference points on either side of its place on each curve as candidates (4 * window at most,
+    duplicates removed) and keeps the k nearest of them exactly. Cost O((N + M) log N + M * window) instead
+    of O(M * N). Deterministic. Recall against exact kNN is typically > 0.9 for k = 16 on surface clouds
+    (tested); a point's own copy in ref is always found.
+
+    Args:
+        query: (B, M, 3).
+        ref: (B, N, 3), N >= k.
+        k: neighbours.
+        window: candidates taken on either side, per curve.
+        bits: Morton bits per axis.
+    Returns:
+        idx (B, M, k) int64 nearest first, dist2 (B, M, k).
+    """
+    B, M, _ = query.shape
+    N = ref.shape[1]
+    if k > N:
+        raise ValueError(f"serial_knn: k = {k} > {N} reference points")
+    if N <= 2 * window:
+        return knn(query, ref, k)
+    lo = torch.minimum(ref.amin(1, keepdim=True), query.amin(1, keepdim=True))
+    hi = torch.maximum(ref.amax(1, keepdim=True), query.amax(1, keepdim=True))
+    span = (hi - lo).amax(-1, keepdim=True).clamp_min(1e-9)
+    offs = torch.arange(2 * window, device=ref.device)
+    cands, ranges = [], []
+    for shift in SERIAL_SHIFTS:
+        lo_s = lo - shift * span
+        span_s = span * (1.0 + shift)
+        code_r = _morton_from_grid(ref, lo_s, span_s, bits)
+        code_q = _morton_from_grid(query, lo_s, span_s, bits)
+        sorted_r, order_r = torch.sort(code_r, dim=1, stable=True)
+        place = torch.searchsorted(sorted_r, code_q)  # (B, M)
+        start = (place - window).clamp(0, N - 2 * window)
+        pos_idx = start.unsqueeze(-1) + offs  # (B, M, 2W) positions in the sorted order
+        cands.append(torch.gather(order_r, 1, pos_idx.reshape(B, -1)).reshape(B, M, 2 * window))
+        ranges.append((start, order_r))
+    # A candidate of the second curve is a duplicate when its rank on the first curve lies in the query's
+    # first window.
+    start1, order1 = ranges[0]
+    rank1 = torch.empty_like(order1)
+    rank1.scatter_(1, order1, torch.arange(N, device=ref.device).expand(B, N))
+    r = torch.gather(rank1, 1, cands[1].reshape(B, -1)).reshape(B, M, 2 * window) - start1.unsqueeze(-1)
+    dup = torch.cat([torch.zeros_like(r, dtype=torch.bool), (r >= 0) & (r < 2 * window)], -1)
+    cand = torch.cat(cands, -1)  # (B, M, 4W)
+    d2 = ((index_points(ref, cand) - query.unsqueeze(-2)) ** 2).sum(-1)
+    d2 = d2.masked_fill(dup, float("inf"))
+    d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+    return torch.gather(cand, -1, j), d
+
+
+def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16) -> torch.Tensor:
+    """Approximate kNN graph with self loop first: (B, N, k + 1) int64 (see serial_knn)."""
+    N = pos.shape[1]
+    if N <= 2 * window:
+        return knn_graph(pos, k)
+    idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window)
+    self_idx = torch.arange(N, device=pos.device).view(1, N, 1).expand(pos.shape[0], N, 1)
+    order = torch.argsort((idx == self_idx).to(torch.int8), dim=-1, descending=True, stable=True)
+    idx = torch.gather(idx, -1, order)  # the point itself (always a candidate at distance 0) first
+    idx = torch.cat([self_idx, idx[..., 1:]], -1)
+    return idx

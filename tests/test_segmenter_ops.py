@@ -1,0 +1,101 @@
+"""Point ops of the segmenter: kNN, FPS, Morton sampling, scatter, interpolation."""
+
+import numpy as np
+import pytest
+import torch
+
+from lapclip.systems.segmenter import ops
+
+
+def _cloud(B=2, N=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(B, N, 2, generator=g)
+    return torch.cat([u * 0.2, 0.01 * torch.sin(u[..., :1] * 30)], -1)
+
+
+def test_knn_matches_brute_force_and_chunks():
+    q, r = _cloud(2, 50, 1), _cloud(2, 120, 2)
+    idx, d2 = ops.knn(q, r, 5, chunk_elements=200)  # forces several chunks
+    full = ((q.unsqueeze(2) - r.unsqueeze(1)) ** 2).sum(-1)
+    ref_d, ref_i = full.sort(-1)
+    assert torch.allclose(d2, ref_d[..., :5], atol=1e-6)
+    assert torch.equal(idx, ref_i[..., :5])
+
+
+def test_knn_graph_self_first_and_excluded_from_rest():
+    p = _cloud(1, 100)
+    g = ops.knn_graph(p, 8)
+    assert g.shape == (1, 100, 9)
+    assert torch.equal(g[0, :, 0], torch.arange(100))
+    assert not (g[0, :, 1:] == torch.arange(100).unsqueeze(1)).any()
+
+
+def test_fps_deterministic_and_farthest():
+    p = _cloud(2, 200)
+    a = ops.farthest_point_sample(p, 20)
+    assert torch.equal(a, ops.farthest_point_sample(p, 20))
+    for b in range(2):
+        pts = p[b].numpy()
+        first = np.argmax(((pts - pts.mean(0)) ** 2).sum(1))
+        assert a[b, 0] == first
+        # each next sample is the point farthest from those already chosen
+        chosen = [int(a[b, 0])]
+        for i in range(1, 20):
+            d = np.min(((pts[:, None] - pts[chosen][None]) ** 2).sum(-1), 1)
+            assert int(a[b, i]) == int(np.argmax(d))
+            chosen.append(int(a[b, i]))
+    assert len(set(a[0].tolist())) == 20
+
+
+def test_morton_subsample_unique_and_spread():
+    p = _cloud(1, 1000)
+    idx = ops.morton_subsample(p, 250)
+    assert len(set(idx[0].tolist())) == 250
+    # evenly spread: every point has a sample within a few mean spacings
+    d = ((p[0].unsqueeze(1) - p[0, idx[0]].unsqueeze(0)) ** 2).sum(-1).min(1).values.sqrt()
+    assert d.max() < 0.05
+
+
+def test_serial_knn_recall_and_self():
+    p = _cloud(1, 3000)
+    approx = ops.serial_knn_graph(p, 16)
+    exact = ops.knn_graph(p, 16)
+    assert torch.equal(approx[0, :, 0], torch.arange(3000))
+    recall = (approx.unsqueeze(-1) == exact.unsqueeze(-2)).any(-1).float().mean()
+    assert recall > 0.8
+    # no duplicate neighbours in a row
+    s, _ = approx.sort(-1)
+    assert not (s[..., 1:] == s[..., :-1]).any()
+
+
+def test_scatter_max_mean():
+    src = torch.tensor([[1.0, -2.0], [3.0, 5.0], [-1.0, 0.0], [2.0, 2.0]])
+    index = torch.tensor([0, 0, 2, 2])
+    mx = ops.scatter_max(src, index, 3)
+    mn = ops.scatter_mean(src, index, 3)
+    assert torch.equal(mx, torch.tensor([[3.0, 5.0], [0.0, 0.0], [2.0, 2.0]]))
+    assert torch.allclose(mn, torch.tensor([[2.0, 1.5], [0.0, 0.0], [0.5, 1.0]]))
+
+
+def test_knn_interpolate_exact_at_sources_and_weighted_between():
+    pos_sub = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]]])
+    x_sub = torch.tensor([[[1.0], [3.0], [100.0]]])
+    out = ops.knn_interpolate(x_sub, pos_sub, pos_sub, k=3)
+    assert torch.allclose(out, x_sub, atol=1e-4)
+    mid = ops.knn_interpolate(x_sub, pos_sub, torch.tensor([[[0.5, 0, 0]]]), k=2)
+    assert torch.allclose(mid, torch.tensor([[[2.0]]]))
+
+
+def test_voxel_grid_sample():
+    pts = torch.tensor([[0.0, 0, 0], [0.001, 0, 0], [0.01, 0, 0]])
+    centres, vox = ops.voxel_grid_sample(pts, 0.003)
+    assert len(centres) == 2 and vox[0] == vox[1] != vox[2]
+    assert torch.allclose(centres[vox[0]], torch.tensor([0.0005, 0, 0]))
+
+
+def test_bad_arguments():
+    p = _cloud(1, 10)
+    with pytest.raises(ValueError):
+        ops.knn(p, p, 11)
+    with pytest.raises(ValueError):
+        ops.farthest_point_sample(p, 0)

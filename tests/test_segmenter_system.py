@@ -1,0 +1,111 @@
+"""Segmenter, OracleSegmenter, SegmenterSystem ports, evaluation and the CLI hooks."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+from pydrake.math import RigidTransform
+
+from lapclip.systems.segmenter.checkpoint import CheckpointError, save_checkpoint
+from lapclip.systems.segmenter.config import SegmenterConfig
+from lapclip.systems.segmenter.evaluate import cloud_iou, cloud_miou, dataset_miou, evaluate_dataset
+from lapclip.systems.segmenter.networks import make_network
+from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter, SegmenterSystem
+from lapclip.systems.types import Cloud, Segmentation
+from test_segmenter_train import make_dataset, toy_sample
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("w") / "tiny.pt"
+    save_checkpoint(p, make_network("ptnet", 7), num_classes=7, merge_mode="logit")
+    return p
+
+
+def test_segment_and_bad_input(weights):
+    seg = Segmenter(SegmenterConfig(threads=1), weights=weights)
+    s = toy_sample(1, 300)
+    r = seg.segment(s["points"])
+    assert r.ok and r.labels.shape == (300,) and r.scores.shape == (300, 3)
+    assert set(np.unique(r.labels)) <= {0, 1, 2}
+    assert np.allclose(r.scores.sum(1), 1, atol=1e-5)
+    assert np.array_equal(r.labels, seg.segment(s["points"]).labels)  # deterministic
+    bad = {"few": s["points"][:10], "nan": np.where(np.arange(300)[:, None] == 5, np.nan, s["points"]),
+           "shape": s["points"][:, :2], "dtype": s["points"].astype(np.int32), "list": s["points"].tolist()}
+    for name, pts in bad.items():
+        out = seg.segment(pts)
+        assert not out.ok and out.reason.startswith("not segmented: "), name
+    assert "NaN" in seg.segment(bad["nan"]).reason and "< 64" in seg.segment(bad["few"]).reason
+
+
+def test_checkpoint_errors_are_clear(weights, tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        Segmenter(weights=tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="'reference' was asked"):
+        Segmenter(SegmenterConfig(arch="reference"), weights=weights)
+
+
+def test_oracle_segmenter():
+    s = toy_sample(2, 200)
+    r = OracleSegmenter().segment(s["points"], labels=s["labels"])
+    assert r.ok and set(np.unique(r.labels)) == {0, 1, 2}
+    assert not OracleSegmenter().segment(s["points"]).ok
+
+
+def test_system_ports_and_update(weights):
+    sys_ = SegmenterSystem(SegmenterConfig(threads=1, weights=str(weights)))
+    ctx = sys_.CreateDefaultContext()
+    s = toy_sample(3, 300)
+    X = RigidTransform([0.1, 0.2, 0.3])
+    sys_.GetInputPort("cloud").FixValue(ctx, Cloud(points=s["points"], X_WC=X, capture_id=4, reason=""))
+    assert sys_.GetOutputPort("segmentation").Eval(ctx).capture_id == -1  # nothing until the update
+    sys_.ExecuteForcedEvents(ctx)
+    seg = sys_.GetOutputPort("segmentation").Eval(ctx)
+    assert isinstance(seg, Segmentation) and seg.ok and seg.capture_id == 4 and len(seg.labels) == 300
+    assert np.allclose(seg.X_WC.translation(), [0.1, 0.2, 0.3])
+    assert "capture 4" in sys_.GetOutputPort("status").Eval(ctx)
+    # a bad cloud gives a status with the reason, not an exception
+    sys_.GetInputPort("cloud").FixValue(ctx, Cloud(points=s["points"][:5], capture_id=5, reason=""))
+    sys_.ExecuteForcedEvents(ctx)
+    assert "not segmented" in sys_.GetOutputPort("status").Eval(ctx)
+
+
+def test_oracle_system_via_config():
+    sys_ = SegmenterSystem(SegmenterConfig(use_ground_truth=True))
+    ctx = sys_.CreateDefaultContext()
+    s = toy_sample(4, 200)
+    sys_.GetInputPort("cloud").FixValue(ctx, Cloud(points=s["points"], labels=s["labels"], capture_id=0, reason=""))
+    sys_.ExecuteForcedEvents(ctx)
+    seg = sys_.GetOutputPort("segmentation").Eval(ctx)
+    assert seg.model_id.startswith("oracle") and (seg.labels == 1).sum() == (s["labels"] == 1).sum()
+
+
+def test_iou_rules():
+    iou = cloud_iou([0, 0, 1, 1], [0, 1, 1, 1], 3)
+    assert np.allclose(iou[:2], [0.5, 2 / 3]) and np.isnan(iou[2])  # class 2 absent: ignored
+    m, t = cloud_miou([0, 0, 1, 1], [0, 1, 1, 1])
+    assert m == pytest.approx((0.5 + 2 / 3) / 2) and t == pytest.approx(2 / 3)
+    d = dataset_miou([[0, 0, 1, 1]], [[0, 1, 1, 1]])
+    assert d["pooled_target_miou"] == pytest.approx((2 / 3 + 0) / 2)  # reference rule scores it 0
+
+
+def test_evaluate_oracle_and_cli(tmp_path, weights):
+    data = make_dataset(tmp_path / "d", 2, n=300)
+    res = evaluate_dataset(data, segmenter=OracleSegmenter(), spline_metrics=False)
+    assert res["n_clouds"] == 2 and res["miou"] == 1.0 and res["target_miou"] == 1.0
+    from lapclip.diagrams.evaluate import add_evaluate_arguments, run_evaluate
+
+    p = argparse.ArgumentParser()
+    add_evaluate_arguments(p)
+    out = tmp_path / "e.json"
+    assert run_evaluate(p.parse_args(["--data", str(data), "--weights", str(weights), "--json", str(out),
+                                      "--no-splines", "--threads", "1"])) == 0
+    js = json.loads(out.read_text())
+    for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate", "per_target"):
+        assert k in js
+    assert run_evaluate(p.parse_args(["--data", str(tmp_path / "nope"), "--json", str(out)])) == 2
+    assert run_evaluate(p.parse_args(["--data", str(data), "--weights", str(tmp_path / "x.pt"),
+                                      "--json", str(out)])) == 2
