@@ -210,9 +210,18 @@ def order_along_curve(Q: np.ndarray) -> tuple[np.ndarray, float]:
         (s (N,) metres from one end of the path, path length in metres).
     """
     n = len(Q)
-    D = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=2) + 1e-12  # 1e-12: coincident points stay linked
-    np.fill_diagonal(D, 0.0)
-    T = minimum_spanning_tree(D)
+    # Euclidean MST, from the 10-NN graph when that is connected (it nearly always is), else dense.
+    # 1e-12 keeps coincident points linked (a zero weight would mean "no edge").
+    k = min(10, n - 1)
+    dist, idx = cKDTree(Q).query(Q, k=k + 1)
+    G = sp.coo_matrix((dist[:, 1:].ravel() + 1e-12, (np.repeat(np.arange(n), k), idx[:, 1:].ravel())),
+                      shape=(n, n)).tocsr()
+    if connected_components(G, directed=False)[0] == 1:
+        T = minimum_spanning_tree(G)
+    else:
+        D = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=2) + 1e-12
+        np.fill_diagonal(D, 0.0)
+        T = minimum_spanning_tree(D)
     T = T + T.T
     d0 = dijkstra(T, indices=0)
     a = int(np.argmax(d0))
