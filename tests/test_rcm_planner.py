@@ -154,6 +154,8 @@ def test_retract_plan(planner, good_plan):
     depth_end = np.linalg.norm(p_end - SIM_X_WR.translation())
     assert depth_end == pytest.approx(planner.config.retract_depth_m, abs=1e-4)
     assert plan.verification["max_rcm_error_m"] <= 0.5e-3
+    # Leaving the tissue slowly: near-tissue speed limit (toppra may overshoot a little between grid points).
+    assert 0.0 < plan.verification["max_tip_speed_near_tissue_m_s"] <= 1.2 * planner.config.tip_speed_near_tissue
     assert not planner.plan_retract(good_plan.q[-1], depth_m=0.5).ok      # deeper, not a retraction
 
 

@@ -51,25 +51,30 @@ def failed_plan(reason: str, X_WT_target=None, vessel: str = "", index: int = -1
                 ok=False, reason=reason, verification={})
 
 
-class _PathSpeedConstraint:
-    """toppra constraint sdot <= sd_max(s) (a first-order bound written as x = sdot^2 bounds)."""
+_PATH_SPEED_CLASS = None
 
-    def __new__(cls, sd_max_func, dof):
+
+def _path_speed_constraint(sd_max_func, dof: int):
+    """toppra constraint sdot <= sd_max(s) (a first-order bound, written as bounds on x = sdot^2)."""
+    global _PATH_SPEED_CLASS
+    if _PATH_SPEED_CLASS is None:
         from toppra.constraint import LinearConstraint
 
-        class PathSpeed(LinearConstraint):
-            def __init__(self):
+        class PathSpeedConstraint(LinearConstraint):
+            def __init__(self, func, n_dof):
                 super().__init__()
-                self.dof = dof
+                self.dof = n_dof
+                self._func = func
                 self._format_string = "    Path speed limit\n"
 
             def compute_constraint_params(self, path, gridpoints):
-                sd = np.array([sd_max_func(s) for s in gridpoints])
+                sd = np.array([self._func(s) for s in gridpoints])
                 xbound = np.zeros((len(gridpoints), 2))
                 xbound[:, 1] = sd ** 2
                 return None, None, None, None, None, None, xbound
 
-        return PathSpeed()
+        _PATH_SPEED_CLASS = PathSpeedConstraint
+    return _PATH_SPEED_CLASS(sd_max_func, dof)
 
 
 class ClipPlanner:
@@ -319,7 +324,7 @@ class ClipPlanner:
                 sd = v / dp[k] if dp[k] > 1e-12 else np.inf
                 return min(sd, sd_rot, 1e3)
 
-            cons = self._toppra_limits + [_PathSpeedConstraint(sd_max, 7)]
+            cons = self._toppra_limits + [_path_speed_constraint(sd_max, 7)]
             grid = np.linspace(0.0, 1.0, c.toppra_gridpoints)
             inst = algo.TOPPRA(cons, path, gridpoints=grid, parametrizer="ParametrizeSpline")
             traj = inst.compute_trajectory(0.0, 0.0)
@@ -349,12 +354,13 @@ class ClipPlanner:
         # Pin the first and last samples to the exact joint waypoints (toppra's spline ends there).
         Q[0] = q0
         Q[-1] = q
-        plan = self._verify(t_s, Q, Qd, Qdd, phase, X_reached, scene_query, vessel, index, plan_id,
-                            t_insert_end if insert_end else t_offset)
+        plan = self._verify(t_s, Q, Qd, Qdd, phase, X_reached, p_tissue, scene_query, vessel, index,
+                            plan_id, t_insert_end if insert_end else t_offset)
         plan.verification["ik_max_error_m"] = max_ik_err
         return plan
 
-    def _verify(self, t_s, Q, Qd, Qdd, phase, X_reached, scene_query, vessel, index, plan_id, t_end) -> Plan:
+    def _verify(self, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue, scene_query, vessel, index, plan_id,
+                t_end) -> Plan:
         c = self.config
         lim = self.limits
         K = len(t_s)
@@ -378,6 +384,10 @@ class ClipPlanner:
                                               / np.maximum(np.diff(t_s), 1e-9))) if K > 1 else 0.0,
             "min_clearance_m": float("nan"),
         }
+        if K > 1:
+            sp = np.linalg.norm(np.diff(p_WT, axis=0), axis=1) / np.maximum(np.diff(t_s), 1e-9)
+            near = np.linalg.norm(p_WT[1:] - p_tissue, axis=1) < c.near_tissue_m
+            ver["max_tip_speed_near_tissue_m_s"] = float(sp[near].max()) if np.any(near) else 0.0
         reason = ""
         if ver["min_joint_limit_margin_rad"] < 0.0:
             k, j = np.unravel_index(np.argmin(margin), margin.shape)
