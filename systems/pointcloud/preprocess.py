@@ -6,12 +6,14 @@ majority label, ties to the lower id).
 
 Our order, for speed on millions of raw camera points (documented reordering):
 
-1. crop (vectorized numpy, in W or C);
+1. crop (vectorized numpy, in W or C; also drops NaN/inf points);
 2. *pre-voxel* grid of ``prevoxel_size`` (default 3 mm; 1.5 or 1 mm also nest exactly in the 3 mm
    grid, at 1.6-2.4x the time) (both are
    anchored at integer multiples of the voxel size in frame C). Each pre-voxel keeps its point count,
    coordinate sum and per-class label counts, so nothing of the final result's statistics is lost;
-3. statistical outlier removal and RANSAC plane removal on the pre-voxel means. The outlier removal
+3. RANSAC table-plane removal, then statistical outlier removal, on the pre-voxel means (table first:
+   the table is most of the cropped points and the k-NN search of the outlier removal is the costliest
+   step; RANSAC on a few thousand sampled points is unaffected by the 0.1 % outliers). The outlier removal
    uses ``outlier_neighbors_prevoxel`` (12) neighbours there, as 50 neighbours of 3 mm voxels span
    ~12 mm and strip the thin vessels, whereas 50 raw Zivid points span ~2 mm; the plane is the same
    plane of the same surface;
@@ -56,11 +58,14 @@ def crop_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConf
         T = np.eye(4)
     else:
         raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    dt = pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64
+    T = T.astype(dt)
+    x, y, z = pts[:, 0].astype(dt), pts[:, 1].astype(dt), pts[:, 2].astype(dt)
     mask = np.ones(len(pts), bool)
-    for k in range(3):  # per axis, elementwise (faster than a BLAS matmul with inner size 3)
-        c = x * T[k, 0] + y * T[k, 1] + z * T[k, 2] + T[k, 3]
-        mask &= (c >= lo[k]) & (c <= hi[k])
+    with np.errstate(invalid="ignore", over="ignore"):
+        for k in range(3):  # per axis, elementwise (faster than a BLAS matmul with inner size 3)
+            c = x * T[k, 0] + y * T[k, 1] + z * T[k, 2] + T[k, 3]
+            mask &= (c >= lo[k]) & (c <= hi[k])   # NaN rows compare False: dropped
     return mask
 
 
@@ -80,16 +85,20 @@ def _voxel_reduce(points: np.ndarray, weights: np.ndarray | None, label_counts: 
         lc = (None if label_counts is None and labels is None
               else np.zeros((0, NUM_CLASSES), np.int64))
         return np.zeros((0, 3)), np.zeros(0, np.int64), lc
-    ijk = np.floor(points / size).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    dims = ijk.max(axis=0) + 1
-    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    cols = []
+    for k in range(3):  # column-wise: reductions over a (N, 3) array's short axis are slow
+        c = np.floor(points[:, k] / size).astype(np.int64)
+        c -= c.min()
+        cols.append(c)
+    dims = [int(c.max()) + 1 for c in cols]
+    key = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
     n_cells = int(dims[0] * dims[1] * dims[2])
-    if n_cells <= max(4 * len(key), 1 << 22):  # dense grid: no sort needed, same key order
-        occupied = np.bincount(key, minlength=n_cells) > 0
-        remap = np.cumsum(occupied) - 1
-        inv = remap[key]
-        v = int(occupied.sum())
+    if n_cells <= 1 << 26:  # occupancy bitmap (<= 64 MB) instead of a sort; same key order
+        occupied = np.zeros(n_cells, bool)
+        occupied[key] = True
+        uniq = np.flatnonzero(occupied)
+        inv = np.searchsorted(uniq, key)
+        v = len(uniq)
     else:
         _, inv = np.unique(key, return_inverse=True)
         v = int(inv.max()) + 1
@@ -237,8 +246,7 @@ def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTrans
         raise ValueError(f"labels ({len(labels)}) and points ({len(pts)}) differ in length")
     if config.voxel_size <= 0:
         raise ValueError(f"voxel_size must be > 0, got {config.voxel_size}")
-    finite = np.all(np.isfinite(pts), axis=1)
-    keep = crop_mask(np.where(finite[:, None], pts, 0.0), X_WC, config) & finite
+    keep = crop_mask(pts, X_WC, config)  # also drops NaN/inf rows
     pts = pts[keep].astype(np.float64)
     lab = None if labels is None else _check_labels(np.asarray(labels)[keep])
     pre = config.prevoxel_size
@@ -251,10 +259,10 @@ def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTrans
     else:
         w = np.ones(len(pts), np.int64)
         lc = None if lab is None else np.eye(NUM_CLASSES, dtype=np.int64)[lab]
+    # table removal before outlier removal, so that the k-NN search skips the table's many points
+    m, _ = table_plane_mask(pts, X_WC, config)
     k = config.outlier_neighbors_prevoxel if pre > 0 else config.outlier_neighbors
-    m = statistical_outlier_mask(pts, k, config.outlier_std_ratio)
-    m_plane, _ = table_plane_mask(pts[m], X_WC, config)
-    m[np.flatnonzero(m)[~m_plane]] = False
+    m[np.flatnonzero(m)[~statistical_outlier_mask(pts[m], k, config.outlier_std_ratio)]] = False
     pts, w = pts[m], w[m]
     lc = None if lc is None else lc[m]
     if pre > 0 and abs(pre - config.voxel_size) < 1e-12:
