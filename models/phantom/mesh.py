@@ -415,9 +415,9 @@ def obj_text(mesh: TriMesh) -> str:
     n = np.round(mesh.vertex_normals, DECIMALS) + 0.0
     f = mesh.faces + 1
     parts = [f"# lapclip phantom mesh '{mesh.name}', metres, frame P\n",
-             ("v %.6f %.6f %.6f\n" * len(v)) % tuple(v.ravel()),
-             ("vn %.6f %.6f %.6f\n" * len(n)) % tuple(n.ravel()),
-             ("f %d//%d %d//%d %d//%d\n" * len(f)) % tuple(np.repeat(f, 2, axis=1).ravel())]
+             ("v %.6f %.6f %.6f\n" * len(v)) % tuple(v.ravel().tolist()),
+             ("vn %.6f %.6f %.6f\n" * len(n)) % tuple(n.ravel().tolist()),
+             ("f %d//%d %d//%d %d//%d\n" * len(f)) % tuple(np.repeat(f, 2, axis=1).ravel().tolist())]
     return "".join(parts)
 
 

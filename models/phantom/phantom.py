@@ -291,6 +291,7 @@ def load_phantom(directory: Path) -> Phantom:
     if not isinstance(mesh_doc, dict) or not mesh_doc:
         _fail(jpath, "'meshes' must map mesh keys to lists of files")
     meshes: dict[str, list[TriMesh]] = {}
+    stems: set[str] = set()
     for key, files in mesh_doc.items():
         if key not in MESH_KEYS:
             _fail(jpath, f"unknown mesh key {key!r} (expected one of {', '.join(MESH_KEYS)})")
@@ -306,6 +307,11 @@ def load_phantom(directory: Path) -> Phantom:
                 check_mesh(mesh, str(mpath))
             except MeshError as e:
                 raise PhantomError(str(e)) from None
+            name, k = mesh.name, 1
+            while name in stems:  # e.g. a/fat.obj and b/fat.obj: keep names unique for writing
+                name, k = f"{mesh.name}_{k}", k + 1
+            stems.add(name)
+            mesh.name = name
             meshes[key].append(mesh)
     vessels_doc = doc.get("vessels")
     if not isinstance(vessels_doc, dict):

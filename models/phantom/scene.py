@@ -8,9 +8,9 @@ arc length along the centreline (Phantom.in_target_region).
 
 Proximity: Drake treats a Mesh's proximity geometry as its convex hull, which would fill Calot's
 triangle, so proximity goes on primitive approximations only: capsule chains along the vessels, one
-ellipsoid (principal axes of the vertices) per liver, gallbladder and fat mesh, and small spheres
-covering each connected part of the ``other`` meshes (ring, grasper, clips), which leaves the ring's
-hole free.
+ellipsoid (principal axes of the vertices) per liver, gallbladder and fat mesh, and per connected
+part of the ``other`` meshes an oriented box (grasper rod and jaws, clip legs) or, for a part that
+fills its box poorly (the RCM ring), small spheres along it, which leaves the ring's hole free.
 """
 
 from __future__ import annotations
@@ -98,39 +98,47 @@ def ellipsoid_fit(vertices: np.ndarray) -> tuple:
 
 
 def _components(mesh: TriMesh) -> list[np.ndarray]:
-    """Vertex index arrays of the connected components (by shared faces)."""
-    parent = np.arange(len(mesh.vertices))
+    """Vertex index arrays of the connected components (vertices linked by faces)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for a, b, c in mesh.faces:
-        ra, rb, rc = find(a), find(b), find(c)
-        parent[rb] = ra
-        parent[find(rc)] = ra
-    roots = np.array([find(i) for i in range(len(parent))])
-    used = np.unique(mesh.faces)
-    return [used[roots[used] == r] for r in np.unique(roots[used])]
+    f = mesh.faces
+    n = len(mesh.vertices)
+    graph = coo_matrix((np.ones(2 * len(f)), (np.r_[f[:, 0], f[:, 1]], np.r_[f[:, 1], f[:, 2]])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    used = np.unique(f)
+    return [used[labels[used] == r] for r in np.unique(labels[used])]
 
 
-def sphere_cover(mesh: TriMesh) -> list[tuple]:
-    """Spheres (shape, R, p) covering each connected part of a mesh: cells of twice the part's
-    smallest half-extent (at least 3 mm), one sphere per occupied cell."""
+def part_primitives(mesh: TriMesh) -> list[tuple]:
+    """Primitives (shape, R, p) for each connected part of a mesh: an oriented box along the part's
+    principal axes when the part fills at least 40 % of that box (rods, jaws, clip legs), else spheres
+    along it, one per angular sector about its centre about as long as the part is thick, which keeps
+    a hole free (the RCM ring)."""
     out = []
     for comp in _components(mesh):
         v = mesh.vertices[comp]
         centre = v.mean(axis=0)
         _, _, vt = np.linalg.svd(v - centre, full_matrices=False)
-        local = (v - centre) @ vt.T
-        half = 0.5 * (local.max(axis=0) - local.min(axis=0))
-        cell = max(2.0 * float(half.min()), 0.003)
-        keys = np.floor(local / cell).astype(np.int64)
-        _, inv = np.unique(keys, axis=0, return_inverse=True)
-        for k in range(inv.max() + 1):
-            pts = v[inv.ravel() == k]
+        R = vt.T
+        if np.linalg.det(R) < 0:
+            R[:, 2] *= -1.0
+        local = (v - centre) @ R
+        lo, hi = local.min(axis=0), local.max(axis=0)
+        size = np.maximum(hi - lo, 1e-4)
+        faces = mesh.faces[np.isin(mesh.faces[:, 0], comp)]
+        volume = abs(TriMesh(mesh.vertices, faces).volume)
+        if volume >= 0.4 * float(np.prod(size)):
+            out.append((Box(*size), R, centre + R @ (0.5 * (hi + lo))))
+            continue
+        # Spheres along the part: bins of angle about its centre in its principal plane, each about
+        # as long as the part is thick (a ring becomes a necklace of spheres).
+        angle = np.arctan2(local[:, 1], local[:, 0])
+        radius_mean = float(np.mean(np.hypot(local[:, 0], local[:, 1])))
+        n_bins = int(np.clip(np.ceil(2.0 * np.pi * radius_mean / max(size.min(), 0.003)), 4, 64))
+        bins = np.minimum(((angle + np.pi) / (2.0 * np.pi) * n_bins).astype(np.int64), n_bins - 1)
+        for k in np.unique(bins):
+            pts = v[bins == k]
             c = pts.mean(axis=0)
             r = max(float(np.max(np.linalg.norm(pts - c, axis=1))), 5e-4)
             out.append((Sphere(r), np.eye(3), c))
@@ -144,7 +152,7 @@ def proximity_primitives(phantom: Phantom, key: str, mesh: TriMesh) -> list[tupl
         return vessel_capsules(v.centreline, v.radius)
     if key in ("liver", "gallbladder", "fat"):
         return [ellipsoid_fit(mesh.vertices)]
-    return sphere_cover(mesh)
+    return part_primitives(mesh)
 
 
 def AddPhantomGeometry(scene_graph: SceneGraph, phantom: Phantom, X_WP: RigidTransform, *,
