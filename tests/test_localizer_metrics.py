@@ -99,3 +99,13 @@ def test_localize_and_score_missing_and_wrong_predictions():
     assert duct_row["chamfer_nearest_sample_mm"] >= duct_row["chamfer_mm"]
     assert not artery_row["found"] and not artery_row["success"] and np.isnan(artery_row["chamfer_mm"])
     assert "no spline" in artery_row["reason"]
+
+
+def test_centreline_region_limited_to_the_visible_part():
+    cl = np.linspace([0.0, 0, 0], [0.2, 0, 0], 50)
+    visible = np.linspace([0.07, 0.0025, 0], [0.15, 0.0025, 0], 20)  # the region's start is occluded
+    reg = centreline_region(cl, np.array([0.08, 0.0, 0.0]), visible_points=visible)
+    np.testing.assert_allclose([reg[0, 0], reg[-1, 0]], [0.07, 0.11], atol=1e-4)
+    pred = line([0.07, 0.0, 0], [0.12, 0.0, 0])
+    assert chamfer_centreline(cl, np.array([0.08, 0, 0]), pred, visible_points=visible) < 1e-6
+    assert chamfer_centreline(cl, np.array([0.08, 0, 0]), pred) > 1e-3

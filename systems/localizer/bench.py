@@ -73,7 +73,8 @@ def evaluate_ground_truth(data_dir, config: LocalizerConfig | None = None, limit
     The predicted labels are the ground truth (classes 1, 2), so the paper's chamfer compares the
     fit with itself (0) and the meaningful figure is the chamfer to the true centreline.
     Returns:
-        {"n_clouds", "spline_found_rate", "chamfer_centreline_mm_median", "chamfer_centreline_mm_mean",
+        {"n_clouds", "spline_found_rate", "chamfer_centreline_visible_mm_median",
+         "success_rate_centreline_visible", "chamfer_centreline_mm_median", "chamfer_centreline_mm_mean",
          "chamfer_centreline_mm_max", "success_rate_centreline", "localizer_ms_p50", "per_target"}.
     """
     config = config or LocalizerConfig()
@@ -90,7 +91,10 @@ def evaluate_ground_truth(data_dir, config: LocalizerConfig | None = None, limit
             r["file"] = f.name
         per_target += rows
     ch = np.array([r["chamfer_centreline_mm"] for r in per_target], float)
+    chv = np.array([r["chamfer_centreline_visible_mm"] for r in per_target], float)
     return {"n_clouds": len(files), "spline_found_rate": spline_found_rate(per_target),
+            "chamfer_centreline_visible_mm_median": float(np.nanmedian(chv)) if np.isfinite(chv).any() else None,
+            "success_rate_centreline_visible": float(np.mean([r["success_centreline_visible"] for r in per_target])),
             "chamfer_centreline_mm_median": float(np.nanmedian(ch)) if np.isfinite(ch).any() else None,
             "chamfer_centreline_mm_mean": float(np.nanmean(ch)) if np.isfinite(ch).any() else None,
             "chamfer_centreline_mm_max": float(np.nanmax(ch)) if np.isfinite(ch).any() else None,

@@ -6,7 +6,8 @@
 * :func:`chamfer_nearest_sample`: the reference code's variant, distance to the nearest of 200 samples
   of the predicted spline (biased upward by up to half the sample spacing); for comparison.
 * :func:`chamfer_centreline`: the same chamfer from the sample's true centreline, restricted to the
-  target region (the 60 mm centred, along the vessel, on the stored target centre).
+  target region (the 60 mm centred, along the vessel, on the stored target centre), optionally to
+  the part of it where the ground-truth region has points (occlusions can hide a region's end).
 * Success: chamfer < 0.75 mm (SUCCESS_THRESHOLD_M); a missing spline fails.
 * :func:`localize_and_score`: per-target figures of one cloud for ``lapclip evaluate``.
 """
@@ -64,28 +65,41 @@ def polyline_resample(points: np.ndarray, n: int, s0: float | None = None, s1: f
 
 
 def centreline_region(centreline: np.ndarray, centre: np.ndarray | None,
-                      half_length: float = TARGET_HALF_LENGTH_M, n: int = N_REFERENCE) -> np.ndarray:
+                      half_length: float = TARGET_HALF_LENGTH_M, n: int = N_REFERENCE,
+                      visible_points: np.ndarray | None = None) -> np.ndarray:
     """(n, 3) reference samples along the part of a centreline polyline within ``half_length`` (along
-    the vessel) of the target centre (its closest point on the polyline); the middle by arc length when
-    ``centre`` is None."""
+    the vessel) of the target centre (its closest point on the polyline; the middle by arc length when
+    ``centre`` is None). With ``visible_points`` (K, 3) (the ground-truth labelled region), the part is
+    further limited to the arc-length span of their closest points on the centreline (where the vessel
+    is seen at all)."""
     P = np.asarray(centreline, float)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    dense = polyline_resample(P, max(2000, len(P)))
+    s_dense = np.linspace(0.0, cum[-1], len(dense))
+
+    def arc_of(q: np.ndarray) -> np.ndarray:
+        q = np.atleast_2d(q)
+        return s_dense[np.argmin(np.sum((q[:, None, :] - dense[None]) ** 2, axis=2), axis=1)]
+
     if centre is None or not np.all(np.isfinite(centre)):
         s_c = 0.5 * cum[-1]
     else:
-        dense = polyline_resample(P, max(2000, len(P)))
-        j = int(np.argmin(np.sum((dense - np.asarray(centre, float)) ** 2, axis=1)))
-        s_c = cum[-1] * j / (len(dense) - 1)
-    return polyline_resample(P, n, s_c - half_length, s_c + half_length)
+        s_c = float(arc_of(np.asarray(centre, float))[0])
+    s0, s1 = s_c - half_length, s_c + half_length
+    if visible_points is not None and len(visible_points):
+        s_vis = arc_of(np.asarray(visible_points, float))
+        s0, s1 = max(s0, float(s_vis.min())), min(s1, float(s_vis.max()))
+    return polyline_resample(P, n, s0, s1)
 
 
 def chamfer_centreline(centreline: np.ndarray, centre, predicted, trim: float = TRIM,
-                       half_length: float = TARGET_HALF_LENGTH_M) -> float:
-    """Chamfer from the true centreline's target region (trimmed) to a predicted centreline spline, m."""
+                       half_length: float = TARGET_HALF_LENGTH_M, visible_points: np.ndarray | None = None) -> float:
+    """Chamfer from the true centreline's target region (trimmed) to a predicted centreline spline, m.
+    ``visible_points``: limit the region to where the ground-truth region has points (centreline_region)."""
     if predicted is None or centreline is None or len(centreline) < 2:
         return float("nan")
-    ref = centreline_region(centreline, centre, half_length)[_trimmed_reference(N_REFERENCE, trim)]
-    return float(np.mean(predicted.distance(ref)))
+    ref = centreline_region(centreline, centre, half_length, visible_points=visible_points)
+    return float(np.mean(predicted.distance(ref[_trimmed_reference(N_REFERENCE, trim)])))
 
 
 def success(chamfer_m: float) -> bool:
@@ -118,8 +132,12 @@ def localize_and_score(points_C: np.ndarray, pred_labels: np.ndarray, sample: di
             oracle) instead of ``config.vessel_radius_m``.
     Returns:
         Per vessel (duct first): {vessel, label, found, n_points, reference_found, chamfer_mm,
-        chamfer_nearest_sample_mm, success, chamfer_centreline_mm, success_centreline}. Distances in mm
-        (report fields); NaN when a spline is missing.
+        chamfer_nearest_sample_mm, success, chamfer_centreline_mm, success_centreline,
+        chamfer_centreline_visible_mm, success_centreline_visible}. ``chamfer_mm`` compares the surface
+        splines (prediction vs the ground-truth region through the same fitting, as the paper);
+        ``chamfer_centreline_mm`` the corrected spline with the true centreline over the whole 60 mm
+        target region, ``..._visible_mm`` over the part of it where the ground-truth region has points.
+        Distances in mm (report fields); NaN when a spline is missing.
     """
     config = config or LocalizerConfig()
     X_WC = _as_transform(sample.get("X_WC", np.eye(4)))
@@ -138,10 +156,13 @@ def localize_and_score(points_C: np.ndarray, pred_labels: np.ndarray, sample: di
         chn = chamfer_nearest_sample(r.surface_spline_C, p.surface_spline_C)
         cl = sample.get(f"centreline_{vessel}")
         centre = sample.get(f"target_centre_{vessel}")
-        chc = chamfer_centreline(None if cl is None else np.asarray(cl, float),
-                                 None if centre is None else np.asarray(centre, float), p.spline_C)
+        cl = None if cl is None else np.asarray(cl, float)
+        centre = None if centre is None else np.asarray(centre, float)
+        chc = chamfer_centreline(cl, centre, p.spline_C)
+        chv = chamfer_centreline(cl, centre, p.spline_C, visible_points=ref_pts[ref_lab == label])
         out.append({"vessel": vessel, "label": label, "found": p.status.found, "n_points": p.status.n_points,
                     "reason": p.status.reason, "reference_found": r.status.found,
                     "chamfer_mm": ch * 1e3, "chamfer_nearest_sample_mm": chn * 1e3, "success": success(ch),
-                    "chamfer_centreline_mm": chc * 1e3, "success_centreline": success(chc)})
+                    "chamfer_centreline_mm": chc * 1e3, "success_centreline": success(chc),
+                    "chamfer_centreline_visible_mm": chv * 1e3, "success_centreline_visible": success(chv)})
     return out
