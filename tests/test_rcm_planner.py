@@ -72,7 +72,9 @@ def test_plan_reaches_target_through_the_trocar(planner, good_plan, target):
 
 def test_plan_is_deterministic_and_ids_differ(planner, target, good_plan):
     again = planner.plan_clip(Q_HOME, target, vessel="cystic_duct", index=1)
-    assert again.plan_id == good_plan.plan_id
+    assert again.plan_id != good_plan.plan_id                          # a new id per planning call
+    assert again.plan_id.split("-")[-1] == good_plan.plan_id.split("-")[-1]   # same inputs hash
+    assert again.plan_id.startswith("clip-cystic_duct-1-")
     np.testing.assert_array_equal(again.q, good_plan.q)
     other = planner.plan_clip(Q_HOME, clip_pose_through_trocar(np.array([0.60, -0.02, 0.04]), Y, SIM_X_WR))
     assert other.ok and other.plan_id != good_plan.plan_id

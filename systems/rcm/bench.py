@@ -5,6 +5,8 @@
   sequence of problems of a real plan execution;
 - controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
 - plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification).
+All are wall-clock medians; on a shared machine the ``*_cpu_ms_p50`` figures (this thread's CPU time)
+show the cost without the other processes' share.
 """
 
 from __future__ import annotations
@@ -81,15 +83,16 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
 
     plant, _, _ = MakePandaPlant()
     planner = ClipPlanner(plant, SIM_X_WR)
-    plan_ms, plans = [], []
+    plan_ms, plan_cpu_ms, plans = [], [], []
     for _, X in typical_targets():
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             plan = planner.plan_clip(Q_HOME, X)
-            dt = (time.perf_counter() - t0) * 1e3
+            dt, dc = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
             if not plan.ok:
                 break
             plan_ms.append(dt)
+            plan_cpu_ms.append(dc)
         else:
             plans.append(plan)
     out = {"qp_solve_ms_p50": None, "controller_step_ms_p50": None, "plan_ms_p50": None,
@@ -97,6 +100,7 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
     if plan_ms:
         out["plan_ms_p50"] = float(np.percentile(plan_ms, 50))
         out["plan_ms_p90"] = float(np.percentile(plan_ms, 90))
+        out["plan_cpu_ms_p50"] = float(np.percentile(plan_cpu_ms, 50))
     if not plans:
         return out
     # Controller: step through the first plan with an ideal position follower, timing each step and
@@ -115,15 +119,17 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
         return orig_solve(*args, **kwargs)
 
     tracker.qp.solve = recording_solve
-    step_ms = []
+    step_ms, step_cpu_ms = [], []
     for k in range(min(steps, int(plan.duration_s / period))):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         tracker.step(m, k * period, x, plan)
         step_ms.append((time.perf_counter() - t0) * 1e3)
+        step_cpu_ms.append((time.thread_time() - c0) * 1e3)
         x = np.concatenate((m.q_cmd, np.zeros(7)))
     tracker.qp.solve = orig_solve
     out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
     out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))
+    out["controller_step_cpu_ms_p50"] = float(np.percentile(step_cpu_ms[10:], 50))
     qp_ms, osqp_iter = [], []
     for args, kwargs in qp_inputs:
         t0 = time.perf_counter()

@@ -72,7 +72,7 @@ class PlannerConfig:
     # toppra grid points per phase.
     toppra_gridpoints: int = 40
     # Sample period (s) of the stored plan (the controller interpolates between samples).
-    sample_dt: float = 0.01
+    sample_dt: float = 0.02
     # Verification: max RCM error (m), min shaft clearance from the scene (m), limit on the tip error
     # of the joint path against the ptsd path (m), a margin kept from the joint limits (rad).
     max_rcm_error_m: float = 0.5e-3

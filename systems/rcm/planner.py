@@ -102,6 +102,7 @@ class ClipPlanner:
         self.ptsd_limits = ptsd_limits_from_config(self.config)
         self._q_centre = 0.5 * (np.asarray(limits.q_min) + np.asarray(limits.q_max))
         self._toppra_limits = None
+        self._count = 0
 
     def _make_ik_qp(self) -> RcmQp:
         # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
@@ -251,10 +252,12 @@ class ClipPlanner:
             log.exception("plan_retract failed")
             return failed_plan(f"planner error: {exc}", None, vessel, index)
 
-    @staticmethod
-    def _plan_id(kind, vessel, index, q0, ptsd_end) -> str:
-        h = hashlib.sha1(np.concatenate((q0, ptsd_end)).round(7).tobytes()).hexdigest()[:10]
-        return f"{kind}-{vessel or 'target'}-{index}-{h}"
+    def _plan_id(self, kind, vessel, index, q0, ptsd_end) -> str:
+        """Unique per planning call (a counter), plus a hash of the inputs: re-planning the same motion
+        gives a new id, so a controller that refused or finished the old one accepts it."""
+        self._count += 1
+        h = hashlib.sha1(np.concatenate((q0, ptsd_end)).round(7).tobytes()).hexdigest()[:8]
+        return f"{kind}-{vessel or 'target'}-{index}-{self._count}-{h}"
 
     def _sample_phase(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(N, 4) ptsd samples on the straight ptsd line from a to b (N >= 2)."""
