@@ -116,3 +116,29 @@ def test_proximity_primitives_follow_the_vessels(phantom, rendered):
 def test_clip_mesh_is_exported():
     lo, hi = clip_mesh().bounds()
     assert hi[0] - lo[0] == pytest.approx(0.0065)
+
+
+def test_liver_and_gallbladder_proximity_leave_the_vessels_free():
+    # Seeds whose gallbladder's principal-axis ellipsoid would swallow part of a vessel.
+    for seed in (3, 11):
+        phantom = build_phantom(seed, "phantom")
+        builder = DiagramBuilder()
+        sg = builder.AddSystem(SceneGraph())
+        AddPhantomGeometry(sg, phantom, X_WP)
+        diagram = builder.Build()
+        ctx = diagram.CreateDefaultContext()
+        query = sg.get_query_output_port().Eval(sg.GetMyContextFromRoot(ctx))
+        inspector = query.inspector()
+        n_checked = 0
+        for v in phantom.vessels.values():
+            s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(v.centreline, axis=0), axis=1))])
+            for p in v.centreline[s > 0.015]:
+                for d in query.ComputeSignedDistanceToPoint(X_WP.multiply(p), threshold=v.radius + 5e-4):
+                    name = inspector.GetName(d.id_G)
+                    assert "/liver/" not in name and "/gallbladder/" not in name, (seed, v.name, name)
+                n_checked += 1
+        assert n_checked > 60
+        # The gallbladder still has a proximity ellipsoid around its middle.
+        middle = phantom.meshes["gallbladder"][0].vertices.mean(axis=0)
+        names = [inspector.GetName(d.id_G) for d in query.ComputeSignedDistanceToPoint(X_WP.multiply(middle))]
+        assert any("/gallbladder/" in n for n in names)

@@ -26,7 +26,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported for the lead)
 from lapclip.models.phantom.mesh import TriMesh, obj_text
-from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom
+from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom, centreline_arclength
 from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
 
 # Display colours (RGBA) per mesh key.
@@ -97,6 +97,35 @@ def ellipsoid_fit(vertices: np.ndarray) -> tuple:
     return Ellipsoid(*semi), R, centre + R @ (0.5 * (hi + lo))
 
 
+# Vessel points nearer the gallbladder neck than this (m, along the vessel) may lie inside the
+# gallbladder's and liver's proximity ellipsoids (the vessels start inside the neck).
+VESSEL_START_SKIP = 0.015
+# Clearance kept between a shrunk ellipsoid and the vessels' surface, m.
+VESSEL_CLEARANCE = 0.001
+
+
+def _clear_of_vessels(ellipsoid: tuple, phantom: Phantom) -> tuple:
+    """Shrink an ellipsoid (shape, R, p) about its centre until the vessels (beyond the first
+    VESSEL_START_SKIP) lie outside it by their radius + VESSEL_CLEARANCE, so clearance queries near
+    the vessels see the vessels, not a hull over them."""
+    shape, R, p = ellipsoid
+    semi = np.array([shape.a(), shape.b(), shape.c()])
+    scale = 1.0
+    for v in phantom.vessels.values():
+        s = centreline_arclength(v)
+        pts = v.centreline[s > VESSEL_START_SKIP]
+        if len(pts) == 0:
+            continue
+        local = (pts - p) @ R
+        rho = np.linalg.norm(local / semi, axis=1)  # < 1: inside
+        dist = np.linalg.norm(local, axis=1)
+        # Shrinking by scale moves the surface point along each ray to scale * |local| / rho.
+        need = rho * np.maximum(dist - v.radius - VESSEL_CLEARANCE, 0.0) / np.maximum(dist, 1e-12)
+        scale = min(scale, float(np.min(need)))
+    scale = max(scale, 0.05)
+    return Ellipsoid(*(semi * scale)), R, p
+
+
 def _components(mesh: TriMesh) -> list[np.ndarray]:
     """Vertex index arrays of the connected components (vertices linked by faces)."""
     from scipy.sparse import coo_matrix
@@ -150,7 +179,9 @@ def proximity_primitives(phantom: Phantom, key: str, mesh: TriMesh) -> list[tupl
     if key in phantom.vessels:
         v = phantom.vessels[key]
         return vessel_capsules(v.centreline, v.radius)
-    if key in ("liver", "gallbladder", "fat"):
+    if key in ("liver", "gallbladder"):
+        return [_clear_of_vessels(ellipsoid_fit(mesh.vertices), phantom)]
+    if key == "fat":
         return [ellipsoid_fit(mesh.vertices)]
     return part_primitives(mesh)
 
