@@ -298,7 +298,10 @@ def test_add_bench_items_to_a_user_phantom(phantoms):
     assert names == ["grasper", "ring", "clip", "clip_1", "clip_2", "clip_3"]
     assert set(q.bench) == {"ring", "grasper"} and "other" not in bare.meshes
     ring = q.meshes["other"][1]
-    np.testing.assert_allclose(ring.vertices.mean(axis=0), [0.05, 0.0, 0.24], atol=1e-6)
+    from lapclip.models.phantom.config import PhantomBuilderConfig
+    np.testing.assert_allclose(ring.vertices.mean(axis=0), PhantomBuilderConfig().trocar_p_P, atol=1e-6)
+    moved = add_bench_items(bare, config=PhantomBuilderConfig(trocar_p_P=[0.1, 0.02, 0.3]))
+    np.testing.assert_allclose(moved.meshes["other"][1].vertices.mean(axis=0), [0.1, 0.02, 0.3], atol=1e-6)
     # The grasper's jaws reach the gallbladder near the duct's start.
     g = q.meshes["other"][0]
     gb = p.meshes["gallbladder"][0]

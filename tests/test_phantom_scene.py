@@ -9,6 +9,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from lapclip.models.phantom.builder import build_phantom
+from lapclip.models.phantom.config import PhantomBuilderConfig
 from lapclip.models.phantom.phantom import project_to_centreline
 from lapclip.models.phantom.scene import AddPhantomGeometry, clip_mesh
 from lapclip.systems.types import (ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER,
@@ -107,9 +108,11 @@ def test_proximity_primitives_follow_the_vessels(phantom, rendered):
         duct = [d.distance for d, n in zip(dists, names) if "/cystic_duct/" in n]
         assert duct and min(duct) == pytest.approx(-v.radius, abs=2e-4)
     # The middle of the ring is free (the tool passes through it), its rim is not.
-    centre = X_WP.multiply(np.array([0.05, 0.0, 0.24]))
+    config = PhantomBuilderConfig()
+    p_PR = np.asarray(config.trocar_p_P)
+    centre = X_WP.multiply(p_PR)
     assert not [d for d in query.ComputeSignedDistanceToPoint(centre, threshold=0.02) if d.distance < 0.02]
-    rim = X_WP.multiply(np.array([0.05 + 0.035, 0.0, 0.24]))
+    rim = X_WP.multiply(p_PR + [config.ring_radii[0], 0.0, 0.0])
     assert any(d.distance < 0 for d in query.ComputeSignedDistanceToPoint(rim, threshold=0.0))
 
 
