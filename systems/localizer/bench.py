@@ -43,17 +43,20 @@ def realistic_regions(n: int = 8, seed: int = 0) -> tuple[list[np.ndarray], obje
 
 
 def bench_localizer(repeats: int = 5, n_regions: int = 8, config: LocalizerConfig | None = None) -> dict:
-    """Median wall time per target region, ms (one thread of work; numpy's own threads as they are)."""
+    """Median wall time per target region, ms (one thread of work; numpy's own threads as they are), and
+    the median CPU time of this thread (less sensitive to other processes on a shared machine)."""
     config = config or LocalizerConfig()
     regions, X_WC = realistic_regions(n_regions)
     localize_vessel(regions[0], X_WC, "cystic_duct", config)  # warm-up (imports, caches)
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
         for pts in regions:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             localize_vessel(pts, X_WC, "cystic_duct", config)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
     return {"localizer_ms_p50": float(np.median(times) * 1e3), "localizer_ms_p90": float(np.percentile(times, 90) * 1e3),
+            "localizer_cpu_ms_p50": float(np.median(cpu) * 1e3),  # this thread's CPU time: robust to a busy machine
             "localizer_region_points": int(np.median([len(r) for r in regions])), "localizer_samples": len(times)}
 
 

@@ -9,7 +9,8 @@ The pipeline is deterministic (no random starts anywhere):
    (cotangent-free, as a point cloud has no mesh; row-normalised, so ``L @ P`` is the offset of each
    point from the mean of its neighbours, in metres, and every weight below is dimensionless and the
    result scale-free). Each iteration solves the weighted least squares
-   ``[W_L L; W_H] P' = [0; W_H P]`` (through its sparse normal equations) with Cao et al.'s schedule:
+   ``[W_L L; W_H] P' = [0; W_H P]`` through its normal equations (sparse LU; a dense Cholesky below
+   400 points, where it is faster) with Cao et al.'s schedule:
    ``W_L <- s_L W_L`` per iteration and ``W_H,i = sqrt(A_i^0 / A_i^t)`` (clipped to [1, max]), where the local area
    ``A_i = sqrt(l1 l2)`` comes from the two largest eigenvalues of the covariance of point i's kNN
    neighbourhood (fixed connectivity, current positions). It stops when the mean local thickness
@@ -38,12 +39,16 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from lapclip.systems.localizer.config import SkeletonConfig
 
 log = logging.getLogger(__name__)
+
+# Up to this many points the normal equations are solved densely (Cholesky), above with sparse LU.
+_DENSE_MAX = 400
 
 
 @dataclass
@@ -162,6 +167,8 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
     nbr = _knn(P, config.knn)
     L = uniform_laplacian(nbr)
     LtL = (L.T @ L).tocsc()
+    dense = n <= _DENSE_MAX
+    LtL_dense = LtL.toarray() if dense else None
     ev0 = _local_eigenvalues(P, nbr)
     area0 = np.sqrt(ev0[:, 1] * ev0[:, 2]) + 1e-18
     thick0 = float(np.mean(np.sqrt(ev0[:, 0] + ev0[:, 1])))
@@ -173,8 +180,14 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
     ratio = 1.0
     it = 0
     for it in range(1, config.max_iterations + 1):
-        M = (w_l * w_l) * LtL + sp.diags(w_h * w_h, format="csc")
-        Q = splu(M).solve((w_h * w_h)[:, None] * Q)
+        rhs = (w_h * w_h)[:, None] * Q
+        if dense:  # small regions: a dense Cholesky solve of the same normal equations is faster
+            M = (w_l * w_l) * LtL_dense
+            M[np.diag_indices(n)] += w_h * w_h
+            Q = cho_solve(cho_factor(M), rhs)
+        else:
+            M = (w_l * w_l) * LtL + sp.diags(w_h * w_h, format="csc")
+            Q = splu(M).solve(rhs)
         if not np.all(np.isfinite(Q)):
             raise FloatingPointError("contraction produced non-finite points")
         ev = _local_eigenvalues(Q, nbr)
