@@ -19,6 +19,7 @@ within 20 deg of T's y axis) and places a clip body there that the camera sees f
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -103,14 +104,15 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         oracle = GeometricOracle(parts.phantom, X_WP(scenario))
     segmenter = builder.AddNamedSystem("segmenter", SegmenterSystem(scenario.segmenter, segmenter=oracle))
     builder.Connect(source.GetOutputPort("cloud"), segmenter.GetInputPort("cloud"))
-    localizer = builder.AddNamedSystem("spline_localizer", SplineLocalizer(scenario.localizer))
+    # The localizer's trocar point is the scenario's (one source of truth for the bench layout).
+    loc_config = dataclasses.replace(scenario.localizer, p_WR=[float(v) for v in X_WR(scenario).translation()])
+    localizer = builder.AddNamedSystem("spline_localizer", SplineLocalizer(loc_config))
     builder.Connect(segmenter.GetOutputPort("segmentation"), localizer.GetInputPort("segmentation"))
 
     controller_plant, _, _ = MakePandaPlant()
     p_WR = X_WR(scenario).translation()
     planner = ClipPlanner(controller_plant, X_WR(scenario), scenario.planner)
     scene_query = _make_scene_query(parts, scenario)
-    loc_config = scenario.localizer
 
     def adjust(target, localization, shift_m):
         spline = localization.splines_W.get(target.vessel)

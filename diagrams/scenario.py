@@ -49,9 +49,10 @@ class TrocarConfig:
     """The trocar: its remote centre of motion R in W. R's +z points along the insertion direction."""
 
     # p_WR, m.
-    position: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.24])
-    # Orientation of R in W as roll, pitch, yaw in degrees (180 about x: +z points down).
-    rpy_deg: list[float] = field(default_factory=lambda: [180.0, 0.0, 0.0])
+    position: list[float] = field(default_factory=lambda: [0.64, 0.0, 0.24])
+    # Orientation of R in W as roll, pitch, yaw in degrees (roll 180: +z points down; pitch 12.7: tilted
+    # towards the phantom's target area, so the nominal insertion direction points at it).
+    rpy_deg: list[float] = field(default_factory=lambda: [180.0, 12.7, 0.0])
 
 
 @dataclass

@@ -126,13 +126,19 @@ def _add_camera(builder, scene_graph, scenario: Scenario, X_WC: RigidTransform):
     return sensor, to_cloud, info
 
 
-def _load_phantom(scenario: Scenario):
-    from lapclip.models.phantom.builder import build_phantom
+def LoadScenarioPhantom(scenario: Scenario):
+    """The scenario's phantom, with the bench items placed for this bench: the RCM ring around the
+    scenario's trocar point, the grasper, and no clips yet (the procedure places its own)."""
+    from lapclip.models.phantom.builder import add_bench_items, build_phantom
+    from lapclip.models.phantom.config import PhantomBuilderConfig
     from lapclip.models.phantom.phantom import load_phantom
 
+    p_PR = X_WP(scenario).inverse().multiply(X_WR(scenario).translation())
+    config = PhantomBuilderConfig(trocar_p_P=[float(v) for v in p_PR])
     if scenario.phantom.directory:
-        return load_phantom(scenario.phantom.directory)
-    return build_phantom(seed=scenario.phantom.seed, kind=scenario.phantom.kind)
+        return add_bench_items(load_phantom(scenario.phantom.directory), seed=scenario.phantom.seed,
+                               config=config, n_clips=0)
+    return build_phantom(seed=scenario.phantom.seed, kind=scenario.phantom.kind, config=config, n_clips=0)
 
 
 def _filter_all_collisions(scene_graph) -> None:
@@ -172,7 +178,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     plant.SetDefaultPositions(panda, np.asarray(scenario.robot.q_home, float))
 
     if phantom is None:
-        phantom = _load_phantom(scenario)
+        phantom = LoadScenarioPhantom(scenario)
     AddPhantomGeometry(scene_graph, phantom, X_WP(scenario))
     clip_source_id = scene_graph.RegisterSource("placed_clips")
     _filter_all_collisions(scene_graph)

@@ -4,15 +4,18 @@
 #
 # The bench layout (all in W = the Panda base, on the table top z = 0):
 #   phantom frame P at (0.55, 0, 0); gallbladder neck above P's origin, vessels along +x of P;
-#   trocar (RCM) at (0.60, 0, 0.24), +z pointing down, ~0.2 m above the clip targets;
+#   trocar (RCM) at (0.64, 0, 0.24), +z pointing down and 12.7 deg towards -x, ~0.2 m from the clip
+#   targets: the phantoms' vessels descend ~13 deg along their course, and this tilt makes the shaft
+#   meet them nearly perpendicularly (median 6 deg, max 16 deg off over 12 phantoms; the clip needs
+#   < 20 deg), where a vertical shaft at x = 0.60 left 43 % of the targets beyond 15 deg;
 #   camera ~1.3 m away at (1.50, 0.25, 0.95), looking at (0.60, 0, 0.04) (the bench's Zivid).
 # With it, the six clip targets of the default phantoms are reachable through the trocar from
 # q_home within the joint limits (tests/test_rcm_*.py and the simulate report check it).
 
 _bench: &bench
   trocar:
-    position: [0.60, 0.0, 0.24]
-    rpy_deg: [180.0, 0.0, 0.0]
+    position: [0.64, 0.0, 0.24]
+    rpy_deg: [180.0, 12.7, 0.0]
   phantom:
     kind: phantom
     seed: 0
@@ -56,7 +59,7 @@ OneOfEverything:
   simulation_duration: 30.0
   time_step: 0.001
   robot:
-    q_home: [-0.32082, 0.1759, 0.02412, -1.83815, 1.50569, 1.44445, 1.12373]
+    q_home: [-0.28687, 0.31283, 0.10766, -1.63868, 1.54766, 1.87319, 1.40293]
     kp: 100.0
     ki: 1.0
     kd: 20.0

@@ -69,11 +69,14 @@ def test_home_pose_passes_through_the_sim_trocar(panda):
     plant, context = panda
     plant.SetPositions(context, Q_HOME)
     X_WT = plant.CalcRelativeTransform(context, plant.world_frame(), plant.GetFrameByName("clip_tip"))
-    p_WR = np.array([0.60, 0.0, 0.24])
+    from lapclip.diagrams.scenario import LoadScenario, X_WR
+
+    X = X_WR(LoadScenario(scenario_name="Sim"))
+    z_R = X.rotation().matrix()[:, 2]
     shaft = X_WT.rotation().matrix()[:, 2]
-    # Tip 5 cm below the RCM, shaft pointing down through it.
-    np.testing.assert_allclose(X_WT.translation(), p_WR + [0, 0, -0.05], atol=1e-4)
-    np.testing.assert_allclose(shaft, [0, 0, -1], atol=1e-3)
+    # Tip 5 cm inside the RCM, the shaft along the trocar's insertion direction.
+    np.testing.assert_allclose(X_WT.translation(), X.translation() + 0.05 * z_R, atol=1e-4)
+    np.testing.assert_allclose(shaft, z_R, atol=1e-3)
     limits = PandaLimits()
     assert np.all(Q_HOME > limits.q_min + 0.5) and np.all(Q_HOME < limits.q_max - 0.5)
 

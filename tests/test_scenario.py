@@ -22,7 +22,7 @@ def test_one_of_everything_parses_every_field():
     assert s.operator.adjustments[0].shift_m == pytest.approx(-0.002)
     assert s.hardware.status_timeout_s == pytest.approx(0.05)
     # Anchored parts are inherited.
-    assert s.trocar.position == [0.60, 0.0, 0.24]
+    assert s.trocar.position == [0.64, 0.0, 0.24]
 
 
 def test_sim_and_hardware_share_the_bench():
@@ -41,7 +41,8 @@ def test_inline_override_layers_on_top():
 
 def test_trocar_pose_points_down():
     R = X_WR(LoadScenario(scenario_name="Sim")).rotation().matrix()
-    np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)
+    z = R[:, 2]
+    assert z[2] < -0.95 and z[0] < 0  # down, tilted towards the phantom
 
 
 @pytest.mark.parametrize("kwargs, message", [

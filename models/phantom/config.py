@@ -41,7 +41,7 @@ class PhantomBuilderConfig:
     clip_fractions: list[float] = field(default_factory=lambda: [0.35, 0.5, 0.65])
     # Trocar (RCM) point in P (bench layout: p_WR - p_WP), m. The ring is centred on it and placed
     # clips face it.
-    trocar_p_P: list[float] = field(default_factory=lambda: [0.05, 0.0, 0.24])
+    trocar_p_P: list[float] = field(default_factory=lambda: [0.09, 0.0, 0.24])
     # RCM ring torus radii (major, minor), m.
     ring_radii: list[float] = field(default_factory=lambda: [0.035, 0.006])
     # Kinds that get the RCM ring (a bench item of the phantom set-up).

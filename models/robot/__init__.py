@@ -24,9 +24,10 @@ NUM_JOINTS = 7
 JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 
 # A comfortable start pose for the Sim bench: the shaft passes through the trocar (scenario Sim, p_WR
-# = (0.60, 0, 0.24), pointing down) with the tip 5 cm inside. Found with Drake's InverseKinematics
+# = (0.64, 0, 0.24), R_WR = RollPitchYaw(180, 12.7, 0) deg: z tilted 12.7 deg towards -x) with the tip
+# 5 cm inside, every joint at least 1.35 rad from its limits. Found with Drake's InverseKinematics
 # (see tests/test_robot_model.py, which checks it).
-Q_HOME = np.array([-0.32082, 0.1759, 0.02412, -1.83815, 1.50569, 1.44445, 1.12373])
+Q_HOME = np.array([-0.28687, 0.31283, 0.10766, -1.63868, 1.54766, 1.87319, 1.40293])
 
 
 @dataclass(frozen=True)
