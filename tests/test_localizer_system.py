@@ -107,3 +107,29 @@ def test_bad_input_never_raises(system, seg, why):
 def test_bad_config_is_one_clear_error():
     with pytest.raises(ValueError, match="surface_correction"):
         SplineLocalizer(LocalizerConfig(surface_correction="up"))
+
+
+def test_config_loads_from_yaml_with_every_field():
+    from pydrake.common.yaml import yaml_load_typed
+
+    text = """
+    min_points: 20
+    smoothing_per_point_m2: 2.0e-7
+    fractions: [0.3, 0.5, 0.7]
+    surface_correction: view
+    tube_degree: 2
+    tube_huber_m: 0.001
+    vessel_radius_m: 0.002
+    course_W: [0.0, 1.0, 0.0]
+    p_WR: [0.5, 0.1, 0.3]
+    min_clip_angle_rad: 0.5
+    update_period_s: 0.1
+    skeleton: {knn: 7, laplacian_weight_init: 2.0, laplacian_weight_growth: 3.0, laplacian_weight_max: 100.0,
+               attraction_weight_max: 50.0, max_iterations: 4, thickness_ratio_stop: 0.1, node_spacing_m: 0.004,
+               node_source: points, component_gap_m: 0.02, min_length_m: 0.02, min_aspect: 2.0}
+    """
+    c = yaml_load_typed(schema=LocalizerConfig, data=text)
+    assert c.min_points == 20 and c.fractions == [0.3, 0.5, 0.7] and c.skeleton.knn == 7
+    assert c.skeleton.node_source == "points" and c.course_W == [0.0, 1.0, 0.0]
+    SplineLocalizer(c)  # valid
+    assert yaml_load_typed(schema=LocalizerConfig, data="{}") == LocalizerConfig()

@@ -82,6 +82,9 @@ def validate_config(config: LocalizerConfig) -> None:
         raise ValueError(f"localizer.p_WR must be a finite 3-vector, got {config.p_WR}")
     if any(not 0.0 <= f <= 1.0 for f in config.fractions):
         raise ValueError(f"localizer.fractions must lie in [0, 1], got {config.fractions}")
+    if config.skeleton.node_source not in ("contracted", "points"):
+        raise ValueError(f"localizer.skeleton.node_source must be 'contracted' or 'points', "
+                         f"got {config.skeleton.node_source!r}")
     if not 0 <= config.tube_degree <= 6:
         raise ValueError(f"localizer.tube_degree must be in 0..6, got {config.tube_degree}")
     if config.min_points < 4:
