@@ -134,3 +134,14 @@ def test_two_workers_match_one(synthetic, tmp_path):
     for i in range(4):
         assert (tmp_path / sample_name(i)).read_bytes() == (out / sample_name(i)).read_bytes()
     assert load_sample(tmp_path / sample_name(0))["seed"] == load_sample(out / sample_name(0))["seed"]
+
+
+def test_user_phantom_directory(tmp_path):
+    from lapclip.models.phantom.builder import build_phantom
+    from lapclip.models.phantom.phantom import write_phantom
+    write_phantom(build_phantom(5, "phantom"), tmp_path / "ph")
+    m = generate("phantom", 2, 0, tmp_path / "out", phantom_dir=tmp_path / "ph", progress=False)
+    assert m["phantom_seeds"] == [5] and m["samples_written"] == 2
+    a, b = (load_sample(tmp_path / "out" / sample_name(i)) for i in range(2))
+    assert a["kind"] == b["kind"] == "phantom" and {1, 2} <= set(np.unique(a["labels"]))
+    assert not np.array_equal(a["X_WC"], b["X_WC"])          # pose jitter differs per sample

@@ -103,7 +103,7 @@ class PreprocessConfig:
     plane_height_max: float = 0.015
     # RANSAC runs on a seeded random subset of at most this many points (0: all points); the
     # inliers are then found among all points by their distance to the plane.
-    plane_sample_points: int = 3000
+    plane_sample_points: int = 1500
     # Seed of open3d's RNG and of the subset for RANSAC (determinism).
     seed: int = 0
     # Final voxel grid, m (mean position, majority label with ties to the lower id).
