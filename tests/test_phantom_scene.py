@@ -145,3 +145,25 @@ def test_liver_and_gallbladder_proximity_leave_the_vessels_free():
         middle = phantom.meshes["gallbladder"][0].vertices.mean(axis=0)
         names = [inspector.GetName(d.id_G) for d in query.ComputeSignedDistanceToPoint(X_WP.multiply(middle))]
         assert any("/gallbladder/" in n for n in names)
+
+
+def test_user_phantom_with_ply_vessel_renders(tmp_path, phantom):
+    import json
+
+    from lapclip.models.phantom.phantom import load_phantom, write_phantom
+    write_phantom(phantom, tmp_path)
+    m = phantom.meshes["cystic_duct"][0]
+    header = (f"ply\nformat ascii 1.0\nelement vertex {len(m.vertices)}\nproperty float x\nproperty float y\n"
+              f"property float z\nelement face {len(m.faces)}\n"
+              "property list uchar int vertex_indices\nend_header\n")
+    body = "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in m.vertices)
+    body += "".join(f"3 {a} {b} {c}\n" for a, b, c in m.faces)
+    (tmp_path / "duct.obj").unlink()
+    (tmp_path / "duct_ct.ply").write_text(header + body)
+    doc = json.loads((tmp_path / "phantom.json").read_text())
+    doc["meshes"]["cystic_duct"] = ["duct_ct.ply"]
+    (tmp_path / "phantom.json").write_text(json.dumps(doc))
+    user = load_phantom(tmp_path)
+    assert user.meshes["cystic_duct"][0].source.suffix == ".ply"
+    _, label, _, _, _ = render(user)
+    assert np.sum(render_labels_to_classes(label) == DUCT_OTHER) > 30

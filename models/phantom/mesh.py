@@ -34,11 +34,14 @@ class TriMesh:
         vertices: (V, 3) float64, metres, in the frame of whoever owns it (the phantom frame P).
         faces: (F, 3) int64 vertex indices, counter-clockwise seen from outside.
         name: file stem used when the mesh is written (``liver`` -> ``liver.obj``).
+        source: the file this exact mesh was read from or written to, if any (renderers may use it
+            instead of passing the mesh in memory).
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     name: str = "mesh"
+    source: Path | None = field(default=None, repr=False, compare=False)
     _normals: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -422,7 +425,9 @@ def obj_text(mesh: TriMesh) -> str:
 
 
 def write_obj(mesh: TriMesh, path: Path) -> None:
+    """Write the mesh as OBJ text and remember the file in ``mesh.source``."""
     Path(path).write_text(obj_text(mesh))
+    mesh.source = Path(path)
 
 
 def read_obj(path: Path) -> TriMesh:
@@ -557,8 +562,8 @@ def read_mesh(path: Path) -> TriMesh:
     if not path.is_file():
         raise MeshError(f"{path}: mesh file not found")
     suffix = path.suffix.lower()
-    if suffix == ".obj":
-        return read_obj(path)
-    if suffix == ".ply":
-        return read_ply(path)
+    if suffix in (".obj", ".ply"):
+        mesh = read_obj(path) if suffix == ".obj" else read_ply(path)
+        mesh.source = path
+        return mesh
     raise MeshError(f"{path}: unsupported mesh format {suffix!r} (use .obj or .ply)")

@@ -51,8 +51,10 @@ def class_render_label(class_id: int) -> RenderLabel:
 def _mesh_shape(mesh: TriMesh, mesh_dir: Path | None) -> Mesh:
     if mesh_dir is not None:
         path = Path(mesh_dir) / f"{mesh.name}.obj"
-        if path.is_file():
-            return Mesh(str(path.resolve()))
+    else:
+        path = mesh.source
+    if path is not None and path.suffix.lower() == ".obj" and path.is_file():
+        return Mesh(str(path.resolve()))
     contents = MemoryFile(obj_text(mesh), ".obj", f"{mesh.name}.obj")
     return Mesh(InMemoryMesh(mesh_file=contents))
 
@@ -133,7 +135,8 @@ def _components(mesh: TriMesh) -> list[np.ndarray]:
 
     f = mesh.faces
     n = len(mesh.vertices)
-    graph = coo_matrix((np.ones(2 * len(f)), (np.r_[f[:, 0], f[:, 1]], np.r_[f[:, 1], f[:, 2]])), shape=(n, n))
+    rows, cols = np.r_[f[:, 0], f[:, 1]], np.r_[f[:, 1], f[:, 2]]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     used = np.unique(f)
     return [used[labels[used] == r] for r in np.unique(labels[used])]
@@ -196,9 +199,9 @@ def AddPhantomGeometry(scene_graph: SceneGraph, phantom: Phantom, X_WP: RigidTra
         phantom: the Phantom (meshes in P).
         X_WP: pose of the phantom frame P in the world.
         source_name: name of the new geometry source (must be unused).
-        mesh_dir: a directory holding ``<mesh name>.obj`` files (e.g. the phantom's own directory); a
-            mesh without a file there (or every mesh when None) is passed to Drake in memory as OBJ
-            text, so nothing has to be written to disk.
+        mesh_dir: a directory holding ``<mesh name>.obj`` files. None: each mesh's own OBJ file
+            (``TriMesh.source``, set by load_phantom/write_phantom). A mesh without such a file is
+            passed to Drake in memory as OBJ text, so nothing has to be written to disk.
         proximity: also register the primitive approximations with a proximity role.
         add_table: also add the table top (a box whose top face is the plane z = 0 of P, class 0).
         table_size: the table box (x, y, z) size, m.
@@ -207,12 +210,14 @@ def AddPhantomGeometry(scene_graph: SceneGraph, phantom: Phantom, X_WP: RigidTra
     """
     source_id = scene_graph.RegisterSource(source_name)
     ids: dict[int, list] = {}
-    if mesh_dir is None and phantom.source_dir is not None:
-        mesh_dir = phantom.source_dir
+    taken: set[str] = set()
     for key in MESH_KEYS:
         cls = MESH_KEY_CLASS[key]
         for mesh in phantom.meshes.get(key, []):
-            name = f"{source_name}/{key}/{mesh.name}"
+            name, k = f"{source_name}/{key}/{mesh.name}", 1
+            while name in taken:
+                name, k = f"{source_name}/{key}/{mesh.name}#{k}", k + 1
+            taken.add(name)
             inst = GeometryInstance(X_WP, _mesh_shape(mesh, mesh_dir), name)
             _add_visual_roles(inst, MESH_KEY_COLOUR[key], cls)
             ids.setdefault(cls, []).append(scene_graph.RegisterAnchoredGeometry(source_id, inst))
