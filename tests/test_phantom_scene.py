@@ -63,7 +63,7 @@ def test_label_image_contains_phantom_classes(rendered):
     assert set(ids) == {BACKGROUND, GALLBLADDER, FAT, DUCT_OTHER, ARTERY_OTHER}
     classes = render_labels_to_classes(label)
     present = set(np.unique(classes).tolist())
-    assert {BACKGROUND, GALLBLADDER, DUCT_OTHER, ARTERY_OTHER} <= present
+    assert present == set(ids)  # every class of the phantom is seen from the bench camera
     for c in (DUCT_OTHER, ARTERY_OTHER):
         assert np.sum(classes == c) > 30
 
