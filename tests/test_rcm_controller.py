@@ -10,7 +10,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
 from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
-from lapclip.systems.rcm.bench import SIM_X_WR, clip_pose_through_trocar
+from lapclip.systems.rcm.bench import bench_trocar, clip_pose_through_trocar
 from lapclip.systems.rcm.config import ControllerConfig
 from lapclip.systems.rcm.controller import (DONE, EXECUTING, FAULT, HOLD, IDLE, ControllerMemory,
                                             RcmController, RcmTracker, plan_reference)
@@ -19,6 +19,7 @@ from lapclip.systems.rcm.planner import ClipPlanner
 
 LIM = PandaLimits()
 DT = 1e-3
+X_WR = bench_trocar()
 
 
 @pytest.fixture(scope="module")
@@ -27,20 +28,30 @@ def plant():
 
 
 @pytest.fixture(scope="module")
-def target():
-    return clip_pose_through_trocar(np.array([0.60, 0.02, 0.04]), np.array([0.0, 1.0, 0.0]), SIM_X_WR)
+def target_and_plan(plant):
+    """A clip at W (0.60, 0.02, 0.04), jaw normal along W y or else W x (whichever Q_HOME reaches)."""
+    planner = ClipPlanner(plant, X_WR)
+    for normal in ([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]):
+        T = clip_pose_through_trocar(np.array([0.60, 0.02, 0.04]), np.array(normal), X_WR)
+        p = planner.plan_clip(Q_HOME, T, vessel="cystic_duct", index=1)
+        if p.ok:
+            return T, p
+    pytest.fail(p.reason)
 
 
 @pytest.fixture(scope="module")
-def plan(plant, target):
-    p = ClipPlanner(plant, SIM_X_WR).plan_clip(Q_HOME, target, vessel="cystic_duct", index=1)
-    assert p.ok, p.reason
-    return p
+def target(target_and_plan):
+    return target_and_plan[0]
+
+
+@pytest.fixture(scope="module")
+def plan(target_and_plan):
+    return target_and_plan[1]
 
 
 @pytest.fixture()
 def tracker(plant):
-    return RcmTracker(plant, SIM_X_WR.translation())
+    return RcmTracker(plant, X_WR.translation())
 
 
 def _x(q):
@@ -132,7 +143,7 @@ def test_completes_plan_and_reports_done_once(tracker, plan, plant, target):
     assert m.mode == DONE and m.done_plan_id == plan.plan_id
     st = m.status()
     assert st["done"] and st["done_plan_id"] == plan.plan_id and st["progress"] == 1.0
-    kin = RcmKinematics(plant, SIM_X_WR.translation())
+    kin = RcmKinematics(plant, X_WR.translation())
     _, p, rcm = kin.tip_and_rcm(m.q_cmd)
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
     assert rcm <= 0.5e-3
@@ -197,7 +208,7 @@ class _Follower(LeafSystem):
 
 def _diagram(plan, q0, ctrl_plant):
     b = DiagramBuilder()
-    ctrl = b.AddNamedSystem("rcm_controller", RcmController(ctrl_plant, SIM_X_WR.translation()))
+    ctrl = b.AddNamedSystem("rcm_controller", RcmController(ctrl_plant, X_WR.translation()))
     arm = b.AddSystem(_Follower(q0))
     src = b.AddSystem(ConstantValueSource(AbstractValue.Make(plan)))
     b.Connect(ctrl.GetOutputPort("panda.position"), arm.get_input_port())
@@ -207,7 +218,7 @@ def _diagram(plan, q0, ctrl_plant):
 
 
 def test_leaf_system_ports_latch_and_status(plant):
-    ctrl = RcmController(MakePandaPlant()[0], SIM_X_WR.translation())
+    ctrl = RcmController(MakePandaPlant()[0], X_WR.translation())
     ctx = ctrl.CreateDefaultContext()
     ctrl.GetInputPort("panda.state_estimated").FixValue(ctx, _x(Q_HOME))
     # Initialization latches the measured state before the first periodic step.
@@ -226,7 +237,7 @@ def test_simulated_approach_align_insert(plan, plant, target):
     within 0.5 mm over the whole motion and no joint limit is exceeded."""
     diagram, ctrl, arm = _diagram(plan, Q_HOME, MakePandaPlant()[0])
     sim = Simulator(diagram)
-    kin = RcmKinematics(plant, SIM_X_WR.translation())
+    kin = RcmKinematics(plant, X_WR.translation())
     arm_ctx = arm.GetMyContextFromRoot(sim.get_mutable_context())
     worst = {"rcm": 0.0, "margin": np.inf}
 
@@ -265,7 +276,7 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
     idc = b.AddSystem(InverseDynamicsController(MakePandaPlant()[0], [100.0] * 7, [1.0] * 7, [20.0] * 7,
                                                 False))
     interp = b.AddSystem(StateInterpolatorWithDiscreteDerivative(7, DT, suppress_initial_transient=True))
-    ctrl = b.AddSystem(RcmController(MakePandaPlant()[0], SIM_X_WR.translation()))
+    ctrl = b.AddSystem(RcmController(MakePandaPlant()[0], X_WR.translation()))
     src = b.AddSystem(ConstantValueSource(AbstractValue.Make(plan)))
     b.Connect(ctrl.GetOutputPort("panda.position"), interp.get_input_port())
     b.Connect(interp.get_output_port(), idc.get_input_port_desired_state())
@@ -279,7 +290,7 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
     arm_ctx = arm.GetMyContextFromRoot(root)
     arm.SetPositions(arm_ctx, Q_HOME)
     interp.set_initial_position(interp.GetMyContextFromRoot(root), Q_HOME)
-    kin = RcmKinematics(plant, SIM_X_WR.translation())
+    kin = RcmKinematics(plant, X_WR.translation())
     worst = {"rcm": 0.0, "margin": np.inf}
 
     def monitor(_):

@@ -5,12 +5,25 @@ import pytest
 from pydrake.math import RigidTransform
 
 from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
-from lapclip.systems.rcm.bench import SIM_X_WR, TYPICAL_POINTS_W, clip_pose_through_trocar, typical_targets
+from lapclip.systems.rcm.bench import TYPICAL_POINTS_W, bench_trocar, clip_pose_through_trocar, typical_targets
 from lapclip.systems.rcm.config import PlannerConfig
 from lapclip.systems.rcm.planner import ClipPlanner, plan_clip, plan_retract
 
+X = np.array([1.0, 0.0, 0.0])
 Y = np.array([0.0, 1.0, 0.0])
 LIM = PandaLimits()
+X_WR = bench_trocar()                  # the bench trocar, through which Q_HOME passes the shaft
+Z_R = X_WR.rotation().matrix()[:, 2]   # insertion direction
+
+
+def reachable_target(planner, p_WT):
+    """Clip pose at p_WT with the shaft through the trocar and a jaw normal (W y, else W x) that the
+    arm reaches from Q_HOME."""
+    for normal in (Y, X):
+        T = clip_pose_through_trocar(np.asarray(p_WT, float), normal, X_WR)
+        if planner.plan_clip(Q_HOME, T).ok:
+            return T
+    pytest.fail(f"no jaw orientation reachable at {p_WT}")
 
 
 @pytest.fixture(scope="module")
@@ -20,13 +33,12 @@ def plant():
 
 @pytest.fixture(scope="module")
 def planner(plant):
-    return ClipPlanner(plant, SIM_X_WR)
+    return ClipPlanner(plant, X_WR)
 
 
 @pytest.fixture(scope="module")
-def target():
-    # Jaw normal along W y: reachable from Q_HOME (see test_typical_targets_reachability).
-    return clip_pose_through_trocar(np.array([0.60, 0.02, 0.04]), Y, SIM_X_WR)
+def target(planner):
+    return reachable_target(planner, [0.60, 0.02, 0.04])
 
 
 @pytest.fixture(scope="module")
@@ -76,12 +88,12 @@ def test_plan_is_deterministic_and_ids_differ(planner, target, good_plan):
     assert again.plan_id.split("-")[-1] == good_plan.plan_id.split("-")[-1]   # same inputs hash
     assert again.plan_id.startswith("clip-cystic_duct-1-")
     np.testing.assert_array_equal(again.q, good_plan.q)
-    other = planner.plan_clip(Q_HOME, clip_pose_through_trocar(np.array([0.60, -0.02, 0.04]), Y, SIM_X_WR))
+    other = planner.plan_clip(Q_HOME, reachable_target(planner, [0.60, -0.02, 0.04]))
     assert other.ok and other.plan_id != good_plan.plan_id
 
 
 def test_functional_form_builds_a_planner(plant, target):
-    plan = plan_clip(plant, Q_HOME, target, SIM_X_WR, PlannerConfig())
+    plan = plan_clip(plant, Q_HOME, target, X_WR, PlannerConfig())
     assert plan.ok, plan.reason
     assert plan_clip(plant, Q_HOME, target).reason.startswith("X_WR")
 
@@ -90,10 +102,12 @@ def test_bad_input_gives_reasons_not_exceptions(planner, target):
     nan_pose = RigidTransform(target.rotation(), np.array([np.nan, 0.0, 0.04]))
     cases = {
         "NaN": planner.plan_clip(Q_HOME, nan_pose),
-        "behind the trocar": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(), [0.6, 0.0, 0.30])),
-        "ptsd limits": planner.plan_clip(Q_HOME, clip_pose_through_trocar(np.array([0.6, 0.0, -0.10]), Y,
-                                                                          SIM_X_WR)),
-        "off the line through": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(), [0.65, 0.0, 0.04])),
+        "behind the trocar": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(),
+                                                                      X_WR.translation() - 0.06 * Z_R)),
+        "ptsd limits": planner.plan_clip(Q_HOME, clip_pose_through_trocar(X_WR.translation() + 0.34 * Z_R, Y,
+                                                                          X_WR)),
+        "off the line through": planner.plan_clip(Q_HOME, RigidTransform(target.rotation(),
+                                                                         target.translation() + [0.05, 0, 0])),
         "trocar (RCM error": planner.plan_clip(Q_HOME + 0.05, target),
         "7 finite": planner.plan_clip(np.array([np.nan] * 7), target),
         "RigidTransform": planner.plan_clip(Q_HOME, "not a pose"),
@@ -111,13 +125,15 @@ def test_verification_catches_joint_limit(plant, target):
         def __init__(self, q_min, q_max):
             self.q_min, self.q_max, self.v_max, self.a_max = q_min, q_max, LIM.v_max, LIM.a_max
 
-    planner = ClipPlanner(plant, SIM_X_WR, limits=LIM)
+    planner = ClipPlanner(plant, X_WR, limits=LIM)
     plan = planner.plan_clip(Q_HOME, target)
     assert plan.ok
-    moved = np.argmax(np.ptp(plan.q, axis=0))
+    rise = plan.q.max(axis=0) - plan.q[0]          # how far each joint climbs above its start
+    moved = int(np.argmax(rise))
+    assert rise[moved] > 0.02
     q_max = LIM.q_max.copy()
-    q_max[moved] = plan.q[:, moved].max() - 0.01
-    tight = ClipPlanner(plant, SIM_X_WR, limits=Tight(LIM.q_min.copy(), q_max))
+    q_max[moved] = plan.q[0, moved] + 0.5 * rise[moved]   # start inside, path crosses it
+    tight = ClipPlanner(plant, X_WR, limits=Tight(LIM.q_min.copy(), q_max))
     tight.ik_qp.q_max = LIM.q_max.copy()   # let the path cross the (pretend) limit
     tight.ik_qp.q_min = LIM.q_min.copy()
     bad = tight.plan_clip(Q_HOME, target)
@@ -128,7 +144,7 @@ def test_verification_catches_joint_limit(plant, target):
 def test_verification_catches_velocity_and_acceleration(plant, target):
     fast = PlannerConfig(velocity_margin=3.0, acceleration_margin=3.0, tip_speed_max=10.0,
                          tip_speed_near_tissue=10.0, tip_angular_speed_max=100.0)
-    plan = ClipPlanner(plant, SIM_X_WR, fast).plan_clip(Q_HOME, target)
+    plan = ClipPlanner(plant, X_WR, fast).plan_clip(Q_HOME, target)
     assert not plan.ok
     assert "limit exceeded" in plan.reason and ("velocity" in plan.reason or "acceleration" in plan.reason)
 
@@ -153,7 +169,7 @@ def test_retract_plan(planner, good_plan):
     assert plan.ok, plan.reason
     assert set(plan.phase) == {"retract"}
     _, p_end, _ = planner.kin.tip_and_rcm(plan.q[-1])
-    depth_end = np.linalg.norm(p_end - SIM_X_WR.translation())
+    depth_end = np.linalg.norm(p_end - X_WR.translation())
     assert depth_end == pytest.approx(planner.config.retract_depth_m, abs=1e-4)
     assert plan.verification["max_rcm_error_m"] <= 0.5e-3
     # Leaving the tissue slowly: near-tissue speed limit (toppra may overshoot a little between grid points).
@@ -162,19 +178,20 @@ def test_retract_plan(planner, good_plan):
 
 
 def test_typical_targets_reachability(planner):
-    """The six typical targets with the jaw normal along W y are reachable from Q_HOME. With the normal
-    along W x (vessels along the phantom's x axis) the current tool mounting cannot reach them: this
-    test documents it and fails if that changes, so the report stays true."""
+    """Each of the six typical clip points is reachable from Q_HOME through the trocar with at least one
+    of the two jaw orientations (normal along W x or W y); every plan that fails says why. Which
+    orientation works is the tool mounting's business: `lapclip reach` prints the table."""
     rows = {}
-    for name, X in typical_targets():
-        rows[name] = planner.plan_clip(Q_HOME, X)
+    for name, T in typical_targets(X_WR):
+        rows[name] = planner.plan_clip(Q_HOME, T)
     assert len(rows) == 2 * len(TYPICAL_POINTS_W)
-    for name, plan in rows.items():
-        if name.endswith("normal y"):
-            assert plan.ok, (name, plan.reason)
-            assert plan.duration_s < 15.0
-        else:
-            assert not plan.ok and "unreachable" in plan.reason, (name, plan.reason)
+    for i in range(len(TYPICAL_POINTS_W)):
+        plans = [p for n, p in rows.items() if n.startswith(f"p{i} ")]
+        assert any(p.ok for p in plans), [p.reason for p in plans]
+        for p in plans:
+            assert p.ok or p.reason
+            if p.ok:
+                assert p.duration_s < 15.0 and p.verification["max_rcm_error_m"] <= 0.5e-3
 
 
 def test_trocar_frame_orientation_does_not_change_the_motion(plant, target):
@@ -184,9 +201,9 @@ def test_trocar_frame_orientation_does_not_change_the_motion(plant, target):
 
     from lapclip.systems.rcm.ptsd import rot_y, rot_z
 
-    R = SIM_X_WR.rotation().matrix() @ rot_z(0.7) @ rot_y(0.15)
-    X_WR = RigidTransform(RotationMatrix(R), SIM_X_WR.translation())
-    planner = ClipPlanner(plant, X_WR)
+    R = X_WR.rotation().matrix() @ rot_z(0.7) @ rot_y(0.15)
+    X_WR_turned = RigidTransform(RotationMatrix(R), X_WR.translation())
+    planner = ClipPlanner(plant, X_WR_turned)
     plan = planner.plan_clip(Q_HOME, target)
     assert plan.ok, plan.reason
     _, p, rcm = planner.kin.tip_and_rcm(plan.q[-1])

@@ -5,17 +5,17 @@ import pytest
 from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
 from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
+from lapclip.systems.rcm.bench import bench_trocar
 from lapclip.systems.rcm.kinematics import RcmKinematics
 from lapclip.systems.rcm.qp import RcmQp, lateral_basis, rcm_point_error
 
-P_WC = np.array([0.60, 0.0, 0.24])
 LIM = PandaLimits()
 
 
 @pytest.fixture(scope="module")
 def kin():
     plant, _, _ = MakePandaPlant()
-    return RcmKinematics(plant, P_WC)
+    return RcmKinematics(plant, bench_trocar().translation())
 
 
 def _random_q(rng, n, spread=0.3):
@@ -28,11 +28,10 @@ def _random_q(rng, n, spread=0.3):
 def through_trocar_qs():
     """Random configurations with the shaft through the trocar (random ptsd, solved by the planner's
     diff-IK from Q_HOME), then perturbed by up to 0.5 mrad so the RCM error is small but not zero."""
-    from lapclip.systems.rcm.bench import SIM_X_WR
     from lapclip.systems.rcm.planner import ClipPlanner
 
     plant, _, _ = MakePandaPlant()
-    planner = ClipPlanner(plant, SIM_X_WR)
+    planner = ClipPlanner(plant, bench_trocar())
     rng = np.random.default_rng(4)
     st = planner.kin.evaluate(Q_HOME)
     x0, _ = planner.ptsd_of(st.R_WT, st.p_WT)

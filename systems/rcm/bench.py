@@ -1,6 +1,6 @@
 """Speed figures of the RCM stage and the reachability check of typical clip targets.
 
-``bench_rcm()`` measures, on the Sim bench layout (trocar at W (0.60, 0, 0.24), pointing down):
+``bench_rcm()`` measures, on the Sim bench layout (trocar frame from :func:`bench_trocar`):
 - qp_solve_ms_p50: one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
   sequence of problems of a real plan execution;
 - controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
@@ -11,15 +11,40 @@ show the cost without the other processes' share.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
-from lapclip.systems.rcm.ptsd import rot_x
 
-# The Sim bench trocar (bench layout): p_WR = (0.60, 0, 0.24), R_WR = RotX(pi).
-SIM_X_WR = RigidTransform(RotationMatrix(rot_x(np.pi)), [0.60, 0.0, 0.24])
+
+
+@functools.lru_cache(maxsize=4)
+def _bench_trocar(q_home: tuple, depth_m: float) -> RigidTransform:
+    from lapclip.models.robot import MakePandaPlant
+
+    plant, _, _ = MakePandaPlant()
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, np.array(q_home))
+    X_WT = plant.GetFrameByName("clip_tip").CalcPoseInWorld(ctx)
+    z = X_WT.rotation().matrix()[:, 2]
+    x = np.array([1.0, 0.0, 0.0]) - z * z[0]
+    x /= np.linalg.norm(x)
+    R = np.column_stack((x, np.cross(z, x), z))
+    return RigidTransform(RotationMatrix(R), X_WT.translation() - depth_m * z)
+
+
+def bench_trocar(q_home=None, depth_m: float = 0.05) -> RigidTransform:
+    """The Sim bench trocar frame R, derived from the home pose (models.robot.Q_HOME: the shaft passes
+    through the trocar with the tip ``depth_m`` inside): R_z along the shaft into the body, R_x the
+    world x axis made perpendicular to it. This follows the lead's bench layout (scenario ``trocar``)
+    without a copy of its numbers: for p_WR = (0.60, 0, 0.24), RotX(pi) or p_WR = (0.64, 0, 0.24),
+    RollPitchYaw(180, 12.7, 0) deg it gives that frame."""
+    if q_home is None:
+        from lapclip.models.robot import Q_HOME
+        q_home = Q_HOME
+    return _bench_trocar(tuple(float(v) for v in q_home), float(depth_m))
 
 # Six typical clip points in W (3 on the duct at y > 0, 3 on the artery at y < 0), metres.
 TYPICAL_POINTS_W = np.array([
@@ -40,9 +65,10 @@ def clip_pose_through_trocar(p_WT: np.ndarray, jaw_normal_W: np.ndarray, X_WR: R
     return RigidTransform(RotationMatrix(np.column_stack((x, y, z))), p)
 
 
-def typical_targets(X_WR: RigidTransform = SIM_X_WR):
+def typical_targets(X_WR: RigidTransform | None = None):
     """[(name, X_WT)] for the six typical points, each with the jaw normal along W x (vessel along x,
-    the phantom's course) and along W y."""
+    the phantom's course) and along W y. X_WR defaults to bench_trocar()."""
+    X_WR = bench_trocar() if X_WR is None else X_WR
     out = []
     for i, p in enumerate(TYPICAL_POINTS_W):
         for axis_name, axis in (("x", (1.0, 0.0, 0.0)), ("y", (0.0, 1.0, 0.0))):
@@ -51,8 +77,9 @@ def typical_targets(X_WR: RigidTransform = SIM_X_WR):
     return out
 
 
-def reachability_report(planner=None, q_start=None, X_WR: RigidTransform = SIM_X_WR) -> list[dict]:
+def reachability_report(planner=None, q_start=None, X_WR: RigidTransform | None = None) -> list[dict]:
     """Plans each typical target from q_start (default Q_HOME); returns [{name, ok, reason, plan_ms}]."""
+    X_WR = bench_trocar() if X_WR is None else X_WR
     from lapclip.models.robot import MakePandaPlant, Q_HOME
     from lapclip.systems.rcm.planner import ClipPlanner
 
@@ -81,8 +108,9 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
     from lapclip.systems.rcm.controller import ControllerMemory, RcmTracker
     from lapclip.systems.rcm.planner import ClipPlanner
 
+    X_WR = bench_trocar()
     plant, _, _ = MakePandaPlant()
-    planner = ClipPlanner(plant, SIM_X_WR)
+    planner = ClipPlanner(plant, X_WR)
     plan_ms, plan_cpu_ms, plans = [], [], []
     for _, X in typical_targets():
         for _ in range(repeats):
@@ -106,7 +134,7 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
     # Controller: step through the first plan with an ideal position follower, timing each step and
     # recording each QP's inputs.
     cplant, _, _ = MakePandaPlant()
-    tracker = RcmTracker(cplant, SIM_X_WR.translation())
+    tracker = RcmTracker(cplant, X_WR.translation())
     plan = plans[0]
     m = ControllerMemory()
     x = np.concatenate((Q_HOME, np.zeros(7)))

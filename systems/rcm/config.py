@@ -68,7 +68,7 @@ class PlannerConfig:
     tip_speed_near_tissue: float = 0.01
     near_tissue_m: float = 0.03
     # Angular speed limit (rad/s) of the ptsd rotations (pan, tilt, spin), largest of the three.
-    tip_angular_speed_max: float = 0.5
+    tip_angular_speed_max: float = 0.25
     # toppra grid points per phase.
     toppra_gridpoints: int = 40
     # Sample period (s) of the stored plan (the controller interpolates between samples).

@@ -204,10 +204,24 @@ class ClipPlanner:
             return failed_plan(f"target shaft direction {math.degrees(mis):.1f} deg off the line through "
                                f"the trocar (max {math.degrees(c.max_target_misalignment_rad):.1f} deg)",
                                X_WT_target, vessel, index)
+        # The jaws are symmetric: the pose turned by pi about T_z places the same clip. Try the spin
+        # needing less rotation first, and the other when the first is infeasible (e.g. joint 7's limits).
+        spins = [ptsd_t[2]]
         if jaw_symmetric:
             alt = wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])
-            if abs(alt - ptsd0[2]) < abs(ptsd_t[2] - ptsd0[2]):
-                ptsd_t[2] = alt
+            spins = sorted([ptsd_t[2], alt], key=lambda a: abs(a - ptsd0[2]))
+        first_failure = None
+        for spin in spins:
+            ptsd_s = ptsd_t.copy()
+            ptsd_s[2] = spin
+            plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target)
+            if plan.ok:
+                return plan
+            first_failure = first_failure or plan
+        return first_failure
+
+    def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target) -> Plan:
+        c = self.config
         ptsd_w = ptsd_t.copy()
         ptsd_w[3] -= c.standoff_m
         for name, x in (("target", ptsd_t), ("waypoint", ptsd_w)):
