@@ -25,9 +25,11 @@ JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 
 # A comfortable start pose for the Sim bench: the shaft passes through the trocar (scenario Sim, p_WR
 # = (0.64, 0, 0.24), R_WR = RollPitchYaw(180, 12.7, 0) deg: z tilted 12.7 deg towards -x) with the tip
-# 5 cm inside, every joint at least 1.35 rad from its limits. Found with Drake's InverseKinematics
-# (see tests/test_robot_model.py, which checks it).
-Q_HOME = np.array([-0.28687, 0.31283, 0.10766, -1.63868, 1.54766, 1.87319, 1.40293])
+# 5 cm inside and the jaw normal (T y) along the vessels' general course (+x of W, made perpendicular
+# to the shaft), every joint at least 1.15 rad from its limits. From here the clip spins of typical
+# phantoms are small; all 36 targets of phantom seeds 0-5 plan successfully. Found with Drake's
+# InverseKinematics; tests/test_robot_model.py checks it.
+Q_HOME = np.array([-0.50565, 0.61187, 0.36214, -1.27421, 1.31734, 1.43095, 1.51158])
 
 
 @dataclass(frozen=True)

@@ -112,8 +112,10 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.nd
     v, u = np.nonzero(valid)
     z = depth[v, u]
     pts = np.empty((len(z), 3), np.float32)
-    pts[:, 0] = (u - cx) / fx * z
-    pts[:, 1] = (v - cy) / fy * z
+    # Drake's renderer casts pixel (u, v) through its centre at (u + 0.5, v + 0.5) in image coordinates
+    # (CameraInfo's principal point is in those coordinates): back-project through the same point.
+    pts[:, 0] = (u + 0.5 - cx) / fx * z
+    pts[:, 1] = (v + 0.5 - cy) / fy * z
     pts[:, 2] = z
     return pts, valid
 
