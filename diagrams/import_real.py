@@ -49,25 +49,25 @@ REFERENCE_CROP_SIZE = 0.6
 SEGMENTS = ((TARGET_DUCT, "_target1"), (TARGET_ARTERY, "_target2"))
 
 
-class ImportError_(ValueError):
+class RealImportError(ValueError):
     """A bad input file or folder (the message names it)."""
 
 
 def read_points(path: Path) -> np.ndarray:
-    """(N, 3) float64 points of a PLY/PCD file, in the file's units; ImportError_ naming the file."""
+    """(N, 3) float64 points of a PLY/PCD file, in the file's units; RealImportError naming the file."""
     import open3d as o3d
     if not path.is_file():
-        raise ImportError_(f"{path}: no such file")
+        raise RealImportError(f"{path}: no such file")
     try:
         pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     except RuntimeError as e:
-        raise ImportError_(f"{path}: cannot read ({e})") from None
+        raise RealImportError(f"{path}: cannot read ({e})") from None
     pts = np.asarray(pcd.points, np.float64)
     if len(pts) == 0:
-        raise ImportError_(f"{path}: cloud is empty or not a PLY/PCD point cloud")
+        raise RealImportError(f"{path}: cloud is empty or not a PLY/PCD point cloud")
     bad = ~np.all(np.isfinite(pts), axis=1)
     if bad.any():
-        raise ImportError_(f"{path}: {int(bad.sum())} of {len(pts)} points are NaN or inf")
+        raise RealImportError(f"{path}: {int(bad.sum())} of {len(pts)} points are NaN or inf")
     return pts
 
 
@@ -78,7 +78,7 @@ def unit_scale(points: np.ndarray, units: str, path: Path) -> float:
     if units == "mm":
         return 1e-3
     if units != "auto":
-        raise ImportError_(f"--units must be auto, m or mm, got {units!r}")
+        raise RealImportError(f"--units must be auto, m or mm, got {units!r}")
     r = float(np.median(np.linalg.norm(points, axis=1)))
     return 1e-3 if r > 10.0 else 1.0
 
@@ -110,11 +110,11 @@ def label_recording(cloud_path: Path, labels_dir: Path, units: str, tolerance: f
         seg = read_points(seg_path) * scale
         idx, frac = match_segment(pts, seg, tolerance)
         if len(idx) == 0:
-            raise ImportError_(f"{seg_path}: none of its {len(seg)} points lies within "
+            raise RealImportError(f"{seg_path}: none of its {len(seg)} points lies within "
                                f"{tolerance * 1e3:.2f} mm of a point of {cloud_path.name} "
                                "(wrong cloud, units or frame?)")
         if frac < min_match:
-            raise ImportError_(f"{seg_path}: only {frac:.0%} of its points match {cloud_path.name} "
+            raise RealImportError(f"{seg_path}: only {frac:.0%} of its points match {cloud_path.name} "
                                f"within {tolerance * 1e3:.2f} mm")
         labels[idx] = label
         info[f"target{label}"] = {"file": seg_path.name, "segment_points": len(seg),
@@ -128,11 +128,11 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
     clouds, labels, out = Path(clouds), Path(labels), Path(out)
     for d, what in ((clouds, "--clouds"), (labels, "--labels")):
         if not d.is_dir():
-            raise ImportError_(f"{d}: {what} folder does not exist")
+            raise RealImportError(f"{d}: {what} folder does not exist")
     files = sorted(p for p in clouds.iterdir()
                    if p.suffix.lower() in CLOUD_SUFFIXES and "_target" not in p.stem)
     if not files:
-        raise ImportError_(f"{clouds}: no .ply or .pcd clouds")
+        raise RealImportError(f"{clouds}: no .ply or .pcd clouds")
     if config is None:
         c = np.asarray(REFERENCE_CROP_CENTRE)
         config = PreprocessConfig(crop_frame="C", crop_min=list(c - REFERENCE_CROP_SIZE / 2),
@@ -144,7 +144,7 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
         pts, lab, info = label_recording(path, labels, units, tolerance)
         p, l = preprocess(pts, lab, X_WC, config)
         if len(p) == 0:
-            raise ImportError_(f"{path}: no points left after preprocessing (crop box misses the cloud?)")
+            raise RealImportError(f"{path}: no points left after preprocessing (crop box misses the cloud?)")
         info["points"] = len(p)
         info["sample"] = sample_name(i)
         samples.append(make_sample(p, l, X_WC, [np.nan] * 6, "real", seed=-1))
@@ -152,7 +152,7 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ImportError_(f"{out}: cannot create output folder ({e.strerror or e})") from None
+        raise RealImportError(f"{out}: cannot create output folder ({e.strerror or e})") from None
     written = []
     try:
         for i, s in enumerate(samples):
@@ -160,7 +160,7 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
     except (OSError, ValueError) as e:
         for p in written:  # nothing half-written
             p.unlink(missing_ok=True)
-        raise ImportError_(str(e)) from None
+        raise RealImportError(str(e)) from None
     counts = sum(class_counts(s["labels"]) for s in samples)
     total = int(counts.sum())
     manifest = {"format": "lapclip-samples/1", "generator_version": GENERATOR_VERSION, "kind": "real",
@@ -203,7 +203,7 @@ def run_import_real(args: argparse.Namespace) -> int:
             try:
                 X_WC = RigidTransform(np.loadtxt(args.X_WC).reshape(4, 4))
             except (OSError, ValueError) as e:
-                raise ImportError_(f"{args.X_WC}: not a 4x4 pose matrix ({e})") from None
+                raise RealImportError(f"{args.X_WC}: not a 4x4 pose matrix ({e})") from None
         m = import_real(args.clouds, args.labels, args.out, args.units, args.tolerance, config, X_WC)
     except (ValueError, OSError) as e:
         print(f"lapclip import-real: error: {e}", file=sys.stderr)

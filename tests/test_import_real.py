@@ -6,7 +6,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from lapclip.diagrams.import_real import (ImportError_, add_import_real_arguments, import_real,
+from lapclip.diagrams.import_real import (RealImportError, add_import_real_arguments, import_real,
                                           match_segment, run_import_real)
 from lapclip.systems.pointcloud.samples import Dataset
 
@@ -75,7 +75,7 @@ def test_metres_and_tolerance(dirs):
     pts, duct, _ = _recording()
     _write(clouds / "a.pcd", pts)
     _write(labels / "a_target1.ply", pts[duct] + 0.002)             # 2 mm off: outside 0.5 mm
-    with pytest.raises(ImportError_, match="a_target1.ply"):
+    with pytest.raises(RealImportError, match="a_target1.ply"):
         import_real(clouds, labels, out)
     assert not out.exists() or not list(out.glob("sample_*"))
     m = import_real(clouds, labels, out, tolerance=0.004)

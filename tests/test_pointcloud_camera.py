@@ -29,14 +29,14 @@ def test_depth_to_points_plane():
     assert pts.shape == (40 * 30 - 3, 3) and valid.sum() == len(pts)
     assert not valid[0, 0] and not valid[1, 1] and not valid[2, 2]
     assert np.allclose(pts[:, 2], 0.5)
-    # pixel (u=39, v=29) -> x = (39 - 19.5) / 50 * 0.5
-    assert np.isclose(pts[-1, 0], 19.5 / 50 * 0.5) and np.isclose(pts[-1, 1], 14.5 / 50 * 0.5)
+    # pixel (u=39, v=29) has its centre at (39.5, 29.5) (Drake) -> x = (39.5 - 19.5) / 50 * 0.5
+    assert np.isclose(pts[-1, 0], 20.0 / 50 * 0.5) and np.isclose(pts[-1, 1], 15.0 / 50 * 0.5)
 
 
 def test_render_intrinsics_scaled():
     w, h, fx, fy, cx, cy = render_intrinsics(CameraConfig(render_scale=0.25))
     assert (w, h) == (480, 300) and fx == pytest.approx(687.5)
-    assert cx == pytest.approx(239.5) and cy == pytest.approx(149.5)
+    assert cx == pytest.approx(959.5 / 4) and cy == pytest.approx(599.5 / 4)
     with pytest.raises(ValueError, match="render_scale"):
         render_intrinsics(CameraConfig(render_scale=0.0))
 
@@ -128,6 +128,30 @@ def test_rendered_targets_lie_on_the_vessel(rendered):
         assert np.all(np.abs(s - s_c) <= 0.03 + 1e-9)
         assert np.all(d <= radii[v] + 0.0015 + 1e-9)
         assert np.ptp(s) > 0.04  # the visible region spans most of the 60 mm
+
+
+def test_back_projection_matches_the_renderer():
+    """A rendered tilted plane z = 0.5 + 0.5 x back-projects onto itself (pixel-centre convention)."""
+    from pydrake.geometry import Box, GeometryInstance, PerceptionProperties, RenderLabel
+    from pydrake.math import RotationMatrix
+    cam = CameraConfig(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5, depth_min=0.1,
+                       depth_max=3.0)
+    renderer = CloudRenderer(cam)
+
+    def add(sg):
+        src = sg.RegisterSource("plane")
+        R = RotationMatrix.MakeYRotation(-np.arctan(0.5))
+        gi = GeometryInstance(RigidTransform(R, [0, 0, 0.5]), Box(2, 2, 1e-4), "plane")
+        props = PerceptionProperties()
+        props.AddProperty("label", "id", RenderLabel(1000))
+        gi.set_perception_properties(props)
+        sg.RegisterAnchoredGeometry(src, gi)
+
+    renderer.set_scene(add)
+    depth, _ = renderer.render(RigidTransform())
+    pts, _ = depth_to_points(depth, renderer.K)
+    residual = pts[:, 2] - (0.5 + 0.5 * pts[:, 0])
+    assert np.abs(residual - np.median(residual)).max() < 1e-5
 
 
 def test_render_before_scene_is_an_error():

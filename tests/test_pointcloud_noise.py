@@ -14,7 +14,7 @@ QUIET = NoiseConfig(specular_spots_mean=0.0, outlier_fraction=0.0)
 
 def _plane(slope_x=0.0):
     """Depth of the plane z = 0.4 + slope_x * x seen by K, (200, 320) float32."""
-    u = (np.arange(320) - 159.5) / 460.0
+    u = (np.arange(320) + 0.5 - 159.5) / 460.0  # pixel centres at +0.5
     z = 0.4 / (1.0 - slope_x * u)  # positive for slope_x * u < 1
     return np.tile(z, (200, 1)).astype(np.float32)
 
@@ -31,8 +31,8 @@ def test_precision_is_about_a_tenth_of_a_millimetre():
 
 def _plane_cos(slope_x):
     """Exact |cos| between the plane's normal (-slope_x, 0, 1) and each pixel's ray, (200, 320)."""
-    u = (np.arange(320) - 159.5) / 460.0
-    v = (np.arange(200) - 99.5) / 460.0
+    u = (np.arange(320) + 0.5 - 159.5) / 460.0  # pixel centres at +0.5
+    v = (np.arange(200) + 0.5 - 99.5) / 460.0
     uu, vv = np.meshgrid(u, v)
     return np.abs(1.0 - slope_x * uu) / (np.hypot(1.0, slope_x) * np.sqrt(uu**2 + vv**2 + 1.0))
 

@@ -53,7 +53,8 @@ VESSEL_OTHER_LABEL = {"cystic_duct": DUCT_OTHER, "cystic_artery": ARTERY_OTHER}
 def render_intrinsics(camera: CameraConfig, render_scale: float | None = None) -> list[float]:
     """Intrinsics ``[width, height, fx, fy, cx, cy]`` of the image actually rendered.
 
-    Pixel centres are kept consistent when scaling: ``c' = (c + 0.5) s - 0.5``.
+    Drake's image coordinates put pixel (u, v)'s centre at (u + 0.5, v + 0.5) (checked by rendering a
+    tilted plane), so scaling the resolution by s scales the principal point as ``c' = c s``.
     """
     s = camera.render_scale if render_scale is None else render_scale
     if not 0.0 < s <= 4.0:
@@ -61,8 +62,7 @@ def render_intrinsics(camera: CameraConfig, render_scale: float | None = None) -
     w = max(1, int(round(camera.width * s)))
     h = max(1, int(round(camera.height * s)))
     sx, sy = w / camera.width, h / camera.height
-    return [float(w), float(h), camera.fx * sx, camera.fy * sy,
-            (camera.cx + 0.5) * sx - 0.5, (camera.cy + 0.5) * sy - 0.5]
+    return [float(w), float(h), camera.fx * sx, camera.fy * sy, camera.cx * sx, camera.cy * sy]
 
 
 def intrinsics_matrix(intrinsics) -> np.ndarray:

@@ -29,8 +29,8 @@ def _rays(shape, K) -> np.ndarray:
     """(H, W, 3) viewing rays (x/z, y/z, 1) per pixel."""
     h, w = shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = (np.arange(w, dtype=np.float32) - cx) / fx
-    v = (np.arange(h, dtype=np.float32) - cy) / fy
+    u = (np.arange(w, dtype=np.float32) + 0.5 - cx) / fx  # pixel centres at +0.5 (Drake's convention)
+    v = (np.arange(h, dtype=np.float32) + 0.5 - cy) / fy
     rays = np.empty((h, w, 3), np.float32)
     rays[..., 0] = u[None, :]
     rays[..., 1] = v[:, None]
@@ -51,8 +51,8 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     h, w = depth.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = np.asarray(depth, np.float32)
-    u = ((np.arange(w, dtype=np.float32) - cx) / fx)[None, :]
-    v = ((np.arange(h, dtype=np.float32) - cy) / fy)[:, None]
+    u = ((np.arange(w, dtype=np.float32) + 0.5 - cx) / fx)[None, :]  # pixel centres at +0.5
+    v = ((np.arange(h, dtype=np.float32) + 0.5 - cy) / fy)[:, None]
     X, Y = u * z, v * z
     c = np.zeros((h, w), np.float32)
     # central differences along image columns (a) and rows (b), interior pixels only

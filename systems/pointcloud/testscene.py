@@ -26,7 +26,7 @@ from lapclip.systems.types import (
 
 
 @dataclass
-class TestVessel:
+class StandInVessel:
     """centreline (M, 3) m in P; radius m."""
 
     centreline: np.ndarray
@@ -34,7 +34,7 @@ class TestVessel:
 
 
 @dataclass
-class TestScene:
+class StandInScene:
     """What :func:`add_test_scene` registered: vessels and target centres in P (like a Phantom)."""
 
     vessels: dict = field(default_factory=dict)
@@ -50,10 +50,10 @@ def _register(scene_graph, source_id, shape, X_WG, cls: int, name: str):
     scene_graph.RegisterAnchoredGeometry(source_id, gi)
 
 
-def make_test_scene(seed: int = 0, radius: float | None = None) -> TestScene:
+def make_test_scene(seed: int = 0, radius: float | None = None) -> StandInScene:
     """Random vessel centrelines (in P) for the stand-in scene; radius U[1, 2] mm unless given."""
     rng = np.random.default_rng(seed)
-    scene = TestScene()
+    scene = StandInScene()
     for k, (name, y0) in enumerate((("cystic_duct", 0.012), ("cystic_artery", -0.015))):
         r = float(radius if radius is not None else rng.uniform(0.001, 0.002))
         x = np.linspace(0.0, 0.10, 41)
@@ -61,14 +61,14 @@ def make_test_scene(seed: int = 0, radius: float | None = None) -> TestScene:
         y = y0 + bend * np.sin(np.pi * x / 0.10) + rng.uniform(-0.003, 0.003)
         z = 0.045 - 0.15 * x + rng.uniform(-0.003, 0.003)
         line = np.column_stack([x + 0.005, y, z])
-        scene.vessels[name] = TestVessel(line, r)
+        scene.vessels[name] = StandInVessel(line, r)
         s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
         i = int(np.searchsorted(s, s[-1] / 2))
         scene.target_centres[name] = line[i].copy()
     return scene
 
 
-def add_test_scene(scene_graph, scene: TestScene, X_WP: RigidTransform, table: bool = True):
+def add_test_scene(scene_graph, scene: StandInScene, X_WP: RigidTransform, table: bool = True):
     """Register the stand-in scene's geometry as anchored geometry (labels offset + class)."""
     src = scene_graph.RegisterSource("lapclip_test_scene")
 
