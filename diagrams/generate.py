@@ -285,6 +285,13 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         raise ValueError(f"--count must be >= 0, got {count}")
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    if kind not in ("synthetic", "phantom"):
+        raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
+    if phantom_dir is not None:
+        if kind != "phantom":
+            raise ValueError("--phantom DIR is for --kind phantom only")
+        from lapclip.models.phantom.phantom import load_phantom
+        load_phantom(Path(phantom_dir))  # fail here, with the loader's one-line error, not in a worker
     i_shard, n_shard = shard
     out = Path(out)
     try:
