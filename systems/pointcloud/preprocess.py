@@ -7,30 +7,35 @@ majority label, ties to the lower id).
 Our order, for speed on millions of raw camera points (documented reordering):
 
 1. crop (vectorized numpy, in W or C; also drops NaN/inf points);
-2. *pre-voxel* grid of ``prevoxel_size`` (default 3 mm; 1.5 or 1 mm also nest exactly in the 3 mm
-   grid, at 1.6-2.4x the time) (both are
-   anchored at integer multiples of the voxel size in frame C). Each pre-voxel keeps its point count,
-   coordinate sum and per-class label counts, so nothing of the final result's statistics is lost;
-3. RANSAC table-plane removal, then statistical outlier removal, on the pre-voxel means (table first:
+2. a *pre-voxel* grid of ``prevoxel_size`` (default 3 mm, the final grid itself; 1.5 or 1 mm also nest
+   exactly in the 3 mm grid, at 1.6-2.4x the time). Grids are anchored at integer multiples of their
+   size in frame C. Each pre-voxel keeps its point count, coordinate sum and per-class label counts;
+3. RANSAC table-plane removal, then statistical outlier removal, on the pre-voxel means. Table first:
    the table is most of the cropped points and the k-NN search of the outlier removal is the costliest
-   step; RANSAC on a few thousand sampled points is unaffected by the 0.1 % outliers). The outlier removal
-   uses ``outlier_neighbors_prevoxel`` (12) neighbours there, as 50 neighbours of 3 mm voxels span
-   ~12 mm and strip the thin vessels, whereas 50 raw Zivid points span ~2 mm; the plane is the same
-   plane of the same surface;
+   step; RANSAC on ``plane_sample_points`` (1500) sampled points is unaffected by 0.1 % outliers. The
+   outlier removal uses ``outlier_neighbors_prevoxel`` (12) neighbours there, because 50 neighbours of
+   3 mm voxels span ~12 mm and strip the thin vessels, whereas 50 raw Zivid points span ~2 mm
+   (measured on a rendered scene: all vessel voxels kept, ~88 % of outlier voxels removed);
 4. the 3 mm grid reduces the surviving pre-voxels with their counts: each voxel's position is the exact
-   mean of its raw points and its label the exact majority of its raw points' labels.
+   mean of its raw points and its label the exact majority of its raw points' labels (ties to the
+   lower id).
 
 So steps 2-4 equal the reference's voxel grid of the points that survive the filters; only the
 filters' decisions are taken per pre-voxel rather than per raw point. ``prevoxel_size = 0`` runs the
-reference order on raw points.
+filters on raw points (reference semantics, ~10-40x slower).
 
 The table plane is *fitted* with a tight RANSAC band (``plane_fit_distance``, 2 mm: the camera is
-precise to 0.1 mm and the table is flat) and the points within ``plane_distance`` (the reference's
-10 mm) of it are *removed*. With the reference's single 10 mm band for both, RANSAC on our low, flat
-synthetic livers preferred planes tilted 2-7 deg that cut through table and liver 1-5 cm above the
-table (measured), stripping low vessels. The table plane is removed only if its normal is within ``plane_max_tilt_deg`` of W's +z and it holds
-at least ``plane_min_fraction`` of the points, so a scene without a visible table keeps its largest
-flat organ. RANSAC is made deterministic by seeding open3d's RNG (``open3d.utility.random.seed``).
+precise to 0.1 mm and the table is flat), refined by least squares, and the points within
+``plane_distance`` (the reference's 10 mm) of it are *removed*. With the reference's single 10 mm band
+for both, RANSAC on our low, flat synthetic livers preferred planes tilted 2-7 deg that cut through
+table and liver 1-5 cm above the table (measured), stripping low vessels. The plane is removed only if
+its normal is within ``plane_max_tilt_deg`` of W's +z, its height in W lies in
+[``plane_height_min``, ``plane_height_max``] and it holds at least ``plane_min_fraction`` of the
+points, so a scene without a visible table keeps its largest flat organ. RANSAC is deterministic: the
+sample and open3d's RNG (``open3d.utility.random.seed``) are seeded by ``seed``.
+
+Cost (2-core machine, one thread, CPU time): ~40 ms for a 480x300 synthetic capture (137k raw points)
+or a 960x600 bench capture (540k), ~130 ms for a full 1920x1200 capture (2.2M).
 """
 
 from __future__ import annotations

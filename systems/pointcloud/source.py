@@ -53,6 +53,12 @@ def cloud_from_points(points_C: np.ndarray, X_WC: RigidTransform, config: Prepro
     return Cloud(points=p, X_WC=X_WC, time=time, labels=lab, capture_id=capture_id, reason="")
 
 
+def request_increased(last: int, request: int) -> bool:
+    """Whether a capture-request counter asks for a capture: it rose above the last value seen
+    (``last`` = -1 before the first poll, when any positive counter asks for one)."""
+    return request > last if last >= 0 else request > 0
+
+
 def _cloud_status(cloud: Cloud, n_raw: int | None = None) -> str:
     if cloud.capture_id < 0:
         return "waiting for a capture request"
@@ -145,7 +151,7 @@ class PointCloudSource(LeafSystem):
         last = context.get_abstract_state(int(self._last_request_state)).get_value()
         if req != last:
             state.get_mutable_abstract_state(int(self._last_request_state)).set_value(req)
-        if last >= 0 and req > last or last < 0 and req > 0:
+        if request_increased(last, req):
             self._capture(context, state)
 
     def _on_period(self, context, state):
@@ -271,7 +277,7 @@ class FileCloudSource(LeafSystem):
         last = context.get_abstract_state(int(self._last_request_state)).get_value()
         if req != last:
             state.get_mutable_abstract_state(int(self._last_request_state)).set_value(req)
-        if last >= 0 and req > last or last < 0 and req > 0:
+        if request_increased(last, req):
             self._capture(context, state)
 
     def _on_forced(self, context, state):
