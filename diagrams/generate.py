@@ -15,9 +15,12 @@ Kinds:
 * ``synthetic``: a new procedural phantom (kind "synthetic", vessel diameters U[2, 4] mm) per sample;
   camera incline U[30, 70] deg, distance U[0.30, 0.40] m and azimuth U[-180, 180] deg about the
   midpoint of the two target centres, look-at jitter U[-5, 5] mm per axis. Rendered at a quarter of the
-  Zivid resolution (480 x 300, intrinsics scaled): at 0.3-0.4 m a pixel covers 0.4-0.6 mm, so each 3 mm
-  voxel still gathers ~25-50 pixels and the voxelized cloud is the same as at full resolution
-  (measured: same voxel count within 1 %), at a sixteenth of the cost.
+  Zivid resolution (480 x 300, intrinsics scaled): at 0.3-0.4 m a pixel then covers 0.4-0.6 mm of
+  surface, the same sampling as the real bench camera's full resolution at 1.36 m (0.5 mm), and each
+  3 mm voxel still gathers tens of pixels. It is not identical to rendering the full 1920 x 1200 at
+  0.35 m (0.13 mm pixels): measured on 3 views, the cleaned clouds have ~15 % fewer voxels (silhouettes,
+  thin vessels: duct voxels 224 vs 299) and far fewer surviving flying pixels (0.1 % vs 7 %), at a
+  sixteenth of the rendering cost.
 * ``phantom``: 12 distinct procedural phantoms of kind "phantom" (5 mm vessels, RCM ring, grasper,
   0-5 placed clips; phantom seed ``S * 1000 + i % 12``) or the user phantom of ``--phantom DIR``, with
   a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera

@@ -84,6 +84,12 @@ class PreprocessConfig:
     # patch that 50 raw Zivid points cover; measured: all vessel voxels kept, ~88 % of outlier voxels
     # removed (50 raw-point neighbours: 100 %).
     outlier_neighbors_prevoxel: int = 12
+    # With pre-voxels: also drop flying-pixel pre-voxels, which hold at most isolated_max_points raw
+    # points and have no occupied neighbour (of 26) or (isolated_ratio > 0) fewer than isolated_ratio
+    # times the points of their fullest neighbour (isolated_max_points 0 disables). The ratio test
+    # removes more flying pixels at 1920x1200 but also thin-vessel voxels at 480x300: off by default.
+    isolated_max_points: int = 2
+    isolated_ratio: float = 0.0
     # RANSAC plane (table) removal: removal distance (m), points per hypothesis, iterations (reference
     # values: 0.01 m, 10, 1000); remove_plane False skips it.
     remove_plane: bool = True

@@ -4,10 +4,11 @@ Structured-light cameras such as the Zivid One+ M are very precise (< 0.1 mm) bu
 characteristic places. :func:`apply_depth_noise` reproduces, in this order, on a depth image (H, W)
 float32 m (NaN = no return):
 
-1. *Grazing angles*: pixels whose surface normal (estimated from the depth image by central
-   differences of the back-projected points) makes more than ``grazing_angle_deg`` with the viewing
-   ray are dropped. Depth discontinuities give near-perpendicular normal estimates, so the 1-pixel
-   rims of occluding edges drop too, as in real captures.
+1. *Grazing angles*: pixels whose surface normal (estimated from the depth image as the cross product
+   of one-sided differences of the back-projected points, taking per axis the shorter of the forward
+   and backward difference, so a pixel beside a depth discontinuity takes its normal from its own
+   surface and the result does not depend on the image resolution) makes more than
+   ``grazing_angle_deg`` with the viewing ray are dropped.
 2. *Specular spots*: Poisson(``specular_spots_mean``) blobs are dropped, centred on pixels whose
    surface faces the camera (normal within ``specular_angle_deg`` of the ray, where a highlight is
    seen), with a radius U[``specular_radius_min``, ``specular_radius_max``] m on the surface.
@@ -55,13 +56,25 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     v = ((np.arange(h, dtype=np.float32) + 0.5 - cy) / fy)[:, None]
     X, Y = u * z, v * z
     c = np.zeros((h, w), np.float32)
-    # central differences along image columns (a) and rows (b), interior pixels only
-    ax = X[1:-1, 2:] - X[1:-1, :-2]
-    ay = Y[1:-1, 2:] - Y[1:-1, :-2]
-    az = z[1:-1, 2:] - z[1:-1, :-2]
-    bx = X[2:, 1:-1] - X[:-2, 1:-1]
-    by = Y[2:, 1:-1] - Y[:-2, 1:-1]
-    bz = z[2:, 1:-1] - z[:-2, 1:-1]
+    P = (X, Y, z)
+
+    def one_sided(axis):
+        """Per interior pixel, the forward or backward difference along ``axis``, whichever is shorter
+        (so a pixel next to a depth discontinuity takes its tangent from its own surface)."""
+        if axis == 1:
+            fwd = [q[1:-1, 2:] - q[1:-1, 1:-1] for q in P]
+            bwd = [q[1:-1, 1:-1] - q[1:-1, :-2] for q in P]
+        else:
+            fwd = [q[2:, 1:-1] - q[1:-1, 1:-1] for q in P]
+            bwd = [q[1:-1, 1:-1] - q[:-2, 1:-1] for q in P]
+        with np.errstate(invalid="ignore"):
+            f2 = fwd[0] ** 2 + fwd[1] ** 2 + fwd[2] ** 2
+            b2 = bwd[0] ** 2 + bwd[1] ** 2 + bwd[2] ** 2
+            use_f = (f2 < b2) | ~np.isfinite(b2)
+        return [np.where(use_f, f, bk) for f, bk in zip(fwd, bwd)]
+
+    ax, ay, az = one_sided(1)
+    bx, by, bz = one_sided(0)
     nx = ay * bz - az * by
     ny = az * bx - ax * bz
     nz = ax * by - ay * bx

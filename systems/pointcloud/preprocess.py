@@ -10,7 +10,10 @@ Our order, for speed on millions of raw camera points (documented reordering):
 2. a *pre-voxel* grid of ``prevoxel_size`` (default 3 mm, the final grid itself; 1.5 or 1 mm also nest
    exactly in the 3 mm grid, at 1.6-2.4x the time). Grids are anchored at integer multiples of their
    size in frame C. Each pre-voxel keeps its point count, coordinate sum and per-class label counts;
-3. RANSAC table-plane removal, then statistical outlier removal, on the pre-voxel means. Table first:
+3. RANSAC table-plane removal, removal of flying-pixel pre-voxels (at most ``isolated_max_points`` raw
+   points and no occupied neighbour among 26, or fewer than ``isolated_ratio`` times the points of the
+   fullest neighbour; see :func:`sparse_voxel_mask`), then statistical outlier removal, on the
+   pre-voxel means. Table first:
    the table is most of the cropped points and the k-NN search of the outlier removal is the costliest
    step; RANSAC on ``plane_sample_points`` (1500) sampled points is unaffected by 0.1 % outliers. The
    outlier removal uses ``outlier_neighbors_prevoxel`` (12) neighbours there, because 50 neighbours of
@@ -150,6 +153,40 @@ def voxel_grid(points: np.ndarray, labels: np.ndarray | None, size: float):
     return means.astype(np.float32), (None if lc is None else np.argmax(lc, axis=1).astype(np.uint8))
 
 
+def sparse_voxel_mask(points: np.ndarray, weights: np.ndarray, size: float, max_points: int,
+                      ratio: float) -> np.ndarray:
+    """(N,) bool: False for flying-pixel voxels among pre-voxel means (one point per voxel of ``size``).
+
+    A voxel holding at most ``max_points`` raw points (``weights``) is dropped when none of its 26
+    neighbours is occupied, or (``ratio`` > 0) when it holds fewer than ``ratio`` times the raw points
+    of its fullest neighbour. Flying pixels are single points: far from surfaces they are mostly
+    isolated voxels. Measured with 0.1 % outliers (synthetic views, 3 samples): the isolation test and
+    the statistical removal leave ~0.1 % outlier voxels at 480x300, ~1 % at 960x600, but ~7 % at
+    1920x1200, where the outliers are so many that a third of them have an outlier neighbour.
+    """
+    keep = np.ones(len(points), bool)
+    if max_points <= 0 or len(points) == 0:
+        return keep
+    w = np.asarray(weights)
+    cols = [np.floor(points[:, k] / size).astype(np.int64) for k in range(3)]
+    cols = [c - c.min() + 1 for c in cols]                 # one empty layer on each side
+    dims = [int(c.max()) + 2 for c in cols]
+    key = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
+    order = np.argsort(key, kind="stable")
+    skey, sw = key[order], w[order]
+    max_nb = np.zeros(len(points), w.dtype)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if dx == dy == dz == 0:
+                    continue
+                k2 = key + (dx * dims[1] + dy) * dims[2] + dz
+                i = np.minimum(np.searchsorted(skey, k2), len(skey) - 1)
+                np.maximum(max_nb, np.where(skey[i] == k2, sw[i], 0), out=max_nb)
+    sparse = (w <= max_points) & ((max_nb == 0) | (w < ratio * max_nb))
+    return ~sparse
+
+
 def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
     """(N,) bool inliers of open3d's statistical outlier removal (mean distance to ``neighbors``)."""
     if neighbors <= 0 or len(points) <= neighbors:
@@ -266,6 +303,8 @@ def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTrans
         lc = None if lab is None else np.eye(NUM_CLASSES, dtype=np.int64)[lab]
     # table removal before outlier removal, so that the k-NN search skips the table's many points
     m, _ = table_plane_mask(pts, X_WC, config)
+    if pre > 0:
+        m &= sparse_voxel_mask(pts, w, pre, config.isolated_max_points, config.isolated_ratio)
     k = config.outlier_neighbors_prevoxel if pre > 0 else config.outlier_neighbors
     m[np.flatnonzero(m)[~statistical_outlier_mask(pts[m], k, config.outlier_std_ratio)]] = False
     pts, w = pts[m], w[m]
