@@ -304,7 +304,9 @@ def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTrans
     # table removal before outlier removal, so that the k-NN search skips the table's many points
     m, _ = table_plane_mask(pts, X_WC, config)
     if pre > 0:
-        m &= sparse_voxel_mask(pts, w, pre, config.isolated_max_points, config.isolated_ratio)
+        sel = np.flatnonzero(m)
+        m[sel[~sparse_voxel_mask(pts[sel], w[sel], pre, config.isolated_max_points,
+                                 config.isolated_ratio)]] = False
     k = config.outlier_neighbors_prevoxel if pre > 0 else config.outlier_neighbors
     m[np.flatnonzero(m)[~statistical_outlier_mask(pts[m], k, config.outlier_std_ratio)]] = False
     pts, w = pts[m], w[m]
