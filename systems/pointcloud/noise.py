@@ -26,19 +26,6 @@ import numpy as np
 from lapclip.systems.pointcloud.config import NoiseConfig
 
 
-def _rays(shape, K) -> np.ndarray:
-    """(H, W, 3) viewing rays (x/z, y/z, 1) per pixel."""
-    h, w = shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = (np.arange(w, dtype=np.float32) + 0.5 - cx) / fx  # pixel centres at +0.5 (Drake's convention)
-    v = (np.arange(h, dtype=np.float32) + 0.5 - cy) / fy
-    rays = np.empty((h, w, 3), np.float32)
-    rays[..., 0] = u[None, :]
-    rays[..., 1] = v[:, None]
-    rays[..., 2] = 1.0
-    return rays
-
-
 def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """|cos| of the angle between the estimated surface normal and the viewing ray, per pixel.
 
@@ -117,8 +104,10 @@ def apply_depth_noise(depth: np.ndarray, K: np.ndarray, config: NoiseConfig,
     # 3. range noise along the ray: z' = z (1 + delta / range), range = z |ray|
     idx = np.flatnonzero(keep.ravel())
     flat = out.reshape(-1)
-    rays = _rays(out.shape, K).reshape(-1, 3)
-    ray_norm = np.linalg.norm(rays[idx], axis=1)
+    vv, uu = np.divmod(idx, w)
+    ru = (uu.astype(np.float32) + 0.5 - K[0, 2]) / K[0, 0]
+    rv = (vv.astype(np.float32) + 0.5 - K[1, 2]) / K[1, 1]
+    ray_norm = np.sqrt(ru * ru + rv * rv + 1.0).astype(np.float32)
     z = flat[idx]
     delta = rng.normal(0.0, config.depth_sigma, len(idx)).astype(np.float32)
     # 4. outliers
