@@ -287,8 +287,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
             ctrl = ctrl_port.Eval(ctrl_context)
             if ctrl.get("plan_id"):
                 key = ctrl["plan_id"]
-                rcm_max[key] = max(rcm_max.get(key, 0.0), float(ctrl.get("rcm_error_m", 0.0) or 0.0),
-                                   float(ctrl.get("max_rcm_error_m", 0.0) or 0.0))
+                measured = [float(ctrl.get(k)) for k in ("max_rcm_error_m", "rcm_error_measured_m")
+                            if ctrl.get(k) is not None and np.isfinite(ctrl.get(k))]
+                if measured:
+                    rcm_max[key] = max([rcm_max.get(key, 0.0)] + measured)
             events = built.gate.GetOutputPort("events").Eval(gate_context)
             for event in events[seen_events:]:
                 if event["type"] == "close":
@@ -319,6 +321,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         status = f"fault: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     finally:
         if built.logger is not None:
+            try:  # A last publish so the log holds the final events and statuses.
+                built.diagram.ForcedPublish(root)
+            except Exception:
+                pass
             built.logger.close()
     report = _make_report(built, gate_context, evaluations, rcm_max, scenario, status,
                           sim_s=root.get_time(), wall_s=time.perf_counter() - wall_start)
@@ -378,7 +384,10 @@ def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *,
     clips = []
     for record in built.gate.records(gate_context):
         ev = evaluations.get((record.vessel, record.index))
-        rcm = rcm_max.get(record.plan_id) if record.plan_id else None
+        # Over every motion of this clip: its approach/insert plan and its retraction.
+        tag = f"-{record.vessel}-{record.index}-"
+        rcm_values = [v for pid, v in rcm_max.items() if tag in pid]
+        rcm = max(rcm_values) if rcm_values else None
         clips.append({
             "vessel": record.vessel, "index": int(record.index),
             "success": bool(ev and ev["success"]),

@@ -27,6 +27,10 @@ _bench: &bench
     # Half the Zivid's resolution: ~1 mm pixel footprint at 1.3 m, well below the 3 mm voxel grid,
     # and a quarter of the rendering and noise cost.
     render_scale: 0.5
+  planner:
+    # Retract to 12 cm inside the trocar (6-8 cm back from the targets): clear of the tissue, and a
+    # path the wrist can follow without leaving the arm's current configuration branch.
+    retract_depth_m: 0.12
 
 # Everything at its default value.
 Defaults: {}

@@ -196,3 +196,21 @@ def test_operator_order_and_terminal_prompts():
     plan = make_plan("p1")
     assert op.review_plan(plan) == Decision("approve", plan_id="p1")
     assert "plan p1" in out.getvalue()
+
+
+class NoRetractPlanner(FakePlanner):
+    def plan_retract(self, q, scene_query=None, *, vessel, index):
+        plan = make_plan("retract-bad", vessel, index, ok=False, reason="joint path jumps 51 deg")
+        return plan
+
+
+def test_a_failed_retraction_holds_instead_of_moving_on():
+    h = Harness(ScriptedOperator(OperatorConfig()), NoRetractPlanner(), clips=[("cystic_duct", 0), ("cystic_duct", 1)])
+    h.set(localization(0))
+    h.step(3)
+    plan = h.out("plan")
+    h.set(ctrl={"done_plan_id": plan.plan_id})
+    h.step(3)
+    assert h.gate.is_done(h.ctx) and h.out("plan") is None
+    assert "retraction failed" in h.out("status")
+    assert h.out("capture_request") == 1  # no second clip was started

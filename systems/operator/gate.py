@@ -294,4 +294,9 @@ class OperatorGate(LeafSystem):
     def _plan_retract(self, s: GateState, t: float, q: np.ndarray):
         s.plan = self._planner.plan_retract(q, self._scene_query, vessel=s.clip[0], index=int(s.clip[1]))
         self._event(s, t, "plan_retract", plan_id=s.plan.plan_id, ok=bool(s.plan.ok), reason=s.plan.reason)
+        if not s.plan.ok:
+            # The tool is in the body and cannot back out on a verified path: hold and say why; never
+            # go on to the next clip with the jaws at the vessel.
+            self._finish(s, t, f"retraction failed, holding: {s.plan.reason}")
+            return
         s.mode = RETRACT_REVIEW
