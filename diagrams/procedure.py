@@ -302,6 +302,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
                     evaluations[(event["vessel"], event["index"])] = result
                     PlaceClip(parts.scene_graph, sg_context, parts.clip_source_id, X_WT,
                               f"clip_{event['vessel']}_{event['index']}")
+                    if meshcat is not None:
+                        from lapclip.systems.viz.meshcat_draw import draw_clip
+
+                        draw_clip(meshcat, f"clips/{event['vessel']}_{event['index']}", X_WT)
                     if not quiet:
                         print(f"[{root.get_time():7.2f} s] clip on {event['vessel']} {event['index']}: "
                               f"lateral {result['lateral_error_m'] * 1e3:.3f} mm, "
