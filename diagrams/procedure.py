@@ -98,6 +98,8 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     builder.Connect(station.GetOutputPort("camera.point_cloud"), source.GetInputPort("point_cloud"))
     builder.Connect(station.GetOutputPort("camera.X_WC"), source.GetInputPort("X_WC"))
     oracle = None
+    if scenario.segmenter.use_ground_truth and hardware:
+        raise ValueError("segmenter.use_ground_truth needs the simulated station (ground truth)")
     if scenario.segmenter.use_ground_truth:
         from .ground_truth import GeometricOracle
 
@@ -112,7 +114,9 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     controller_plant, _, _ = MakePandaPlant()
     p_WR = X_WR(scenario).translation()
     planner = ClipPlanner(controller_plant, X_WR(scenario), scenario.planner)
-    scene_query = _make_scene_query(parts, scenario)
+    # Clearance is checked against the phantom model in simulation; on hardware there is no model of
+    # the patient's tissue, so plans are verified without it (the operator reviews every motion).
+    scene_query = None if hardware else _make_scene_query(parts, scenario)
 
     def adjust(target, localization, shift_m):
         spline = localization.splines_W.get(target.vessel)

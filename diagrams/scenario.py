@@ -80,8 +80,12 @@ class HardwareConfig:
     # Channels of drake-franka-driver.
     status_channel: str = "PANDA_STATUS"
     command_channel: str = "PANDA_COMMAND"
-    # A status older than this is stale: the controller holds, s.
+    # A status older than this (wall clock) is stale: commands are held, s.
     status_timeout_s: float = 0.1
+    # Without a camera driver: a folder where the camera's tool exports captures (PLY/PCD, camera
+    # frame, metres); the newest file is the station's camera.point_cloud. The camera pose is
+    # scenario.camera's (a calibrated X_WC).
+    cloud_dir: str = ""
 
 
 @dataclass

@@ -149,7 +149,7 @@ def _filter_all_collisions(scene_graph) -> None:
 
 
 def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, phantom=None,
-                return_parts: bool = False):
+                return_parts: bool = False, lcm=None):
     """Builds the station Diagram (see the module docstring for its ports).
 
     Args:
@@ -157,11 +157,14 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
         meshcat: a pydrake Meshcat to draw the scene in (simulation), or None.
         hardware: False for the simulated bench; True for the real arm's LCM interface.
         phantom: an already built/loaded Phantom to use instead of the scenario's.
-        return_parts: also return StationParts (plant, scene graph, camera info, ...).
+        return_parts: also return StationParts (plant, scene graph, camera info, ...); None on hardware.
+        lcm: the DrakeLcm of the hardware variant (default: scenario.hardware.lcm_url).
     """
     if hardware:
-        raise NotImplementedError(
-            "the hardware station (LCM to drake-franka-driver) is not built yet; use the simulated station")
+        from .hardware import MakeHardwareStation
+
+        diagram = MakeHardwareStation(scenario, lcm=lcm)
+        return (diagram, None) if return_parts else diagram
     from lapclip.models.phantom.scene import AddPhantomGeometry
 
     builder = DiagramBuilder()

@@ -27,11 +27,6 @@ def test_port_names_are_the_contract(station):
     assert outputs == EXPECTED_OUTPUTS + SIM_ONLY_OUTPUTS
 
 
-def test_hardware_variant_is_not_built_yet_but_says_so():
-    with pytest.raises(NotImplementedError, match="hardware station"):
-        MakeStation(LoadScenario(scenario_name="Hardware"), hardware=True)
-
-
 def test_holds_position_within_1_mrad(station):
     scenario, diagram, _, simulator, context = station
     q = diagram.GetOutputPort("panda.position_measured").Eval(context)

@@ -1,0 +1,114 @@
+"""The hardware station on memq:// (in-process LCM, no network) against a fake drake-franka-driver."""
+
+import time
+
+import numpy as np
+import pytest
+from drake import lcmt_panda_command, lcmt_panda_status
+from pydrake.lcm import DrakeLcm
+from pydrake.systems.analysis import Simulator
+
+from lapclip.diagrams.hardware import CommandGuard
+from lapclip.diagrams.scenario import LoadScenario
+from lapclip.diagrams.station import MakeStation, StationPortNames
+from lapclip.models.robot import Q_HOME, PandaLimits
+
+CONTRACT = ["panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",
+            "panda.torque_external", "camera.point_cloud", "camera.X_WC"]
+
+
+class FakeDriver:
+    """Publishes PANDA_STATUS and records PANDA_COMMAND on the same DrakeLcm."""
+
+    def __init__(self, lcm, q):
+        self.lcm, self.q, self.commands = lcm, np.asarray(q, float), []
+        lcm.Subscribe("PANDA_COMMAND", lambda data: self.commands.append(lcmt_panda_command.decode(data)))
+
+    def publish_status(self):
+        msg = lcmt_panda_status()
+        msg.utime = int(time.time() * 1e6)
+        msg.num_joints = 7
+        msg.joint_position = list(self.q)
+        for name in ("joint_position_desired", "joint_velocity", "joint_velocity_desired",
+                     "joint_acceleration_desired", "joint_torque", "joint_torque_desired", "joint_torque_external"):
+            setattr(msg, name, [0.0] * 7)
+        msg.robot_mode = msg.kMove
+        msg.control_mode = 1
+        self.lcm.Publish("PANDA_STATUS", msg.encode())
+
+
+def make(tmp_path=None):
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}}")
+    lcm = DrakeLcm("memq://")
+    station = MakeStation(scenario, hardware=True, lcm=lcm)
+    return scenario, lcm, station
+
+
+def test_same_port_names_as_the_simulated_station():
+    _, _, station = make()
+    inputs, outputs = StationPortNames(station)
+    assert inputs == ["panda.position"]
+    assert outputs[:len(CONTRACT)] == CONTRACT
+
+
+def test_status_in_commands_out_with_wall_clock_stamps():
+    scenario, lcm, station = make()
+    driver = FakeDriver(lcm, Q_HOME)
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    q_cmd = Q_HOME + np.r_[0.01, np.zeros(6)]
+    station.GetInputPort("panda.position").FixValue(ctx, q_cmd)
+    driver.publish_status()
+    sim.AdvanceTo(0.05)
+    x = station.GetOutputPort("panda.state_estimated").Eval(ctx)
+    np.testing.assert_allclose(x[:7], Q_HOME)
+    lcm.HandleSubscriptions(0)
+    assert driver.commands, "commands were published"
+    first = next(c for c in driver.commands if c.num_joint_position == 7)
+    np.testing.assert_allclose(first.joint_position, Q_HOME, atol=1e-12)  # first command = measured
+    last = driver.commands[-1]
+    assert abs(last.utime - time.time() * 1e6) < 5e6  # wall clock, not simulation time (which is ~0)
+    assert last.control_mode_expected == 1
+    # The step towards the command is rate limited: 0.01 rad needs several 1 ms steps at <= v_max dt.
+    steps = np.diff([c.joint_position[0] for c in driver.commands if c.num_joint_position == 7])
+    assert np.all(steps <= PandaLimits().v_max[0] * 1e-3 + 1e-12)
+
+
+def test_stale_status_holds_the_last_command():
+    scenario, lcm, station = make()
+    driver = FakeDriver(lcm, Q_HOME)
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    station.GetInputPort("panda.position").FixValue(ctx, Q_HOME + 0.05)
+    driver.publish_status()
+    sim.AdvanceTo(0.01)
+    time.sleep(scenario.hardware.status_timeout_s + 0.05)  # no new status: stale
+    sim.AdvanceTo(0.02)
+    assert "stale" in station.GetOutputPort("panda.status").Eval(ctx)
+    lcm.HandleSubscriptions(0)
+    held = [c.joint_position[0] for c in driver.commands[-5:] if c.num_joint_position == 7]
+    assert len(set(held)) == 1
+
+
+def test_no_status_means_no_position_command():
+    _, lcm, station = make()
+    driver = FakeDriver(lcm, Q_HOME)
+    sim = Simulator(station)
+    station.GetInputPort("panda.position").FixValue(sim.get_mutable_context(), Q_HOME)
+    sim.AdvanceTo(0.01)
+    lcm.HandleSubscriptions(0)
+    assert all(c.num_joint_position == 0 for c in driver.commands)
+    assert "no PANDA_STATUS" in station.GetOutputPort("panda.status").Eval(sim.get_context())
+
+
+def test_guard_clamps_position_velocity_and_acceleration():
+    guard = CommandGuard(0.001)
+    lim = PandaLimits()
+    q0 = np.zeros(7)
+    q, step, why = guard.guard(q0, np.zeros(7), np.full(7, 10.0), q0, "")
+    assert "clamped" in why
+    assert np.all(np.abs(step) <= lim.a_max * 1e-6 + 1e-15)  # from rest: acceleration-limited
+    q, step, why = guard.guard(q0, np.zeros(7), np.full(7, np.nan), q0, "")
+    assert "non-finite" in why and np.array_equal(q, q0)
+    q, _, why = guard.guard(None, np.zeros(7), np.ones(7), np.full(7, 0.3), "")
+    np.testing.assert_array_equal(q, np.full(7, 0.3))
