@@ -308,3 +308,48 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
     assert worst["rcm"] <= 0.5e-3
     assert worst["margin"] > 0.0
+
+
+def test_plan_table_matches_plan_reference(plan):
+    """The controller's per-plan table (cursor-free bisect, precomputed segment twists) gives the same
+    reference as plan_reference at sample times, between them, before the start and past the end."""
+    from lapclip.systems.rcm.controller import PlanTable
+
+    table = PlanTable(plan)
+    rng = np.random.default_rng(0)
+    taus = np.concatenate((plan.t_s[:50], rng.uniform(0.0, plan.duration_s, 300),
+                           [-0.001, plan.t_s[-1] - 1e-9, plan.t_s[-1], plan.duration_s + 1.0]))
+    for tau in taus:
+        q_a, p_a, R_a, V_a, ph_a = plan_reference(plan, float(tau))
+        q_b, p_b, R_b, V_b, ph_b = table.at(float(tau))
+        np.testing.assert_allclose(q_b, q_a, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(p_b, p_a, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(R_b, R_a, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(V_b, V_a, rtol=0, atol=1e-9)
+        assert ph_b == ph_a
+
+
+def test_memory_deepcopy_is_independent(tracker, plan):
+    """Drake clones the memory twice per step: the clone shares the immutable plan and owns its arrays."""
+    import copy
+
+    m = _run(tracker, ControllerMemory(), plan, 20)
+    c = copy.deepcopy(m)
+    assert c is not m and c.plan is m.plan and c.status() == m.status()
+    assert c.q_cmd is not m.q_cmd and c.q_meas_last is not m.q_meas_last
+    c.q_cmd[0] += 1.0
+    c.mode = "fault"
+    assert m.q_cmd[0] != c.q_cmd[0] and m.mode == EXECUTING
+
+
+def test_leaf_system_position_mirrors_memory(plan):
+    """panda.position (a discrete-state mirror of q_cmd) equals the memory's q_cmd at every step."""
+    diagram, ctrl, arm = _diagram(plan, Q_HOME, MakePandaPlant()[0])
+    sim = Simulator(diagram)
+    ctx = ctrl.GetMyContextFromRoot(sim.get_mutable_context())
+    sim.Initialize()
+    for k in range(1, 40):
+        sim.AdvanceTo(k * 0.0125)
+        m = ctx.get_abstract_state(0).get_value()
+        np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), m.q_cmd)
+    assert m.mode == EXECUTING and np.max(np.abs(m.q_cmd - Q_HOME)) > 0.0

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,10 +70,13 @@ class ControllerMemory:
     max_rcm_error_m: float = float("nan")
 
     def __deepcopy__(self, memo):
-        # Drake clones abstract state often; share the (immutable) plan, copy the small fields.
-        new = copy.copy(self)
-        new.q_cmd = self.q_cmd.copy()
-        new.q_meas_last = self.q_meas_last.copy()
+        # Drake clones abstract state twice per 1 kHz step (into the update's scratch state and back):
+        # share the (immutable) plan and the str/float fields, copy the two arrays.
+        new = object.__new__(type(self))
+        d = new.__dict__
+        d.update(self.__dict__)
+        d["q_cmd"] = self.q_cmd.copy()
+        d["q_meas_last"] = self.q_meas_last.copy()
         return new
 
     def status(self) -> dict:
@@ -104,13 +109,77 @@ def plan_reference(plan: Plan, tau: float):
     return q_ref, p_ref, R_ref, V_ff, plan.phase[k]
 
 
+class PlanTable:
+    """Interpolation data of one (immutable) plan, computed once: per segment k the joint and tip
+    increments, the rotation vector w_k taking R_WT[k] to R_WT[k + 1] and the feed-forward twist
+    [w_k; dp_k] / h_k. :meth:`at` gives what :func:`plan_reference` gives (the controller's 1 kHz
+    path; tests/test_rcm_controller.py compares the two) without the per-call searchsorted, rotation
+    log and most array allocations."""
+
+    __slots__ = ("plan", "t", "K", "q", "dq", "p", "dp", "R", "w", "V_ff", "phase", "end")
+
+    def __init__(self, plan: Plan):
+        self.plan = plan
+        t_s = np.asarray(plan.t_s, float)
+        self.t = t_s.tolist()
+        self.K = K = len(self.t)
+        self.q = np.asarray(plan.q, float)
+        self.dq = self.q[1:] - self.q[:-1]
+        p = np.asarray(plan.p_WT, float)
+        self.p = p.tolist()
+        self.dp = (p[1:] - p[:-1]).tolist()
+        self.R = np.asarray(plan.R_WT, float)
+        self.w = [rotation_error(self.R[k], self.R[k + 1]).tolist() for k in range(K - 1)]
+        self.V_ff = []
+        for k in range(K - 1):
+            h = self.t[k + 1] - self.t[k]
+            if h > 0:
+                w, dp = self.w[k], self.dp[k]
+                self.V_ff.append([w[0] / h, w[1] / h, w[2] / h, dp[0] / h, dp[1] / h, dp[2] / h])
+            else:
+                self.V_ff.append([0.0] * 6)
+        self.phase = list(plan.phase)
+        self.end = (plan.q[-1], self.p[-1], plan.R_WT[-1], [0.0] * 6, plan.phase[-1])
+
+    def at(self, tau: float):
+        """(q_ref (7,) array, p_ref [3 floats], R_ref (3, 3), V_ff [6 floats] [w; v] in W, phase) at
+        plan time tau (s); do not modify the returned lists."""
+        t = self.t
+        if tau >= t[-1]:
+            return self.end
+        k = bisect_right(t, tau) - 1
+        if k < 0:
+            k = 0
+        elif k > self.K - 2:
+            k = self.K - 2
+        h = t[k + 1] - t[k]
+        a = (tau - t[k]) / h if h > 0 else 0.0
+        q_ref = self.q[k] + a * self.dq[k]
+        pk, dpk = self.p[k], self.dp[k]
+        p_ref = [pk[0] + a * dpk[0], pk[1] + a * dpk[1], pk[2] + a * dpk[2]]
+        w = self.w[k]
+        E = _exp_so3_of(a * w[0], a * w[1], a * w[2])
+        R_ref = self.R[k].copy() if E is None else E @ self.R[k]
+        return q_ref, p_ref, R_ref, self.V_ff[k], self.phase[k]
+
+
 def _exp_so3(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
+    E = _exp_so3_of(float(w[0]), float(w[1]), float(w[2]))
+    return np.eye(3) if E is None else E
+
+
+def _exp_so3_of(wx: float, wy: float, wz: float):
+    """Rodrigues' formula exp(skew(w)) (3, 3) on floats; None for |w| < 1e-12 (the identity)."""
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
     if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+        return None
+    x, y, z = wx / th, wy / th, wz / th
+    s = math.sin(th)
+    c1 = 1.0 - math.cos(th)
+    xy, xz, yz = c1 * (x * y), c1 * (x * z), c1 * (y * z)
+    return np.array(((1.0 - c1 * (y * y + z * z), xy - s * z, xz + s * y),
+                     (xy + s * z, 1.0 - c1 * (x * x + z * z), yz - s * x),
+                     (xz - s * y, yz + s * x, 1.0 - c1 * (x * x + y * y))))
 
 
 class RcmTracker:
@@ -131,6 +200,8 @@ class RcmTracker:
         self.limits = limits
         self.kin = RcmKinematics(plant, p_WC)
         self.v_max = np.asarray(limits.v_max, float)
+        self._neg_v_max = -self.v_max
+        self._tables: dict[int, PlanTable] = {}
         q = c.qp
         self.qp = RcmQp(limits.q_min, limits.q_max, limits.v_max, dt=c.period_s, task_weight=q.task_weight,
                         eps=q.eps, centring_weight=q.centring_weight, centring_gain=q.centring_gain,
@@ -199,22 +270,23 @@ class RcmTracker:
         """
         c = self.config
         x = np.asarray(x, float)
-        q_meas = x[:7]
-        if x.shape != (14,) or not np.all(np.isfinite(x)):
+        if x.shape != (14,) or not np.isfinite(x).all():
             return self._hold(m, FAULT if m.mode == EXECUTING else HOLD,
                               "measured state is not 14 finite numbers: holding")
+        q_meas = x[:7]
         if not m.initialized:
             m.q_cmd = q_meas.copy()
             m.initialized = True
         # Stale / jumping measured state (checked against the last command).
-        dev = float(np.max(np.abs(q_meas - m.q_cmd)))
         if m.mode == EXECUTING:
+            d = np.abs(q_meas - m.q_cmd)
+            dev = float(d.max())
             if dev > c.max_tracking_deviation_rad:
-                j = int(np.argmax(np.abs(q_meas - m.q_cmd)))
+                j = int(d.argmax())
                 m.q_meas_last = q_meas.copy()
                 return self._hold(m, FAULT, f"measured state jumped: panda_joint{j + 1} "
                                             f"{np.degrees(dev):.1f} deg from the command")
-            if np.array_equal(q_meas, m.q_meas_last):
+            if (q_meas == m.q_meas_last).all():
                 m.stale_count += 1
             else:
                 m.stale_count = 0
@@ -239,32 +311,43 @@ class RcmTracker:
             m.reason = f"plan {plan_id} waits: {m.plan_id} is executing"
         return self._track(m, t, q_meas)
 
+    def _table(self, plan: Plan) -> PlanTable:
+        """The plan's interpolation table (built on first use; a few recent plans are kept)."""
+        table = self._tables.get(id(plan))
+        if table is None or table.plan is not plan:
+            if len(self._tables) >= 4:
+                self._tables.clear()
+            table = self._tables[id(plan)] = PlanTable(plan)
+        return table
+
     def _track(self, m: ControllerMemory, t: float, q_meas: np.ndarray) -> ControllerMemory:
         c = self.config
         plan = m.plan
-        m.rcm_error_measured_m = self.kin.tip_and_rcm(q_meas)[2]
-        m.max_rcm_error_m = max(m.max_rcm_error_m, m.rcm_error_measured_m)
+        rcm_measured = self.kin.rcm_error(q_meas)
+        m.rcm_error_measured_m = rcm_measured
+        m.max_rcm_error_m = max(m.max_rcm_error_m, rcm_measured)
         tau = t - m.t_start
-        q_ref, p_ref, R_ref, V_ff, phase = plan_reference(plan, tau)
+        q_ref, p_ref, R_ref, V_ff, phase = self._table(plan).at(tau)
         st = self.kin.evaluate(m.q_cmd)
-        m.rcm_error_m = st.rcm_error
-        e_p = p_ref - st.p_WT
-        e_R = rotation_error(st.R_WT, R_ref)
-        m.tracking_error_m = float(np.linalg.norm(e_p))
-        m.tracking_error_rad = float(np.linalg.norm(e_R))
+        m.rcm_error_m = rcm = st.rcm_error
+        px, py, pz = st.p_WT.tolist()
+        ex, ey, ez = p_ref[0] - px, p_ref[1] - py, p_ref[2] - pz
+        rx, ry, rz = rotation_error(st.R_WT, R_ref).tolist()
+        m.tracking_error_m = math.sqrt(ex * ex + ey * ey + ez * ez)
+        m.tracking_error_rad = math.sqrt(rx * rx + ry * ry + rz * rz)
         m.phase = str(phase)
         m.progress = float(min(1.0, tau / plan.duration_s)) if plan.duration_s > 0 else 1.0
-        if st.rcm_error > c.max_rcm_error_m:
-            return self._hold(m, FAULT, f"RCM error {st.rcm_error * 1e3:.2f} mm > "
+        if rcm > c.max_rcm_error_m:
+            return self._hold(m, FAULT, f"RCM error {rcm * 1e3:.2f} mm > "
                                         f"{c.max_rcm_error_m * 1e3:.2f} mm: holding")
-        V = V_ff.copy()
-        V[:3] += c.kp_rotation * e_R
-        V[3:] += c.kp_position * e_p
+        kr, kp = c.kp_rotation, c.kp_position
+        V = np.array((V_ff[0] + kr * rx, V_ff[1] + kr * ry, V_ff[2] + kr * rz,
+                      V_ff[3] + kp * ex, V_ff[4] + kp * ey, V_ff[5] + kp * ez))
         v, status = self.qp.solve(st.J_T, V, st.J_P, st.B, st.e_W, m.q_cmd, q_nominal=q_ref)
         m.solver = status
         if v is None:
             return self._hold(m, FAULT, f"QP failed ({status}): holding")
-        v = np.clip(v, -self.v_max, self.v_max)          # never a jump beyond v_max * dt
+        v = np.minimum(np.maximum(v, self._neg_v_max), self.v_max)   # never a jump beyond v_max * dt
         m.q_cmd = m.q_cmd + v * c.period_s
         if tau >= plan.duration_s:
             settled = m.tracking_error_m <= c.done_tol_m and m.tracking_error_rad <= c.done_tol_rad
@@ -317,8 +400,10 @@ class RcmController(LeafSystem):
         self._state_port = self.DeclareVectorInputPort(name="panda.state_estimated", size=14)
         self._plan_port = self.DeclareAbstractInputPort(name="plan", model_value=AbstractValue.Make(None))
         self._mem_index = self.DeclareAbstractState(AbstractValue.Make(ControllerMemory()))
-        self.DeclareVectorOutputPort(name="panda.position", size=7, calc=self._calc_position,
-                                     prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
+        # q_cmd is mirrored into a discrete state so that panda.position (read by the station every
+        # step) is a C++ state output port rather than a Python callback; the memory stays the truth.
+        self._q_index = self.DeclareDiscreteState(7)
+        self.DeclareStateOutputPort("panda.position", self._q_index)
         self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make({}),
                                        calc=self._calc_status,
                                        prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
@@ -327,9 +412,13 @@ class RcmController(LeafSystem):
                                                     update=self._update)
 
     def _plan_value(self, context):
-        if not self._plan_port.HasValue(context):
+        # One Eval (the connected case, every step); HasValue only when that fails.
+        try:
+            return self._plan_port.Eval(context)
+        except RuntimeError:
+            if self._plan_port.HasValue(context):
+                raise
             return None
-        return self._plan_port.Eval(context)
 
     def _initialize(self, context, state):
         m = copy.deepcopy(context.get_abstract_state(self._mem_index).get_value())
@@ -339,13 +428,14 @@ class RcmController(LeafSystem):
             m.q_meas_last = m.q_cmd.copy()
             m.initialized = True
         state.get_mutable_abstract_state(self._mem_index).set_value(m)
+        state.get_mutable_discrete_state(self._q_index).set_value(m.q_cmd)
 
     def _update(self, context, state):
         m = state.get_mutable_abstract_state(self._mem_index).get_mutable_value()
+        q_before = m.q_cmd
         self.tracker.step(m, context.get_time(), self._state_port.Eval(context), self._plan_value(context))
-
-    def _calc_position(self, context, output):
-        output.SetFromVector(context.get_abstract_state(self._mem_index).get_value().q_cmd)
+        if m.q_cmd is not q_before:       # the tracker replaces q_cmd (never edits it in place)
+            state.get_mutable_discrete_state(self._q_index).set_value(m.q_cmd)
 
     def _calc_status(self, context, output):
         output.set_value(context.get_abstract_state(self._mem_index).get_value().status())

@@ -2,18 +2,20 @@
 
 One ``SetPositions`` plus one ``CalcJacobianSpatialVelocity`` (shaft frame S) and one pose evaluation per
 configuration; the tip Jacobian and the RCM shaft-point Jacobian are derived from S's Jacobian in numpy
-(T is rigidly attached to S).
+(T is rigidly attached to S). The controller calls this at 1 kHz, so the small vector algebra is done on
+Python floats and the Jacobian shifts in one matrix product (numpy's per-call overhead dominates here).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.tree import JacobianWrtVariable
 
-from lapclip.systems.rcm.qp import lateral_basis, rcm_point_error, shaft_point_jacobian, shift_jacobian
+from lapclip.systems.rcm.qp import lateral_basis_of
 
 
 @dataclass
@@ -43,7 +45,8 @@ class RcmState:
 
     @property
     def rcm_error(self) -> float:
-        return float(np.linalg.norm(self.e_W))
+        ex, ey, ez = self.e_W.tolist()
+        return math.sqrt(ex * ex + ey * ey + ez * ez)
 
 
 class RcmKinematics:
@@ -66,67 +69,110 @@ class RcmKinematics:
         self.R_ST = X_ST.rotation().matrix()
         self.p_ST = X_ST.translation().copy()
         self._zero = np.zeros(3)
+        self._p_ST_list = self.p_ST.tolist()
+        self._G0 = np.zeros((9, 6))
+        self._G0[:3, :3] = self._G0[3:6, 3:] = self._G0[6:, 3:] = np.eye(3)
+        # Flat indices of the two skew blocks' entries in G (rows 3-5 and 6-8, columns 0-2).
+        self._G_idx = np.array([19, 20, 24, 26, 30, 31, 37, 38, 42, 44, 48, 49])
         nq = plant.num_positions()
         if nq != 7:
             raise ValueError(f"RcmKinematics needs a 7-joint arm plant, got {nq} positions")
+
+    @property
+    def p_WC(self) -> np.ndarray:
+        """(3,) trocar point in W (m)."""
+        return self._p_WC
+
+    @p_WC.setter
+    def p_WC(self, value):
+        self._p_WC = np.asarray(value, float).copy()
+        self._p_WC_list = self._p_WC.tolist()
 
     def X_WT(self, q: np.ndarray) -> RigidTransform:
         """Tip pose in W at q (7,)."""
         self.plant.SetPositions(self.context, q)
         return self.frame_T.CalcPoseInWorld(self.context)
 
+    def _pose_S(self, q: np.ndarray) -> np.ndarray:
+        """(3, 4) [R_WS | p_WS] at q (sets the cached context's positions)."""
+        self.plant.SetPositions(self.context, q)
+        return self.frame_S.CalcPoseInWorld(self.context).GetAsMatrix34()
+
     def evaluate(self, q: np.ndarray) -> RcmState:
-        """All RCM quantities at q (7,)."""
+        """All RCM quantities at q (7,).
+
+        One SetPositions, one pose and one Jacobian evaluation; the 3-vector algebra is done on Python
+        floats (numpy's per-call overhead dominates at this size) and both Jacobian shifts are one
+        (9, 6) x (6, 7) product."""
         plant, ctx = self.plant, self.context
         plant.SetPositions(ctx, q)
-        X_WS = self.frame_S.CalcPoseInWorld(ctx)
+        M = self.frame_S.CalcPoseInWorld(ctx).GetAsMatrix34()
         J_S = plant.CalcJacobianSpatialVelocity(ctx, JacobianWrtVariable.kV, self.frame_S, self._zero,
                                                 self.world, self.world)
-        R_WS = X_WS.rotation().matrix()
-        p_WS = X_WS.translation()
-        n = R_WS[:, 2].copy()
-        p_SoTo_W = R_WS @ self.p_ST
-        J_T = shift_jacobian(J_S, p_SoTo_W)
-        lam, _, e = rcm_point_error(p_WS, n, self.p_WC)
-        J_P = shaft_point_jacobian(J_S, lam, n)
-        return RcmState(q=np.array(q, float), R_WT=R_WS @ self.R_ST, p_WT=p_WS + p_SoTo_W, J_T=J_T,
-                        n_W=n, lam=lam, e_W=e, J_P=J_P, B=lateral_basis(n))
+        (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = M.tolist()
+        sx, sy, sz = self._p_ST_list
+        # p_SoTo_W = R_WS p_ST; n = R_WS e_z.
+        ox = r00 * sx + r01 * sy + r02 * sz
+        oy = r10 * sx + r11 * sy + r12 * sz
+        oz = r20 * sx + r21 * sy + r22 * sz
+        cx, cy, cz = self._p_WC_list
+        dx, dy, dz = cx - px, cy - py, cz - pz
+        lam = dx * r02 + dy * r12 + dz * r22
+        lx, ly, lz = lam * r02, lam * r12, lam * r22
+        # [J_T; J_P] = G J_S with G = [[I, 0], [-[p_SoTo_W]x, I], [-[lam n]x, I]] (9, 6): the shifted
+        # tip Jacobian and the shaft-point Jacobian in one product.
+        G = self._G0.copy()
+        G.put(self._G_idx, (oz, -oy, -oz, ox, oy, -ox, lz, -ly, -lz, lx, ly, -lx))
+        JJ = G @ J_S
+        return RcmState(q=np.array(q, float), R_WT=M[:, :3] @ self.R_ST,
+                        p_WT=np.array((px + ox, py + oy, pz + oz)), J_T=JJ[:6], n_W=np.array((r02, r12, r22)),
+                        lam=lam, e_W=np.array((cx - (px + lx), cy - (py + ly), cz - (pz + lz))), J_P=JJ[6:],
+                        B=lateral_basis_of(r02, r12, r22))
 
     def tip_and_rcm(self, q: np.ndarray):
         """(R_WT (3, 3), p_WT (3,), RCM error m) at q (7,), from one pose evaluation."""
-        self.plant.SetPositions(self.context, q)
-        X_WS = self.frame_S.CalcPoseInWorld(self.context)
-        R_WS = X_WS.rotation().matrix()
-        p_WS = X_WS.translation()
-        n = R_WS[:, 2]
-        d = self.p_WC - p_WS
-        e = d - (d @ n) * n
-        return R_WS @ self.R_ST, p_WS + R_WS @ self.p_ST, float(np.sqrt(e @ e))
+        M = self._pose_S(q)
+        R_WS = M[:, :3]
+        return R_WS @ self.R_ST, M[:, 3] + R_WS @ self.p_ST, self._rcm_error_of(M)
 
     def rcm_error(self, q: np.ndarray) -> float:
         """Distance (m) from the trocar point to the shaft axis at q."""
-        self.plant.SetPositions(self.context, q)
-        X_WS = self.frame_S.CalcPoseInWorld(self.context)
-        n = X_WS.rotation().matrix()[:, 2]
-        return float(np.linalg.norm(rcm_point_error(X_WS.translation(), n, self.p_WC)[2]))
+        return self._rcm_error_of(self._pose_S(q))
+
+    def _rcm_error_of(self, M: np.ndarray) -> float:
+        (_, _, nx, px), (_, _, ny, py), (_, _, nz, pz) = M.tolist()
+        cx, cy, cz = self._p_WC_list
+        dx, dy, dz = cx - px, cy - py, cz - pz
+        lam = dx * nx + dy * ny + dz * nz
+        ex, ey, ez = dx - lam * nx, dy - lam * ny, dz - lam * nz
+        return math.sqrt(ex * ex + ey * ey + ez * ez)
 
 
 def rotation_error(R_WA: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
     """(3,) rotation vector (in W) that takes R_WA to R_WD: exp(skew(w)) R_WA = R_WD, |w| <= pi."""
-    R = R_WD @ R_WA.T
-    c = np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)
-    angle = np.arccos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = np.sin(angle)
+    R = np.asarray(R_WD, float) @ np.asarray(R_WA, float).T
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R.tolist()
+    c = ((a00 + a11 + a22) - 1.0) * 0.5
+    if c != c:                     # NaN input
+        return _rotation_error_near_pi(R, c)
+    c = -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)
+    angle = math.acos(c)
+    vx, vy, vz = a21 - a12, a02 - a20, a10 - a01
+    s = math.sin(angle)
     if s > 1e-6:
-        return v * (angle / (2.0 * s))
+        f = angle / (2.0 * s)
+        return np.array((vx * f, vy * f, vz * f))
     if angle < 1e-3:
-        return 0.5 * v
-    # Near pi: axis from the symmetric part.
+        return np.array((0.5 * vx, 0.5 * vy, 0.5 * vz))
+    return _rotation_error_near_pi(R, c)
+
+
+def _rotation_error_near_pi(R: np.ndarray, c: float) -> np.ndarray:
+    """Near pi: axis from the symmetric part."""
+    angle = np.arccos(c)
     Rs = 0.5 * (R + R.T)
     axis = np.sqrt(np.maximum((np.diag(Rs) - c) / (1.0 - c), 0.0))
     k = int(np.argmax(axis))
-    axis[k] = axis[k]
     for i in range(3):
         if i != k:
             axis[i] = np.copysign(axis[i], Rs[k, i])

@@ -41,7 +41,11 @@ def rcm_point_error(p_WS: np.ndarray, n_W: np.ndarray, p_WC: np.ndarray):
 
 def lateral_basis(n_W: np.ndarray) -> np.ndarray:
     """(2, 3) orthonormal rows perpendicular to the unit vector n (3,)."""
-    x, y, z = float(n_W[0]), float(n_W[1]), float(n_W[2])
+    return lateral_basis_of(float(n_W[0]), float(n_W[1]), float(n_W[2]))
+
+
+def lateral_basis_of(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`lateral_basis` of the unit vector (x, y, z) given as floats."""
     if abs(x) < 0.9:        # b1 = n x e_x
         b1 = (0.0, z, -y)
     else:                   # b1 = n x e_y
@@ -65,6 +69,12 @@ def shift_jacobian(J_S: np.ndarray, p_SoTo_W: np.ndarray) -> np.ndarray:
     return J
 
 
+def _frozen(value) -> np.ndarray:
+    a = np.array(value, float)
+    a.flags.writeable = False
+    return a
+
+
 class RcmQp:
     """The RCM diff-IK QP for an n-joint arm (n = 7 for the Panda), built once, updated per solve.
 
@@ -83,12 +93,13 @@ class RcmQp:
     def __init__(self, q_min, q_max, v_max, dt: float = 1e-3, task_weight=None, eps: float = 1e-6,
                  centring_weight: float = 1e-3, centring_gain: float = 1.0, rcm_gain: float = 0.2,
                  eps_abs: float = 1e-6, eps_rel: float = 1e-6, max_iter: int = 1000):
-        self.q_min = np.asarray(q_min, float)
-        self.q_max = np.asarray(q_max, float)
-        self.v_max = np.asarray(v_max, float)
+        self._lim = np.zeros((2, len(q_min)))        # rows q_min, q_max (the bounds are one (2, n) op)
+        self.q_min = q_min
+        self.q_max = q_max
+        self.v_max = v_max
         self.n = n = len(self.q_min)
-        self.dt = float(dt)
-        self.Q = np.ones(6) if task_weight is None else np.asarray(task_weight, float)
+        self.dt = dt
+        self.Q = np.ones(6) if task_weight is None else task_weight
         self.eps = float(eps)
         self.w_c = float(centring_weight)
         self.k_c = float(centring_gain)
@@ -106,15 +117,75 @@ class RcmQp:
                            eps_rel=eps_rel, max_iter=max_iter, check_termination=5,
                            adaptive_rho=True, scaling=10)
         self._Ax = np.ones(A0.nnz)
+        self._Ax_BJ = self._Ax.reshape(n, 3)[:, :2]     # CSC column j: [BJ[0, j], BJ[1, j], 1]
         self._P_flat = self._P_order[0] * n + self._P_order[1]
         self._P_diag = np.flatnonzero(self._P_order[0] == self._P_order[1])
-        self._sqrtQ = np.sqrt(self.Q)[:, None]
+        self._P_diag_add = {}                            # eps + w_c on the diagonal, per (eps, w_c)
         self._q_mid = 0.5 * (self.q_min + self.q_max)
-        self._neg_v_max = -self.v_max
-        self._l = np.zeros(self._n_con)
-        self._u = np.zeros(self._n_con)
+        self._lu = np.zeros((2, self._n_con))            # rows l, u (contiguous, as OSQP takes them)
+        self._l = self._lu[0]
+        self._u = self._lu[1]
+        self._lu_rcm = self._lu[:, :2]
+        self._lu_box = self._lu[:, 2:]
+        # The extension's solver object: update/solve without the Python wrapper's per-call overhead
+        # (its update clamps l, u at +-OSQP_INFTY, a no-op for the bounds here, finite when v_max is,
+        # and caches data for derivatives, which are not used). Falls back to the public API if the
+        # extension object is missing or v_max has infinite entries.
+        ext = getattr(self._solver, "_solver", None)
+        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve",
+                                                           "info", "solution")) else None
         self.last_status = "not solved"
         self.last_iter = 0
+
+    # Limits and weights are attributes (the planner swaps the limits of its IK QP); the arrays derived
+    # from them are refreshed on assignment. The stored arrays are read-only copies, so an in-place
+    # edit (which would bypass the refresh) fails instead of being silently ignored.
+    @property
+    def q_min(self) -> np.ndarray:
+        return self._q_min
+
+    @q_min.setter
+    def q_min(self, value):
+        self._q_min = _frozen(value)
+        self._lim[0] = self._q_min
+
+    @property
+    def q_max(self) -> np.ndarray:
+        return self._q_max
+
+    @q_max.setter
+    def q_max(self, value):
+        self._q_max = _frozen(value)
+        self._lim[1] = self._q_max
+
+    @property
+    def v_max(self) -> np.ndarray:
+        return self._v_max
+
+    @v_max.setter
+    def v_max(self, value):
+        self._v_max = _frozen(value)
+        self._neg_v_max = -self._v_max
+        self._v_finite = bool(np.all(np.isfinite(self._v_max)))   # else the bounds need OSQP_INFTY
+
+    @property
+    def dt(self) -> float:
+        return self._dt
+
+    @dt.setter
+    def dt(self, value):
+        self._dt = float(value)
+        self._inv_dt = 1.0 / self._dt
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self._Q
+
+    @Q.setter
+    def Q(self, value):
+        self._Q = _frozen(value)
+        self._negQ = -self._Q
+        self._sqrtQ = np.sqrt(self._Q)[:, None]
 
     @staticmethod
     def _csc_order(P0, n):
@@ -128,13 +199,21 @@ class RcmQp:
 
     def _bounds_into(self, q, lo, hi):
         np.subtract(self.q_min, q, out=lo)
-        lo *= 1.0 / self.dt
+        lo *= self._inv_dt
         np.maximum(lo, self._neg_v_max, out=lo)
         np.minimum(lo, self.v_max, out=lo)
         np.subtract(self.q_max, q, out=hi)
-        hi *= 1.0 / self.dt
+        hi *= self._inv_dt
         np.minimum(hi, self.v_max, out=hi)
         np.maximum(hi, self._neg_v_max, out=hi)
+
+    def _box_into(self, q, box):
+        """Both bound rows at once into box (2, n): clip((q_lim - q) / dt, -v_max, v_max), the same
+        numbers as :meth:`_bounds_into` (clipping to [-v, v] in either order gives the same value)."""
+        np.subtract(self._lim, q, out=box)
+        box *= self._inv_dt
+        np.maximum(box, self._neg_v_max, out=box)
+        np.minimum(box, self._v_max, out=box)
 
     def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Joint-velocity bounds (n,), (n,) combining speed limits and position limits over one step.
@@ -166,26 +245,45 @@ class RcmQp:
         """
         w_c = self.w_c if centring_weight is None else float(centring_weight)
         Js = J_T * self._sqrtQ                          # (6, n), rows scaled by sqrt(Q)
-        Px = np.take(Js.T @ Js, self._P_flat)           # upper triangle in CSC order
-        Px[self._P_diag] += self.eps + w_c
+        Px = (Js.T @ Js).take(self._P_flat)             # upper triangle in CSC order
+        key = (self.eps, w_c)
+        add = self._P_diag_add.get(key)
+        if add is None:
+            add = np.zeros(len(self._P_flat))
+            add[self._P_diag] = self.eps + w_c
+            if len(self._P_diag_add) > 8:
+                self._P_diag_add.clear()
+            self._P_diag_add[key] = add
+        Px += add                                       # (+0.0 off the diagonal)
         if q_nominal is None:
             q_nominal = self._q_mid
-        g = (J_T.T @ (self.Q * V_des)) + (w_c * self.k_c) * (q_nominal - q)
-        np.negative(g, out=g)
-        BJ = B @ J_P                                    # (2, n)
-        Ax = self._Ax                                   # CSC column j: [BJ[0, j], BJ[1, j], 1]
-        Ax[0::3] = BJ[0]
-        Ax[1::3] = BJ[1]
+        # g = -(J_T' Q V + w_c k_c (q_nom - q)), written with the signs folded in (same numbers).
+        g = J_T.T @ (self._negQ * V_des)
+        g += (w_c * self.k_c) * (q - q_nominal)
+        self._Ax_BJ[...] = (B @ J_P).T                  # CSC column j: [BJ[0, j], BJ[1, j], 1]
+        Ax = self._Ax
+        be = B @ e
+        be *= self.k_rcm / self._dt
+        self._lu_rcm[...] = be                          # RCM rows: l = u = k_rcm B e / dt
+        self._box_into(q, self._lu_box)
         l, u = self._l, self._u
-        np.dot(B, e, out=l[:2])
-        l[:2] *= self.k_rcm / self.dt
-        u[:2] = l[:2]
-        self._bounds_into(q, l[2:], u[2:])
-        self._solver.update(Px=Px, Ax=Ax, q=g, l=l, u=u)
-        res = self._solver.solve(raise_error=False)
-        status = res.info.status
-        self.last_status = status
-        self.last_iter = res.info.iter
-        if status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(res.x)):
+        ext = self._ext
+        if ext is not None and self._v_finite:
+            ext.update_data_vec(q=g, l=l, u=u)
+            ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+            ext.solve()
+            info = ext.info
+            status = info.status
+            self.last_status = status
+            self.last_iter = info.iter
+            x = ext.solution.x
+        else:
+            self._solver.update(Px=Px, Ax=Ax, q=g, l=l, u=u)
+            res = self._solver.solve(raise_error=False)
+            status = res.info.status
+            self.last_status = status
+            self.last_iter = res.info.iter
+            x = np.array(res.x)
+        if (status != "solved" and status != "solved inaccurate") or not np.isfinite(x).all():
             return None, status
-        return np.array(res.x), status
+        return x, status
