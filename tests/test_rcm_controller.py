@@ -353,3 +353,22 @@ def test_leaf_system_position_mirrors_memory(plan):
         m = ctx.get_abstract_state(0).get_value()
         np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), m.q_cmd)
     assert m.mode == EXECUTING and np.max(np.abs(m.q_cmd - Q_HOME)) > 0.0
+
+
+def test_rotation_error_branches_and_float_variant():
+    """rotation_error (and the controller's float variant) inverts exp on generic, small and near-pi
+    rotations."""
+    from lapclip.systems.rcm.controller import _exp_so3
+    from lapclip.systems.rcm.kinematics import rotation_error, rotation_error_floats
+
+    rng = np.random.default_rng(5)
+    R_A = _exp_so3(np.array([0.3, -1.1, 0.4]))
+    for angle in (0.7, 2.5, 1e-4, 1e-9, np.pi - 1e-7, np.pi):
+        axis = rng.normal(size=3)
+        w = axis / np.linalg.norm(axis) * angle
+        R_D = _exp_so3(w) @ R_A
+        e = rotation_error(R_A, R_D)
+        np.testing.assert_allclose(_exp_so3(e) @ R_A, R_D, atol=1e-9)
+        np.testing.assert_allclose(rotation_error_floats(R_A, R_D), e, rtol=0, atol=1e-15)
+        if angle < 3.0:
+            np.testing.assert_allclose(e, w, atol=1e-9)

@@ -17,7 +17,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from lapclip.systems.rcm.config import ControllerConfig
-from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error
+from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error, rotation_error_floats
 from lapclip.systems.rcm.qp import RcmQp
 from lapclip.systems.types import Plan
 
@@ -328,11 +328,10 @@ class RcmTracker:
         m.max_rcm_error_m = max(m.max_rcm_error_m, rcm_measured)
         tau = t - m.t_start
         q_ref, p_ref, R_ref, V_ff, phase = self._table(plan).at(tau)
-        st = self.kin.evaluate(m.q_cmd)
-        m.rcm_error_m = rcm = st.rcm_error
-        px, py, pz = st.p_WT.tolist()
+        R_WT, (px, py, pz), J_T, J_P, B, e_W, rcm, _, _ = self.kin.evaluate_raw(m.q_cmd)
+        m.rcm_error_m = rcm
         ex, ey, ez = p_ref[0] - px, p_ref[1] - py, p_ref[2] - pz
-        rx, ry, rz = rotation_error(st.R_WT, R_ref).tolist()
+        rx, ry, rz = rotation_error_floats(R_WT, R_ref)
         m.tracking_error_m = math.sqrt(ex * ex + ey * ey + ez * ez)
         m.tracking_error_rad = math.sqrt(rx * rx + ry * ry + rz * rz)
         m.phase = str(phase)
@@ -343,7 +342,7 @@ class RcmTracker:
         kr, kp = c.kp_rotation, c.kp_position
         V = np.array((V_ff[0] + kr * rx, V_ff[1] + kr * ry, V_ff[2] + kr * rz,
                       V_ff[3] + kp * ex, V_ff[4] + kp * ey, V_ff[5] + kp * ez))
-        v, status = self.qp.solve(st.J_T, V, st.J_P, st.B, st.e_W, m.q_cmd, q_nominal=q_ref)
+        v, status = self.qp.solve(J_T, V, J_P, B, e_W, m.q_cmd, q_nominal=q_ref)
         m.solver = status
         if v is None:
             return self._hold(m, FAULT, f"QP failed ({status}): holding")

@@ -104,6 +104,13 @@ class RcmKinematics:
         One SetPositions, one pose and one Jacobian evaluation; the 3-vector algebra is done on Python
         floats (numpy's per-call overhead dominates at this size) and both Jacobian shifts are one
         (9, 6) x (6, 7) product."""
+        R_WT, p_WT, J_T, J_P, B, e, _, lam, n = self.evaluate_raw(q)
+        return RcmState(q=np.array(q, float), R_WT=R_WT, p_WT=np.array(p_WT), J_T=J_T, n_W=np.array(n),
+                        lam=lam, e_W=e, J_P=J_P, B=B)
+
+    def evaluate_raw(self, q: np.ndarray):
+        """:meth:`evaluate` as a tuple, for the 1 kHz controller: (R_WT (3, 3), p_WT (3 floats),
+        J_T (6, 7), J_P (3, 7), B (2, 3), e_W (3,), RCM error m, lam, n_W (3 floats))."""
         plant, ctx = self.plant, self.context
         plant.SetPositions(ctx, q)
         M = self.frame_S.CalcPoseInWorld(ctx).GetAsMatrix34()
@@ -119,15 +126,15 @@ class RcmKinematics:
         dx, dy, dz = cx - px, cy - py, cz - pz
         lam = dx * r02 + dy * r12 + dz * r22
         lx, ly, lz = lam * r02, lam * r12, lam * r22
+        ex, ey, ez = cx - (px + lx), cy - (py + ly), cz - (pz + lz)
         # [J_T; J_P] = G J_S with G = [[I, 0], [-[p_SoTo_W]x, I], [-[lam n]x, I]] (9, 6): the shifted
         # tip Jacobian and the shaft-point Jacobian in one product.
         G = self._G0.copy()
         G.put(self._G_idx, (oz, -oy, -oz, ox, oy, -ox, lz, -ly, -lz, lx, ly, -lx))
         JJ = G @ J_S
-        return RcmState(q=np.array(q, float), R_WT=M[:, :3] @ self.R_ST,
-                        p_WT=np.array((px + ox, py + oy, pz + oz)), J_T=JJ[:6], n_W=np.array((r02, r12, r22)),
-                        lam=lam, e_W=np.array((cx - (px + lx), cy - (py + ly), cz - (pz + lz))), J_P=JJ[6:],
-                        B=lateral_basis_of(r02, r12, r22))
+        return (M[:, :3] @ self.R_ST, (px + ox, py + oy, pz + oz), JJ[:6], JJ[6:],
+                lateral_basis_of(r02, r12, r22), np.array((ex, ey, ez)),
+                math.sqrt(ex * ex + ey * ey + ez * ez), lam, (r02, r12, r22))
 
     def tip_and_rcm(self, q: np.ndarray):
         """(R_WT (3, 3), p_WT (3,), RCM error m) at q (7,), from one pose evaluation."""
@@ -151,24 +158,38 @@ class RcmKinematics:
 def rotation_error(R_WA: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
     """(3,) rotation vector (in W) that takes R_WA to R_WD: exp(skew(w)) R_WA = R_WD, |w| <= pi."""
     R = np.asarray(R_WD, float) @ np.asarray(R_WA, float).T
+    w = _rotation_log_floats(R)
+    return _rotation_error_near_pi(R) if w is None else np.array(w)
+
+
+def rotation_error_floats(R_WA: np.ndarray, R_WD: np.ndarray) -> tuple:
+    """:func:`rotation_error` as 3 floats (R_WA, R_WD: (3, 3) float arrays)."""
+    R = R_WD @ R_WA.T
+    w = _rotation_log_floats(R)
+    return tuple(_rotation_error_near_pi(R).tolist()) if w is None else w
+
+
+def _rotation_log_floats(R: np.ndarray):
+    """log of the rotation R (3, 3) as 3 floats, or None near pi (and for NaN input)."""
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R.tolist()
     c = ((a00 + a11 + a22) - 1.0) * 0.5
     if c != c:                     # NaN input
-        return _rotation_error_near_pi(R, c)
+        return None
     c = -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)
     angle = math.acos(c)
     vx, vy, vz = a21 - a12, a02 - a20, a10 - a01
     s = math.sin(angle)
     if s > 1e-6:
         f = angle / (2.0 * s)
-        return np.array((vx * f, vy * f, vz * f))
+        return (vx * f, vy * f, vz * f)
     if angle < 1e-3:
-        return np.array((0.5 * vx, 0.5 * vy, 0.5 * vz))
-    return _rotation_error_near_pi(R, c)
+        return (0.5 * vx, 0.5 * vy, 0.5 * vz)
+    return None
 
 
-def _rotation_error_near_pi(R: np.ndarray, c: float) -> np.ndarray:
+def _rotation_error_near_pi(R: np.ndarray) -> np.ndarray:
     """Near pi: axis from the symmetric part."""
+    c = np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)
     angle = np.arccos(c)
     Rs = 0.5 * (R + R.T)
     axis = np.sqrt(np.maximum((np.diag(Rs) - c) / (1.0 - c), 0.0))
