@@ -29,6 +29,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hold-out", type=float, default=0.1, help="validation fraction (default 0.1)")
     parser.add_argument("--merge", default="logit", choices=["logit", "probability"],
                         help="fine-tuning merge of the 7 logits (default logit)")
+    parser.add_argument("--weight-power", type=float, default=1.0,
+                        help="class weights ~ frequency**-POWER (1: the paper's inverse frequency)")
+    parser.add_argument("--augment", default="", choices=["", "pretrain", "finetune", "none"],
+                        help="augmentation set (default: the stage's own paper set)")
     parser.add_argument("--up-stages", type=int, default=3,
                         help="fine-tuning: train the head and this many up stages (-1: everything)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
@@ -41,11 +45,16 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace):
     from lapclip.systems.segmenter.config import TrainConfig
 
+    from lapclip.systems.segmenter.config import AugmentConfig, finetune_augment, pretrain_augment
+
     epochs = args.epochs if args.epochs is not None else (30 if args.stage == "pretrain" else 50)
-    return TrainConfig(stage=args.stage, arch=args.arch, epochs=epochs, batch=args.batch, points=args.points,
+    augment = {"": None, "pretrain": pretrain_augment(), "finetune": finetune_augment(),
+               "none": AugmentConfig(max_patches=0, rotate_deg=0.0, shear=0.0, stretch=0.0, jitter_m=0.0)}[
+        getattr(args, "augment", "")]
+    return TrainConfig(augment=augment, stage=args.stage, arch=args.arch, epochs=epochs, batch=args.batch, points=args.points,
                        lr=args.lr, hold_out=args.hold_out, seed=args.seed, merge_mode=args.merge,
-                       finetune_up_stages=args.up_stages, workers=args.workers, threads=args.threads,
-                       max_steps_per_epoch=args.max_steps)
+                       finetune_up_stages=args.up_stages, class_weight_power=args.weight_power,
+                       workers=args.workers, threads=args.threads, max_steps_per_epoch=args.max_steps)
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -58,3 +58,10 @@ def test_merged_scores_modes():
     assert torch.allclose(p_raw[0], torch.stack([p7[[0, 3, 4, 5, 6]].sum(), p7[1], p7[2]]))
     p3, lab3 = losses.merged_scores(torch.tensor([[0.0, 0.0, 5.0]]), "none")
     assert int(lab3) == 2
+
+
+def test_class_weights_power_softens():
+    w = losses.class_weights([90, 10], power=0.5).numpy()
+    inv = np.array([0.9 ** -0.5, 0.1 ** -0.5])
+    assert np.allclose(w, inv / inv.sum())
+    assert np.allclose(losses.class_weights([90, 10], power=0.0).numpy(), [0.5, 0.5])

@@ -16,6 +16,11 @@ from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter, Segm
 from lapclip.systems.types import Cloud, Segmentation
 from test_segmenter_train import make_dataset, toy_sample
 
+# The shipped weights measured 0.18 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
+# (0.27 on all 72; an untrained network scores ~0.03). The floor guards against a broken checkpoint or
+# loader, not the accuracy goal (0.80), which these weights do not reach.
+SHIPPED_TARGET_MIOU_FLOOR = 0.12
+
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
@@ -109,3 +114,30 @@ def test_evaluate_oracle_and_cli(tmp_path, weights):
     assert run_evaluate(p.parse_args(["--data", str(tmp_path / "nope"), "--json", str(out)])) == 2
     assert run_evaluate(p.parse_args(["--data", str(data), "--weights", str(tmp_path / "x.pt"),
                                       "--json", str(out)])) == 2
+
+
+def test_configs_load_from_yaml():
+    from pydrake.common.yaml import yaml_load_typed
+
+    from lapclip.systems.segmenter.config import AugmentConfig, TrainConfig
+
+    c = yaml_load_typed(schema=SegmenterConfig, data="{weights: x.pt, threads: 1, merge_mode: probability}")
+    assert c.weights == "x.pt" and c.threads == 1 and c.merge_mode == "probability" and not c.use_ground_truth
+    t = yaml_load_typed(schema=TrainConfig, data="{stage: finetune, epochs: 3, augment: {shear: 0.1}}")
+    assert t.epochs == 3 and isinstance(t.augment, AugmentConfig) and t.augment.shear == 0.1
+    assert yaml_load_typed(schema=TrainConfig, data="{}").augment is None
+
+
+@pytest.mark.slow
+def test_shipped_weights_on_fresh_held_out_phantom_clouds(tmp_path):
+    """The shipped checkpoint on phantom clouds of the held-out test seed (31), generated here."""
+    from lapclip.diagrams.generate import generate
+    from lapclip.systems.segmenter.segmenter import resolve_weights
+
+    path = resolve_weights(SegmenterConfig().weights)
+    if not path.is_file():
+        pytest.skip("no shipped weights")
+    generate("phantom", 4, 31, tmp_path / "ph", workers=1, progress=False)
+    res = evaluate_dataset(tmp_path / "ph", segmenter=Segmenter(SegmenterConfig(threads=1)), spline_metrics=False)
+    assert res["n_clouds"] == 4
+    assert res["target_miou"] > SHIPPED_TARGET_MIOU_FLOOR

@@ -62,7 +62,7 @@ def test_overfit_one_batch():
     first = None
     for _ in range(60):
         loss = losses.weighted_ce(net(x), y, None)
-        first = first if first is not None else float(loss)
+        first = first if first is not None else float(loss.detach())
         opt.zero_grad(); loss.backward(); opt.step()
     net.eval()
     with torch.inference_mode():
@@ -113,14 +113,12 @@ def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path):
     ft_cfg = TrainConfig(stage="finetune", epochs=1, batch=2, points=256, hold_out=0.34, max_steps_per_epoch=2)
     train(ft_cfg, data, tmp_path / "ft", init=tmp_path / "pre" / "model.pt", progress=False)
     ft, ck = load_checkpoint(tmp_path / "ft" / "model.pt")
-    assert ck["merge_mode"] == "logit" and len(ck["class_weights"]) == 3 or len(ck["class_weights"]) == 7
+    assert ck["merge_mode"] == "logit" and ck["train_info"]["stage"] == "finetune"
+    assert len(ck["class_weights"]) == 3  # weights of the 3 fine-tuning labels
     sp, sf = pre.state_dict(), ft.state_dict()
     for name in sp:
-        frozen = not name.startswith(("mlp_output", "transition_up", "transformers_up"))
-        same = torch.equal(sp[name], sf[name])
-        assert same == frozen or (not frozen and same is False) or not frozen, name
-        if frozen:
-            assert same, f"frozen parameter {name} changed"
+        if not name.startswith(("mlp_output", "transition_up", "transformers_up")):
+            assert torch.equal(sp[name], sf[name]), f"frozen parameter {name} changed"
     assert any(not torch.equal(sp[n], sf[n]) for n in sp if n.startswith("mlp_output"))
 
 

@@ -79,6 +79,8 @@ class TrainConfig:
     hold_out: float = 0.1
     # Seed of the split, the shuffling, the augmentations and the initialization.
     seed: int = 0
+    # Class weights w ~ freq**-class_weight_power (1 = the paper's inverse frequency; 0 = unweighted).
+    class_weight_power: float = 1.0
     # Fine-tuning merge of the 7 logits: "logit" (LogitMerging) | "probability" (ProbabilityMerging).
     merge_mode: str = "logit"
     # Fine-tuning: train only the head and this many finest up-sampling stages (-1 = the whole network).

@@ -23,18 +23,21 @@ KEPT_CLASSES = (1, 2)
 MERGE_MODES = ("logit", "probability", "raw_argmax", "none")
 
 
-def class_weights(counts) -> torch.Tensor:
-    """Inverse-frequency class weights, normalized to sum 1: w = (1/freq) / sum(1/freq).
+def class_weights(counts, power: float = 1.0) -> torch.Tensor:
+    """Inverse-frequency class weights, normalized to sum 1: w = freq**-power / sum(freq**-power).
+
+    power = 1 is the paper's w = 1/freq; smaller powers soften the weighting (0 = unweighted).
 
     Args:
         counts: (C,) point counts per class over the TRAINING split only. Classes with zero count get
             weight 0 (they cannot occur in the targets anyway).
+        power: exponent of the inverse frequency.
     Returns:
         (C,) float32 weights.
     """
     c = torch.as_tensor(np.asarray(counts, dtype=np.float64))
     freq = c / c.sum().clamp_min(1.0)
-    w = torch.where(c > 0, 1.0 / freq.clamp_min(1e-300), torch.zeros_like(freq))
+    w = torch.where(c > 0, freq.clamp_min(1e-300) ** (-power), torch.zeros_like(freq))
     return (w / w.sum().clamp_min(1e-300)).to(torch.float32)
 
 

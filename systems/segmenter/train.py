@@ -258,7 +258,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     train_ds = CloudDataset([paths[i] for i in tr_idx], num_labels, cfg.points, aug, cfg.seed)
     val_ds = CloudDataset([paths[i] for i in va_idx], num_labels, cfg.points, None, cfg.seed)
     counts = training_class_counts(train_ds, num_labels)
-    weights = losses.class_weights(counts).to(dev)
+    weights = losses.class_weights(counts, cfg.class_weight_power).to(dev)
 
     # Model.
     if init:
@@ -357,7 +357,8 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
             tinfo = dict(info, epochs_done=epoch + 1, wall_s=row["wall_s"], last=row, config=dataclasses.asdict(cfg))
             save_checkpoint(out / "model.pt", model, num_classes=NUM_CLASSES, config={"train": dataclasses.asdict(cfg)},
                             class_weights=weights.cpu().tolist(),
-                            merge_mode=cfg.merge_mode if cfg.stage == "finetune" else "logit", train_info=tinfo)
+                            merge_mode=cfg.merge_mode if cfg.stage == "finetune" else "probability",
+                            train_info=tinfo)
             state = {"arch": model.arch, "model": model.state_dict(), "optimizer": opt.state_dict(),
                      "scheduler": sched.state_dict(), "epoch": epoch, "log": rows, "wall_s": row["wall_s"]}
             torch.save(state, out / ".last.pt.tmp")
