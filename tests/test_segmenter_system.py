@@ -16,8 +16,8 @@ from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter, Segm
 from lapclip.systems.types import Cloud, Segmentation
 from test_segmenter_train import make_dataset, toy_sample
 
-# The shipped weights measured 0.18 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
-# (0.27 on all 72; an untrained network scores ~0.03). The floor guards against a broken checkpoint or
+# The shipped weights measured 0.30 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
+# (0.32 on all 72; an untrained network scores ~0.03). The floor guards against a broken checkpoint or
 # loader, not the accuracy goal (0.80), which these weights do not reach.
 SHIPPED_TARGET_MIOU_FLOOR = 0.12
 
