@@ -112,3 +112,16 @@ def test_guard_clamps_position_velocity_and_acceleration():
     assert "non-finite" in why and np.array_equal(q, q0)
     q, _, why = guard.guard(None, np.zeros(7), np.ones(7), np.full(7, 0.3), "")
     np.testing.assert_array_equal(q, np.full(7, 0.3))
+
+
+def test_the_same_builder_makes_the_hardware_procedure():
+    from lapclip.diagrams.procedure import MakeClipPositioningDiagram
+
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}}")
+    built = MakeClipPositioningDiagram(scenario, hardware=True)
+    names = {built.diagram.GetSubsystemByName(n).get_name() for n in
+             ("station", "point_cloud_source", "segmenter", "spline_localizer", "operator_gate", "rcm_controller")}
+    assert len(names) == 6
+    with pytest.raises(ValueError, match="use_ground_truth needs the simulated station"):
+        MakeClipPositioningDiagram(LoadScenario(scenario_name="Hardware", data=(
+            "{hardware: {lcm_url: 'memq://'}, segmenter: {use_ground_truth: true}}")), hardware=True)
