@@ -68,6 +68,18 @@ def _cloud_status(cloud: Cloud, n_raw: int | None = None) -> str:
     return f"capture {cloud.capture_id}: {len(cloud.points)} points{raw} at t={cloud.time:.3f} s"
 
 
+def _poll_capture_request(source, context, state) -> None:
+    """Both sources: remember the capture-request counter, and capture when it increased."""
+    if not source._request_port.HasValue(context):
+        return
+    req = int(source._request_port.Eval(context))
+    last = context.get_abstract_state(int(source._last_request_state)).get_value()
+    if req != last:
+        state.get_mutable_abstract_state(int(source._last_request_state)).set_value(req)
+    if request_increased(last, req):
+        source._capture(context, state)
+
+
 class PointCloudSource(LeafSystem):
     """Turns the camera's raw point cloud into the preprocessed Cloud (same code as the generator).
 
@@ -145,14 +157,7 @@ class PointCloudSource(LeafSystem):
         state.get_mutable_abstract_state(int(self._n_captures_state)).set_value(n + 1)
 
     def _on_poll(self, context, state):
-        if not self._request_port.HasValue(context):
-            return
-        req = int(self._request_port.Eval(context))
-        last = context.get_abstract_state(int(self._last_request_state)).get_value()
-        if req != last:
-            state.get_mutable_abstract_state(int(self._last_request_state)).set_value(req)
-        if request_increased(last, req):
-            self._capture(context, state)
+        _poll_capture_request(self, context, state)
 
     def _on_period(self, context, state):
         self._capture(context, state)
@@ -271,14 +276,7 @@ class FileCloudSource(LeafSystem):
         state.get_mutable_abstract_state(int(self._n_captures_state)).set_value(n + 1)
 
     def _on_poll(self, context, state):
-        if not self._request_port.HasValue(context):
-            return
-        req = int(self._request_port.Eval(context))
-        last = context.get_abstract_state(int(self._last_request_state)).get_value()
-        if req != last:
-            state.get_mutable_abstract_state(int(self._last_request_state)).set_value(req)
-        if request_increased(last, req):
-            self._capture(context, state)
+        _poll_capture_request(self, context, state)
 
     def _on_forced(self, context, state):
         self._capture(context, state)
