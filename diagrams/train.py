@@ -21,7 +21,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arch", default="ptnet", choices=["ptnet", "reference"], help="network (default ptnet)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (default 30 pretrain, 50 finetune)")
     parser.add_argument("--batch", type=int, default=8, help="clouds per batch and process (default 8)")
-    parser.add_argument("--points", type=int, default=4096, help="points per cloud after resampling (default 4096)")
+    parser.add_argument("--points", type=int, default=7000,
+                        help="points per cloud after resampling (default 7000: whole phantom clouds)")
     parser.add_argument("--out", default="runs/train", help="output folder (checkpoints, logs, loss.png)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--seed", type=int, default=0, help="seed of split, shuffling, augmentation, init")

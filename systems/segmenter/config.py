@@ -71,7 +71,7 @@ class TrainConfig:
     # Epochs, clouds per batch (per process), points per cloud (each cloud resampled to this many).
     epochs: int = 30
     batch: int = 8
-    points: int = 4096
+    points: int = 7000
     # Adam learning rate at epoch 0 (lr_e = lr * lr_decay**e); 0 picks 5e-4 (pretrain) / 2.5e-4 (finetune).
     lr: float = 0.0
     lr_decay: float = 0.98

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lapclip.systems.types import NUM_CLASSES, VESSELS, to_three_labels
+from lapclip.systems.types import NUM_CLASSES, to_three_labels
 
 from . import losses
 from .augment import augment
@@ -71,9 +71,12 @@ class CloudDataset(torch.utils.data.Dataset):
         points: points per cloud after resampling.
         augment_cfg: AugmentConfig, or None for no augmentation (validation).
         seed: base seed; the rng of item i in epoch e is default_rng([seed, e, i]).
-        crop: a cloud with more than ``points`` points is cropped to the ``points`` nearest to the
-            midpoint of its target centres (jittered +-2 cm when augmenting) instead of thinned, so
-            training sees the point density of inference.
+        crop: a cloud with more than ``points`` points is cropped to the ``points`` nearest to its own
+            centroid (jittered +-2 cm when augmenting) instead of thinned, so training sees the point
+            density of inference. The crop never looks at the labels: an earlier version centred it on
+            the ground-truth target midpoint, so the network learned positions relative to the targets
+            that it cannot have at inference (whole clouds, centred on their mean). Choose ``points``
+            above the largest cloud (phantom clouds: < 7,000) to train on whole clouds.
     """
 
     def __init__(self, paths, num_labels: int, points: int, augment_cfg=None, seed: int = 0, crop: bool = True):
@@ -94,9 +97,7 @@ class CloudDataset(torch.utils.data.Dataset):
             lab = d["labels"].astype(np.int64)
             if self.num_labels == 3:
                 lab = to_three_labels(lab)
-            centres = np.array([d[f"target_centre_{v}"] for v in VESSELS], np.float64)
-            centres = centres[np.isfinite(centres).all(1)]
-            centre = centres.mean(0) if len(centres) else d["points"].mean(0)
+            centre = d["points"].astype(np.float64).mean(0)  # never the labels (see the class docs)
             self._cache[i] = (d["points"].astype(np.float32), lab, centre)
         return self._cache[i]
 
@@ -110,7 +111,7 @@ class CloudDataset(torch.utils.data.Dataset):
         else:
             rng = np.random.default_rng([self.seed, 104729, i])
         if self.crop and len(pts) > self.points:
-            # Keep the full density: the `points` nearest to the target midpoint (+- 2 cm when augmenting).
+            # Keep the full density: the `points` nearest to the centroid (+- 2 cm when augmenting).
             c = centre + (rng.uniform(-0.02, 0.02, 3) if self.augment_cfg is not None else 0.0)
             keep = np.sort(np.argpartition(((pts - c) ** 2).sum(1), self.points - 1)[: self.points])
             pts, lab = pts[keep], lab[keep]
