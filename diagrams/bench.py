@@ -23,11 +23,12 @@ KEYS = ("segmenter_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50", "p
 
 
 def _machine() -> dict:
-    import pydrake
+    from importlib.metadata import version
+
     import torch
 
     return {"cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-            "drake": getattr(pydrake, "__version__", "unknown")}
+            "drake": version("drake")}
 
 
 def bench_perception(scenario, repeats: int = 5) -> dict:
