@@ -30,6 +30,12 @@ from lapclip.systems.types import ClipTarget, Localization, Plan
 
 from .operators import Decision
 
+# Closing waits until every joint moves slower than this (rad/s), at least SETTLE_MIN_S after the motion
+# ended and at most SETTLE_TIMEOUT_S.
+SETTLED_JOINT_SPEED = 2e-3
+SETTLE_MIN_S = 0.1
+SETTLE_TIMEOUT_S = 2.0
+
 # Gate modes.
 CAPTURE, WAIT_LOCALIZATION, REVIEW_TARGET, REVIEW_PLAN, EXECUTE, CLOSE, RETRACT_REVIEW, RETRACT, DONE = (
     "capture", "wait_localization", "review_target", "review_plan", "execute", "close",
@@ -145,6 +151,7 @@ class OperatorGate(LeafSystem):
         t = context.get_time()
         x = self._state_port.Eval(context)
         q = np.asarray(x[:7], float)
+        self._v = np.asarray(x[7:], float)
         mode = s.mode
         try:
             self._step(s, t, q, context)
@@ -231,6 +238,11 @@ class OperatorGate(LeafSystem):
             elif t - s.mode_since > plan.duration_s + self._timeout:
                 self._fail_clip(s, t, "execution timed out")
         elif s.mode == CLOSE:
+            # Close only once the arm has come to rest at the target (the motion's last millimetres
+            # lag the command by the joint controller's tracking delay), or after settle_timeout_s.
+            settled = np.max(np.abs(self._v)) < SETTLED_JOINT_SPEED and t - s.mode_since >= SETTLE_MIN_S
+            if not settled and t - s.mode_since < SETTLE_TIMEOUT_S:
+                return
             record = self._record(s)
             if self._operator.close_clip(s.target):
                 record.status, record.t_close, record.q_close = "closed", t, q.copy()
