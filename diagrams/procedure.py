@@ -303,6 +303,9 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
                     record = next(r for r in built.gate.records(gate_context)
                                   if (r.vessel, r.index) == (event["vessel"], event["index"]))
                     result.update(_diagnose(record.target, X_WT, centrelines[event["vessel"]]))
+                    if record.X_WT_planned is not None:
+                        result["tracking_error_m"] = float(np.linalg.norm(
+                            X_WT.translation() - record.X_WT_planned.translation()))
                     evaluations[(event["vessel"], event["index"])] = result
                     PlaceClip(parts.scene_graph, sg_context, parts.clip_source_id, X_WT,
                               f"clip_{event['vessel']}_{event['index']}")
@@ -405,6 +408,7 @@ def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *,
             "reacquisitions": int(record.reacquisitions),
             "target_error_mm": _num(ev.get("target_error_m"), 1e3) if ev else None,
             "tip_error_mm": _num(ev.get("tip_error_m"), 1e3) if ev else None,
+            "tracking_error_mm": _num(ev.get("tracking_error_m"), 1e3) if ev else None,
             "note": record.reason or (ev["reason"] if ev else record.status),
         })
     return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),

@@ -79,7 +79,7 @@ def test_plan_reaches_the_controller_only_after_approval_and_only_until_done():
     assert approve and approve[0]["plan_id"] == plan.plan_id
     # The controller finishes: the plan is withdrawn, the clip is closed, a retraction is planned.
     h.set(ctrl={"done_plan_id": plan.plan_id})
-    h.step(15)  # the clip closes once the arm is at rest (here at once) and 0.1 s have passed
+    h.step(35)  # the clip closes once the arm is at rest (here at once) and 0.3 s have passed
     retract = h.out("plan")
     assert retract is not None and retract.plan_id.startswith("retract")
     assert any(e["type"] == "close" for e in h.out("events"))
@@ -210,7 +210,7 @@ def test_a_failed_retraction_holds_instead_of_moving_on():
     h.step(3)
     plan = h.out("plan")
     h.set(ctrl={"done_plan_id": plan.plan_id})
-    h.step(15)
+    h.step(35)
     assert h.gate.is_done(h.ctx) and h.out("plan") is None
     assert "retraction failed" in h.out("status")
     assert h.out("capture_request") == 1  # no second clip was started
@@ -227,4 +227,4 @@ def test_the_clip_closes_only_when_the_arm_is_at_rest():
     assert not any(e["type"] == "close" for e in h.out("events"))
     h.gate.GetInputPort("panda.state_estimated").FixValue(h.ctx, np.zeros(14))
     h.step(2)
-    assert any(e["type"] == "close" for e in h.out("events"))
+    assert any(e["type"] == "close" for e in h.out("events"))  # at rest, and 0.3 s after the motion

@@ -32,8 +32,8 @@ from .operators import Decision
 
 # Closing waits until every joint moves slower than this (rad/s), at least SETTLE_MIN_S after the motion
 # ended and at most SETTLE_TIMEOUT_S.
-SETTLED_JOINT_SPEED = 2e-3
-SETTLE_MIN_S = 0.1
+SETTLED_JOINT_SPEED = 5e-4
+SETTLE_MIN_S = 0.3
 SETTLE_TIMEOUT_S = 2.0
 
 # Gate modes.
@@ -54,6 +54,7 @@ class ClipRecord:
     plan_id: str = ""
     t_close: float = float("nan")
     q_close: np.ndarray | None = None
+    X_WT_planned: object = None  # the clip pose the executed plan reached (planner's X_WT_target)
     reason: str = ""
 
 
@@ -247,6 +248,7 @@ class OperatorGate(LeafSystem):
             if self._operator.close_clip(s.target):
                 record.status, record.t_close, record.q_close = "closed", t, q.copy()
                 record.target, record.plan_id = s.target, s.plan.plan_id
+                record.X_WT_planned = s.plan.X_WT_target
                 self._event(s, t, "close", plan_id=s.plan.plan_id)
             else:
                 record.status = "skipped"
