@@ -65,8 +65,9 @@ class LocalizerConfig:
     vessel_radius_m: float = 0.0025
     # Unit vector in W along the vessels' course, from the gallbladder neck towards the common bile duct.
     course_W: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0])
-    # Trocar (RCM) point in W, metres: the clip shaft passes through it.
-    p_WR: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.24])
+    # Trocar (RCM) point in W, metres: the clip shaft passes through it (the Sim bench; the procedure
+    # diagram always sets it from scenario.trocar).
+    p_WR: list[float] = field(default_factory=lambda: [0.64, 0.0, 0.24])
     # A target whose shaft-to-vessel angle is below this is flagged (too little room to clip), rad (45 deg).
     min_clip_angle_rad: float = 0.7853981633974483
     # Period of the update event that checks for a new capture, seconds.
