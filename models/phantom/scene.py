@@ -86,15 +86,20 @@ def vessel_capsules(centreline: np.ndarray, radius: float, stride: int = CAPSULE
     return out
 
 
-def ellipsoid_fit(vertices: np.ndarray) -> tuple:
-    """An ellipsoid (shape, R_PG, p_PG) along the principal axes, spanning the vertices' extent."""
+def _principal_frame(vertices: np.ndarray):
+    """(centre, R (right-handed principal axes as columns), lo, hi extents along them) of points."""
     centre = vertices.mean(axis=0)
     _, _, vt = np.linalg.svd(vertices - centre, full_matrices=False)
     R = vt.T
     if np.linalg.det(R) < 0:
         R[:, 2] *= -1.0
     local = (vertices - centre) @ R
-    lo, hi = local.min(axis=0), local.max(axis=0)
+    return centre, R, local.min(axis=0), local.max(axis=0)
+
+
+def ellipsoid_fit(vertices: np.ndarray) -> tuple:
+    """An ellipsoid (shape, R_PG, p_PG) along the principal axes, spanning the vertices' extent."""
+    centre, R, lo, hi = _principal_frame(vertices)
     semi = np.maximum(0.5 * (hi - lo), 1e-4)
     return Ellipsoid(*semi), R, centre + R @ (0.5 * (hi + lo))
 
@@ -150,13 +155,7 @@ def part_primitives(mesh: TriMesh) -> list[tuple]:
     out = []
     for comp in _components(mesh):
         v = mesh.vertices[comp]
-        centre = v.mean(axis=0)
-        _, _, vt = np.linalg.svd(v - centre, full_matrices=False)
-        R = vt.T
-        if np.linalg.det(R) < 0:
-            R[:, 2] *= -1.0
-        local = (v - centre) @ R
-        lo, hi = local.min(axis=0), local.max(axis=0)
+        centre, R, lo, hi = _principal_frame(v)
         size = np.maximum(hi - lo, 1e-4)
         faces = mesh.faces[np.isin(mesh.faces[:, 0], comp)]
         volume = abs(TriMesh(mesh.vertices, faces).volume)
@@ -165,6 +164,7 @@ def part_primitives(mesh: TriMesh) -> list[tuple]:
             continue
         # Spheres along the part: bins of angle about its centre in its principal plane, each about
         # as long as the part is thick (a ring becomes a necklace of spheres).
+        local = (v - centre) @ R
         angle = np.arctan2(local[:, 1], local[:, 0])
         radius_mean = float(np.mean(np.hypot(local[:, 0], local[:, 1])))
         n_bins = int(np.clip(np.ceil(2.0 * np.pi * radius_mean / max(size.min(), 0.003)), 4, 64))

@@ -129,12 +129,7 @@ def morton_codes(pos: torch.Tensor, bits: int = 10) -> torch.Tensor:
     """
     lo = pos.amin(1, keepdim=True)
     span = (pos.amax(1, keepdim=True) - lo).amax(-1, keepdim=True).clamp_min(1e-9)
-    q = ((pos - lo) / span * (2 ** bits - 1)).round().to(torch.long).clamp(0, 2 ** bits - 1)
-    code = torch.zeros(pos.shape[:2], dtype=torch.long, device=pos.device)
-    for b in range(bits):
-        for a in range(3):
-            code |= ((q[..., a] >> b) & 1) << (3 * b + a)
-    return code
+    return _morton_from_grid(pos, lo, span, bits)
 
 
 def morton_subsample(pos: torch.Tensor, m: int) -> torch.Tensor:
