@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from lapclip.models.phantom.builder import build_phantom, clip_mesh
+from lapclip.models.phantom.config import PhantomBuilderConfig
 from lapclip.models.phantom.mesh import TriMesh, check_mesh, write_obj
 from lapclip.models.phantom.phantom import (MESH_KEYS, Phantom, PhantomError, Vessel, centreline_arclength,
                                             load_phantom, write_phantom)
@@ -73,6 +74,18 @@ def test_vessels_long_and_run_along_x(phantoms):
             assert np.all(np.diff(v.centreline[:, 0]) > 0)
             assert np.min(v.centreline[:, 2]) > v.radius  # above the table
             assert np.linalg.norm(v.centreline[0] - [0, 0, 0.05]) < 0.02  # leaves the neck
+
+
+def test_duct_and_artery_keep_one_arrangement(phantoms):
+    # The artery's far end lies on the -y side of the duct's in every phantom (config.duct_side = +1),
+    # so the two 5 mm tubes can be told apart; duct_side = 0 restores the per-phantom coin.
+    for p in phantoms.values():
+        d, a = p.vessels["cystic_duct"].centreline, p.vessels["cystic_artery"].centreline
+        assert d[-1, 1] > a[-1, 1] + 0.02
+    coin = PhantomBuilderConfig(duct_side=0.0)
+    sides = {np.sign(build_phantom(s, "phantom", config=coin).vessels["cystic_duct"].centreline[-1, 1])
+             for s in SEEDS}
+    assert sides == {-1.0, 1.0}
 
 
 def test_target_regions_are_60mm_of_vessel(phantoms):

@@ -47,6 +47,20 @@ def test_fps_deterministic_and_farthest():
     assert len(set(a[0].tolist())) == 20
 
 
+def test_morton_codes_interleave_bits():
+    # Bit b of axis a lands at bit 3 b + a (checked against a plain loop over bits), up to 20 bits.
+    g = torch.Generator().manual_seed(3)
+    for bits in (4, 10, 16, 20):
+        q = torch.randint(0, 2 ** bits, (1, 200, 3), generator=g)
+        code = ops._morton_from_grid(q.double(), torch.zeros(1, 1, 3, dtype=torch.float64),
+                                     torch.full((1, 1, 1), float(2 ** bits - 1), dtype=torch.float64), bits)
+        want = torch.zeros(1, 200, dtype=torch.long)
+        for b in range(bits):
+            for a in range(3):
+                want |= ((q[..., a] >> b) & 1) << (3 * b + a)
+        assert torch.equal(code, want)
+
+
 def test_morton_subsample_unique_and_spread():
     p = _cloud(1, 1000)
     idx = ops.morton_subsample(p, 250)

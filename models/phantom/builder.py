@@ -43,7 +43,7 @@ from lapclip.models.phantom.phantom import (Phantom, PhantomError, PlacedClip, T
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = "lapclip-phantom-builder/1"
+GENERATOR_VERSION = "lapclip-phantom-builder/2"
 KINDS = ("phantom", "synthetic")
 # Centreline sample spacing, m.
 CENTRELINE_SPACING = 0.002
@@ -183,7 +183,8 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
                  for name in ("cystic_duct", "cystic_artery")}
     else:
         radii = {name: 0.5 * cfg.phantom_diameter for name in ("cystic_duct", "cystic_artery")}
-    duct_side = 1.0 if rng.uniform() < 0.5 else -1.0
+    coin = rng.uniform()  # drawn in every version, so the other draws of a seed stay the same
+    duct_side = float(np.sign(cfg.duct_side)) if cfg.duct_side else (1.0 if coin < 0.5 else -1.0)
     sides = {"cystic_duct": duct_side, "cystic_artery": -duct_side}
     # Start points inside the neck: the duct at the neck point, the artery 9 mm further up the body
     # and rolled sideways with the neck.

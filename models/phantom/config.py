@@ -25,6 +25,14 @@ class PhantomBuilderConfig:
     # Lateral spread of a vessel's far end from the x axis of P (duct on one side, artery on the
     # other), uniform range, m.
     vessel_end_spread: list[float] = field(default_factory=lambda: [0.022, 0.042])
+    # Side of P's xz plane (sign of y) towards which the duct's far end spreads; the artery takes the
+    # other side. The phantom of the paper and real anatomy keep the two in one arrangement (in Calot's
+    # triangle the artery runs cranial to the duct), so the default fixes it: +1, the duct towards +y.
+    # 0 draws the side per phantom by a coin (builder version 1). With the coin, the two 5 mm phantom
+    # tubes differ only in where they leave the gallbladder (the artery 9 mm further up the body, often
+    # hidden), and even rules on the ground-truth geometry told duct from artery in only about 90 % of
+    # the held-out clouds: the network confused them (target artery -> target duct 42 % of points).
+    duct_side: float = 1.0
     # Gallbladder neck position in P (architecture.md: about (0, 0, 0.05)), m.
     neck_p_P: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.05])
     # Reference neck-pose ranges, degrees: z ~ U[0, 90]; x ~ U[-10, 10] + (z / 90) U[-70, 70];

@@ -8,7 +8,7 @@ A phantom directory holds ``phantom.json`` and the mesh files it names (OBJ or P
      "vessels": {"cystic_duct": {"centreline": [[x, y, z], ...], "radius": 0.0025},
                  "cystic_artery": {"centreline": [[x, y, z], ...], "radius": 0.0025}},
      "target_centres": {"cystic_duct": [x, y, z], "cystic_artery": [x, y, z]},   # optional
-     "seed": 7, "kind": "phantom", "generator_version": "lapclip-phantom-builder/1",  # optional
+     "seed": 7, "kind": "phantom", "generator_version": "lapclip-phantom-builder/2",  # optional
      "clips": [{"vessel": "cystic_duct", "fraction": 0.35, "mesh": "clip_0.obj",
                 "X_PClip": [[4x4 row-major]]}],                                   # optional
      "bench": {"ring": ["ring.obj"], "grasper": ["grasper.obj"]}}                  # optional

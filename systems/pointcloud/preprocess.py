@@ -68,8 +68,10 @@ def crop_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConf
         raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
     dt = pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64
     T = T.astype(dt)
-    x, y, z = pts[:, 0].astype(dt), pts[:, 1].astype(dt), pts[:, 2].astype(dt)
+    x, y, z = (pts[:, k].astype(dt, copy=False) for k in range(3))
     mask = np.ones(len(pts), bool)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):  # an open box would let inf through
+        mask &= np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
     with np.errstate(invalid="ignore", over="ignore"):
         for k in range(3):  # per axis, elementwise (faster than a BLAS matmul with inner size 3)
             c = x * T[k, 0] + y * T[k, 1] + z * T[k, 2] + T[k, 3]

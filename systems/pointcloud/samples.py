@@ -15,7 +15,7 @@ centreline_<v>              float64 (M,3)  true centreline of vessel v in C, m (
 target_centre_<v>           float64 (3,)   target-region centre of v in C, m (NaN if unknown)
 radius_<v>                  float64 ()     vessel radius, m (NaN if unknown)
 kind                        str            "synthetic" | "phantom" | "real"
-generator_version           str            e.g. "lapclip-generate/1"
+generator_version           str            e.g. "lapclip-generate/2"
 seed                        int64 ()       the sample's seed (dataset seed and index, see generate)
 phantom_seed                int64 ()       seed of the phantom it shows (-1 if none)
 ==========================  =============  ===================================================
@@ -40,7 +40,7 @@ import numpy as np
 
 from lapclip.systems.types import NUM_CLASSES, VESSELS, to_three_labels
 
-GENERATOR_VERSION = "lapclip-generate/1"
+GENERATOR_VERSION = "lapclip-generate/2"
 KINDS = ("synthetic", "phantom", "real")
 SAMPLE_PREFIX = "sample_"
 _FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)

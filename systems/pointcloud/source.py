@@ -33,22 +33,26 @@ def cloud_from_points(points_C: np.ndarray, X_WC: RigidTransform, config: Prepro
     Non-finite rows (Drake marks missing returns with NaN/inf) are dropped; an empty result gives a
     Cloud with ``reason`` set.
     """
-    pts = np.asarray(points_C, np.float64).reshape(-1, 3)
+    pts = np.asarray(points_C)
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)
+    pts = pts.reshape(-1, 3)
     n_raw = len(pts)
     if n_raw == 0:
         return Cloud(X_WC=X_WC, time=time, capture_id=capture_id, reason="camera returned no points")
-    finite = np.all(np.isfinite(pts), axis=1)
-    if not finite.any():
-        return Cloud(X_WC=X_WC, time=time, capture_id=capture_id,
-                     reason=f"camera returned no valid points (all {n_raw} NaN/inf)")
+    # No separate finite filter: the crop drops NaN/inf rows (a float64 copy and a row filter of a
+    # 560k-point capture cost ~30 ms, the crop on the camera's float32 points ~9 ms).
     try:
-        p, lab = preprocess(pts[finite], None if labels is None else np.asarray(labels)[finite],
-                            X_WC, config)
+        p, lab = preprocess(pts, None if labels is None else np.asarray(labels).reshape(-1), X_WC, config)
     except ValueError as e:
         return Cloud(X_WC=X_WC, time=time, capture_id=capture_id, reason=f"preprocessing failed: {e}")
     if len(p) == 0:
+        n_finite = int(np.count_nonzero(np.all(np.isfinite(pts), axis=1)))
+        if n_finite == 0:
+            return Cloud(X_WC=X_WC, time=time, capture_id=capture_id,
+                         reason=f"camera returned no valid points (all {n_raw} NaN/inf)")
         return Cloud(X_WC=X_WC, time=time, capture_id=capture_id,
-                     reason=f"no points left after preprocessing ({int(finite.sum())} valid raw points; "
+                     reason=f"no points left after preprocessing ({n_finite} valid raw points; "
                             "check the crop box)")
     return Cloud(points=p, X_WC=X_WC, time=time, labels=lab, capture_id=capture_id, reason="")
 
