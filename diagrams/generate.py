@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
-from lapclip.systems.pointcloud.camera import CloudRenderer, depth_to_points, label_targets, look_at_pose
+from lapclip.systems.pointcloud.camera import CloudRenderer, camera_pose, depth_to_points, label_targets, look_at_pose
 from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
 from lapclip.systems.pointcloud.noise import apply_depth_noise
 from lapclip.systems.pointcloud.preprocess import preprocess
@@ -111,7 +111,7 @@ def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> Ri
 def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_jitter: float = 0.005,
                       angle_jitter_deg: float = 0.5) -> RigidTransform:
     """The fixed bench camera's X_WC with U[-5, 5] mm position and U[-0.5, 0.5] deg rotation jitter."""
-    X = look_at_pose(camera.position, camera.look_at)
+    X = camera_pose(camera)
     dR = RotationMatrix(RollPitchYaw(np.radians(rng.uniform(-angle_jitter_deg, angle_jitter_deg, 3))))
     return RigidTransform(X.rotation() @ dR, X.translation() + rng.uniform(-position_jitter,
                                                                            position_jitter, 3))

@@ -40,7 +40,7 @@ from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 from pydrake.systems.sensors import CameraInfo, ImageDepth32F, RgbdSensor
 
 from lapclip.models.robot import AddPandaWithTool, ConfigurePackageMap, MakePandaPlant, TABLE_URL, TROCAR_URL
-from lapclip.systems.pointcloud.camera import look_at_pose, render_intrinsics
+from lapclip.systems.pointcloud.camera import camera_pose, render_intrinsics
 from lapclip.systems.pointcloud.noise import apply_depth_noise
 
 from .scenario import Scenario, X_WP, X_WR
@@ -69,9 +69,8 @@ def CameraInfoFromConfig(camera) -> CameraInfo:
 
 
 def CameraPose(scenario: Scenario) -> RigidTransform:
-    """X_WC of the bench camera (look-at from the scenario)."""
-    return look_at_pose(np.asarray(scenario.camera.position, float),
-                        np.asarray(scenario.camera.look_at, float))
+    """X_WC of the bench camera (the scenario's calibrated rpy_deg, else its look-at)."""
+    return camera_pose(scenario.camera)
 
 
 class NoisyDepthToCloud(LeafSystem):

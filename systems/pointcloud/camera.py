@@ -33,7 +33,7 @@ from pydrake.geometry import (
     RenderEngineVtkParams,
     SceneGraph,
 )
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
@@ -89,6 +89,17 @@ def look_at_pose(p_WC, p_Wtarget, up_W=(0.0, 0.0, 1.0)) -> RigidTransform:
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p_WC)
+
+
+def camera_pose(camera) -> RigidTransform:
+    """X_WC of a CameraConfig: ``position`` with ``rpy_deg`` when given (a calibrated pose), else the
+    look-at orientation towards ``look_at``."""
+    if len(camera.rpy_deg) not in (0, 3):
+        raise ValueError(f"camera.rpy_deg must be empty or [roll, pitch, yaw], got {list(camera.rpy_deg)}")
+    if len(camera.rpy_deg) == 3:
+        return RigidTransform(RollPitchYaw(np.radians(np.asarray(camera.rpy_deg, float))),
+                              np.asarray(camera.position, float))
+    return look_at_pose(camera.position, camera.look_at)
 
 
 def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

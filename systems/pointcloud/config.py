@@ -58,6 +58,9 @@ class CameraConfig:
     # Camera position and look-at point in W, m (up is +z of W).
     position: list[float] = field(default_factory=lambda: [1.50, 0.25, 0.95])
     look_at: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.04])
+    # A calibrated orientation of C in W instead of the look-at (roll, pitch, yaw, degrees, Drake's
+    # RollPitchYaw), e.g. from `lapclip calibrate`; empty: use look_at.
+    rpy_deg: list[float] = field(default_factory=list)
     # Sensor imperfections.
     noise: NoiseConfig = field(default_factory=NoiseConfig)
 
