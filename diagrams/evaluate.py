@@ -19,6 +19,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--oracle", action="store_true", help="use ground-truth labels (OracleSegmenter)")
     parser.add_argument("--merge", default="", choices=["", "logit", "probability", "raw_argmax"],
                         help="inference merge mode (default: as the checkpoint was trained)")
+    parser.add_argument("--decode", default="region", choices=["region", "argmax"],
+                        help="labels: one contiguous target region per vessel (default) or per-point argmax")
     parser.add_argument("--limit", type=int, default=0, help="evaluate only the first N clouds")
     parser.add_argument("--no-splines", action="store_true", help="skip the localizer's spline metrics")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -36,7 +38,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"lapclip evaluate: error: {args.data}: no such folder", file=sys.stderr)
         return 2
     try:
-        cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads)
+        cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode)
         seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
         res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
                                progress=sys.stderr.isatty())

@@ -87,7 +87,9 @@ class Segmentation(_Immutable):
 
     Attributes:
         points: (N, 3) float32, metres, frame C (the segmenter's input cloud).
-        labels: (N,) uint8 in {0, 1, 2} (background, target duct, target artery).
+        labels: (N,) uint8 in {0, 1, 2} (background, target duct, target artery); with the segmenter's
+            region decoding (SegmenterConfig.decode) one contiguous region per vessel, so not always
+            the argmax of ``scores``.
         scores: (N, 3) float32 per-class probabilities of the merged 3-way scores.
         X_WC: camera pose the cloud was captured from.
         model_id: which network/weights produced it.

@@ -20,6 +20,14 @@ class SegmenterConfig:
     # How 7-class logits become the 3-way result: "logit" | "probability" (merged scores, as fine-tuning
     # trained them), "raw_argmax" (the reference code's behaviour), "" = the checkpoint's training mode.
     merge_mode: str = ""
+    # Labels of a 7-class network: "region" decodes one contiguous target region of target_length_m
+    # per vessel from the 7-class probabilities (decode.py: the definition of a target region imposed
+    # on the network's evidence); "argmax" keeps the per-point argmax of the merged scores.
+    decode: str = "region"
+    # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
+    # and the linking distance of a vessel's points into one component, m.
+    target_length_m: float = 0.060
+    region_gap_m: float = 0.015
     # "cpu" or "cuda".
     device: str = "cpu"
     # Period at which the system checks its input for a new capture, seconds.

@@ -103,7 +103,11 @@ class Segmenter:
         if self.num_classes == 3:
             mode = "none"
         self.merge_mode = mode
-        self.model_id = f"{ckpt['arch']}:{path.name}"
+        if self.config.decode not in ("region", "argmax"):
+            raise ValueError(f"segmenter decode must be 'region' or 'argmax', got {self.config.decode!r}")
+        # Region decoding needs the vessel classes of a 7-class network.
+        self.decode = self.config.decode if self.num_classes == 7 else "argmax"
+        self.model_id = f"{ckpt['arch']}:{path.name}" + ("+region" if self.decode == "region" else "")
         self.min_points = int(getattr(self.model, "min_points", 64))
 
     def segment(self, points_C, *, capture_id: int = -1, X_WC=None) -> Segmentation:
@@ -117,6 +121,7 @@ class Segmenter:
         """
         import torch
 
+        from .decode import decode_target_regions
         from .losses import merged_scores
 
         reason = check_points(points_C, self.min_points)
@@ -133,6 +138,11 @@ class Segmenter:
                 scores, labels = merged_scores(logits, self.merge_mode)
                 scores = scores.float().cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
+                if self.decode == "region":
+                    probs7 = torch.softmax(logits.float(), -1).cpu().numpy()
+            if self.decode == "region":
+                labels, _ = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
+                                                  gap_m=self.config.region_gap_m)
         except RuntimeError as e:  # e.g. out of memory: a status, not a crash
             return _not_segmented(points_C, f"inference failed ({str(e).splitlines()[0]})", capture_id, X_WC,
                                   self.model_id)

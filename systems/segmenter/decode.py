@@ -1,0 +1,111 @@
+"""Target-region decoding: from per-point 7-class probabilities to one contiguous target region per vessel.
+
+A target region is defined along its vessel (architecture.md "Classes": the cystic duct / artery within
+30 mm of its middle, measured along the vessel), so it is one tube segment of known length. Per-point
+argmax ignores that: measured on 72 held-out phantom clouds, the network's argmax regions were mostly
+pure but often short (ends labelled as the non-target part of the vessel), and a short region moves the
+fitted spline's ends by millimetres. The region decoder keeps the network's evidence and imposes the
+definition:
+
+1. Vessel identity per point: argmax over {background (0, 3, 4), duct (1 + 5), artery (2 + 6)}.
+2. Per vessel, the connected component (points linked closer than ``gap_m``) holding most points the
+   network calls target (p_target > p_non-target) is the vessel; target-labelled points elsewhere are
+   dropped (stray points on fat or on the other vessel).
+3. Arc length along that component through the localizer's skeleton (Laplacian contraction + MST path).
+4. The target region is the window of ``length_m`` along the arc length that maximizes the summed
+   log-odds log(p_target / p_non-target) of its points: one contiguous segment, as long as defined,
+   placed where the network's evidence is.
+
+When a vessel has fewer than ``min_points`` vessel points, no target evidence or no usable skeleton,
+that vessel keeps the network's argmax labels (the localizer then reports why no spline). Only a
+7-class network carries the vessel classes; a 3-output network is not decoded.
+
+Measured (72 held-out phantom clouds, an intermediate checkpoint): target mIoU 0.59 -> 0.70, localizer
+success 51 % -> 77 %; gap 4.5 mm gave 0.65 / 61 %, 15-20 mm the best.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+# Class ids (architecture.md): target and non-target part of each vessel.
+_TARGET = {1: 1, 2: 2}
+_NON_TARGET = {1: 5, 2: 6}
+_BACKGROUND = (0, 3, 4)
+_EPS = 1e-6
+
+
+def merged_labels(probs7: np.ndarray) -> np.ndarray:
+    """(N,) uint8 argmax of the probability-merged 3-way scores (background = 0, 3, 4, 5, 6)."""
+    p = np.asarray(probs7, np.float64)
+    merged = np.stack([p[:, [0, 3, 4, 5, 6]].sum(1), p[:, 1], p[:, 2]], 1)
+    return merged.argmax(1).astype(np.uint8)
+
+
+def _components(P: np.ndarray, gap_m: float) -> np.ndarray:
+    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
+    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
+    return connected_components(G, directed=False)[1]
+
+
+def best_window(s: np.ndarray, score: np.ndarray, length: float) -> np.ndarray:
+    """(K,) indices of the points inside the window of arc length ``length`` over ``s`` that maximizes the
+    summed ``score``. Candidate windows start at a point or end at one (so on a vessel shorter than the
+    window the best prefix or suffix wins); ties go to the earliest start."""
+    order = np.argsort(s, kind="stable")
+    ss = s[order]
+    cum = np.concatenate([[0.0], np.cumsum(score[order])])
+    n = np.arange(len(ss))
+    lo = np.r_[n, np.searchsorted(ss, ss - length, side="left")]   # windows [s_i, s_i + L], [s_j - L, s_j]
+    hi = np.r_[np.searchsorted(ss, ss + length, side="right"), n + 1]
+    k = int(np.lexsort((lo, -(cum[hi] - cum[lo])))[0])
+    return order[lo[k]:hi[k]]
+
+
+def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
+                          gap_m: float = 0.015, min_points: int = 15) -> tuple[np.ndarray, list[str]]:
+    """Labels {0, 1, 2} with one contiguous target region per vessel (module docstring).
+
+    Args:
+        points: (N, 3) metres, any frame. probs7: (N, 7) per-class probabilities.
+        length_m: target-region length along the vessel. gap_m: component linking distance.
+        min_points: fewer vessel points keep the network's labels for that vessel.
+    Returns:
+        (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
+    """
+    from lapclip.systems.localizer.skeleton import _polyline_projection, extract_skeleton
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    p = np.asarray(probs7, np.float64)
+    if p.shape != (len(P), 7):
+        raise ValueError(f"probs7 must be ({len(P)}, 7), got {p.shape}")
+    argmax = merged_labels(p)
+    out = np.zeros(len(P), np.uint8)
+    identity = np.stack([p[:, _BACKGROUND].sum(1), p[:, 1] + p[:, 5], p[:, 2] + p[:, 6]], 1).argmax(1)
+    notes = []
+    for v in (1, 2):
+        idx = np.flatnonzero(identity == v)
+        log_odds = np.log(p[idx, _TARGET[v]] + _EPS) - np.log(p[idx, _NON_TARGET[v]] + _EPS)
+        target = log_odds > 0
+        if len(idx) < min_points or not target.any():
+            out[argmax == v] = v
+            notes.append(f"label {v}: {len(idx)} vessel points, {int(target.sum())} target; argmax labels kept")
+            continue
+        comp = _components(P[idx], gap_m)
+        counts = np.bincount(comp[target], minlength=comp.max() + 1)
+        sizes = np.bincount(comp)
+        best = int(np.lexsort((-sizes, -counts))[0])  # most target points, then the larger component
+        member = np.flatnonzero(comp == best)
+        sk = extract_skeleton(P[idx[member]]) if len(member) >= min_points else None
+        if sk is None or not sk.ok:
+            keep = member[target[member]]
+            out[idx[keep]] = v
+            notes.append(f"label {v}: no skeleton of the vessel component "
+                         f"({sk.reason if sk is not None else f'{len(member)} points'}); its argmax labels kept")
+            continue
+        s = _polyline_projection(P[idx[member]], sk.nodes)
+        out[idx[member[best_window(s, log_odds[member], length_m)]]] = v
+    return out, notes

@@ -1,0 +1,69 @@
+"""Tests of the target-region decoder (one contiguous region of defined length per vessel)."""
+
+import numpy as np
+import pytest
+
+from lapclip.systems.segmenter.decode import best_window, decode_target_regions, merged_labels
+
+
+def _tube(n_along=120, length=0.12, r=0.0025, y=0.0, seed=0):
+    """Surface points of a straight tube along x (upper half, as the camera sees it), 1 mm spacing."""
+    rng = np.random.default_rng(seed)
+    s = np.repeat(np.linspace(0.0, length, n_along), 5)
+    a = np.tile(np.linspace(0.2, np.pi - 0.2, 5), n_along)
+    pts = np.c_[s, y + r * np.cos(a), r * np.sin(a)] + rng.normal(0, 1e-4, (len(s), 3))
+    return pts, s
+
+
+def _probs(n, cls, p=0.9):
+    out = np.full((n, 7), (1 - p) / 6)
+    out[np.arange(n), cls] = p
+    return out
+
+
+def test_best_window_hand_case():
+    s = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    score = np.array([-1.0, 2.0, -0.5, 2.0, -3.0, 1.0])
+    assert sorted(best_window(s, score, 2.0)) == [1, 2, 3]  # 3.5 beats [3, 4, 5] (0) and [0, 1, 2] (0.5)
+    # Shorter than the window: the best prefix or suffix ([0..3] = 2.5, not [1..5] = 1.5, nor all = 0.5).
+    assert sorted(best_window(s, score, 10.0)) == [0, 1, 2, 3]
+
+
+def test_region_has_the_defined_length_where_the_evidence_is():
+    pts, s = _tube()
+    # Network: target (class 1) confidently on 45-75 mm only, non-target duct (5) elsewhere, weakly
+    # target-leaning on 30-45 and 75-90 mm: argmax gives a 30 mm region, the decoder 60 mm.
+    cls = np.where((s > 0.045) & (s < 0.075), 1, 5)
+    probs = _probs(len(s), cls)
+    weak = ((s > 0.030) & (s <= 0.045)) | ((s >= 0.075) & (s < 0.090))
+    probs[weak, 1], probs[weak, 5] = 0.48, 0.45
+    lab, notes = decode_target_regions(pts, probs)
+    sel = s[lab == 1]
+    assert sel.max() - sel.min() == pytest.approx(0.060, abs=0.002)
+    assert sel.min() == pytest.approx(0.030, abs=0.002)
+    assert not (lab == 2).any() and any("label 2" in n for n in notes)
+    arg = merged_labels(probs)
+    assert s[arg == 1].max() - s[arg == 1].min() < 0.062 and (arg == 1).sum() < (lab == 1).sum()
+
+
+def test_stray_target_points_off_the_vessel_are_dropped_and_vessels_kept_apart():
+    duct, s = _tube()
+    artery, sa = _tube(y=0.03, seed=1)
+    blob = np.random.default_rng(2).normal([0.06, -0.05, 0.0], 0.002, (20, 3))  # on fat, 50 mm away
+    pts = np.vstack([duct, artery, blob])
+    cls = np.r_[np.where(np.abs(s - 0.06) < 0.03, 1, 5), np.where(np.abs(sa - 0.05) < 0.03, 2, 6),
+                np.full(len(blob), 1)]
+    lab, notes = decode_target_regions(pts, _probs(len(pts), cls))
+    assert not notes
+    assert not lab[len(duct) + len(artery):].any()  # the stray blob lost its target label
+    d, a = lab[:len(duct)], lab[len(duct):len(duct) + len(artery)]
+    assert set(np.unique(d)) == {0, 1} and set(np.unique(a)) == {0, 2}
+    assert s[d == 1].mean() == pytest.approx(0.06, abs=0.002) and sa[a == 2].mean() == pytest.approx(0.05, abs=0.002)
+
+
+def test_bad_shapes_and_tiny_vessels():
+    pts, s = _tube(n_along=2)
+    with pytest.raises(ValueError, match="probs7"):
+        decode_target_regions(pts, np.zeros((len(pts), 3)))
+    lab, notes = decode_target_regions(pts, _probs(len(pts), np.ones(len(pts), int)))
+    assert (lab == 1).all() and "argmax labels kept" in notes[0]  # 10 points: the network's labels stay
