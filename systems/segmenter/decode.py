@@ -11,17 +11,21 @@ definition:
 2. Per vessel, the connected component (points linked closer than ``gap_m``) holding most points the
    network calls target (p_target > p_non-target) is the vessel; target-labelled points elsewhere are
    dropped (stray points on fat or on the other vessel).
-3. Arc length along that component through the localizer's skeleton (Laplacian contraction + MST path).
+3. Arc length along that component (:func:`vessel_arc_length`: a coarse centreline through 6 mm voxel
+   means, ordered along their minimum spanning tree).
 4. The target region is the window of ``length_m`` along the arc length that maximizes the summed
    log-odds log(p_target / p_non-target) of its points: one contiguous segment, as long as defined,
    placed where the network's evidence is.
 
-When a vessel has fewer than ``min_points`` vessel points, no target evidence or no usable skeleton,
-that vessel keeps the network's argmax labels (the localizer then reports why no spline). Only a
+When a vessel has fewer than ``min_points`` vessel points or no target evidence, that vessel keeps the
+network's argmax labels (the localizer then reports why no spline). Only a
 7-class network carries the vessel classes; a 3-output network is not decoded.
 
-Measured (72 held-out phantom clouds, an intermediate checkpoint): target mIoU 0.59 -> 0.70, localizer
-success 51 % -> 77 %; gap 4.5 mm gave 0.65 / 61 %, 15-20 mm the best.
+Measured with an intermediate checkpoint (epoch 6 of the v2 run) on 36 validation phantom clouds
+(`lapclip generate --kind phantom --count 36 --seed 51`, disjoint from training and test): argmax target
+mIoU 0.64, localizer success 49 %; region decoding 0.72 / 82 %. The settings were chosen there, not on
+the test set: component gap 6 / 10 / 15 / 25 mm gave success 68 / 75 / 82 / 85 %; centreline voxel
+3 / 6 / 9 / 12 mm 67 / 82 / 82 / 81 %. The decoder costs ~3 ms per cloud.
 """
 
 from __future__ import annotations
@@ -65,6 +69,32 @@ def best_window(s: np.ndarray, score: np.ndarray, length: float) -> np.ndarray:
     return order[lo[k]:hi[k]]
 
 
+def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
+    """(N,) arc-length coordinate of the points of one vessel (N, 3) along a coarse centreline, m.
+
+    The centreline: means of the points in ``spacing`` voxels (about on the axis of a 5 mm tube),
+    ordered along their minimum-spanning-tree diameter path and averaged in arc-length bins (the
+    localizer's order_along_curve and bin_nodes). A few milliseconds for a whole vessel, where the
+    localizer's Laplacian contraction costs ~10 ms; the window only needs the arc length to ~1 mm.
+    """
+    from lapclip.systems.localizer.skeleton import _polyline_projection, bin_nodes, order_along_curve
+
+    key = np.floor(P / spacing).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    counts = np.bincount(inv)
+    C = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / counts[:, None]
+    if len(C) < 4:
+        axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
+        return (P - P.mean(0)) @ axis
+    s_c, _ = order_along_curve(C)
+    nodes = bin_nodes(C, s_c, spacing)
+    if len(nodes) < 2:
+        axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
+        return (P - P.mean(0)) @ axis
+    return _polyline_projection(P, nodes)
+
+
 def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
                           gap_m: float = 0.015, min_points: int = 15) -> tuple[np.ndarray, list[str]]:
     """Labels {0, 1, 2} with one contiguous target region per vessel (module docstring).
@@ -76,8 +106,6 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
     Returns:
         (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
     """
-    from lapclip.systems.localizer.skeleton import _polyline_projection, extract_skeleton
-
     P = np.asarray(points, np.float64).reshape(-1, 3)
     p = np.asarray(probs7, np.float64)
     if p.shape != (len(P), 7):
@@ -99,13 +127,6 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
         sizes = np.bincount(comp)
         best = int(np.lexsort((-sizes, -counts))[0])  # most target points, then the larger component
         member = np.flatnonzero(comp == best)
-        sk = extract_skeleton(P[idx[member]]) if len(member) >= min_points else None
-        if sk is None or not sk.ok:
-            keep = member[target[member]]
-            out[idx[keep]] = v
-            notes.append(f"label {v}: no skeleton of the vessel component "
-                         f"({sk.reason if sk is not None else f'{len(member)} points'}); its argmax labels kept")
-            continue
-        s = _polyline_projection(P[idx[member]], sk.nodes)
+        s = vessel_arc_length(P[idx[member]])
         out[idx[member[best_window(s, log_odds[member], length_m)]]] = v
     return out, notes
