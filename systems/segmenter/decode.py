@@ -77,22 +77,26 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
     localizer's order_along_curve and bin_nodes). A few milliseconds for a whole vessel, where the
     localizer's Laplacian contraction costs ~10 ms; the window only needs the arc length to ~1 mm.
     """
-    from lapclip.systems.localizer.skeleton import _polyline_projection, bin_nodes, order_along_curve
+    from lapclip.systems.localizer.skeleton import _polyline_projection, bin_nodes, extend_ends, order_along_curve
 
     key = np.floor(P / spacing).astype(np.int64)
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.ravel()
     counts = np.bincount(inv)
     C = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / counts[:, None]
-    if len(C) < 4:
-        axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
-        return (P - P.mean(0)) @ axis
-    s_c, _ = order_along_curve(C)
-    nodes = bin_nodes(C, s_c, spacing)
-    if len(nodes) < 2:
-        axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
-        return (P - P.mean(0)) @ axis
-    return _polyline_projection(P, nodes)
+    if len(C) >= 4:
+        s_c, _ = order_along_curve(C)
+        rough = bin_nodes(C, s_c, spacing)
+        if len(rough) >= 2:
+            # The voxel means zig-zag across the tube (a voxel boundary can split its width), which
+            # inflates the path's length by a few %: re-bin all points at twice the spacing along the
+            # rough path (means over whole cross-sections), then prolong the ends to the last points.
+            s0 = _polyline_projection(P, rough)
+            nodes = bin_nodes(P, s0, 2 * spacing)
+            nodes = extend_ends(nodes, P, s0 - s0.min(), 2 * spacing)
+            return _polyline_projection(P, nodes)
+    axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
+    return (P - P.mean(0)) @ axis
 
 
 def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
