@@ -46,6 +46,18 @@ def test_segment_and_bad_input(weights):
     assert "NaN" in seg.segment(bad["nan"]).reason and "< 64" in seg.segment(bad["few"]).reason
 
 
+def test_region_decoding_is_the_default_and_argmax_matches_the_scores(weights):
+    s = toy_sample(1, 300)
+    region = Segmenter(SegmenterConfig(threads=1), weights=weights)
+    argmax = Segmenter(SegmenterConfig(threads=1, decode="argmax"), weights=weights)
+    assert region.model_id.endswith("+region") and not argmax.model_id.endswith("+region")
+    a, r = argmax.segment(s["points"]), region.segment(s["points"])
+    assert np.array_equal(a.labels, a.scores.argmax(1)) and np.array_equal(a.scores, r.scores)
+    assert set(np.unique(r.labels)) <= {0, 1, 2}
+    with pytest.raises(ValueError, match="decode must be"):
+        Segmenter(SegmenterConfig(decode="crf"), weights=weights)
+
+
 def test_checkpoint_errors_are_clear(weights, tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         Segmenter(weights=tmp_path / "missing.pt")
