@@ -224,8 +224,23 @@ def _spread_bits(v: torch.Tensor, bits: int) -> torch.Tensor:
     return v
 
 
+_SPREAD_TABLES: dict = {}
+
+
+def _spread_table(device) -> torch.Tensor:
+    """The 1024 spread 10-bit values, per device (a gather replaces the 12 shift-or-mask ops)."""
+    key = str(device)
+    if key not in _SPREAD_TABLES:
+        _SPREAD_TABLES[key] = _spread_bits(torch.arange(1024, dtype=torch.long), 10).to(device)
+    return _SPREAD_TABLES[key]
+
+
 def _morton_from_grid(pos: torch.Tensor, lo: torch.Tensor, span: torch.Tensor, bits: int) -> torch.Tensor:
     q = ((pos - lo) / span * (2 ** bits - 1)).round().to(torch.long).clamp(0, 2 ** bits - 1)
+    if bits <= 10:
+        t = _spread_table(pos.device)
+        s = t[q]  # (..., 3) spread coordinates
+        return s[..., 0] | (s[..., 1] << 1) | (s[..., 2] << 2)
     return _spread_bits(q[..., 0], bits) | (_spread_bits(q[..., 1], bits) << 1) | (_spread_bits(q[..., 2], bits) << 2)
 
 
@@ -268,7 +283,7 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         lo_s = lo - shift * span
         span_s = span * (1.0 + shift)
         code_r = _morton_from_grid(ref, lo_s, span_s, bits)
-        code_q = _morton_from_grid(query, lo_s, span_s, bits)
+        code_q = code_r if query is ref else _morton_from_grid(query, lo_s, span_s, bits)
         sorted_r, order_r = torch.sort(code_r, dim=1, stable=True)
         place = torch.searchsorted(sorted_r, code_q)  # (B, M)
         start = (place - window).clamp(0, N - 2 * window)
