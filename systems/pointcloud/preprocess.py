@@ -67,14 +67,15 @@ def crop_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConf
     else:
         raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
     dt = pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64
+    pts = pts.astype(dt, copy=False)
     T = T.astype(dt)
-    x, y, z = (pts[:, k].astype(dt, copy=False) for k in range(3))
     mask = np.ones(len(pts), bool)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):  # an open box would let inf through
-        mask &= np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+        mask &= np.all(np.isfinite(pts), axis=1)
     with np.errstate(invalid="ignore", over="ignore"):
-        for k in range(3):  # per axis, elementwise (faster than a BLAS matmul with inner size 3)
-            c = x * T[k, 0] + y * T[k, 1] + z * T[k, 2] + T[k, 3]
+        for k in range(3):  # per axis, a matrix-vector product over the contiguous rows (3.5x faster
+            c = pts @ T[k, :3]  # than elementwise column arithmetic, and than one (N,3)x(3,3) product)
+            c += T[k, 3]
             mask &= (c >= lo[k]) & (c <= hi[k])   # NaN rows compare False: dropped
     return mask
 
@@ -107,8 +108,13 @@ def _voxel_reduce(points: np.ndarray, weights: np.ndarray | None, label_counts: 
         occupied = np.zeros(n_cells, bool)
         occupied[key] = True
         uniq = np.flatnonzero(occupied)
-        inv = np.searchsorted(uniq, key)
         v = len(uniq)
+        if n_cells <= 1 << 24:  # a cell -> voxel table (int32, <= 64 MB, only occupied cells written:
+            lut = np.empty(n_cells, np.int32)  # 2 ms for a bench capture, where searchsorted takes 5)
+            lut[uniq] = np.arange(v, dtype=np.int32)
+            inv = lut[key]
+        else:
+            inv = np.searchsorted(uniq, key)
     else:
         _, inv = np.unique(key, return_inverse=True)
         v = int(inv.max()) + 1
@@ -213,7 +219,8 @@ def refine_plane(points: np.ndarray, plane: np.ndarray, distance: float, steps: 
         if len(inl) < 3:
             break
         c = inl.mean(axis=0)
-        n = np.linalg.svd(inl - c, full_matrices=False)[2][2]
+        d = inl - c
+        n = np.linalg.eigh(d.T @ d)[1][:, 0]  # least-variance direction (3x3 scatter: 10x cheaper than an SVD)
         if n @ plane[:3] < 0:
             n = -n
         plane = np.r_[n, -n @ c]
