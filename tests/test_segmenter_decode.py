@@ -61,6 +61,19 @@ def test_stray_target_points_off_the_vessel_are_dropped_and_vessels_kept_apart()
     assert s[d == 1].mean() == pytest.approx(0.06, abs=0.002) and sa[a == 2].mean() == pytest.approx(0.05, abs=0.002)
 
 
+def test_tissue_touching_the_vessel_is_left_out_of_the_window():
+    pts, s = _tube()
+    probs = _probs(len(s), np.where(np.abs(s - 0.06) < 0.03, 1, 5))
+    fatty = np.flatnonzero(np.abs(s - 0.06) < 0.005)[::2]  # vessel by a hair, but the network suspects fat
+    probs[fatty] = 0.0
+    probs[fatty, 4], probs[fatty, 1], probs[fatty, 5] = 0.45, 0.35, 0.20
+    lab, _ = decode_target_regions(pts, probs)
+    assert not lab[fatty].any()
+    assert (lab[np.abs(s - 0.06) < 0.028] == 1).sum() == (np.abs(s - 0.06) < 0.028).sum() - len(fatty)
+    lab_all, _ = decode_target_regions(pts, probs, tissue_odds=0.0)
+    assert (lab_all[fatty] == 1).all()
+
+
 def test_bad_shapes_and_tiny_vessels():
     pts, s = _tube(n_along=2)
     with pytest.raises(ValueError, match="probs7"):

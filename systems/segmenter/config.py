@@ -28,6 +28,8 @@ class SegmenterConfig:
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = 0.060
     region_gap_m: float = 0.015
+    # Region points need p_target > region_tissue_odds x p(background + gallbladder + fat).
+    region_tissue_odds: float = 3.0
     # "cpu" or "cuda".
     device: str = "cpu"
     # Period at which the system checks its input for a new capture, seconds.

@@ -16,16 +16,20 @@ definition:
 4. The target region is the window of ``length_m`` along the arc length that maximizes the summed
    log-odds log(p_target / p_non-target) of its points: one contiguous segment, as long as defined,
    placed where the network's evidence is.
+5. Of the window's points, those the network holds possible tissue rather than target
+   (p_target <= ``tissue_odds`` x p(background + gallbladder + fat)) are left out: fat or liver
+   touching the vessel would pull the fitted spline off the vessel.
 
 When a vessel has fewer than ``min_points`` vessel points or no target evidence, that vessel keeps the
 network's argmax labels (the localizer then reports why no spline). Only a
 7-class network carries the vessel classes; a 3-output network is not decoded.
 
-Measured with an intermediate checkpoint (epoch 6 of the v2 run) on 36 validation phantom clouds
-(`lapclip generate --kind phantom --count 36 --seed 51`, disjoint from training and test): argmax target
-mIoU 0.64, localizer success 49 %; region decoding 0.72 / 82 %. The settings were chosen there, not on
-the test set: component gap 6 / 10 / 15 / 25 mm gave success 68 / 75 / 82 / 85 %; centreline voxel
-3 / 6 / 9 / 12 mm 67 / 82 / 82 / 81 %. The decoder costs ~3 ms per cloud.
+Measured on 36 validation phantom clouds (`lapclip generate --kind phantom --count 36 --seed 51`,
+disjoint from training and test), where the settings were chosen (not on the test set). Epoch-6
+checkpoint of the v2 run: argmax target mIoU 0.64, localizer success 49 %; steps 1-4 0.72 / 82 %;
+component gap 6 / 10 / 15 / 25 mm: success 68 / 75 / 82 / 85 %; centreline voxel 3 / 6 / 9 / 12 mm:
+67 / 82 / 82 / 81 %. Epoch 24: argmax 0.76 / 89 %, steps 1-4 0.80 / 86 %, with step 5 at
+tissue_odds 1 / 3 / 10 / 30: 0.80 / 89 %, 0.80 / 92 %, 0.78 / 88 %, 0.75 / 75 %. ~3 ms per cloud.
 """
 
 from __future__ import annotations
@@ -100,12 +104,15 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
 
 
 def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
-                          gap_m: float = 0.015, min_points: int = 15) -> tuple[np.ndarray, list[str]]:
+                          gap_m: float = 0.015, tissue_odds: float = 3.0,
+                          min_points: int = 15) -> tuple[np.ndarray, list[str]]:
     """Labels {0, 1, 2} with one contiguous target region per vessel (module docstring).
 
     Args:
         points: (N, 3) metres, any frame. probs7: (N, 7) per-class probabilities.
         length_m: target-region length along the vessel. gap_m: component linking distance.
+        tissue_odds: window points whose target probability is below this multiple of their
+            background + gallbladder + fat probability are left out (tissue touching the vessel).
         min_points: fewer vessel points keep the network's labels for that vessel.
     Returns:
         (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
@@ -132,5 +139,7 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
         best = int(np.lexsort((-sizes, -counts))[0])  # most target points, then the larger component
         member = np.flatnonzero(comp == best)
         s = vessel_arc_length(P[idx[member]])
-        out[idx[member[best_window(s, log_odds[member], length_m)]]] = v
+        win = member[best_window(s, log_odds[member], length_m)]
+        win = win[p[idx[win], _TARGET[v]] > tissue_odds * p[idx[win]][:, _BACKGROUND].sum(1)]
+        out[idx[win]] = v
     return out, notes

@@ -142,7 +142,8 @@ class Segmenter:
                     probs7 = torch.softmax(logits.float(), -1).cpu().numpy()
             if self.decode == "region":
                 labels, _ = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
-                                                  gap_m=self.config.region_gap_m)
+                                                  gap_m=self.config.region_gap_m,
+                                                  tissue_odds=self.config.region_tissue_odds)
         except RuntimeError as e:  # e.g. out of memory: a status, not a crash
             return _not_segmented(points_C, f"inference failed ({str(e).splitlines()[0]})", capture_id, X_WC,
                                   self.model_id)
