@@ -13,7 +13,7 @@ import torch
 
 from lapclip.systems.pointcloud.samples import make_sample, write_sample
 from lapclip.systems.segmenter import losses
-from lapclip.systems.segmenter.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from lapclip.systems.segmenter.checkpoint import CheckpointError, average_checkpoints, load_checkpoint, save_checkpoint
 from lapclip.systems.segmenter.config import TrainConfig
 from lapclip.systems.segmenter.networks import make_network
 from lapclip.systems.segmenter.train import CloudDataset, split_indices, train
@@ -96,6 +96,22 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not a readable"):
         load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_average_checkpoints(tmp_path):
+    torch.manual_seed(0)
+    a, b = make_network("ptnet", 7), make_network("ptnet", 7)
+    pa = save_checkpoint(tmp_path / "a.pt", a, num_classes=7)
+    pb = save_checkpoint(tmp_path / "b.pt", b, num_classes=7, merge_mode="probability")
+    out = average_checkpoints([pa, pb], tmp_path / "avg.pt")
+    m, ck = load_checkpoint(out)
+    k = "mlp_output.2.weight"
+    want = (a.state_dict()[k].half().float() + b.state_dict()[k].half().float()) / 2
+    assert torch.allclose(m.state_dict()[k], want, atol=2e-3)
+    assert ck["merge_mode"] == "probability" and ck["train_info"]["averaged_from"] == ["a.pt", "b.pt"]
+    pr = save_checkpoint(tmp_path / "r.pt", make_network("reference", 7), num_classes=7)
+    with pytest.raises(CheckpointError, match="only checkpoints of one network"):
+        average_checkpoints([pa, pr], tmp_path / "bad.pt")
 
 
 def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path):

@@ -84,3 +84,37 @@ def load_checkpoint(path, *, arch: str | None = None, num_classes: int | None = 
         raise CheckpointError(f"{path}: weights do not fit the {ckpt['arch']!r} network ({first})") from None
     model.to(device).eval()
     return model, ckpt
+
+
+def average_checkpoints(paths, out) -> Path:
+    """Average the weights of several checkpoints of one network (e.g. the last epochs of a run: the
+    mean of late-epoch weights is a cheap, steadier model than any single epoch). The metadata comes
+    from the last checkpoint, with ``train_info["averaged_from"]`` listing the inputs.
+
+    Raises:
+        CheckpointError when a file is unreadable or the checkpoints differ in network or classes.
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise CheckpointError("average_checkpoints: no checkpoints given")
+    ckpts = [read_checkpoint(p) for p in paths]
+    first = ckpts[0]
+    for p, c in zip(paths, ckpts):
+        if (c["arch"], c["num_classes"]) != (first["arch"], first["num_classes"]) or \
+                c["state_dict"].keys() != first["state_dict"].keys():
+            raise CheckpointError(f"{p}: a different network than {paths[0]} ({c['arch']}, {c['num_classes']} "
+                                  f"classes); only checkpoints of one network can be averaged")
+    model = make_network(first["arch"], first["num_classes"])
+    avg = {}
+    for k, v in first["state_dict"].items():
+        if v.is_floating_point():
+            avg[k] = torch.stack([c["state_dict"][k].float() for c in ckpts]).mean(0)
+        else:
+            avg[k] = ckpts[-1]["state_dict"][k]
+    model.load_state_dict(avg)
+    last = ckpts[-1]
+    info = dict(last.get("train_info") or {})
+    info["averaged_from"] = [p.name for p in paths]
+    return save_checkpoint(out, model, num_classes=last["num_classes"], config=last.get("config"),
+                           class_weights=last.get("class_weights"), merge_mode=last.get("merge_mode", "logit"),
+                           train_info=info)
