@@ -21,6 +21,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="inference merge mode (default: as the checkpoint was trained)")
     parser.add_argument("--decode", default="region", choices=["region", "argmax"],
                         help="labels: one contiguous target region per vessel (default) or per-point argmax")
+    parser.add_argument("--figure", default=None, help="also draw the first clouds (truth vs prediction) to this PNG")
     parser.add_argument("--limit", type=int, default=0, help="evaluate only the first N clouds")
     parser.add_argument("--no-splines", action="store_true", help="skip the localizer's spline metrics")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -41,7 +42,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode)
         seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
         res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
-                               progress=sys.stderr.isatty())
+                               progress=sys.stderr.isatty(), figure=args.figure)
     except (CheckpointError, FileNotFoundError, ValueError) as e:
         print(f"lapclip evaluate: error: {e}", file=sys.stderr)
         return 2

@@ -111,8 +111,9 @@ def test_iou_rules():
 
 def test_evaluate_oracle_and_cli(tmp_path, weights):
     data = make_dataset(tmp_path / "d", 2, n=300)
-    res = evaluate_dataset(data, segmenter=OracleSegmenter(), spline_metrics=False)
+    res = evaluate_dataset(data, segmenter=OracleSegmenter(), spline_metrics=False, figure=tmp_path / "f.png")
     assert res["n_clouds"] == 2 and res["miou"] == 1.0 and res["target_miou"] == 1.0
+    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     from lapclip.diagrams.evaluate import add_evaluate_arguments, run_evaluate
 
     p = argparse.ArgumentParser()

@@ -77,8 +77,47 @@ def _null(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
+def draw_predictions(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], out) -> Path:
+    """A PNG with one column per cloud: ground truth above, prediction below (3 labels), both seen from
+    the camera and zoomed onto the target regions. ``clouds``: (name, points (N, 3), ref, pred)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from lapclip.systems.viz.common import CLASS_COLORS_RGB
+
+    colours = CLASS_COLORS_RGB[[0, 1, 2]]
+    fig, axes = plt.subplots(2, len(clouds), figsize=(2.6 * len(clouds), 5.2), dpi=90, squeeze=False)
+    for j, (name, pts, ref, pred) in enumerate(clouds):
+        sel = np.isin(ref, (1, 2)) | np.isin(pred, (1, 2))
+        focus = pts[sel] if sel.any() else pts
+        lo, hi = focus.min(0) - 0.02, focus.max(0) + 0.02
+        box = np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1)
+        p = pts[box]
+        order = np.argsort(-p[:, 2])
+        tm = cloud_miou(pred, ref)[1]
+        for i, (lab, title) in enumerate(((ref[box], f"{name}\nground truth"),
+                                          (pred[box], f"prediction (target IoU {tm:.2f})"))):
+            ax = axes[i, j]
+            ax.scatter(p[order, 0], -p[order, 1], s=3, c=colours[lab[order]], linewidths=0)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(title, fontsize=7)
+    names = ("background", "target duct", "target artery")
+    fig.legend(handles=[Patch(color=colours[c], label=names[c]) for c in range(3)], loc="lower center",
+               ncol=3, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
 def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, spline_metrics: bool = True,
-                     progress: bool = False) -> dict:
+                     progress: bool = False, figure=None, figure_clouds: int = 5) -> dict:
     """Segment every sample of a folder and compute the architecture.md evaluate JSON.
 
     Args:
@@ -87,6 +126,7 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         segmenter: an object with ``segment(points_C) -> Segmentation`` (e.g. Segmenter, OracleSegmenter).
         limit: evaluate only the first ``limit`` clouds (0 = all).
         spline_metrics: also run the localizer's scoring (found rate, chamfer, success).
+        figure: if given, a PNG of the first ``figure_clouds`` clouds, ground truth vs prediction.
     Returns:
         {"n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
          "per_target", plus "pooled_miou", "pooled_target_miou", "segmenter_ms_mean", "model_id"}.
@@ -107,7 +147,7 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
             from lapclip.systems.localizer.metrics import localize_and_score as score
         except ImportError:
             log.warning("lapclip.systems.localizer.metrics not available: spline metrics left null")
-    preds, refs, per_target, times = [], [], [], []
+    preds, refs, per_target, times, shown = [], [], [], [], []
     it = paths
     if progress:
         from tqdm import tqdm
@@ -124,11 +164,15 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         pred = result.labels if result.ok else np.zeros(len(ref), np.uint8)
         preds.append(pred)
         refs.append(ref)
+        if figure is not None and len(shown) < figure_clouds:
+            shown.append((Path(path).name, np.asarray(sample["points"]), ref, pred))
         if score is not None:
             for t in score(sample["points"], pred, sample):
                 t = dict(t)
                 t["sample"] = Path(path).name
                 per_target.append({k: (_null(v) if isinstance(v, float) else v) for k, v in t.items()})
+    if figure is not None and shown:
+        draw_predictions(shown, figure)
     m = dataset_miou(preds, refs)
     out = {"n_clouds": len(paths), "miou": _null(m["miou"]), "target_miou": _null(m["target_miou"]),
            "spline_found_rate": None, "chamfer_mm": None, "success_rate": None, "per_target": per_target,
