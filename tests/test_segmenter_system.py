@@ -16,10 +16,10 @@ from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter, Segm
 from lapclip.systems.types import Cloud, Segmentation
 from test_segmenter_train import make_dataset, toy_sample
 
-# The shipped weights measured 0.30 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
-# (0.32 on all 72; an untrained network scores ~0.03). The floor guards against a broken checkpoint or
-# loader, not the accuracy goal (0.80), which these weights do not reach.
-SHIPPED_TARGET_MIOU_FLOOR = 0.12
+# The shipped weights measured 0.81 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
+# (0.83 on all 72, with region decoding; an untrained network scores ~0.03). The floor sits below the
+# 0.80 goal by the spread of 4-cloud means, so it catches a broken checkpoint, loader or decoder.
+SHIPPED_TARGET_MIOU_FLOOR = 0.70
 
 
 @pytest.fixture(scope="module")
