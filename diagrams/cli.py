@@ -15,6 +15,11 @@ import importlib
 import os
 import sys
 
+# numpy's OpenBLAS threads spin after each call and steal the cores from torch's threads: with them,
+# perception (preprocess + segment + localize) measured 208-217 ms, single-threaded 164-171 ms on the
+# 2-core machine. Set before numpy loads; an explicit setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # name -> (module, function suffix, one-line help)
 COMMANDS = {
     "simulate": ("lapclip.diagrams.simulate", "simulate",
