@@ -200,7 +200,7 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
     return Q, it, ratio
 
 
-def _polyline_projection(Q: np.ndarray, V: np.ndarray) -> np.ndarray:
+def polyline_arclength(Q: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Arc length along polyline V (M, 3) of the projection of each point of Q (N, 3)."""
     seg = V[1:] - V[:-1]  # (M-1, 3)
     seg_len = np.linalg.norm(seg, axis=1)
@@ -252,7 +252,7 @@ def order_along_curve(Q: np.ndarray) -> tuple[np.ndarray, float]:
         V = Vs
     if len(V) < 2:
         return np.zeros(n), 0.0
-    s = _polyline_projection(Q, V)
+    s = polyline_arclength(Q, V)
     return s, float(np.sum(np.linalg.norm(V[1:] - V[:-1], axis=1)))
 
 

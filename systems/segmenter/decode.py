@@ -81,7 +81,7 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
     localizer's order_along_curve and bin_nodes). A few milliseconds for a whole vessel, where the
     localizer's Laplacian contraction costs ~10 ms; the window only needs the arc length to ~1 mm.
     """
-    from lapclip.systems.localizer.skeleton import _polyline_projection, bin_nodes, extend_ends, order_along_curve
+    from lapclip.systems.localizer.skeleton import polyline_arclength, bin_nodes, extend_ends, order_along_curve
 
     key = np.floor(P / spacing).astype(np.int64)
     _, inv = np.unique(key, axis=0, return_inverse=True)
@@ -95,10 +95,10 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
             # The voxel means zig-zag across the tube (a voxel boundary can split its width), which
             # inflates the path's length by a few %: re-bin all points at twice the spacing along the
             # rough path (means over whole cross-sections), then prolong the ends to the last points.
-            s0 = _polyline_projection(P, rough)
+            s0 = polyline_arclength(P, rough)
             nodes = bin_nodes(P, s0, 2 * spacing)
             nodes = extend_ends(nodes, P, s0 - s0.min(), 2 * spacing)
-            return _polyline_projection(P, nodes)
+            return polyline_arclength(P, nodes)
     axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
     return (P - P.mean(0)) @ axis
 
