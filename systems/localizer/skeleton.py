@@ -107,14 +107,19 @@ def clean_points(points: np.ndarray, decimals: int = 6) -> tuple[np.ndarray, lis
     return P, notes
 
 
+def gap_components(P: np.ndarray, gap_m: float) -> tuple[int, np.ndarray]:
+    """Connected components of the points P (N, 3) linked closer than ``gap_m``: (count, (N,) labels)."""
+    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
+    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
+    return connected_components(G, directed=False)
+
+
 def keep_main_components(P: np.ndarray, gap_m: float) -> tuple[np.ndarray, int]:
     """Keep the connected components (points linked closer than ``gap_m``) holding at least a quarter
     of the largest one's points; returns the kept points and how many were dropped."""
     if len(P) < 2:
         return P, 0
-    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
-    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
-    n_comp, lab = connected_components(G, directed=False)
+    n_comp, lab = gap_components(P, gap_m)
     if n_comp == 1:
         return P, 0
     sizes = np.bincount(lab)

@@ -35,9 +35,6 @@ tissue_odds 1 / 3 / 10 / 30: 0.80 / 89 %, 0.80 / 92 %, 0.78 / 88 %, 0.75 / 75 %.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 # Class ids (architecture.md): target and non-target part of each vessel.
 _TARGET = {1: 1, 2: 2}
@@ -51,12 +48,6 @@ def merged_labels(probs7: np.ndarray) -> np.ndarray:
     p = np.asarray(probs7, np.float64)
     merged = np.stack([p[:, [0, 3, 4, 5, 6]].sum(1), p[:, 1], p[:, 2]], 1)
     return merged.argmax(1).astype(np.uint8)
-
-
-def _components(P: np.ndarray, gap_m: float) -> np.ndarray:
-    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
-    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
-    return connected_components(G, directed=False)[1]
 
 
 def best_window(s: np.ndarray, score: np.ndarray, length: float) -> np.ndarray:
@@ -117,6 +108,8 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
     Returns:
         (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
     """
+    from lapclip.systems.localizer.skeleton import gap_components
+
     P = np.asarray(points, np.float64).reshape(-1, 3)
     p = np.asarray(probs7, np.float64)
     if p.shape != (len(P), 7):
@@ -133,7 +126,7 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
             out[argmax == v] = v
             notes.append(f"label {v}: {len(idx)} vessel points, {int(target.sum())} target; argmax labels kept")
             continue
-        comp = _components(P[idx], gap_m)
+        comp = gap_components(P[idx], gap_m)[1]
         counts = np.bincount(comp[target], minlength=comp.max() + 1)
         sizes = np.bincount(comp)
         best = int(np.lexsort((-sizes, -counts))[0])  # most target points, then the larger component

@@ -141,9 +141,11 @@ class Segmenter:
                 if self.decode == "region":
                     probs7 = torch.softmax(logits.float(), -1).cpu().numpy()
             if self.decode == "region":
-                labels, _ = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
+                labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
                                                   tissue_odds=self.config.region_tissue_odds)
+                for note in notes:  # a vessel that kept the argmax labels (the localizer says why no spline)
+                    log.debug("capture %d: region decoding: %s", capture_id, note)
         except RuntimeError as e:  # e.g. out of memory: a status, not a crash
             return _not_segmented(points_C, f"inference failed ({str(e).splitlines()[0]})", capture_id, X_WC,
                                   self.model_id)
