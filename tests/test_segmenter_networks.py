@@ -68,3 +68,38 @@ def test_registry_and_finetune_modules():
     set_trainable(m, "finetune", 3)
     trainable = {n.split(".")[0] for n, p in m.named_parameters() if p.requires_grad}
     assert trainable == {"mlp_output", "transition_up", "transformers_up"}
+
+
+def test_ptnet_fast_formulations_equal_the_textbook_formulas():
+    # _LocalBlock/_Down pool max_j(W_x x_j + W_r (p_j - p_i)/s + b) and the attention applies its first layer
+    # to q, k and delta separately; both must equal the formula written out pair by pair.
+    from lapclip.systems.segmenter import networks, ops
+    torch.manual_seed(0)
+    pos = _cloud(2, 300, 1)
+    pos = (pos - pos.mean(1, keepdim=True)) / 0.1  # normalized units, as inside the network
+    x = torch.randn(2, 300, 32)
+    nbr = ops.knn_graph(pos, 8)
+    g = networks._Graph(pos, nbr, 0.1)
+    rel = (ops.index_points(pos, nbr) - pos.unsqueeze(2)) / 0.1
+    blk = networks._LocalBlock(32)
+    textbook = torch.relu(x + blk.norm((ops.index_points(blk.lin_x(x), nbr) + blk.lin_rel(rel)).amax(2)))
+    assert torch.allclose(blk(x, g), textbook, atol=1e-5)
+
+    att = networks._VectorAttention(32)
+    q, k, v = att.qkv(x).chunk(3, dim=-1)
+    delta = att.pos_nn(rel)
+    w = torch.softmax(att.attn_nn(q.unsqueeze(2) - ops.index_points(k, nbr) + delta), dim=2)
+    val = (ops.index_points(v, nbr) + delta).reshape(2, 300, 9, 8, 4)
+    textbook = (val * w.unsqueeze(-1)).sum(2).reshape(2, 300, 32)
+    with torch.no_grad():
+        assert torch.allclose(att(x, g), textbook, atol=1e-5)
+    assert torch.allclose(att(x, g), textbook, atol=1e-5)  # with autograd (no in-place path)
+
+    down = networks._Down(32, 64, 16, "morton", 0.1)
+    y, pos_sub, _ = down(x, pos, None)
+    centres = ops.morton_subsample(pos, 75)
+    nb = ops.knn(pos_sub, pos, 16)[0]
+    r = (ops.index_points(pos, nb) - pos_sub.unsqueeze(2)) / 0.1
+    textbook = torch.relu(down.norm((ops.index_points(down.lin_x(x), nb) + down.lin_rel(r)).amax(2)))
+    assert torch.equal(pos_sub, ops.index_points(pos, centres))
+    assert torch.allclose(y, textbook, atol=1e-5)

@@ -113,3 +113,36 @@ def test_bad_arguments():
         ops.knn(p, p, 11)
     with pytest.raises(ValueError):
         ops.farthest_point_sample(p, 0)
+
+
+def test_shared_serialization_gives_the_same_neighbours():
+    # A level's Serialization, and its subset for the sub-sampled points, must reproduce what serial_knn
+    # computes on its own (the network shares them between graph, pooling and interpolation).
+    p = _cloud(2, 2000, 3)
+    ser = ops.Serialization(p)
+    centres = ops.morton_subsample(p, 500, ser)
+    assert torch.equal(centres, ops.morton_subsample(p, 500))
+    sub = ops.index_points(p, centres)
+    sub_ser = ser.subset(centres)
+    for query, ref, qs, rs, k in ((sub, p, sub_ser, ser, 16), (p, sub, ser, sub_ser, 3), (p, p, ser, ser, 9)):
+        shared = ops.serial_knn(query, ref, k, query_serial=qs, ref_serial=rs)
+        alone = ops.serial_knn(query, ref, k)
+        assert torch.equal(shared[0], alone[0]) and torch.allclose(shared[1], alone[1])
+    with pytest.raises(ValueError, match="both serializations"):
+        ops.serial_knn(sub, p, 4, ref_serial=ser)
+    with pytest.raises(ValueError, match="does not match"):
+        ops.serial_knn(sub, p, 4, query_serial=ser, ref_serial=ser)
+
+
+def test_serial_knn_small_k_path_agrees_with_topk_path():
+    # k <= 4 selects by repeated min, larger k by topk: the first columns must agree, nearest first, no repeats.
+    q, r = _cloud(1, 800, 4), _cloud(1, 900, 5)
+    small_i, small_d = ops.serial_knn(q, r, 3)
+    big_i, big_d = ops.serial_knn(q, r, 12)
+    assert torch.allclose(small_d, big_d[..., :3])
+    assert (small_i == big_i[..., :3]).float().mean() > 0.999  # ties may order differently
+    assert (small_d[..., 1:] >= small_d[..., :-1]).all()
+    s, _ = small_i.sort(-1)
+    assert not (s[..., 1:] == s[..., :-1]).any()
+    exact_d = ops.knn(q, r, 3)[1]
+    assert (small_d >= exact_d - 1e-7).all()  # never nearer than the true neighbours

@@ -164,9 +164,42 @@ class _LinLN(nn.Module):
         return torch.relu(self.norm(self.lin(x)))
 
 
+class _Graph:
+    """One level's neighbourhoods: points (B, N, 3) in normalized units, nbr (B, N, K) with the point itself
+    first, and the level's scale (normalized units per relative-position unit). ``rel`` (B, N, K, 3), the
+    scaled relative positions, is made on first use (the full-resolution level never needs it)."""
+
+    def __init__(self, pos: torch.Tensor, nbr: torch.Tensor, scale: float):
+        self.pos, self.nbr, self.scale = pos, nbr, scale
+        self._rel = None
+
+    @property
+    def rel(self) -> torch.Tensor:
+        if self._rel is None:
+            self._rel = (ops.index_points(self.pos, self.nbr) - self.pos.unsqueeze(2)) / self.scale
+        return self._rel
+
+
+def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres, scale: float):
+    """max_j (lin_x(x_j) + lin_rel((p_j - p_i) / scale)) over each centre i's neighbours j, computed as
+    max_j (lin_x(x_j) + W p_j / s) - W p_i / s + b: exact (lin_rel is affine and the max commutes with a
+    per-centre shift) and it gathers one tensor instead of building relative positions for every pair.
+
+    centres: (B, M) indices into pos of the centres i, or None when every point is its own centre.
+    """
+    p = nn.functional.linear(pos, lin_rel.weight / scale)
+    y = ops.index_points(lin_x(x) + p, nbr).amax(2)
+    p_i = p if centres is None else ops.index_points(p, centres)
+    return y - p_i + lin_rel.bias
+
+
 class _VectorAttention(nn.Module):
     """PT-v1 vector attention on a kNN neighbourhood (B, N, K) with grouped weights (PTv2):
     out_i = sum_j softmax_j(w_ij) * (v_j + delta_ij), w_ij = attn(q_i - k_j + delta_ij), delta = pos_nn(p_j - p_i).
+
+    attn's first layer maps C channels to G groups; it is applied to q, k and delta separately
+    (W (q_i - k_j + delta_ij) = W q_i - W k_j + W delta_ij), so only G-wide keys are gathered and no C-wide
+    q - k + delta is built: the same function, fewer C-wide passes over the K neighbours.
     """
 
     def __init__(self, c: int, groups: int = 8):
@@ -176,14 +209,20 @@ class _VectorAttention(nn.Module):
         self.pos_nn = nn.Sequential(nn.Linear(3, c), nn.ReLU(), nn.Linear(c, c))
         self.attn_nn = nn.Sequential(nn.Linear(c, groups), nn.ReLU(), nn.Linear(groups, groups))
 
-    def forward(self, x, rel, nbr):  # rel (B,N,K,3) relative positions (normalized units)
+    def forward(self, x, g: _Graph):
         q, k, v = self.qkv(x).chunk(3, dim=-1)
-        kv = ops.index_points(torch.cat([k, v], -1), nbr)  # (B,N,K,2C)
-        k_j, v_j = kv.chunk(2, dim=-1)
-        delta = self.pos_nn(rel)
-        w = torch.softmax(self.attn_nn(q.unsqueeze(2) - k_j + delta), dim=2)  # (B,N,K,G)
-        B, N, K, _ = v_j.shape
-        val = (v_j + delta).reshape(B, N, K, self.groups, self.c // self.groups)
+        w1 = self.attn_nn[0]
+        a_q, a_k = nn.functional.linear(q, w1.weight), nn.functional.linear(k, w1.weight)  # (B, N, G)
+        delta = self.pos_nn(g.rel)  # (B, N, K, C)
+        a = nn.functional.linear(delta, w1.weight, w1.bias)
+        a += a_q.unsqueeze(2)
+        a -= ops.index_points(a_k, g.nbr)
+        w = torch.softmax(self.attn_nn[2](torch.relu_(a)), dim=2)  # (B, N, K, G)
+        v_j = ops.index_points(v, g.nbr)
+        # In place only without autograd: the backward of the linear above needs delta as it was.
+        val = delta + v_j if torch.is_grad_enabled() else delta.add_(v_j)
+        B, N, K, _ = val.shape
+        val = val.view(B, N, K, self.groups, self.c // self.groups)
         return (val * w.unsqueeze(-1)).sum(2).reshape(B, N, self.c)
 
 
@@ -198,14 +237,14 @@ class _ResBlock(nn.Module):
         self.post = nn.Linear(c, c, bias=False)
         self.norm_post = nn.LayerNorm(c)
 
-    def forward(self, x, rel, nbr):
-        y = torch.relu(self.norm_attn(self.attn(self.pre(x), rel, nbr)))
+    def forward(self, x, g: _Graph):
+        y = torch.relu(self.norm_attn(self.attn(self.pre(x), g)))
         return torch.relu(x + self.norm_post(self.post(y)))
 
 
 class _LocalBlock(nn.Module):
     """Cheap residual local aggregation for the full-resolution level:
-    relu(x + LN(max_j (W_x x_j + W_r rel_ij))). W_x x is computed once per point, then gathered."""
+    relu(x + LN(max_j (W_x x_j + W_r rel_ij))) (see _max_pool_linear for how it is computed)."""
 
     def __init__(self, c: int):
         super().__init__()
@@ -213,8 +252,8 @@ class _LocalBlock(nn.Module):
         self.lin_rel = nn.Linear(3, c)
         self.norm = nn.LayerNorm(c)
 
-    def forward(self, x, rel, nbr):
-        y = (ops.index_points(self.lin_x(x), nbr) + self.lin_rel(rel)).amax(2)
+    def forward(self, x, g: _Graph):
+        y = _max_pool_linear(self.lin_x, self.lin_rel, x, g.pos, g.nbr, None, g.scale)
         return torch.relu(x + self.norm(y))
 
 
@@ -228,18 +267,24 @@ class _Down(nn.Module):
         self.lin_rel = nn.Linear(3, c_out)
         self.norm = nn.LayerNorm(c_out)
 
-    def forward(self, x, pos, approximate: bool):
+    def forward(self, x, pos, serial: ops.Serialization | None = None):
+        """serial: pos's Serialization when the level uses approximate kNN, else None (exact kNN).
+        Returns (features, sub-sampled positions, the sub-sampled points' Serialization on pos's grid or None)."""
         m = ops.subsample_count(pos.shape[1], self.ratio)
         if self.sampler == "morton":
-            centres = ops.morton_subsample(pos, m)
+            centres = ops.morton_subsample(pos, m, serial)
         else:
             centres = ops.farthest_point_sample(pos, m)
         pos_sub = ops.index_points(pos, centres)
         k = min(self.k, pos.shape[1])
-        nbr = ops.serial_knn(pos_sub, pos, k)[0] if approximate else ops.knn(pos_sub, pos, k)[0]
-        rel = (ops.index_points(pos, nbr) - pos_sub.unsqueeze(2)) / self.scale
-        y = (ops.index_points(self.lin_x(x), nbr) + self.lin_rel(rel)).amax(2)
-        return torch.relu(self.norm(y)), pos_sub
+        sub_serial = None
+        if serial is not None:
+            sub_serial = serial.subset(centres)
+            nbr = ops.serial_knn(pos_sub, pos, k, query_serial=sub_serial, ref_serial=serial)[0]
+        else:
+            nbr = ops.knn(pos_sub, pos, k)[0]
+        y = _max_pool_linear(self.lin_x, self.lin_rel, x, pos, nbr, centres, self.scale)
+        return torch.relu(self.norm(y)), pos_sub, sub_serial
 
 
 class _Up(nn.Module):
@@ -248,8 +293,9 @@ class _Up(nn.Module):
         self.mlp_sub = _LinLN(c_in, c_out)
         self.mlp = _LinLN(c_out, c_out)
 
-    def forward(self, x, x_sub, pos, pos_sub, approximate: bool = False):
-        return self.mlp(x) + ops.knn_interpolate(self.mlp_sub(x_sub), pos_sub, pos, k=3, approximate=approximate)
+    def forward(self, x, x_sub, pos, pos_sub, approximate: bool = False, window: int = 16, serials=None):
+        return self.mlp(x) + ops.knn_interpolate(self.mlp_sub(x_sub), pos_sub, pos, k=3, approximate=approximate,
+                                                 window=window, serials=serials)
 
 
 class PointTransformerNet(nn.Module):
@@ -261,16 +307,18 @@ class PointTransformerNet(nn.Module):
         ks: neighbours of the attention at each level.
         input_scale_m: metres per normalized unit (fixed, not per cloud).
         approx_above: levels with more points than this use serialized approximate kNN.
+        interp_window: serial_knn window of the 3-neighbour interpolations up to approximate levels.
     """
 
     arch = "ptnet"
     min_points = 64
 
     def __init__(self, num_classes: int = 7, widths=(32, 64, 128, 256), ks=(8, 8, 16, 16),
-                 input_scale_m: float = 0.1, approx_above: int = 600):
+                 input_scale_m: float = 0.1, approx_above: int = 600, interp_window: int = 16):
         super().__init__()
         w = list(widths)
         self.ks, self.input_scale_m, self.approx_above = tuple(ks), input_scale_m, approx_above
+        self.interp_window = interp_window
         self.mlp_input = _LinLN(3, w[0])
         self.transformer_input = _LocalBlock(w[0])
         # Level spacing grows ~2x per level (ratio 0.25 on a surface); relative xyz scaled to ~1.
@@ -282,30 +330,35 @@ class PointTransformerNet(nn.Module):
         self.transformers_up = nn.ModuleList([_LocalBlock(w[0])] + [_ResBlock(w[i]) for i in (1, 2)])
         self.mlp_output = nn.Sequential(nn.Linear(w[0], w[0]), nn.ReLU(), nn.Linear(w[0], num_classes))
 
-    def _graph(self, pos, level):
+    def _graph(self, pos, level, serial):
         k = min(self.ks[level], pos.shape[1] - 1)
-        if pos.shape[1] > self.approx_above:
-            nbr = ops.serial_knn_graph(pos, k, window=8 if k <= 8 else 16)
+        if serial is not None:
+            nbr = ops.serial_knn_graph(pos, k, window=8 if k <= 8 else 16, serial=serial)
         else:
             nbr = ops.knn_graph(pos, k)
-        rel = (ops.index_points(pos, nbr) - pos.unsqueeze(2)) / (0.1 * 2 ** level)
-        return rel, nbr
+        return _Graph(pos, nbr, 0.1 * 2 ** level)
 
     def forward(self, pos: torch.Tensor) -> torch.Tensor:
         pos = (pos - pos.mean(1, keepdim=True)) / self.input_scale_m
         x = self.mlp_input(pos)
-        g = self._graph(pos, 0)
-        x = self.transformer_input(x, *g)
-        xs, ps, gs = [x], [pos], [g]
+        # Levels with many points share one serialization between their graph, pooling and interpolation.
+        ser = ops.Serialization(pos) if pos.shape[1] > self.approx_above else None
+        g = self._graph(pos, 0, ser)
+        x = self.transformer_input(x, g)
+        xs, gs, sers, subs = [x], [g], [ser], []
         for i, (down, block) in enumerate(zip(self.transition_down, self.transformers_down)):
-            x, pos = down(x, pos, pos.shape[1] > self.approx_above)
-            g = self._graph(pos, i + 1)
-            x = block(x, *g)
-            xs.append(x); ps.append(pos); gs.append(g)
-        x = self.transformer_summit(x, *gs[-1])
+            x, pos, sub_ser = down(x, pos, ser)
+            subs.append(sub_ser)
+            ser = ops.Serialization(pos) if pos.shape[1] > self.approx_above else None
+            g = self._graph(pos, i + 1, ser)
+            x = block(x, g)
+            xs.append(x); gs.append(g); sers.append(ser)
+        x = self.transformer_summit(x, gs[-1])
         for i in (2, 1, 0):
-            x = self.transition_up[i](xs[i], x, ps[i], ps[i + 1], ps[i].shape[1] > self.approx_above)
-            x = self.transformers_up[i](x, *gs[i])
+            approximate = sers[i] is not None
+            x = self.transition_up[i](xs[i], x, gs[i].pos, gs[i + 1].pos, approximate, self.interp_window,
+                                      (sers[i], subs[i]) if approximate else None)
+            x = self.transformers_up[i](x, gs[i])
         return self.mlp_output(x)
 
 

@@ -132,7 +132,7 @@ def morton_codes(pos: torch.Tensor, bits: int = 10) -> torch.Tensor:
     return _morton_from_grid(pos, lo, span, bits)
 
 
-def morton_subsample(pos: torch.Tensor, m: int) -> torch.Tensor:
+def morton_subsample(pos: torch.Tensor, m: int, serial: "Serialization | None" = None) -> torch.Tensor:
     """Deterministic, spatially even sub-sampling: sort by Morton code and take m evenly strided points.
 
     A cheap stand-in for farthest-point sampling at full resolution (O(N log N), no loop over samples).
@@ -140,13 +140,14 @@ def morton_subsample(pos: torch.Tensor, m: int) -> torch.Tensor:
     Args:
         pos: (B, N, 3).
         m: samples per cloud, 1 <= m <= N.
+        serial: pos's Serialization on its bounding cube (its first curve is this Z-order), if at hand.
     Returns:
         (B, m) int64 indices.
     """
     N = pos.shape[1]
     if not 1 <= m <= N:
         raise ValueError(f"morton_subsample: m = {m} not in [1, {N}]")
-    order = torch.argsort(morton_codes(pos), dim=1, stable=True)
+    order = serial.sorted(0)[1] if serial is not None else torch.argsort(morton_codes(pos), dim=1, stable=True)
     pick = torch.floor((torch.arange(m, device=pos.device, dtype=torch.float64) + 0.5) * (N / m)).to(torch.long)
     return order[:, pick.clamp_max(N - 1)]
 
@@ -177,7 +178,7 @@ def scatter_mean(src: torch.Tensor, index: torch.Tensor, dim_size: int) -> torch
 
 
 def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tensor, k: int = 3,
-                    approximate: bool = False) -> torch.Tensor:
+                    approximate: bool = False, *, window: int = 16, serials: tuple | None = None) -> torch.Tensor:
     """Inverse-squared-distance interpolation of features from a sub-sampled level (as PyG's knn_interpolate).
 
     Args:
@@ -185,11 +186,17 @@ def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tenso
         pos_sub: (B, M, 3).
         pos: (B, N, 3) where features are wanted.
         k: neighbours used (clamped to M).
+        approximate: find the neighbours by serial_knn (with this window) instead of exactly.
+        serials: (Serialization of pos, of pos_sub) on one grid for serial_knn, if at hand.
     Returns:
         (B, N, C).
     """
     k = min(k, pos_sub.shape[1])
-    idx, d2 = serial_knn(pos, pos_sub, k) if approximate else knn(pos, pos_sub, k)
+    if approximate:
+        q_ser, r_ser = serials if serials is not None else (None, None)
+        idx, d2 = serial_knn(pos, pos_sub, k, window=window, query_serial=q_ser, ref_serial=r_ser)
+    else:
+        idx, d2 = knn(pos, pos_sub, k)
     w = 1.0 / d2.clamp_min(1e-16)
     w = w / w.sum(-1, keepdim=True)
     return (index_points(x_sub, idx) * w.unsqueeze(-1)).sum(-2)
@@ -248,8 +255,97 @@ def _morton_from_grid(pos: torch.Tensor, lo: torch.Tensor, span: torch.Tensor, b
 # so the Z-curve's block boundaries of one grid fall inside blocks of the other.
 SERIAL_SHIFTS = (0.0, 1.0 / 3.0)  # exactly two curves
 
+# serial_knn picks its k nearest candidates by k passes of min() up to this k, by topk above (faster each way).
+_MIN_LOOP_MAX_K = 4
 
-def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 16, bits: int = 10
+
+def _bounding_cube(pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    lo = pos.amin(1, keepdim=True)
+    span = (pos.amax(1, keepdim=True) - lo).amax(-1, keepdim=True).clamp_min(1e-9)
+    return lo, span
+
+
+class Serialization:
+    """The Z-order serializations of one point set, one per grid of SERIAL_SHIFTS, computed once and shared.
+
+    serial_knn, serial_knn_graph, morton_subsample and knn_interpolate accept these, so the operators of one
+    level (its kNN graph, the sub-sampling below it, the pooling and the interpolation back) sort the same
+    codes once instead of once each. Results are identical to computing them inside each call, because all
+    those calls put the grid on the bounding cube of the level's points (sub-sampled points lie inside it).
+
+    Args:
+        pos: (B, N, 3).
+        grid: (lo (B, 1, 3), span (B, 1, 1)) of the shift-0 grid; default the bounding cube of pos.
+        bits: Morton bits per axis.
+    """
+
+    def __init__(self, pos: torch.Tensor | None, grid: tuple | None = None, bits: int = 10, *,
+                 codes: list | None = None):
+        self.lo, self.span = _bounding_cube(pos) if grid is None else grid
+        self.bits = bits
+        self.codes = codes if codes is not None else [
+            _morton_from_grid(pos, self.lo - s * self.span, self.span * (1.0 + s), bits) for s in SERIAL_SHIFTS]
+        self.n = self.codes[0].shape[1]
+        self._sorted: list = [None] * len(SERIAL_SHIFTS)
+        self._rank: list = [None] * len(SERIAL_SHIFTS)
+
+    def sorted(self, curve: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(codes sorted, order) of one curve, (B, N) each; stable."""
+        if self._sorted[curve] is None:
+            self._sorted[curve] = torch.sort(self.codes[curve], dim=1, stable=True)
+        return self._sorted[curve]
+
+    def rank(self, curve: int) -> torch.Tensor:
+        """(B, N) place of each point on one curve (the inverse of its order)."""
+        if self._rank[curve] is None:
+            order = self.sorted(curve)[1]
+            rank = torch.empty_like(order)
+            rank.scatter_(1, order, torch.arange(self.n, device=order.device).expand_as(order))
+            self._rank[curve] = rank
+        return self._rank[curve]
+
+    def subset(self, idx: torch.Tensor) -> "Serialization":
+        """The serialization of the points idx (B, M) on the same grids (codes gathered, not recomputed)."""
+        return Serialization(None, grid=(self.lo, self.span), bits=self.bits,
+                             codes=[torch.gather(c, 1, idx) for c in self.codes])
+
+
+def _grid_for(query: torch.Tensor, ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    lo = torch.minimum(ref.amin(1, keepdim=True), query.amin(1, keepdim=True))
+    hi = torch.maximum(ref.amax(1, keepdim=True), query.amax(1, keepdim=True))
+    return lo, (hi - lo).amax(-1, keepdim=True).clamp_min(1e-9)
+
+
+def _nearest_candidates(query: torch.Tensor, ref: torch.Tensor, cand: torch.Tensor, invalid: torch.Tensor,
+                        k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k nearest of each query's candidate reference points (B, M, C), invalid ones excluded."""
+    B, M, C = cand.shape
+    N = ref.shape[1]
+    flat = (cand + (torch.arange(B, device=ref.device) * N).view(B, 1, 1)).reshape(-1)
+    # One coordinate plane at a time: three flat gathers of (B*M*C) floats are cheaper on CPU than one gather
+    # of (B*M*C, 3) rows followed by a reduction over a 3-wide last axis.
+    ref_t = ref.transpose(1, 2).reshape(B, 3, N).transpose(0, 1).reshape(3, B * N)
+    d2 = None
+    for a in range(3):
+        da = torch.take(ref_t[a], flat).view(B, M, C).sub_(query[..., a:a + 1]).square_()
+        d2 = da if d2 is None else d2.add_(da)
+    d2.masked_fill_(invalid, float("inf"))
+    if k <= _MIN_LOOP_MAX_K:
+        idx, dist = [], []
+        for t in range(k):
+            v, j = d2.min(-1, keepdim=True)
+            idx.append(j)
+            dist.append(v)
+            if t + 1 < k:
+                d2.scatter_(-1, j, float("inf"))
+        d, j = torch.cat(dist, -1), torch.cat(idx, -1)
+    else:
+        d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+    return torch.gather(cand, -1, j), d
+
+
+def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 16, bits: int = 10,
+               query_serial: Serialization | None = None, ref_serial: Serialization | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
     """Approximate kNN through space-filling-curve serialization (the idea behind PTv3's serialized neighbours).
 
@@ -265,6 +361,8 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         k: neighbours.
         window: candidates taken on either side, per curve.
         bits: Morton bits per axis.
+        query_serial, ref_serial: precomputed serializations of query and ref on one common grid (both or
+            neither; see Serialization). Default: computed here on the bounding cube of query and ref.
     Returns:
         idx (B, M, k) int64 nearest first, dist2 (B, M, k).
     """
@@ -274,42 +372,38 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         raise ValueError(f"serial_knn: k = {k} > {N} reference points")
     if N <= 2 * window:
         return knn(query, ref, k)
-    lo = torch.minimum(ref.amin(1, keepdim=True), query.amin(1, keepdim=True))
-    hi = torch.maximum(ref.amax(1, keepdim=True), query.amax(1, keepdim=True))
-    span = (hi - lo).amax(-1, keepdim=True).clamp_min(1e-9)
+    if (query_serial is None) != (ref_serial is None):
+        raise ValueError("serial_knn: pass both serializations or neither")
+    if ref_serial is None:
+        ref_serial = Serialization(ref, grid=_grid_for(query, ref), bits=bits)
+        query_serial = ref_serial if query is ref else Serialization(query, grid=(ref_serial.lo, ref_serial.span),
+                                                                     bits=bits)
+    if ref_serial.n != N or query_serial.n != M:
+        raise ValueError("serial_knn: a serialization does not match its points")
     offs = torch.arange(2 * window, device=ref.device)
-    cands, ranges = [], []
-    for shift in SERIAL_SHIFTS:
-        lo_s = lo - shift * span
-        span_s = span * (1.0 + shift)
-        code_r = _morton_from_grid(ref, lo_s, span_s, bits)
-        code_q = code_r if query is ref else _morton_from_grid(query, lo_s, span_s, bits)
-        sorted_r, order_r = torch.sort(code_r, dim=1, stable=True)
-        place = torch.searchsorted(sorted_r, code_q)  # (B, M)
+    cands, starts = [], []
+    for curve in range(len(SERIAL_SHIFTS)):
+        sorted_r, order_r = ref_serial.sorted(curve)
+        place = torch.searchsorted(sorted_r, query_serial.codes[curve])  # (B, M)
         start = (place - window).clamp(0, N - 2 * window)
         pos_idx = start.unsqueeze(-1) + offs  # (B, M, 2W) positions in the sorted order
         cands.append(torch.gather(order_r, 1, pos_idx.reshape(B, -1)).reshape(B, M, 2 * window))
-        ranges.append((start, order_r))
+        starts.append(start)
     # A candidate of the second curve is a duplicate when its rank on the first curve lies in the query's
     # first window.
-    start1, order1 = ranges[0]
-    rank1 = torch.empty_like(order1)
-    rank1.scatter_(1, order1, torch.arange(N, device=ref.device).expand(B, N))
-    r = torch.gather(rank1, 1, cands[1].reshape(B, -1)).reshape(B, M, 2 * window) - start1.unsqueeze(-1)
+    r = torch.gather(ref_serial.rank(0), 1, cands[1].reshape(B, -1)).reshape(B, M, 2 * window)
+    r = r - starts[0].unsqueeze(-1)
     dup = torch.cat([torch.zeros_like(r, dtype=torch.bool), (r >= 0) & (r < 2 * window)], -1)
-    cand = torch.cat(cands, -1)  # (B, M, 4W)
-    d2 = ((index_points(ref, cand) - query.unsqueeze(-2)) ** 2).sum(-1)
-    d2 = d2.masked_fill(dup, float("inf"))
-    d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
-    return torch.gather(cand, -1, j), d
+    return _nearest_candidates(query, ref, torch.cat(cands, -1), dup, k)
 
 
-def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16) -> torch.Tensor:
+def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16, serial: Serialization | None = None
+                     ) -> torch.Tensor:
     """Approximate kNN graph with self loop first: (B, N, k + 1) int64 (see serial_knn)."""
     N = pos.shape[1]
     if N <= 2 * window:
         return knn_graph(pos, k)
-    idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window)
+    idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window, query_serial=serial, ref_serial=serial)
     self_idx = torch.arange(N, device=pos.device).view(1, N, 1).expand(pos.shape[0], N, 1)
     order = torch.argsort((idx == self_idx).to(torch.int8), dim=-1, descending=True, stable=True)
     idx = torch.gather(idx, -1, order)  # the point itself (always a candidate at distance 0) first
