@@ -114,10 +114,11 @@ def test_average_checkpoints(tmp_path):
         average_checkpoints([pa, pr], tmp_path / "bad.pt")
 
 
-def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path):
+def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path, capsys):
     data = make_dataset(tmp_path / "data", 6)
     cfg = TrainConfig(stage="pretrain", epochs=1, batch=2, points=256, hold_out=0.34, max_steps_per_epoch=2)
     train(cfg, data, tmp_path / "pre", progress=False)
+    assert "epoch 1/1: lr 0.0005, train_loss " in capsys.readouterr().err  # a line per epoch, even without a bar
     for f in ("model.pt", "last.pt", "log.json", "log.csv", "loss.png"):
         assert (tmp_path / "pre" / f).is_file()
     cfg.epochs = 2

@@ -195,11 +195,14 @@ def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres,
 
 class _VectorAttention(nn.Module):
     """PT-v1 vector attention on a kNN neighbourhood (B, N, K) with grouped weights (PTv2):
-    out_i = sum_j softmax_j(w_ij) * (v_j + delta_ij), w_ij = attn(q_i - k_j + delta_ij), delta = pos_nn(p_j - p_i).
+    out_i = sum_j softmax_j(w_ij) * (v_j + delta_ij), w_ij = attn(q_i - k_j + delta_ij),
+    delta_ij = pos_nn(rel_ij) = W2 h_ij + b2, h_ij = relu(W1 rel_ij + b1).
 
-    attn's first layer maps C channels to G groups; it is applied to q, k and delta separately
-    (W (q_i - k_j + delta_ij) = W q_i - W k_j + W delta_ij), so only G-wide keys are gathered and no C-wide
-    q - k + delta is built: the same function, fewer C-wide passes over the K neighbours.
+    Computed without forming delta for every pair (the same function, reordered by linearity):
+    - attn's first layer A (C -> G) goes inside: A (q_i - k_j + delta_ij) = A q_i - A k_j + (A W2) h_ij + A b2,
+      so only G-wide keys are gathered;
+    - the delta part of the output of group g is sum_j w_ijg (W2 h_ij + b2)_g = W2_g (sum_j w_ijg h_ij) + b2_g
+      (the weights of a group sum to 1 over j): one small batched matmul instead of W2 on all N K pairs.
     """
 
     def __init__(self, c: int, groups: int = 8):
@@ -211,19 +214,22 @@ class _VectorAttention(nn.Module):
 
     def forward(self, x, g: _Graph):
         q, k, v = self.qkv(x).chunk(3, dim=-1)
-        w1 = self.attn_nn[0]
-        a_q, a_k = nn.functional.linear(q, w1.weight), nn.functional.linear(k, w1.weight)  # (B, N, G)
-        delta = self.pos_nn(g.rel)  # (B, N, K, C)
-        a = nn.functional.linear(delta, w1.weight, w1.bias)
-        a += a_q.unsqueeze(2)
-        a -= ops.index_points(a_k, g.nbr)
-        w = torch.softmax(self.attn_nn[2](torch.relu_(a)), dim=2)  # (B, N, K, G)
-        v_j = ops.index_points(v, g.nbr)
-        # In place only without autograd: the backward of the linear above needs delta as it was.
-        val = delta + v_j if torch.is_grad_enabled() else delta.add_(v_j)
-        B, N, K, _ = val.shape
-        val = val.view(B, N, K, self.groups, self.c // self.groups)
-        return (val * w.unsqueeze(-1)).sum(2).reshape(B, N, self.c)
+        lin_a, lin_p1, lin_p2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2]
+        G, C = self.groups, self.c
+        h = torch.relu(lin_p1(g.rel))  # (B, N, K, C)
+        a = nn.functional.linear(h, lin_a.weight @ lin_p2.weight, lin_a.weight @ lin_p2.bias + lin_a.bias)
+        a = a + nn.functional.linear(q, lin_a.weight).unsqueeze(2)
+        a = a - ops.index_points(nn.functional.linear(k, lin_a.weight), g.nbr)
+        w = torch.softmax(self.attn_nn[2](torch.relu(a)), dim=2)  # (B, N, K, G)
+        B, N, K, _ = h.shape
+        w_t = w.transpose(2, 3)  # (B, N, G, K)
+        # sum_j w_ijg v_j for all groups and channels by one batched matmul, then each group's own channels
+        # (G times the products, but a matmul beats the broadcast multiply and sum over K on CPU).
+        vw = torch.matmul(w_t, ops.index_points(v, g.nbr)).view(B, N, G, G, C // G)
+        out_v = torch.diagonal(vw, dim1=2, dim2=3).transpose(-1, -2)  # (B, N, G, C/G)
+        hw = torch.matmul(w_t, h)  # (B, N, G, C): sum_j w_ijg h_ij
+        out_d = torch.einsum("bngc,gdc->bngd", hw, lin_p2.weight.view(G, C // G, C))
+        return (out_v + out_d + lin_p2.bias.view(G, C // G)).reshape(B, N, C)
 
 
 class _ResBlock(nn.Module):

@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -352,9 +353,10 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
                    "wall_s": wall0 + time.perf_counter() - t_start}
             row.update(validate(model, val_ds, cfg.stage, cfg.merge_mode, weights, dev, cfg.batch))
             rows.append(row)
-            if bar is None and progress:
-                pass
-            log.info("epoch %d: %s", epoch, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
+            # One line per epoch on stderr, with or without the progress bar (which closes each epoch).
+            summary_line = "epoch %d/%d: %s" % (epoch + 1, cfg.epochs, ", ".join(
+                f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "epoch"))
+            print(summary_line, file=sys.stderr, flush=True)
             tinfo = dict(info, epochs_done=epoch + 1, wall_s=row["wall_s"], last=row, config=dataclasses.asdict(cfg))
             save_checkpoint(out / "model.pt", model, num_classes=NUM_CLASSES, config={"train": dataclasses.asdict(cfg)},
                             class_weights=weights.cpu().tolist(),
