@@ -12,8 +12,12 @@ to logits (B, N, num_classes). Each normalizes its input itself, so callers alwa
 - ``PointTransformerNet`` ("ptnet", our default): residual PT-v1-style blocks with LayerNorm (works on a
   single cloud at inference, no batch statistics), metric input (centred on the centroid, divided by a
   fixed 0.1 m), geometric input features (the normalized xyz), relative-xyz features in TransitionDown,
-  deterministic sub-sampling (Z-order stride at full resolution, FPS below), serialized (Z-order)
+  deterministic sub-sampling (an even stride along the Z-order curve, at every level), serialized (Z-order)
   approximate kNN at the large levels, k = 8 at full resolution, fused q/k/v projections.
+  Its forward pass is written for speed without changing the function (tested against the formulas written
+  out pair by pair): affine position terms are taken out of the max-pooling, the attention's first layer is
+  applied before gathering, the positional encoding's second layer after the weighted sum, and each level
+  sorts its Z-order codes once for its graph, its pooling and the interpolation back to it.
 
 Attribute names shared by both (used by fine-tuning): ``transition_up``, ``transformers_up`` (3 each,
 index 0 = finest) and ``mlp_output`` (the head).

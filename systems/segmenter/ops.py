@@ -132,7 +132,7 @@ def morton_codes(pos: torch.Tensor, bits: int = 10) -> torch.Tensor:
     return _morton_from_grid(pos, lo, span, bits)
 
 
-def morton_subsample(pos: torch.Tensor, m: int, serial: "Serialization | None" = None) -> torch.Tensor:
+def morton_subsample(pos: torch.Tensor, m: int, serial: Serialization | None = None) -> torch.Tensor:
     """Deterministic, spatially even sub-sampling: sort by Morton code and take m evenly strided points.
 
     A cheap stand-in for farthest-point sampling at full resolution (O(N log N), no loop over samples).
@@ -274,9 +274,10 @@ class Serialization:
     those calls put the grid on the bounding cube of the level's points (sub-sampled points lie inside it).
 
     Args:
-        pos: (B, N, 3).
+        pos: (B, N, 3), or None when codes are given.
         grid: (lo (B, 1, 3), span (B, 1, 1)) of the shift-0 grid; default the bounding cube of pos.
         bits: Morton bits per axis.
+        codes: the per-curve codes (B, N) int64, when already known (see subset).
     """
 
     def __init__(self, pos: torch.Tensor | None, grid: tuple | None = None, bits: int = 10, *,
@@ -304,7 +305,7 @@ class Serialization:
             self._rank[curve] = rank
         return self._rank[curve]
 
-    def subset(self, idx: torch.Tensor) -> "Serialization":
+    def subset(self, idx: torch.Tensor) -> Serialization:
         """The serialization of the points idx (B, M) on the same grids (codes gathered, not recomputed)."""
         return Serialization(None, grid=(self.lo, self.span), bits=self.bits,
                              codes=[torch.gather(c, 1, idx) for c in self.codes])
@@ -324,7 +325,7 @@ def _nearest_candidates(query: torch.Tensor, ref: torch.Tensor, cand: torch.Tens
     flat = (cand + (torch.arange(B, device=ref.device) * N).view(B, 1, 1)).reshape(-1)
     # One coordinate plane at a time: three flat gathers of (B*M*C) floats are cheaper on CPU than one gather
     # of (B*M*C, 3) rows followed by a reduction over a 3-wide last axis.
-    ref_t = ref.transpose(1, 2).reshape(B, 3, N).transpose(0, 1).reshape(3, B * N)
+    ref_t = ref.permute(2, 0, 1).reshape(3, B * N)
     d2 = None
     for a in range(3):
         da = torch.take(ref_t[a], flat).view(B, M, C).sub_(query[..., a:a + 1]).square_()
