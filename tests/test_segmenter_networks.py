@@ -103,3 +103,26 @@ def test_ptnet_fast_formulations_equal_the_textbook_formulas():
     textbook = torch.relu(down.norm((ops.index_points(down.lin_x(x), nb) + down.lin_rel(r)).amax(2)))
     assert torch.equal(pos_sub, ops.index_points(pos, centres))
     assert torch.allclose(y, textbook, atol=1e-5)
+
+
+def test_reference_eval_uses_the_clouds_own_batch_statistics():
+    # The reference's near-constant features make running statistics useless (see networks.py); eval mode
+    # must normalize like training does, on the cloud's own statistics, and must not touch running stats.
+    torch.manual_seed(0)
+    m = make_network("reference", 7)
+    x = _cloud(1, 400, 3)
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            mod.running_mean.fill_(0.3)  # stale statistics, as after a lagging EMA
+            mod.running_var.fill_(1e-9)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    with torch.no_grad():
+        m.train()
+        y_train = m(x)
+        m.load_state_dict(before)
+        m.eval()
+        y_eval = m(x)
+    assert torch.allclose(y_eval, y_train, atol=1e-5)
+    assert all(torch.equal(before[k], v) for k, v in m.state_dict().items())  # eval updated nothing
+    with torch.no_grad():
+        assert torch.equal(m(x), y_eval)  # deterministic

@@ -7,8 +7,14 @@ to logits (B, N, num_classes). Each normalizes its input itself, so callers alwa
   (kirurc-digest section 1): widths 32-64-128-256, k = 16, 3 down / 3 up stages (ratio 0.25), PyG-style
   PointTransformerConv with mean aggregation over 16 neighbours + self loop, no residuals, BatchNorm in
   the input MLP / TransitionDown / TransitionUp, a constant-1 input feature and per-cloud L-infinity
-  scaling. 1,239,815 parameters for 7 classes. Deliberate fix: farthest-point sampling has a
-  deterministic start (the reference used a random start).
+  scaling. 1,239,815 parameters for 7 classes. Deliberate fixes (digest section 10, items 6 and 7):
+  farthest-point sampling has a deterministic start (the reference used a random start), and its BatchNorm
+  layers normalize with the statistics of the clouds at hand in eval mode too (running statistics are
+  kept, not used; eval mode still updates nothing and is deterministic). The constant-1 input makes the
+  features nearly constant over a cloud: measured after 3 epochs, the running variances are 1e-11 to 1e-6,
+  far below eps = 1e-5, so the signal lives in the last digits, and the lag of the running means wipes it
+  out (eval-mode accuracy 7 %, every point one class; with the cloud's own statistics 94 %). The paper's
+  robot experiments ran the network in train mode for the same reason (digest section 0, item 6).
 - ``PointTransformerNet`` ("ptnet", our default): residual PT-v1-style blocks with LayerNorm (works on a
   single cloud at inference, no batch statistics), metric input (centred on the centroid, divided by a
   fixed 0.1 m), geometric input features (the normalized xyz), relative-xyz features in TransitionDown,
@@ -36,17 +42,27 @@ from . import ops
 # --------------------------------------------------------------------------------------------------
 
 class _BNReLU(nn.Module):
-    """Linear -> BatchNorm over all points of the batch -> ReLU (PyG MLP with plain_last=False)."""
+    """Linear -> BatchNorm over all points of the batch -> ReLU (PyG MLP with plain_last=False).
 
-    def __init__(self, c_in: int, c_out: int):
+    batch_stats_always: normalize with the batch's statistics in eval mode too (the running statistics are
+    kept, as in training, but not used); why the reference needs it: see the module docstring.
+    """
+
+    def __init__(self, c_in: int, c_out: int, batch_stats_always: bool = True):
         super().__init__()
         self.lin = nn.Linear(c_in, c_out)
         self.bn = nn.BatchNorm1d(c_out, eps=1e-5, momentum=0.1)
+        self.batch_stats_always = batch_stats_always
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, N, C)
         y = self.lin(x)
         B, N, C = y.shape
-        return torch.relu(self.bn(y.reshape(B * N, C)).reshape(B, N, C))
+        y = y.reshape(B * N, C)
+        if self.batch_stats_always and not self.training:
+            y = nn.functional.batch_norm(y, None, None, self.bn.weight, self.bn.bias, True, 0.0, self.bn.eps)
+        else:
+            y = self.bn(y)
+        return torch.relu(y.reshape(B, N, C))
 
 
 class _RefConv(nn.Module):
