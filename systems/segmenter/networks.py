@@ -319,9 +319,11 @@ class _Up(nn.Module):
         self.mlp_sub = _LinLN(c_in, c_out)
         self.mlp = _LinLN(c_out, c_out)
 
-    def forward(self, x, x_sub, pos, pos_sub, approximate: bool = False, window: int = 16, serials=None):
-        return self.mlp(x) + ops.knn_interpolate(self.mlp_sub(x_sub), pos_sub, pos, k=3, approximate=approximate,
-                                                 window=window, serials=serials)
+    def forward(self, x, x_sub, pos, pos_sub, serials=None):
+        """serials: (Serialization of pos, of pos_sub) on one grid: interpolate from approximate neighbours
+        (serial_knn); None: from exact ones."""
+        return self.mlp(x) + ops.knn_interpolate(self.mlp_sub(x_sub), pos_sub, pos, k=3,
+                                                 approximate=serials is not None, serials=serials)
 
 
 class PointTransformerNet(nn.Module):
@@ -333,18 +335,16 @@ class PointTransformerNet(nn.Module):
         ks: neighbours of the attention at each level.
         input_scale_m: metres per normalized unit (fixed, not per cloud).
         approx_above: levels with more points than this use serialized approximate kNN.
-        interp_window: serial_knn window of the 3-neighbour interpolations up to approximate levels.
     """
 
     arch = "ptnet"
     min_points = 64
 
     def __init__(self, num_classes: int = 7, widths=(32, 64, 128, 256), ks=(8, 8, 16, 16),
-                 input_scale_m: float = 0.1, approx_above: int = 600, interp_window: int = 16):
+                 input_scale_m: float = 0.1, approx_above: int = 600):
         super().__init__()
         w = list(widths)
         self.ks, self.input_scale_m, self.approx_above = tuple(ks), input_scale_m, approx_above
-        self.interp_window = interp_window
         self.mlp_input = _LinLN(3, w[0])
         self.transformer_input = _LocalBlock(w[0])
         # Level spacing grows ~2x per level (ratio 0.25 on a surface); relative xyz scaled to ~1.
@@ -381,9 +381,8 @@ class PointTransformerNet(nn.Module):
             xs.append(x); gs.append(g); sers.append(ser)
         x = self.transformer_summit(x, gs[-1])
         for i in (2, 1, 0):
-            approximate = sers[i] is not None
-            x = self.transition_up[i](xs[i], x, gs[i].pos, gs[i + 1].pos, approximate, self.interp_window,
-                                      (sers[i], subs[i]) if approximate else None)
+            x = self.transition_up[i](xs[i], x, gs[i].pos, gs[i + 1].pos,
+                                      None if sers[i] is None else (sers[i], subs[i]))
             x = self.transformers_up[i](x, gs[i])
         return self.mlp_output(x)
 
