@@ -96,6 +96,10 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="not a readable"):
         load_checkpoint(tmp_path / "bad.pt")
+    ref = make_network("reference", 7)
+    ref.mlp_input.bn.running_var.fill_(1e-9)  # below fp16's range: buffers must stay fp32
+    loaded, _ = load_checkpoint(save_checkpoint(tmp_path / "r.pt", ref, num_classes=7))
+    assert torch.equal(loaded.mlp_input.bn.running_var, ref.mlp_input.bn.running_var)
 
 
 def test_average_checkpoints(tmp_path):

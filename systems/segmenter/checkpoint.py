@@ -2,7 +2,7 @@
 
 A checkpoint is a ``torch.save`` dict:
 ``{"format": "lapclip-segmenter/1", "arch": str, "num_classes": int, "config": dict (network kwargs and
-the TrainConfig as a dict), "state_dict": {name: tensor} (fp16 floats when compact), "class_weights":
+the TrainConfig as a dict), "state_dict": {name: tensor} (fp16 parameters when compact), "class_weights":
 list[float] | None, "merge_mode": str ("logit" | "probability" | "none"), "train_info": dict}``.
 Training resume state (optimizer, epoch, log) lives in a separate ``last.pt`` written by train.py.
 """
@@ -23,7 +23,10 @@ class CheckpointError(ValueError):
 
 
 def state_dict_fp16(model: torch.nn.Module) -> dict:
-    return {k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
+    """The state dict with floating-point parameters in fp16; buffers (BatchNorm running statistics, whose
+    variances can lie below fp16's smallest normal number) stay as they are."""
+    params = {name for name, _ in model.named_parameters()}
+    return {k: (v.detach().cpu().half() if v.is_floating_point() and k in params else v.detach().cpu())
             for k, v in model.state_dict().items()}
 
 

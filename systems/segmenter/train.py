@@ -7,7 +7,7 @@
 
 Adam, lr_e = lr * 0.98**e (5e-4 pretrain, 2.5e-4 fine-tune), seeded hold-out split, seeded shuffling and
 augmentation (per sample and epoch), padded fixed-N batches (each cloud resampled to ``points``).
-Every epoch writes ``OUT/last.pt`` (resume state), ``OUT/model.pt`` (compact fp16 checkpoint),
+Every epoch writes ``OUT/last.pt`` (resume state), ``OUT/model.pt`` (compact checkpoint: fp16 parameters),
 ``OUT/log.json``, ``OUT/log.csv`` and ``OUT/loss.png``. ``resume=True`` continues from ``OUT/last.pt``.
 
 Data parallel: run under ``torchrun --nproc-per-node K -m lapclip.diagrams.train ...``; each process
