@@ -48,6 +48,6 @@ def run_evaluate(args: argparse.Namespace) -> int:
         return 2
     write_json(args.json, res)
     short = {k: res[k] for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm",
-                                 "success_rate")}
+                                 "success_rate", "target_miou_any_identity", "success_rate_any_identity")}
     print(json.dumps(short))
     return 0

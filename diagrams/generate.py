@@ -12,16 +12,20 @@ are skipped; files appear atomically) and shardable (``--shard i/n`` takes indic
 
 Kinds:
 
-* ``synthetic``: a new procedural phantom (kind "synthetic", vessel diameters U[2, 4] mm) per sample;
-  camera incline U[30, 70] deg, distance U[0.30, 0.40] m and azimuth U[-180, 180] deg about the
-  midpoint of the two target centres, look-at jitter U[-5, 5] mm per axis. Rendered at a quarter of the
-  Zivid resolution (480 x 300, intrinsics scaled): at 0.3-0.4 m a pixel then covers 0.4-0.6 mm of
-  surface, the same sampling as the real bench camera's full resolution at 1.36 m (0.5 mm), and each
-  3 mm voxel still gathers tens of pixels. It is not identical to rendering the full 1920 x 1200 at
-  0.35 m (0.13 mm pixels): measured on 3 views, the cleaned clouds have ~15 % fewer voxels (silhouettes,
-  thin vessels: duct voxels 224 vs 299) and far fewer surviving flying pixels (0.1 % vs 7 %), at a
-  sixteenth of the rendering cost.
-* ``phantom``: 12 distinct procedural phantoms of kind "phantom" (5 mm vessels, RCM ring, grasper,
+* ``synthetic`` (generator version 3: the wide recipe, issue 12): a new procedural phantom of the
+  wide recipe per sample (``lapclip.models.phantom.builder.synthetic_wide_config``: either vessel on
+  either side, parallel or diverging, gaps from 0.5 mm, tilted courses, diameters U[2, 6] mm, varied
+  gallbladder/liver sizes, grasper, RCM ring and placed clips as occluders), the whole phantom turned
+  about the table normal by U[-180, 180] deg (vessel courses in any direction) and tilted by up to
+  U[-10, 10] deg about x and y. Half the views use the paper's synthetic camera (incline U[30, 70] deg,
+  distance U[0.30, 0.40] m, any azimuth, look-at jitter U[-5, 5] mm, rendered at a quarter of the Zivid
+  resolution: 480 x 300, whose 0.4-0.6 mm pixels match the bench camera's sampling), the other half a
+  bench-like view (incline U[25, 55] deg, distance U[0.9, 1.6] m, any azimuth, half resolution 960 x 600),
+  all with the Zivid-like noise. Version 2's narrow synthetic set (the phantom recipe with 2-4 mm
+  vessels, close views only) is ``--recipe narrow``.
+* ``phantom``: 12 distinct procedural phantoms (``--family procedural``, the default; ``--family rodlet``
+  builds them with the independent rodlet recipe of lapclip.models.phantom.rodlet, the transfer test
+  family that no training set uses) of kind "phantom" (5 mm vessels, RCM ring, grasper,
   0-5 placed clips; phantom seed ``S * 1000 + i % 12``) or the user phantom of ``--phantom DIR``, with
   a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera
   with +-5 mm / +-0.5 deg jitter, rendered at half the Zivid resolution (960 x 600: ~1 mm pixels at
@@ -80,6 +84,10 @@ TARGET_TOLERANCE = 0.0015
 PHANTOMS_PER_DATASET = 12
 CAMERA_RETRIES = 4
 SCENES = ("procedural", "test")
+# Phantom families (kind phantom): the procedural builder and the independent rodlet recipe.
+FAMILIES = ("procedural", "rodlet")
+# Synthetic recipes: the wide one (version 3 default) and version 2's narrow one.
+RECIPES = ("wide", "narrow")
 
 
 def synthetic_camera() -> CameraConfig:
@@ -106,6 +114,27 @@ def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> Ri
     look = np.asarray(p_Wcentre, float) + rng.uniform(-0.005, 0.005, 3)
     p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
     return look_at_pose(p, look)
+
+
+def bench_like_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
+    """A view like the bench camera's from any side: incline U[25, 55] deg, distance U[0.9, 1.6] m,
+    azimuth U[-180, 180] deg, look-at jitter U[-10, 10] mm per axis."""
+    inc = np.radians(rng.uniform(25.0, 55.0))
+    dist = rng.uniform(0.9, 1.6)
+    az = np.radians(rng.uniform(-180.0, 180.0))
+    look = np.asarray(p_Wcentre, float) + rng.uniform(-0.01, 0.01, 3)
+    p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
+    return look_at_pose(p, look)
+
+
+def synthetic_scene_pose(rng: np.random.Generator) -> RigidTransform:
+    """X_WP of a wide synthetic scene: P turned about the table normal by U[-180, 180] deg, tilted by
+    U[-10, 10] deg about its x and y axes, shifted by U[-20, 20] mm in the table plane."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    tilt = np.radians(rng.uniform(-10.0, 10.0, 2))
+    R = RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(tilt[0]) \
+        @ RotationMatrix.MakeYRotation(tilt[1])
+    return RigidTransform(R, X_WP_BENCH.translation() + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0])
 
 
 def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_jitter: float = 0.005,
@@ -140,7 +169,14 @@ class SampleGenerator:
     """
 
     def __init__(self, kind: str, phantom_dir: Path | None = None, scene: str = "procedural",
-                 preprocess_config: PreprocessConfig | None = None):
+                 preprocess_config: PreprocessConfig | None = None, family: str = "procedural",
+                 recipe: str = "wide"):
+        if family not in FAMILIES:
+            raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
+        if recipe not in RECIPES:
+            raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+        if family != "procedural" and kind != "phantom":
+            raise ValueError("--family is for --kind phantom only (synthetic scenes have their own recipe)")
         if kind not in ("synthetic", "phantom"):
             raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
         if scene not in SCENES:
@@ -149,12 +185,17 @@ class SampleGenerator:
             raise ValueError("--phantom DIR is for --kind phantom only")
         self.kind = kind
         self.scene = scene
+        self.family = family
+        self.recipe = recipe
+        self.wide = kind == "synthetic" and recipe == "wide" and scene == "procedural"
+        self._far_renderer = None
         self.phantom_dir = None if phantom_dir is None else Path(phantom_dir)
         self.camera = synthetic_camera() if kind == "synthetic" else phantom_camera()
         self.preprocess_config = preprocess_config or PreprocessConfig()
         self.renderer = CloudRenderer(self.camera)
         self._user_phantom = None
         self._scene_key = None
+        self._scene_renderer = None
         if self.phantom_dir is not None:
             from lapclip.models.phantom.phantom import load_phantom
             self._user_phantom = load_phantom(self.phantom_dir)
@@ -167,11 +208,15 @@ class SampleGenerator:
         if self.scene == "test":
             from lapclip.systems.pointcloud.testscene import make_test_scene
             return make_test_scene(phantom_seed, radius=0.0025 if self.kind == "phantom" else None)
-        from lapclip.models.phantom.builder import build_phantom
-        return build_phantom(phantom_seed, self.kind)
+        if self.family == "rodlet":
+            from lapclip.models.phantom.rodlet import build_rodlet_phantom
+            return build_rodlet_phantom(phantom_seed)
+        from lapclip.models.phantom.builder import build_phantom, synthetic_wide_config
+        return build_phantom(phantom_seed, self.kind, config=synthetic_wide_config() if self.wide else None)
 
-    def _set_scene(self, phantom, X_WP: RigidTransform, key):
-        if key == self._scene_key:
+    def _set_scene(self, phantom, X_WP: RigidTransform, key, renderer=None):
+        renderer = renderer or self.renderer
+        if key == self._scene_key and renderer is self._scene_renderer:
             return
         if self.scene == "test" and self._user_phantom is None:
             from lapclip.systems.pointcloud.testscene import add_test_scene
@@ -185,8 +230,9 @@ class SampleGenerator:
             def add(sg):
                 _add_table(sg)
                 AddPhantomGeometry(sg, phantom, X_WP, proximity=False)
-        self.renderer.set_scene(add)
+        renderer.set_scene(add)
         self._scene_key = key
+        self._scene_renderer = renderer
 
     # -- one sample ----------------------------------------------------------------------------
 
@@ -205,19 +251,31 @@ class SampleGenerator:
             yaw = np.radians(rng.uniform(-3.0, 3.0))
             X_WP = RigidTransform(RotationMatrix.MakeZRotation(yaw),
                                   X_WP_BENCH.translation() + np.r_[rng.uniform(-0.005, 0.005, 2), 0.0])
+        elif self.wide:
+            X_WP = synthetic_scene_pose(rng)
         else:
             X_WP = X_WP_BENCH
-        self._set_scene(phantom, X_WP, (phantom_seed, tuple(np.round(X_WP.GetAsMatrix4().ravel(), 12))))
+        # Wide synthetic: the view kind (close, paper ranges | far, bench-like) is drawn per sample.
+        far = self.wide and rng.uniform() < 0.5
+        renderer = self.renderer
+        if far:
+            if self._far_renderer is None:
+                self._far_renderer = CloudRenderer(phantom_camera())
+            renderer = self._far_renderer
+        self._set_scene(phantom, X_WP, (phantom_seed, tuple(np.round(X_WP.GetAsMatrix4().ravel(), 12))),
+                        renderer)
         centres_W = {v: X_WP @ np.asarray(phantom.target_centres[v], float) for v in VESSELS}
         p_Wcentre = 0.5 * (centres_W[VESSELS[0]] + centres_W[VESSELS[1]])
         best = None
         for attempt in range(CAMERA_RETRIES):
-            if self.kind == "synthetic":
+            if far:
+                X_WC = bench_like_camera_pose(rng, p_Wcentre)
+            elif self.kind == "synthetic":
                 X_WC = synthetic_camera_pose(rng, p_Wcentre)
             else:
                 X_WC = bench_camera_pose(rng, self.camera)
             sample = self._capture(rng, phantom, X_WP, X_WC, seed=sample_seed,
-                                   phantom_seed=phantom_seed)
+                                   phantom_seed=phantom_seed, renderer=renderer)
             counts = class_counts(sample["labels"])
             n_targets = sum(counts[VESSEL_TARGET_LABEL[v]] > 0 for v in VESSELS)
             if best is None or n_targets > best[0]:
@@ -226,10 +284,11 @@ class SampleGenerator:
                 break
         return best[1]
 
-    def _capture(self, rng, phantom, X_WP, X_WC, seed, phantom_seed) -> dict:
-        depth, classes = self.renderer.render(X_WC)
-        depth = apply_depth_noise(depth, self.renderer.K, self.camera.noise, rng)
-        points_C, valid = depth_to_points(depth, self.renderer.K)
+    def _capture(self, rng, phantom, X_WP, X_WC, seed, phantom_seed, renderer=None) -> dict:
+        renderer = renderer or self.renderer
+        depth, classes = renderer.render(X_WC)
+        depth = apply_depth_noise(depth, renderer.K, self.camera.noise, rng)
+        points_C, valid = depth_to_points(depth, renderer.K)
         labels = classes[valid]
         X_CP = X_WC.inverse() @ X_WP
         R, p = X_CP.rotation().matrix(), X_CP.translation()
@@ -239,7 +298,7 @@ class SampleGenerator:
         labels = label_targets(points_C, labels, lines, centres, TARGET_HALF_LENGTH, radii,
                                TARGET_TOLERANCE)
         pts, lab = preprocess(points_C, labels, X_WC, self.preprocess_config)
-        return make_sample(pts, lab, X_WC, self.renderer.intrinsics, self.kind, seed, phantom_seed,
+        return make_sample(pts, lab, X_WC, renderer.intrinsics, self.kind, seed, phantom_seed,
                            lines, centres, radii)
 
 
@@ -248,11 +307,11 @@ class SampleGenerator:
 _WORKER: SampleGenerator | None = None
 
 
-def _init_worker(kind, phantom_dir, scene, single_thread):
+def _init_worker(kind, phantom_dir, scene, single_thread, family="procedural", recipe="wide"):
     global _WORKER
     if single_thread:
         os.environ["OMP_NUM_THREADS"] = "1"
-    _WORKER = SampleGenerator(kind, phantom_dir, scene)
+    _WORKER = SampleGenerator(kind, phantom_dir, scene, family=family, recipe=recipe)
 
 
 def _make_one(job):
@@ -273,9 +332,48 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def dataset_identity(kind: str, seed: int, phantom_dir, scene: str, family: str, recipe: str) -> dict:
+    """The fields that say which dataset a folder holds; a folder never mixes two identities. (The
+    count is not one of them: sample i depends on (seed, i) only, so a dataset may grow.)"""
+    return {"generator_version": GENERATOR_VERSION, "kind": kind, "seed": int(seed),
+            "phantom_dir": None if phantom_dir is None else str(Path(phantom_dir).resolve()),
+            "scene": scene, "family": family if kind == "phantom" else None,
+            "recipe": recipe if kind == "synthetic" else None}
+
+
+def check_same_dataset(out: Path, identity: dict) -> None:
+    """Refuse to add samples to a folder that holds another dataset (kind, seed, version, family ...).
+
+    Raises:
+        SampleError: the folder holds samples but no manifest (origin unknown), or a manifest whose
+            identity differs (the message names the first differing field).
+    """
+    manifests = sorted(out.glob("manifest*.json"))
+    if not manifests:
+        if any(out.glob("sample_*.npz")):
+            raise SampleError(f"{out}: holds samples but no manifest.json (not made by lapclip generate); "
+                              "choose an empty folder")
+        return
+    import json
+    for m in manifests:
+        try:
+            have = json.loads(m.read_text())
+        except (OSError, ValueError) as e:
+            raise SampleError(f"{m}: unreadable manifest ({e}); choose an empty folder") from None
+        for key, want in identity.items():
+            got = have.get(key, "(missing)")
+            if key == "phantom_dir" and got not in (None, "(missing)"):
+                got = str(Path(got).resolve())
+            if key in ("family", "recipe") and got == "(missing)":
+                continue
+            if got != want:
+                raise SampleError(f"{out}: holds another dataset ({key} {got!r}, this run {want!r}); "
+                                  "choose an empty folder or the same settings")
+
+
 def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int, int] = (0, 1),
              workers: int = 1, phantom_dir: Path | str | None = None, progress: bool = True,
-             scene: str = "procedural") -> dict:
+             scene: str = "procedural", family: str = "procedural", recipe: str = "wide") -> dict:
     """Generate samples ``0 .. count-1`` (this shard's share) into ``out``; returns the manifest.
 
     Args:
@@ -283,7 +381,16 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         out: output folder (created). shard: (i, n): this run makes the indices i, i+n, i+2n, ...
         workers: processes (1: in this process). phantom_dir: user phantom (phantom kind).
         progress: show a tqdm bar. scene: "procedural" or "test" (see SampleGenerator).
+        family: phantom kind's builder ("procedural" | "rodlet"). recipe: synthetic ("wide" | "narrow").
+    Raises:
+        SampleError: ``out`` holds another dataset (never mixed) or is not writable.
     """
+    if family not in FAMILIES:
+        raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    if recipe not in RECIPES:
+        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+    if family != "procedural" and kind != "phantom":
+        raise ValueError("--family is for --kind phantom only")
     if count < 0:
         raise ValueError(f"--count must be >= 0, got {count}")
     if workers < 1:
@@ -297,6 +404,9 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         load_phantom(Path(phantom_dir))  # fail here, with the loader's one-line error, not in a worker
     i_shard, n_shard = shard
     out = Path(out)
+    identity = dataset_identity(kind, seed, phantom_dir, scene, family, recipe)
+    if out.is_dir():
+        check_same_dataset(out, identity)
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test-{os.getpid()}"
@@ -304,6 +414,10 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         probe.unlink()
     except OSError as e:
         raise SampleError(f"{out}: output folder is not writable ({e.strerror or e})") from None
+    name = "manifest.json" if n_shard == 1 else f"manifest_shard_{i_shard}of{n_shard}.json"
+    if not (out / name).exists():  # the identity first, so that an interrupted run can be resumed
+        write_manifest(out / name, {"format": "lapclip-samples/1", **identity, "count": int(count),
+                                    "complete": False})
     indices = list(range(i_shard, count, n_shard))
     todo, skipped = [], []
     for i in indices:
@@ -331,11 +445,11 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
             bar.update(1)
 
     if workers == 1 or len(jobs) <= 1:
-        _init_worker(kind, phantom_dir, scene, False)
+        _init_worker(kind, phantom_dir, scene, False, family, recipe)
         for job in jobs:
             account(_make_one(job))
     else:
-        with _pool(workers, kind, phantom_dir, scene) as pool:
+        with _pool(workers, kind, phantom_dir, scene, family, recipe) as pool:
             for result in pool.imap_unordered(_make_one, jobs):
                 account(result)
     if bar is not None:
@@ -344,16 +458,14 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
     total = counts.sum()
     manifest = {
         "format": "lapclip-samples/1",
-        "generator_version": GENERATOR_VERSION,
-        "kind": kind,
-        "seed": int(seed),
+        **identity,
         "count": int(count),
+        "complete": True,
         "shard": [int(i_shard), int(n_shard)],
         "samples": len(indices),
         "samples_written": len(todo),
         "samples_skipped": len(skipped),
         "phantom_seeds": sorted(int(s) for s in phantom_seeds),
-        "phantom_dir": None if phantom_dir is None else str(phantom_dir),
         "points_per_sample": {"min": int(min(n_points, default=0)), "max": int(max(n_points, default=0)),
                               "mean": float(np.mean(n_points)) if n_points else 0.0},
         "class_counts": {CLASS_NAMES[c]: int(counts[c]) for c in range(NUM_CLASSES)},
@@ -362,19 +474,19 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         "elapsed_s": round(elapsed, 3),
         "clouds_per_s": round(len(todo) / elapsed, 3) if todo and elapsed > 0 else None,
         "workers": int(workers),
-        "scene": scene,
     }
-    name = "manifest.json" if n_shard == 1 else f"manifest_shard_{i_shard}of{n_shard}.json"
     write_manifest(out / name, manifest)
     return manifest
 
 
-def _pool(workers: int, kind: str, phantom_dir, scene: str):
+def _pool(workers: int, kind: str, phantom_dir, scene: str, family: str = "procedural",
+          recipe: str = "wide"):
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["lapclip.systems.pointcloud.camera",
                                 "lapclip.systems.pointcloud.preprocess",
                                 "lapclip.models.phantom.scene"])
-    return ctx.Pool(workers, initializer=_init_worker, initargs=(kind, phantom_dir, scene, True))
+    return ctx.Pool(workers, initializer=_init_worker,
+                    initargs=(kind, phantom_dir, scene, True, family, recipe))
 
 
 def bench_generate(n: int = 40, workers: int = 2, seed: int = 0, scene: str = "procedural") -> float:
@@ -414,6 +526,11 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     parser.add_argument("--phantom", type=Path, default=None,
                         help="user phantom directory (phantom.json + meshes), --kind phantom only")
+    parser.add_argument("--family", choices=FAMILIES, default="procedural",
+                        help="phantom kind: procedural builder (default) or the independent rodlet recipe "
+                             "(the transfer test family, never for training)")
+    parser.add_argument("--recipe", choices=RECIPES, default="wide",
+                        help="synthetic kind: wide (default, generator version 3) or version 2's narrow set")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--scene", choices=SCENES, default="procedural", help=argparse.SUPPRESS)
 
@@ -424,7 +541,7 @@ def run_generate(args: argparse.Namespace) -> int:
         shard = parse_shard(args.shard)
         m = generate(args.kind, args.count, args.seed, args.out, shard=shard, workers=args.workers,
                      phantom_dir=args.phantom, progress=not args.no_progress,
-                     scene=getattr(args, "scene", "procedural"))
+                     scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe)
     except (ValueError, OSError) as e:  # SampleError, PhantomError are ValueErrors
         print(f"lapclip generate: error: {e}", file=sys.stderr)
         return 2

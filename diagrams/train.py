@@ -16,7 +16,7 @@ import sys
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("stage", choices=["pretrain", "finetune"], help="pretrain (7 classes) or finetune (3 labels)")
-    parser.add_argument("--data", required=True, help="folder of sample_*.npz files")
+    parser.add_argument("--data", required=True, help="folder of sample_*.npz files (several: DIR1+DIR2)")
     parser.add_argument("--init", default=None, help="checkpoint to start from (fine-tuning: the pre-trained model)")
     parser.add_argument("--arch", default="ptnet", choices=["ptnet", "reference"], help="network (default ptnet)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (default 30 pretrain, 50 finetune)")
@@ -36,6 +36,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                         help="augmentation set (default: the stage's own paper set)")
     parser.add_argument("--up-stages", type=int, default=3,
                         help="fine-tuning: train the head and this many up stages (-1: everything)")
+    parser.add_argument("--keep-classes", type=float, default=1.0,
+                        help="fine-tuning: weight of the term holding the merged classes' split to --init "
+                             "(keeps region decoding working; 0 = the paper's loss alone; default 1)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=0, help="data-loader processes (default 0)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -54,7 +57,8 @@ def config_from_args(args: argparse.Namespace):
         getattr(args, "augment", "")]
     return TrainConfig(augment=augment, stage=args.stage, arch=args.arch, epochs=epochs, batch=args.batch, points=args.points,
                        lr=args.lr, hold_out=args.hold_out, seed=args.seed, merge_mode=args.merge,
-                       finetune_up_stages=args.up_stages, class_weight_power=args.weight_power,
+                       finetune_up_stages=args.up_stages, keep_classes=getattr(args, "keep_classes", 1.0),
+                       class_weight_power=args.weight_power,
                        workers=args.workers, threads=args.threads, max_steps_per_epoch=args.max_steps)
 
 

@@ -218,3 +218,22 @@ class Plan(_Immutable):
     ok: bool = False
     reason: str = "not verified"
     verification: dict = field(default_factory=dict)
+
+
+def swap_localization(loc: "Localization") -> "Localization":
+    """The localization with the duct and artery identities exchanged (splines, targets, status).
+
+    On identical tubes the identity is the phantom's convention; the operator, who has positively
+    identified the structures, may swap what perception called duct and artery (the gate's "swap").
+    """
+    other = {VESSELS[0]: VESSELS[1], VESSELS[1]: VESSELS[0]}
+
+    def rekey(d: dict) -> dict:
+        return {other.get(k, k): v for k, v in d.items()}
+
+    status = {other.get(k, k): (dataclasses.replace(v, vessel=other.get(k, k)) if isinstance(v, VesselStatus) else v)
+              for k, v in loc.status.items()}
+    targets = [t.replace(vessel=other.get(t.vessel, t.vessel)) for t in loc.targets]
+    targets.sort(key=lambda t: (VESSELS.index(t.vessel) if t.vessel in VESSELS else 99, t.index))
+    return Localization(splines_W=rekey(loc.splines_W), splines_C=rekey(loc.splines_C), targets=targets,
+                        status=status, capture_id=loc.capture_id)

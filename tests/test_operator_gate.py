@@ -228,3 +228,41 @@ def test_the_clip_closes_only_when_the_arm_is_at_rest():
     h.gate.GetInputPort("panda.state_estimated").FixValue(h.ctx, np.zeros(14))
     h.step(2)
     assert any(e["type"] == "close" for e in h.out("events"))  # at rest, and 0.3 s after the motion
+
+
+def test_operator_swap_exchanges_duct_and_artery_for_the_rest_of_the_run():
+    """A swapped prediction costs one decision: after 'swap' the duct clip is planned on the spline that
+    perception called artery, and later clips keep the swap."""
+    def loc(capture_id):
+        targets = []
+        for v, y in (("cystic_duct", 0.01), ("cystic_artery", -0.02)):
+            for i in range(3):
+                p = np.array([0.6 + 0.01 * i, y, 0.04])
+                targets.append(ClipTarget(vessel=v, index=i, fraction=0.35 + 0.15 * i, p_W=p,
+                                          X_WT=RigidTransform(p), found=True))
+        return Localization(targets=targets, capture_id=capture_id)
+
+    planner = FakePlanner()
+    op = ScriptedOperator(OperatorConfig(swap_identity=True, max_clips=2))
+    h = Harness(op, planner, clips=[("cystic_duct", 0), ("cystic_artery", 1)])
+    h.step(2)
+    h.set(loc(0))
+    h.step(4)
+    events = h.out("events")
+    assert [e["action"] for e in events if e["type"] == "review_target"][:2] == ["swap", "approve"]
+    assert any(e["type"] == "swap_identity" and e["swapped"] for e in events)
+    kind, vessel, index, p = planner.calls[0]
+    assert (kind, vessel, index) == ("clip", "cystic_duct", 0)
+    assert p[1] == pytest.approx(-0.02)                     # perception's "artery" spline
+    assert h.out("plan") is not None
+
+
+def test_terminal_operator_says_what_is_valid_and_offers_swap():
+    import io
+    out = io.StringIO()
+    op = TerminalOperator(OperatorConfig(), stdin=io.StringIO("x\nm\nw\n"), stdout=out)
+    target = ClipTarget(vessel="cystic_duct", index=0, fraction=0.35, p_W=np.zeros(3), found=True)
+    assert op.review_target(target, None).action == "swap"
+    text = out.getvalue()
+    assert "'x' is not an answer here: type one of a, m, r, s, w, q" in text
+    assert "adjust needs a distance in mm" in text

@@ -165,8 +165,8 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     elevation = np.radians(np.clip(25.0 + 0.5 * y_deg, 5.0, 55.0))
     roll = np.radians(x_deg)
     R_PG = _rot_z(azimuth) @ _rot_y(-elevation) @ _rot_x(roll)
-    half_len = 0.5 * _u(rng, (0.08, 0.10))
-    radius = _u(rng, (0.020, 0.026))
+    half_len = 0.5 * _u(rng, cfg.gallbladder_length)
+    radius = _u(rng, cfg.gallbladder_radius)
     flat = _u(rng, (0.75, 0.95))
     x_neck = -half_len + 0.009  # body-frame x of the neck point (9 mm from the neck tip)
     p_PG = neck - R_PG @ np.array([x_neck, 0.0, 0.0])
@@ -186,6 +186,7 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     coin = rng.uniform()  # drawn in every version, so the other draws of a seed stay the same
     duct_side = float(np.sign(cfg.duct_side)) if cfg.duct_side else (1.0 if coin < 0.5 else -1.0)
     sides = {"cystic_duct": duct_side, "cystic_artery": -duct_side}
+    parallel = cfg.parallel_prob > 0 and rng.uniform() < cfg.parallel_prob
     # Start points inside the neck: the duct at the neck point, the artery 9 mm further up the body
     # and rolled sideways with the neck.
     r_neck = gb.cross_radius(x_neck + 0.009)
@@ -194,6 +195,7 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
                                                        * np.copysign(1.0, R_PG[1, 1]), 0.0])}
     t0_common = _rot_z(np.radians(0.4 * (z_deg - 45.0))) @ _rot_y(np.radians(-0.3 * y_deg)) @ [1.0, 0.0, 0.0]
     centrelines = {}
+    spreads = {}
     for name in ("cystic_duct", "cystic_artery"):
         p0 = starts[name]
         r = radii[name]
@@ -201,6 +203,10 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
         t0 = _rot_z(np.radians(rng.uniform(-10.0, 10.0)) + side * np.radians(8.0)) @ t0_common
         reach = _u(rng, cfg.vessel_reach)
         spread = side * _u(rng, cfg.vessel_end_spread)
+        if parallel and name == "cystic_artery":
+            # Roughly parallel: the far end a few mm beside the duct's, on the artery's side.
+            spread = spreads["cystic_duct"] + side * _u(rng, (0.004, 0.020))
+        spreads[name] = spread
         z_end = _u(rng, cfg.vessel_end_height)
         k = np.arange(1, 6) / 5.0
         ctrl = np.empty((6, 3))
@@ -224,13 +230,15 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     cd, ca = centrelines["cystic_duct"], centrelines["cystic_artery"]
     sd, sa = centreline_arclength(cd), centreline_arclength(ca)
     dmin = np.min(np.linalg.norm(cd[sd > 0.012][:, None] - ca[sa > 0.012][None], axis=-1))
-    if dmin < radii["cystic_duct"] + radii["cystic_artery"] + 0.002:
+    if dmin < radii["cystic_duct"] + radii["cystic_artery"] + cfg.min_vessel_gap:
         raise _Reject(f"vessels {dmin * 1e3:.1f} mm apart")
     vessels = {n: Vessel(n, np.round(c, DECIMALS), radii[n]) for n, c in centrelines.items()}
     targets = {n: _mid(v) for n, v in vessels.items()}
 
     # --- liver ---------------------------------------------------------------------------------
-    liver = _blob(rng, (_u(rng, (0.12, 0.14)), _u(rng, (0.10, 0.13)), _u(rng, (0.030, 0.038))),
+    scale = _u(rng, cfg.liver_scale) if cfg.liver_scale[0] != cfg.liver_scale[1] else cfg.liver_scale[0]
+    liver = _blob(rng, tuple(scale * np.array([_u(rng, (0.12, 0.14)), _u(rng, (0.10, 0.13)),
+                                               _u(rng, (0.030, 0.038))])),
                   _rot_z(np.radians(rng.uniform(-15.0, 15.0))),
                   np.array([_u(rng, (-0.045, -0.025)), _u(rng, (-0.01, 0.01)), -0.006]),
                   0.005, (0.06, 0.15), 4, "liver")
@@ -259,14 +267,14 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
     # --- bench items -----------------------------------------------------------------------------
     other = []
     bench: dict[str, list[str]] = {}
-    if cfg.grasper:
+    if cfg.grasper and (cfg.grasper_prob >= 1.0 or rng.uniform() < cfg.grasper_prob):
         x_g = x_neck + 0.014
         q = gb.p_PG + gb.R_PG @ np.array([x_g, 0.0, 0.0])
         grasper = _grasper(rng, q, gb.R_PG[:, 0], gb.cross_radius(x_g))
         other.append(grasper)
         occluders.append(grasper)
         bench["grasper"] = [f"{grasper.name}.obj"]
-    if kind in cfg.ring_kinds:
+    if kind in cfg.ring_kinds or (cfg.ring_prob > 0 and rng.uniform() < cfg.ring_prob):
         ring = torus(cfg.ring_radii[0], cfg.ring_radii[1], name="ring").transformed(
             np.eye(3), np.asarray(cfg.trocar_p_P, float))
         other.append(ring)
@@ -475,6 +483,25 @@ def placed_clip_pose(vessel: Vessel, fraction: float, trocar_p_P: np.ndarray) ->
     X[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
     X[:3, 3] = p
     return np.round(X, DECIMALS)
+
+
+def synthetic_wide_config() -> PhantomBuilderConfig:
+    """The wide synthetic recipe for pre-training (issue 12): what real phantoms vary in.
+
+    Either vessel on either side (coin), parallel (the artery's far end 4-20 mm beside the duct's, at
+    its own height) or diverging courses, far ends from a few mm to
+    ~45 mm from the axis, wall gaps down to 0.5 mm, far ends 12-60 mm above the table (level to
+    steeply tilted courses), diameters 2-6 mm (the paper's 2-4 mm synthetic vessels and the phantom's
+    5 mm tubes), gallbladders of 60-130 mm x 15-32 mm, livers of 0.8-1.3x the default size, the
+    grasper in 80 % and the RCM ring in 50 % of the scenes, 0-5 placed clips. The in-plane direction
+    of the whole course and a tilt of the phantom come from the scene pose (diagrams/generate.py).
+    """
+    return PhantomBuilderConfig(
+        synthetic_diameter=[0.002, 0.006], duct_side=0.0, vessel_end_spread=[0.004, 0.045],
+        vessel_end_height=[0.012, 0.060], vessel_reach=[0.080, 0.110], vessel_length_limits=[0.075, 0.135],
+        min_vessel_gap=0.0005, parallel_prob=0.3, gallbladder_length=[0.06, 0.13],
+        gallbladder_radius=[0.015, 0.032], liver_scale=[0.8, 1.3], grasper_prob=0.8, ring_prob=0.5,
+        max_attempts=40)
 
 
 def build_phantom(seed: int, kind: str = "phantom", out_dir: Path | None = None, *,

@@ -61,3 +61,19 @@ class PhantomBuilderConfig:
     bench_camera_p_P: list[float] = field(default_factory=lambda: [0.95, 0.25, 0.95])
     # Sub-seed attempts before build_phantom gives up with an error.
     max_attempts: int = 25
+    # --- Variation ranges used by the wide synthetic recipe (synthetic_wide_config()); the defaults
+    # keep every draw of a seed exactly as in builder version 2 (a range of equal ends draws nothing).
+    # Smallest wall-to-wall gap between the two vessels beyond their first 12 mm, m.
+    min_vessel_gap: float = 0.002
+    # Probability that the artery runs roughly parallel to the duct (its far end 4-20 mm from the
+    # duct's far end, on its own side) instead of diverging to the other side.
+    parallel_prob: float = 0.0
+    # Gallbladder length and equatorial radius, uniform ranges, m.
+    gallbladder_length: list[float] = field(default_factory=lambda: [0.08, 0.10])
+    gallbladder_radius: list[float] = field(default_factory=lambda: [0.020, 0.026])
+    # Scale of the liver's semi-axes, uniform range (1 = builder version 2).
+    liver_scale: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    # Probability of the grasper (when grasper is True) and of the RCM ring for kinds not in
+    # ring_kinds (0 = never).
+    grasper_prob: float = 1.0
+    ring_prob: float = 0.0

@@ -31,5 +31,8 @@ class OperatorConfig:
     max_reacquisitions: int = 3
     # Stop after this many clips (0: all six). Tests use 1 for a short run.
     max_clips: int = 0
+    # Scripted operator: answer "swap" (exchange perception's duct and artery) at the first target
+    # review, as an operator who sees that the network named the two tubes the other way round.
+    swap_identity: bool = False
     # Seconds the simulated operator takes to look at a plan before approving it (simulation time).
     review_time_s: float = 0.05

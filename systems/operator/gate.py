@@ -26,7 +26,7 @@ from pydrake.common.value import Value
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
-from lapclip.systems.types import ClipTarget, Localization, Plan
+from lapclip.systems.types import ClipTarget, Localization, Plan, swap_localization
 
 from .operators import Decision
 
@@ -72,6 +72,8 @@ class GateState:
     events: list = field(default_factory=list)
     mode_since: float = 0.0
     reason: str = ""
+    # The operator swapped perception's duct/artery identity (holds until swapped back).
+    identity_swapped: bool = False
 
     def __deepcopy__(self, memo):
         # Drake clones abstract state on every update: copy the containers, share the (immutable) values.
@@ -201,6 +203,8 @@ class OperatorGate(LeafSystem):
 
     def _step(self, s: GateState, t: float, q: np.ndarray, context):
         loc: Localization = self._loc_port.Eval(context)
+        if s.identity_swapped:
+            loc = swap_localization(loc)
         ctrl = self._ctrl_port.Eval(context) if self._ctrl_port.HasValue(context) else {}
         if s.mode == CAPTURE:
             s.approved = None
@@ -265,6 +269,12 @@ class OperatorGate(LeafSystem):
         d = self._operator.review_target(s.target, loc)
         self._event(s, t, "review_target", action=d.action, shift_m=d.shift_m, note=d.note,
                     found=bool(s.target.found))
+        if d.action == "swap":
+            s.identity_swapped = not s.identity_swapped
+            loc = swap_localization(loc)
+            s.target = self._target(loc, s.clip)
+            self._event(s, t, "swap_identity", swapped=s.identity_swapped)
+            return  # Review the target of the other vessel's spline.
         if d.action == "adjust":
             if self._adjust_fn is None:
                 raise RuntimeError("the operator adjusted a target but the gate has no adjust function")

@@ -3,7 +3,9 @@
 The gate asks three kinds of questions (see gate.py):
 - ``choose_next(remaining, localization)``: which clip next ("vessel", index), or None to finish;
 - ``review_target(target, localization)``: a Decision on the proposed clip target (approve it as is,
-  adjust it along its spline, re-acquire, skip the clip, abort);
+  adjust it along its spline, re-acquire, skip the clip, abort, or swap the duct/artery identity of
+  the localization: perception's identity of two identical tubes is a convention, the operator's is
+  what counts; the swap holds for the rest of the run until swapped back);
 - ``review_plan(plan)``: a Decision on a planned motion (approve by its plan id, re-acquire, skip, abort);
 - ``close_clip(target)``: True to close the clip once the tip has reached the target.
 
@@ -22,7 +24,7 @@ from lapclip.systems.types import TARGETS_PER_VESSEL, VESSELS, ClipTarget, Local
 
 from .config import OperatorConfig
 
-ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort")
+ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort", "swap")
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,7 @@ class ScriptedOperator:
         self._adjust = {(a.vessel, a.index): a.shift_m for a in self.config.adjustments}
         self._adjusted: set[tuple[str, int]] = set()
         self._reacquired: dict[tuple[str, int], int] = {}
+        self._swap_pending = bool(self.config.swap_identity)
 
     @property
     def order(self) -> list[tuple[str, int]]:
@@ -86,6 +89,9 @@ class ScriptedOperator:
 
     def review_target(self, target: ClipTarget, localization: Localization | None) -> Decision:
         key = (target.vessel, target.index)
+        if self._swap_pending:
+            self._swap_pending = False
+            return Decision("swap", note="scripted: perception's duct and artery are swapped")
         if not target.found or not np.all(np.isfinite(target.p_W)):
             n = self._reacquired.get(key, 0)
             if n < self.config.max_reacquisitions:
@@ -117,7 +123,23 @@ class TerminalOperator:
         self._out = stdout or sys.stdout
         self._scripted = ScriptedOperator(config)
 
+    def _discard_typeahead(self) -> None:
+        """Drop what was typed before the prompt appeared (it must not answer this question)."""
+        try:
+            import select
+            fd = self._in.fileno()
+        except (AttributeError, OSError, ValueError):
+            return  # not a real terminal/pipe (tests pass StringIO): nothing buffered ahead
+        import os
+        try:
+            while select.select([fd], [], [], 0.0)[0]:
+                if not os.read(fd, 4096):
+                    break
+        except OSError:
+            pass
+
     def _ask(self, prompt: str, choices: str) -> str:
+        self._discard_typeahead()
         while True:
             self._out.write(f"{prompt} [{choices}] ")
             self._out.flush()
@@ -127,6 +149,8 @@ class TerminalOperator:
             answer = line.strip().lower()
             if answer and answer[0] in choices:
                 return answer
+            self._out.write(f"'{line.strip()}' is not an answer here: type one of {', '.join(choices)}"
+                            " and Enter\n")
 
     @property
     def order(self) -> list[tuple[str, int]]:
@@ -140,15 +164,19 @@ class TerminalOperator:
         text = (f"{target.vessel} clip {target.index}: "
                 + (f"target at ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm" if target.found else "NO SPLINE")
                 + (f" [{'; '.join(target.flags)}]" if target.flags else ""))
-        answer = self._ask(text + " approve / adjust mm (e.g. 'm -2') / reacquire / skip / quit?", "amrsq")
-        if answer[0] == "a":
-            return Decision("approve") if target.found else Decision("reacquire")
-        if answer[0] == "m":
-            try:
-                return Decision("adjust", shift_m=float(answer.split()[1]) * 1e-3)
-            except (IndexError, ValueError):
-                return self.review_target(target, localization)
-        return {"r": Decision("reacquire"), "s": Decision("skip")}.get(answer[0], Decision("abort"))
+        while True:
+            answer = self._ask(text + " approve / adjust mm (e.g. 'm -2') / reacquire / skip / "
+                               "sWap duct and artery / quit?", "amrswq")
+            if answer[0] == "a":
+                return Decision("approve") if target.found else Decision("reacquire")
+            if answer[0] == "m":
+                try:
+                    return Decision("adjust", shift_m=float(answer.split()[1]) * 1e-3)
+                except (IndexError, ValueError):
+                    self._out.write("adjust needs a distance in mm, e.g. 'm -2' or 'm 1.5'\n")
+                    continue
+            return {"r": Decision("reacquire"), "s": Decision("skip"), "w": Decision("swap")}.get(
+                answer[0], Decision("abort"))
 
     def review_plan(self, plan: Plan) -> Decision:
         if not plan.ok:

@@ -95,6 +95,10 @@ class TrainConfig:
     merge_mode: str = "logit"
     # Fine-tuning: train only the head and this many finest up-sampling stages (-1 = the whole network).
     finetune_up_stages: int = 3
+    # Fine-tuning: weight of the keep-classes term (losses.keep_classes_loss: the split of the merged
+    # background into its 5 classes held to the initial model, whose duct/artery identity is aligned per
+    # cloud to the labels), so region decoding keeps the vessel classes it reads; 0 = the paper's loss.
+    keep_classes: float = 1.0
     # DataLoader worker processes (0 = load in the training process).
     workers: int = 0
     # torch intra-op threads per process (0 leaves torch's default).

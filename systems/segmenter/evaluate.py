@@ -45,6 +45,10 @@ def cloud_iou(pred, ref, num_classes: int = 3) -> np.ndarray:
     return out
 
 
+def _nanmax(a: float, b: float) -> float:
+    return float(np.nanmax([a, b])) if np.isfinite([a, b]).any() else float("nan")
+
+
 def _nanmean(x) -> float:
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
@@ -71,6 +75,29 @@ def dataset_miou(preds, refs, num_classes: int = 3, target_classes=(1, 2)) -> di
     pooled = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
     return {"miou": _nanmean([m for m, _ in per]), "target_miou": _nanmean([t for _, t in per]),
             "pooled_miou": float(pooled.mean()), "pooled_target_miou": float(pooled[list(target_classes)].mean())}
+
+
+def swap_identity(labels) -> np.ndarray:
+    """Labels with the two target classes exchanged (1 <-> 2): the other assignment of the predicted
+    target regions to the true vessels."""
+    lab = np.asarray(labels).copy()
+    one, two = lab == 1, lab == 2
+    lab[one], lab[two] = 2, 1
+    return lab
+
+
+def better_assignment(plain: list[dict], swapped: list[dict]) -> list[dict]:
+    """Of one cloud's two per-target score lists (prediction as is / identities swapped), the one with
+    more successes, then more splines found, then the lower summed chamfer (as is on a tie).
+
+    The swapped list's entries are re-keyed to the true vessel they were scored against, so each entry
+    still describes one true target region.
+    """
+    def key(ts):
+        ch = [t["chamfer_mm"] for t in ts if t.get("chamfer_mm") is not None and math.isfinite(t["chamfer_mm"])]
+        return (sum(bool(t["success"]) for t in ts), sum(bool(t["found"]) for t in ts),
+                -(sum(ch) if ch else float("inf")))
+    return swapped if key(swapped) > key(plain) else plain
 
 
 def _null(x):
@@ -129,7 +156,8 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         figure: if given, a PNG of the first ``figure_clouds`` clouds, ground truth vs prediction.
     Returns:
         {"n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
-         "per_target", plus "pooled_miou", "pooled_target_miou", "segmenter_ms_mean", "model_id"}.
+         "target_miou_any_identity", "success_rate_any_identity" (per cloud the better of the two
+         assignments of the predicted target regions to the true vessels, each figure its own), "per_target", plus "pooled_miou", "pooled_target_miou", "segmenter_ms_mean", "model_id"}.
     """
     from lapclip.systems.pointcloud.samples import load_sample, sample_paths
 
@@ -148,6 +176,7 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         except ImportError:
             log.warning("lapclip.systems.localizer.metrics not available: spline metrics left null")
     preds, refs, per_target, times, shown = [], [], [], [], []
+    any_tm, any_targets = [], []
     it = paths
     if progress:
         from tqdm import tqdm
@@ -166,16 +195,21 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         refs.append(ref)
         if figure is not None and len(shown) < figure_clouds:
             shown.append((Path(path).name, np.asarray(sample["points"]), ref, pred))
+        any_tm.append(_nanmax(cloud_miou(pred, ref)[1], cloud_miou(swap_identity(pred), ref)[1]))
         if score is not None:
-            for t in score(sample["points"], pred, sample):
-                t = dict(t)
+            plain = [dict(t) for t in score(sample["points"], pred, sample)]
+            swapped = [dict(t) for t in score(sample["points"], swap_identity(pred), sample)]
+            any_targets += better_assignment(plain, swapped)
+            for t in plain:
                 t["sample"] = Path(path).name
                 per_target.append({k: (_null(v) if isinstance(v, float) else v) for k, v in t.items()})
     if figure is not None and shown:
         draw_predictions(shown, figure)
     m = dataset_miou(preds, refs)
     out = {"n_clouds": len(paths), "miou": _null(m["miou"]), "target_miou": _null(m["target_miou"]),
-           "spline_found_rate": None, "chamfer_mm": None, "success_rate": None, "per_target": per_target,
+           "spline_found_rate": None, "chamfer_mm": None, "success_rate": None,
+           "target_miou_any_identity": _null(_nanmean(any_tm)), "success_rate_any_identity": None,
+           "per_target": per_target,
            "pooled_miou": m["pooled_miou"], "pooled_target_miou": m["pooled_target_miou"],
            "iou_rule": "per cloud; a class absent from prediction and reference is ignored",
            "segmenter_ms_mean": 1e3 * float(np.mean(times)), "model_id": model_id}
@@ -186,6 +220,9 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
             ch = [t["chamfer_mm"] for t in scored if t.get("chamfer_mm") is not None]
             out["chamfer_mm"] = float(np.mean(ch)) if ch else None
             out["success_rate"] = float(np.mean([bool(t["success"]) for t in scored]))
+        scored_any = [t for t in any_targets if t.get("reference_found", True)]
+        if scored_any:
+            out["success_rate_any_identity"] = float(np.mean([bool(t["success"]) for t in scored_any]))
     return out
 
 

@@ -103,3 +103,67 @@ def merged_scores(logits: torch.Tensor, mode: str = "logit") -> tuple[torch.Tens
         return p, lab
     p = torch.softmax(merge_logits(logits, mode), -1)
     return p, p.argmax(-1)
+
+
+def decoder_probabilities(logits: torch.Tensor, mode: str = "probability") -> torch.Tensor:
+    """7-class probabilities for region decoding that agree with the merge the network was trained with.
+
+    With ProbabilityMerging (and 7-class pre-training) these are the plain softmax. With LogitMerging
+    the merged 3-way softmax is what the fine-tuning trained: the plain 7-way softmax of such a network
+    says "background" on most target points (a target logit above the *sum* of the five merged logits
+    can still be below the largest of them), which made region decoding collapse on logit-merged
+    weights. Here p(target duct), p(target artery) and p(merged) come from the merged softmax, and
+    p(merged) is split among classes 0, 3, 4, 5, 6 by their own softmax.
+
+    Args:
+        logits: (..., 7). mode: the checkpoint's merge mode.
+    Returns:
+        (..., 7) probabilities summing to 1.
+    """
+    if mode != "logit":
+        return torch.softmax(logits, -1)
+    p3 = torch.softmax(merge_logits(logits, "logit"), -1)
+    idx = list(MERGED_CLASSES)
+    cond = torch.softmax(logits[..., idx], -1)
+    out = torch.empty_like(logits)
+    out[..., idx] = p3[..., :1] * cond
+    out[..., 1], out[..., 2] = p3[..., 1], p3[..., 2]
+    return out
+
+
+def align_teacher_identity(teacher_p7: torch.Tensor, labels3: torch.Tensor) -> torch.Tensor:
+    """Swap the teacher's duct/artery classes (1 <-> 2, 5 <-> 6) per cloud where they disagree with the
+    fine-tuning labels' convention.
+
+    On identical tubes the identity is the phantom's convention: a pre-trained model may call the
+    labelled target duct "artery". Per cloud, the labelled target points vote: sum over label-1 points of
+    (p1 + p5) - (p2 + p6) plus sum over label-2 points of (p2 + p6) - (p1 + p5); a negative vote swaps.
+
+    Args:
+        teacher_p7: (B, N, 7) teacher probabilities. labels3: (B, N) labels in {0, 1, 2}.
+    Returns:
+        (B, N, 7) probabilities in the labels' convention.
+    """
+    duct = teacher_p7[..., 1] + teacher_p7[..., 5]
+    art = teacher_p7[..., 2] + teacher_p7[..., 6]
+    vote = ((duct - art) * (labels3 == 1) + (art - duct) * (labels3 == 2)).sum(-1)
+    swapped = teacher_p7[..., [0, 2, 1, 3, 4, 6, 5]]
+    return torch.where((vote < 0)[:, None, None], swapped, teacher_p7)
+
+
+def keep_classes_loss(logits: torch.Tensor, teacher_p7: torch.Tensor) -> torch.Tensor:
+    """KL(teacher || student) of the distribution *within* the merged classes {0, 3, 4, 5, 6}.
+
+    The merged 3-label loss constrains only the merged background score, so the split of it into
+    background, gallbladder, fat and the vessels' non-target parts drifts freely during fine-tuning and
+    region decoding (which reads the vessel classes) collapses. This term holds that split to the
+    pre-trained model (mean over points); it leaves the target classes to the 3-label loss.
+
+    Args:
+        logits: (B, N, 7) student logits. teacher_p7: (B, N, 7) teacher probabilities (no grad).
+    """
+    idx = list(MERGED_CLASSES)
+    log_q = torch.log_softmax(logits[..., idx], -1)
+    t = teacher_p7[..., idx]
+    t = t / t.sum(-1, keepdim=True).clamp_min(1e-12)
+    return (t * (torch.log(t.clamp_min(1e-12)) - log_q)).sum(-1).mean()

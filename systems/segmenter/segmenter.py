@@ -122,7 +122,7 @@ class Segmenter:
         import torch
 
         from .decode import decode_target_regions
-        from .losses import merged_scores
+        from .losses import decoder_probabilities, merged_scores
 
         reason = check_points(points_C, self.min_points)
         if reason:
@@ -139,7 +139,7 @@ class Segmenter:
                 scores = scores.float().cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
                 if self.decode == "region":
-                    probs7 = torch.softmax(logits.float(), -1).cpu().numpy()
+                    probs7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
             if self.decode == "region":
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,

@@ -233,9 +233,12 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     if cfg.stage == "finetune" and not init and not resume:
         log.warning("fine-tuning without --init: training a fresh 7-output network on 3 labels")
     out = Path(out_dir)
-    paths = sample_paths(data_dir) if Path(data_dir).is_dir() else []
-    if not paths:
-        raise TrainError(f"{data_dir}: no sample_*.npz files (make some with `lapclip generate`)")
+    paths = []
+    for part in str(data_dir).split("+"):  # several folders: DIR1+DIR2
+        found = sample_paths(part) if Path(part).is_dir() else []
+        if not found:
+            raise TrainError(f"{part}: no sample_*.npz files (make some with `lapclip generate`)")
+        paths += found
 
     world, rank, local = _dist_info()
     if device == "auto":
@@ -271,6 +274,10 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     else:
         model = make_network(cfg.arch, NUM_CLASSES)
     model.to(dev)
+    teacher = None
+    if cfg.stage == "finetune" and cfg.keep_classes > 0 and init:
+        teacher, _ = load_checkpoint(init, arch=cfg.arch or None, num_classes=NUM_CLASSES)
+        teacher.to(dev).eval().requires_grad_(False)
     trainable = set_trainable(model, cfg.stage, cfg.finetune_up_stages)
     params = [p for p in model.parameters() if p.requires_grad]
     lr = cfg.lr or (5e-4 if cfg.stage == "pretrain" else 2.5e-4)
@@ -305,7 +312,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     step_times = []
     info = {"arch": model.arch, "stage": cfg.stage, "world_size": world, "device": str(dev),
             "n_train": len(train_ds), "n_val": len(val_ds), "class_counts": counts.tolist(),
-            "data": str(Path(data_dir).name), "init": None if not init else Path(init).name}
+            "data": "+".join(Path(p).name for p in str(data_dir).split("+")), "init": None if not init else Path(init).name}
     for epoch in range(start_epoch, cfg.epochs):
         train_ds.set_epoch(epoch)
         gen.manual_seed(cfg.seed * 1000 + epoch)
@@ -327,6 +334,10 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
             logits = ddp(x)
             if cfg.stage == "finetune":
                 loss = losses.finetune_loss(logits, y, weights, cfg.merge_mode)
+                if teacher is not None and logits.shape[-1] == NUM_CLASSES:
+                    with torch.no_grad():
+                        t7 = losses.align_teacher_identity(torch.softmax(teacher(x), -1), y)
+                    loss = loss + cfg.keep_classes * losses.keep_classes_loss(logits, t7)
                 pred = losses.merge_logits(logits, cfg.merge_mode).argmax(-1) if logits.shape[-1] == 7 \
                     else logits.argmax(-1)
             else:
