@@ -4,8 +4,9 @@ Each command lives in the module that does the work: the module provides
 ``add_<name>_arguments(parser)`` and ``run_<name>(args) -> int``. Modules are imported only when their
 command runs, so `lapclip --help` is instant and a command does not pay for torch unless it needs it.
 
-User mistakes (unknown scenario, missing file, bad YAML, unwritable --out, ...) end with one line on
-stderr and a non-zero exit code. Set LAPCLIP_DEBUG=1 to see the traceback of any error.
+User mistakes (unknown scenario, missing file, bad YAML, unwritable --out, bad arguments, ...) end with
+one line on stderr and exit code 1; the codes of every command are in diagrams/exitcodes.py and the
+README. Set LAPCLIP_DEBUG=1 to see the traceback of any error.
 """
 
 from __future__ import annotations
@@ -42,6 +43,13 @@ class CliError(Exception):
     """A user mistake caught by the CLI itself."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's exit code for a usage mistake (1, not argparse's 2), in one line."""
+
+    def error(self, message):
+        self.exit(1, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--print", dest="name", metavar="NAME", help="print this scenario, resolved")
     parser.add_argument("--file", default=None, help="scenarios YAML (default: the shipped models/scenarios.yaml)")
@@ -60,7 +68,7 @@ def run_scenario(args) -> int:
 
 
 def _parser(command: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="lapclip", description="Autonomous clip positioning for laparoscopic cholecystectomy (Drake).",
         epilog="Run `lapclip COMMAND --help` for a command's options.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -78,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     if command is not None and command not in COMMANDS:
         print(f"lapclip: error: unknown command '{command}' (choose from {', '.join(COMMANDS)})",
               file=sys.stderr)
-        return 2
+        return 1
     args = None
     try:
         parser = _parser(command)
@@ -90,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(importlib.import_module(module), f"run_{suffix}")(args) or 0)
     except KeyboardInterrupt:
         print("lapclip: interrupted", file=sys.stderr)
-        return 130
+        return 2
     except SystemExit:
         raise
     except Exception as e:  # One clear line for the user; the traceback on request.

@@ -7,6 +7,8 @@ segmenter_ms_mean and model_id. See lapclip.systems.segmenter.evaluate for the r
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import json
 import sys
@@ -37,7 +39,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     if not Path(args.data).is_dir():
         print(f"lapclip evaluate: error: {args.data}: no such folder", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     try:
         cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode)
         seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
@@ -45,7 +47,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                                progress=sys.stderr.isatty(), figure=args.figure)
     except (CheckpointError, FileNotFoundError, ValueError) as e:
         print(f"lapclip evaluate: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     write_json(args.json, res)
     short = {k: res[k] for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm",
                                  "success_rate", "target_miou_any_identity", "success_rate_any_identity")}

@@ -37,6 +37,8 @@ times, from the same per-sample generator).
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import dataclasses
 import logging
@@ -544,7 +546,7 @@ def run_generate(args: argparse.Namespace) -> int:
                      scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe)
     except (ValueError, OSError) as e:  # SampleError, PhantomError are ValueErrors
         print(f"lapclip generate: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     rate = m["clouds_per_s"]
     print(f"{m['samples_written']} written, {m['samples_skipped']} already there, "
           f"{m['points_per_sample']['mean']:.0f} points per cloud"

@@ -23,6 +23,8 @@ dataset; each error is one line naming the file.
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import sys
 from pathlib import Path
@@ -207,7 +209,7 @@ def run_import_real(args: argparse.Namespace) -> int:
         m = import_real(args.clouds, args.labels, args.out, args.units, args.tolerance, config, X_WC)
     except (ValueError, OSError) as e:
         print(f"lapclip import-real: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     print(f"{m['count']} recordings imported -> {args.out}")
     return 0
 

@@ -39,11 +39,9 @@ from lapclip.systems.types import CLASS_RENDER_LABEL_OFFSET, BACKGROUND, VESSELS
 from .scenario import DumpScenario, Scenario, X_WP, X_WR
 from .station import MakeStation
 
-# Clip evaluation thresholds (architecture.md "Metrics").
-MAX_LATERAL_ERROR_M = 0.75e-3
-MAX_ANGLE_ERROR_DEG = 20.0
-JAW_HALF_LENGTH_M = 0.0115
-CLIP_SIZE_M = (0.0075, 0.0015, 0.009)  # across the jaws (T x), along the vessel (T y), along the shaft (T z)
+# Clip scoring lives in lapclip.systems.clips (re-exported here for existing callers).
+from lapclip.systems.clips.evaluate import (CLIP_SIZE_M, JAW_HALF_LENGTH_M, MAX_ANGLE_ERROR_DEG,  # noqa: E402,F401
+                                            MAX_LATERAL_ERROR_M, evaluate_clip)
 
 
 @dataclass
@@ -60,6 +58,7 @@ class ProcedureDiagram:
     controller: object
     logger: object | None
     planner: object
+    evaluator: object | None = None   # ClipEvaluator (simulation only)
 
 
 def _make_scene_query(parts, scenario):
@@ -70,7 +69,8 @@ def _make_scene_query(parts, scenario):
 
 
 def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bool = False, phantom=None,
-                               log_path: str | Path | None = None, operator=None) -> ProcedureDiagram:
+                               log_path: str | Path | None = None, operator=None, on_clip=None,
+                               lcm=None) -> ProcedureDiagram:
     """Builds the whole-procedure diagram (see the module docstring).
 
     Args:
@@ -80,6 +80,8 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         phantom: a Phantom to use instead of the scenario's.
         log_path: write the MCAP log here (None: no logger).
         operator: an operator object (default: the one the scenario names).
+        on_clip: callback(placed clip dict) when the simulation scores a closed clip (progress output).
+        lcm: the hardware station's DrakeLcm (default: from scenario.hardware).
     """
     from lapclip.systems.localizer.adjust import move_target
     from lapclip.systems.localizer.system import SplineLocalizer
@@ -91,7 +93,8 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     from lapclip.systems.segmenter.segmenter import SegmenterSystem
 
     builder = DiagramBuilder()
-    station, parts = MakeStation(scenario, meshcat, hardware=hardware, phantom=phantom, return_parts=True)
+    station, parts = MakeStation(scenario, meshcat, hardware=hardware, phantom=phantom, return_parts=True,
+                                 lcm=lcm)
     builder.AddNamedSystem("station", station)
 
     source = builder.AddNamedSystem("point_cloud_source", PointCloudSource(scenario.preprocess))
@@ -120,12 +123,12 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
 
     def adjust(target, localization, shift_m):
         spline = localization.splines_W.get(target.vessel)
-        return move_target(target, spline, shift_m, p_WR, math.radians(loc_config.min_clip_angle_deg))
+        return move_target(target, spline, shift_m, p_WR, loc_config.min_clip_angle_rad)
 
     if operator is None:
         operator = MakeOperator(scenario.operator)
     gate = builder.AddNamedSystem("operator_gate", OperatorGate(
-        operator, planner, clips=operator.order if hasattr(operator, "order") else None, adjust_fn=adjust,
+        operator, planner, clips=operator.order, adjust_fn=adjust,
         scene_query=scene_query))
     builder.Connect(localizer.GetOutputPort("localization"), gate.GetInputPort("localization"))
     builder.Connect(station.GetOutputPort("panda.state_estimated"), gate.GetInputPort("panda.state_estimated"))
@@ -137,6 +140,28 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     builder.Connect(gate.GetOutputPort("plan"), controller.GetInputPort("plan"))
     builder.Connect(controller.GetOutputPort("panda.position"), station.GetInputPort("panda.position"))
     builder.Connect(controller.GetOutputPort("status"), gate.GetInputPort("controller_status"))
+
+    # Simulation only: each closed clip is scored against the true vessel and becomes a clip body.
+    evaluator = None
+    if not hardware:
+        from lapclip.systems.clips.system import ClipEvaluator
+
+        eval_plant, _, _ = MakePandaPlant()
+        evaluator = builder.AddNamedSystem("clip_evaluator", ClipEvaluator(
+            eval_plant, _centrelines_W(parts.phantom, scenario), on_clip=on_clip))
+        builder.Connect(gate.GetOutputPort("events"), evaluator.GetInputPort("events"))
+        builder.Connect(gate.GetOutputPort("records"), evaluator.GetInputPort("records"))
+        builder.Connect(controller.GetOutputPort("status"), evaluator.GetInputPort("controller_status"))
+        builder.Connect(station.GetOutputPort("panda.state_estimated"),
+                        evaluator.GetInputPort("panda.state_estimated"))
+        builder.Connect(evaluator.GetOutputPort("placed_clips"), station.GetInputPort("clips.placed"))
+    if meshcat is not None:
+        from lapclip.systems.viz.system import MeshcatPerception
+
+        drawing = builder.AddNamedSystem("meshcat_perception", MeshcatPerception(meshcat))
+        builder.Connect(segmenter.GetOutputPort("segmentation"), drawing.GetInputPort("segmentation"))
+        builder.Connect(localizer.GetOutputPort("localization"), drawing.GetInputPort("localization"))
+        builder.Connect(gate.GetOutputPort("plan"), drawing.GetInputPort("plan"))
 
     logger = None
     if log_path is not None:
@@ -153,6 +178,8 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
                 "operator_events": gate.GetOutputPort("events"),
                 "panda.state_estimated": station.GetOutputPort("panda.state_estimated"),
                 "panda.position": controller.GetOutputPort("panda.position")}
+        if evaluator is not None:
+            taps["placed_clips"] = evaluator.GetOutputPort("placed_clips")
         for stage, system in (("point_cloud_source", source), ("segmenter", segmenter),
                               ("spline_localizer", localizer), ("operator_gate", gate),
                               ("rcm_controller", controller)):
@@ -164,66 +191,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
                 builder.Connect(port, logger.GetInputPort(name))
     diagram = builder.Build()
     return ProcedureDiagram(diagram, station, parts, source, segmenter, localizer, gate, controller, logger,
-                            planner)
-
-
-def evaluate_clip(X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
-    """Scores a closed clip against the vessel's true centreline (architecture.md "Metrics").
-
-    The vessel must cross the jaw plane (spanned by T's x and z axes, normal T y) between the jaws.
-    lateral error = |(c - p_WT) . x_T| where c is that crossing point; angle error = angle between the
-    vessel's tangent at c and T's y axis (0..90 deg). Success: lateral < 0.75 mm, angle < 20 deg and the
-    crossing within the jaws' length along the shaft.
-
-    Args:
-        X_WT: the tip frame at closing. centreline_W: (M, 3) true centreline in W.
-    Returns:
-        dict(lateral_error_m, angle_error_deg, along_shaft_m, success, reason).
-    """
-    R = X_WT.rotation().matrix()
-    p = X_WT.translation()
-    c = np.asarray(centreline_W, float)
-    d = (c - p) @ R[:, 1]
-    crossings = np.flatnonzero(np.sign(d[:-1]) * np.sign(d[1:]) <= 0)
-    if len(crossings) == 0:
-        i = int(np.argmin(np.linalg.norm(c - p, axis=1)))
-        return dict(lateral_error_m=float(np.linalg.norm(c[i] - p)), angle_error_deg=float("nan"),
-                    along_shaft_m=float("nan"), success=False, reason="vessel does not cross the jaw plane")
-    best = None
-    for i in crossings:
-        a, b = c[i], c[i + 1]
-        w = d[i] / (d[i] - d[i + 1]) if d[i] != d[i + 1] else 0.0
-        x = a + w * (b - a)
-        dist = np.linalg.norm(x - p)
-        if best is None or dist < best[0]:
-            best = (dist, x, (b - a) / max(np.linalg.norm(b - a), 1e-12))
-    _, x, tangent = best
-    lateral = abs(float((x - p) @ R[:, 0]))
-    along = float((x - p) @ R[:, 2])
-    angle = math.degrees(math.acos(min(1.0, abs(float(tangent @ R[:, 1])))))
-    inside = abs(along) <= JAW_HALF_LENGTH_M
-    success = lateral < MAX_LATERAL_ERROR_M and angle < MAX_ANGLE_ERROR_DEG and inside
-    reason = "" if success else (
-        "vessel outside the jaws" if not inside else
-        f"lateral error {lateral * 1e3:.2f} mm" if lateral >= MAX_LATERAL_ERROR_M else f"angle {angle:.1f} deg")
-    return dict(lateral_error_m=lateral, angle_error_deg=angle, along_shaft_m=along, success=bool(success),
-                reason=reason)
-
-
-def PlaceClip(scene_graph, scene_graph_context, source_id, X_WT: RigidTransform, name: str):
-    """Adds a closed clip body at the jaws to the running simulation's SceneGraph context, visible to
-    the camera from then on as background (class 0). ``source_id``: the station's clip source."""
-    instance = GeometryInstance(X_WT, Box(*CLIP_SIZE_M), name)
-    geometry_id = scene_graph.RegisterGeometry(scene_graph_context, source_id, scene_graph.world_frame_id(),
-                                               instance)
-    perception = PerceptionProperties()
-    perception.AddProperty("label", "id", RenderLabel(CLASS_RENDER_LABEL_OFFSET + BACKGROUND))
-    perception.AddProperty("phong", "diffuse", Rgba(0.75, 0.75, 0.8, 1.0))
-    scene_graph.AssignRole(scene_graph_context, source_id, geometry_id, perception)
-    illustration = IllustrationProperties()
-    illustration.AddProperty("phong", "diffuse", Rgba(0.75, 0.75, 0.8, 1.0))
-    scene_graph.AssignRole(scene_graph_context, source_id, geometry_id, illustration)
-    return geometry_id
+                            planner, evaluator)
 
 
 def _centrelines_W(phantom, scenario) -> dict:
@@ -248,103 +216,114 @@ def _num(x, scale=1.0):
     return None if x is None or not np.isfinite(x) else float(x) * scale
 
 
-def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshcat=None, phantom=None,
-                 operator=None, quiet: bool = False, chunk_s: float = 0.05) -> dict:
-    """Simulates the whole procedure until the gate is done (or simulation_duration) and reports.
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C (the run stops with the arm holding and writes its report)."""
 
-    Writes report.json, log.mcap and replay.html to out_dir (when given). Returns the report dict
-    (architecture.md keys plus "status" and per-clip "note").
+
+def _sigterm_as_interrupt():
+    """Installs SIGTERM -> _Terminated for the run (main thread only); returns the restore function."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshcat=None, phantom=None,
+                 operator=None, quiet: bool = False, hardware: bool = False, lcm=None,
+                 realtime_rate: float | None = None, before_start=None) -> dict:
+    """Builds the diagram, runs it until the gate ends it (or simulation_duration), and reports.
+
+    The whole run loop is the diagram's: the gate requests captures and ends the simulation through its
+    termination event, the ClipEvaluator scores and places clips (simulation), MeshcatPerception draws
+    perception and the McapLogger logs every stage. This function only builds, calls
+    ``Simulator.AdvanceTo`` and writes report.json (status ``completed``, ``aborted``, ``interrupted``,
+    ``timeout`` or ``fault: ...``), log.mcap and replay.html to ``out_dir``. The same code runs the real
+    arm (``hardware=True``, ``realtime_rate=1``). Ctrl-C and SIGTERM end the run as "interrupted".
+
+    Args:
+        before_start: callback(built, simulator) after Initialize, before time advances (hardware: wait
+            for the robot's status).
+    Returns:
+        the report dict (architecture.md keys, plus per-clip diagnostics).
     """
+    from pydrake.systems.analysis import SimulatorStatus
+
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log.mcap" if out is not None else None
-    record_html = out is not None
+    record_html = out is not None and not hardware
     if meshcat is None and record_html:
         from pydrake.geometry import StartMeshcat
 
         meshcat = StartMeshcat()
     wall_start = time.perf_counter()
+
+    def on_clip(c):
+        if not quiet:
+            print(f"[{c['t']:7.2f} s] clip on {c['vessel']} {c['index']}: lateral "
+                  f"{c['lateral_error_m'] * 1e3:.3f} mm, {'ok' if c['success'] else 'FAIL ' + c['reason']}",
+                  flush=True)
+
     built = MakeClipPositioningDiagram(scenario, meshcat=meshcat, phantom=phantom, log_path=log_path,
-                                       operator=operator)
-    parts = built.parts
-    centrelines = _centrelines_W(parts.phantom, scenario)
+                                       operator=operator, on_clip=on_clip, hardware=hardware, lcm=lcm)
     simulator = Simulator(built.diagram)
+    if realtime_rate is not None:
+        simulator.set_target_realtime_rate(realtime_rate)
     root = simulator.get_mutable_context()
-    plant_context = parts.plant.GetMyContextFromRoot(root)
     gate_context = built.gate.GetMyContextFromRoot(root)
-    sg_context = parts.scene_graph.GetMyMutableContextFromRoot(root)
-    ctrl_port = built.controller.GetOutputPort("status")
-    ctrl_context = built.controller.GetMyContextFromRoot(root)
-    tip = parts.plant.GetFrameByName("clip_tip")
     if meshcat is not None and record_html:
         meshcat.StartRecording(set_visualizations_while_recording=False)
-    evaluations: dict[tuple, dict] = {}
-    rcm_max: dict[str, float] = {}
-    seen_events = 0
-    status = "completed"
-    drawn_capture = -1
+    restore = _sigterm_as_interrupt()
+    status = "running"
     try:
         simulator.Initialize()
-        while not built.gate.is_done(gate_context) and root.get_time() < scenario.simulation_duration:
-            simulator.AdvanceTo(root.get_time() + chunk_s)
-            ctrl = ctrl_port.Eval(ctrl_context)
-            if ctrl.get("plan_id"):
-                key = ctrl["plan_id"]
-                measured = [float(ctrl.get(k)) for k in ("max_rcm_error_m", "rcm_error_measured_m")
-                            if ctrl.get(k) is not None and np.isfinite(ctrl.get(k))]
-                if measured:
-                    rcm_max[key] = max([rcm_max.get(key, 0.0)] + measured)
-            events = built.gate.GetOutputPort("events").Eval(gate_context)
-            for event in events[seen_events:]:
-                if event["type"] == "close":
-                    X_WT = parts.plant.CalcRelativeTransform(plant_context, parts.plant.world_frame(), tip)
-                    result = evaluate_clip(X_WT, centrelines[event["vessel"]])
-                    record = next(r for r in built.gate.records(gate_context)
-                                  if (r.vessel, r.index) == (event["vessel"], event["index"]))
-                    result.update(_diagnose(record.target, X_WT, centrelines[event["vessel"]]))
-                    if record.X_WT_planned is not None:
-                        result["tracking_error_m"] = float(np.linalg.norm(
-                            X_WT.translation() - record.X_WT_planned.translation()))
-                    evaluations[(event["vessel"], event["index"])] = result
-                    PlaceClip(parts.scene_graph, sg_context, parts.clip_source_id, X_WT,
-                              f"clip_{event['vessel']}_{event['index']}")
-                    if meshcat is not None:
-                        from lapclip.systems.viz.meshcat_draw import draw_clip
-
-                        draw_clip(meshcat, f"clips/{event['vessel']}_{event['index']}", X_WT)
-                    if not quiet:
-                        print(f"[{root.get_time():7.2f} s] clip on {event['vessel']} {event['index']}: "
-                              f"lateral {result['lateral_error_m'] * 1e3:.3f} mm, "
-                              f"{'ok' if result['success'] else 'FAIL ' + result['reason']}", flush=True)
-                elif event["type"] in ("capture", "approve", "plan", "clip_failed", "fault", "done") and not quiet:
-                    extra = event.get("reason") or event.get("plan_id") or ""
-                    print(f"[{root.get_time():7.2f} s] {event['type']:<8} "
-                          f"{event.get('vessel', '')} {event.get('index', '')} {extra}", flush=True)
-            seen_events = len(events)
-            if meshcat is not None:
-                drawn_capture = _draw_perception(meshcat, built, root, drawn_capture)
-        if not built.gate.is_done(gate_context):
-            status = f"stopped at simulation_duration {scenario.simulation_duration} s"
+        if before_start is not None:
+            before_start(built, simulator)
+        result = simulator.AdvanceTo(scenario.simulation_duration)
+        outcome, reason = built.gate.outcome(gate_context)
+        if result.reason() != SimulatorStatus.ReturnReason.kReachedTerminationCondition or not outcome:
+            status = "timeout"
+        elif outcome == "completed":
+            status = "completed"
+        elif outcome == "aborted":
+            status = "aborted"
+        else:
+            status = f"fault: {reason.splitlines()[0] if reason else 'unknown'}"
     except KeyboardInterrupt:
         status = "interrupted"
-    except Exception as e:  # A fault anywhere: the robot holds (the simulation stops), the report says why.
-        status = f"fault: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    except Exception as e:  # A fault anywhere: the simulation stops (the arm holds), the report says why.
+        text = str(e).strip().splitlines()
+        status = f"fault: {type(e).__name__}: {text[0] if text else ''}"
     finally:
+        restore()
         if built.logger is not None:
             try:  # A last publish so the log holds the final events and statuses.
                 built.diagram.ForcedPublish(root)
             except Exception:
                 pass
             built.logger.close()
-    report = _make_report(built, gate_context, evaluations, rcm_max, scenario, status,
-                          sim_s=root.get_time(), wall_s=time.perf_counter() - wall_start)
+    report = _make_report(built, root, scenario, status, sim_s=root.get_time(),
+                          wall_s=time.perf_counter() - wall_start)
     if out is not None:
-        (out / "report.json").write_text(json.dumps(report, indent=2))
+        _write_atomic(out / "report.json", json.dumps(report, indent=2))
         if meshcat is not None and record_html:
             meshcat.StopRecording()
             meshcat.PublishRecording()
-            (out / "replay.html").write_text(meshcat.StaticHtml())
+            _write_atomic(out / "replay.html", meshcat.StaticHtml())
     if not quiet:
         _print_table(report)
         if status != "completed":
@@ -352,46 +331,14 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     return report
 
 
-def _draw_perception(meshcat, built, root, drawn_capture: int) -> int:
-    """Draws the latest cloud (coloured by predicted class), splines, targets and the current plan."""
-    try:
-        from lapclip.systems.viz import meshcat_draw as draw
-    except ImportError:
-        return drawn_capture
-    seg = built.segmenter.GetOutputPort("segmentation").Eval(built.segmenter.GetMyContextFromRoot(root))
-    loc = built.localizer.GetOutputPort("localization").Eval(built.localizer.GetMyContextFromRoot(root))
-    if seg.capture_id == drawn_capture or loc.capture_id != seg.capture_id or not len(seg.points):
-        return drawn_capture
-    points_W = seg.X_WC.multiply(np.asarray(seg.points, float).T).T
-    draw.draw_cloud(meshcat, "perception/cloud", points_W, seg.labels)
-    if hasattr(draw, "draw_splines"):
-        draw.draw_splines(meshcat, "perception/splines", loc.splines_W)
-    if hasattr(draw, "draw_targets"):
-        draw.draw_targets(meshcat, "perception/targets", loc.targets)
-    plan = built.gate.GetOutputPort("plan").Eval(built.gate.GetMyContextFromRoot(root))
-    if plan is not None and hasattr(draw, "draw_plan"):
-        draw.draw_plan(meshcat, f"plans/{plan.plan_id}", plan)
-    return seg.capture_id
-
-
-def _diagnose(target, X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
-    """Splits a clip's error: localization (target vs true centreline) and tracking (tip vs target)."""
-    if target is None or not np.all(np.isfinite(target.p_W)):
-        return {}
-    dense = _densify(centreline_W)
-    return {"target_error_m": float(np.min(np.linalg.norm(dense - target.p_W, axis=1))),
-            "tip_error_m": float(np.linalg.norm(X_WT.translation() - target.p_W))}
-
-
-def _densify(polyline: np.ndarray, step: float = 1e-4) -> np.ndarray:
-    out = [polyline[:1]]
-    for a, b in zip(polyline[:-1], polyline[1:]):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
-        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
-    return np.vstack(out)
-
-
-def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *, sim_s, wall_s) -> dict:
+def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
+    gate_context = built.gate.GetMyContextFromRoot(root)
+    placed, rcm_max = [], {}
+    if built.evaluator is not None:
+        ev_context = built.evaluator.GetMyContextFromRoot(root)
+        placed = built.evaluator.GetOutputPort("placed_clips").Eval(ev_context)
+        rcm_max = built.evaluator.GetOutputPort("rcm_max").Eval(ev_context)
+    evaluations = {(c["vessel"], c["index"]): c for c in placed}
     clips = []
     for record in built.gate.records(gate_context):
         ev = evaluations.get((record.vessel, record.index))
@@ -399,6 +346,16 @@ def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *,
         tag = f"-{record.vessel}-{record.index}-"
         rcm_values = [v for pid, v in rcm_max.items() if tag in pid]
         rcm = max(rcm_values) if rcm_values else None
+        if record.reason:
+            note = record.reason
+        elif ev is not None:
+            note = ev["reason"] or "clip placed"
+        elif record.status == "closed":
+            note = "clip closed (no ground truth on this station)"
+        elif record.status == "pending":
+            note = f"not finished: the procedure ended ({status})"
+        else:
+            note = record.status
         clips.append({
             "vessel": record.vessel, "index": int(record.index),
             "success": bool(ev and ev["success"]),
@@ -409,7 +366,8 @@ def _make_report(built, gate_context, evaluations, rcm_max, scenario, status, *,
             "target_error_mm": _num(ev.get("target_error_m"), 1e3) if ev else None,
             "tip_error_mm": _num(ev.get("tip_error_m"), 1e3) if ev else None,
             "tracking_error_mm": _num(ev.get("tracking_error_m"), 1e3) if ev else None,
-            "note": record.reason or (ev["reason"] if ev else record.status),
+            "status": record.status,
+            "note": note,
         })
     return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),
             "clip_count": len(clips), "wall_s": float(wall_s), "sim_s": float(sim_s),
@@ -429,8 +387,11 @@ def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, m
         s.phantom.seed = scenario.phantom.seed + k
         print(f"=== phantom seed {s.phantom.seed} ({k + 1}/{n_phantoms}) ===", flush=True)
         reports.append(RunProcedure(s, out_dir=out / f"phantom_{s.phantom.seed}"))
+        if reports[-1]["status"] == "interrupted":
+            break
     summary = {
         "phantom_seeds": [r["phantom_seed"] for r in reports],
+        "statuses": [r["status"] for r in reports] + ["not run"] * (n_phantoms - len(reports)),
         "success_count": sum(r["success_count"] for r in reports),
         "clip_count": sum(r["clip_count"] for r in reports),
         "reacquisitions": sum(c["reacquisitions"] for r in reports for c in r["clips"]),

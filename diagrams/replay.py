@@ -24,6 +24,8 @@ the ``localizer`` config of the scenario logged on /scenario (defaults when the 
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import json
 import logging
@@ -301,18 +303,18 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_replay(args: argparse.Namespace, *, segment_fn: Callable | None = None,
                localize_fn: Callable | None = None) -> int:
-    """The command: 0 agreement within the thresholds, 1 exceeded, 2 user mistake. ``segment_fn`` /
+    """The command: 0 agreement within the thresholds, 3 exceeded, 1 user mistake (diagrams/exitcodes.py). ``segment_fn`` /
     ``localize_fn`` replace the real stages (tests)."""
     try:
         captures, read = load_captures(args.log)
     except ReplayError as e:
         print(f"lapclip replay: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     if read.truncated:
         print(f"note: the log ends early (interrupted run); replaying the {len(captures)} complete captures")
     if not captures:
         print(f"lapclip replay: error: {args.log} holds no clouds on {TOPIC_POINTS}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     if args.limit is not None:
         captures = captures[:max(0, args.limit)]
     if segment_fn is None:
@@ -342,4 +344,4 @@ def run_replay(args: argparse.Namespace, *, segment_fn: Callable | None = None,
                           "target_shift_mm": {k: 1000 * v for k, v in r.target_shift_m.items()},
                           "found_mismatch": r.found_mismatch, "reason": r.reason} for r in results]},
             indent=2))
-    return 1 if bad else 0
+    return 3 if bad else 0

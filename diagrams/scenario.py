@@ -94,6 +94,9 @@ class Scenario:
 
     # Seed of every random choice not seeded elsewhere.
     random_seed: int = 0
+    # Which station the diagram gets: "sim" (the simulated bench; `lapclip simulate`) or "hardware"
+    # (the real arm over LCM; `lapclip run`). The two export the same ports.
+    station: str = "sim"
     # Upper bound on simulated time, s.
     simulation_duration: float = 600.0
     # Discrete time step of the MultibodyPlant, s (1 ms: the Panda's control rate).
@@ -139,12 +142,14 @@ def LoadScenario(*, filename: str | Path | None = None, scenario_name: str | Non
             if scenario_name not in names:
                 raise ScenarioError(f"unknown scenario '{scenario_name}' in {path.name}; "
                                     f"choose one of: {', '.join(names)}")
+        _precheck_yaml(path.read_text(), path.name, scenario_name)
         try:
             result = yaml_load_typed(schema=Scenario, filename=str(path), child_name=scenario_name,
                                      defaults=result, retain_map_defaults=True)
         except Exception as e:  # Drake raises RuntimeError with a multi-line message.
             raise ScenarioError(f"bad scenario {scenario_name or ''} in {path.name}: {_first_line(e)}")
     if data:
+        _precheck_yaml(data, "--set", None, prefix="bad scenario override: ")
         try:
             result = yaml_load_typed(schema=Scenario, data=data, defaults=result,
                                      retain_map_defaults=True)
@@ -161,7 +166,7 @@ def ScenarioNames(filename: str | Path = SCENARIOS_FILE) -> list[str]:
     try:
         doc = yaml.safe_load(Path(filename).read_text())
     except yaml.YAMLError as e:
-        raise ScenarioError(f"bad YAML in {Path(filename).name}: {_first_line(e)}")
+        raise ScenarioError(_yaml_error(e, Path(filename).name)) from None
     if not isinstance(doc, dict):
         raise ScenarioError(f"{Path(filename).name} holds no named scenarios")
     return [k for k in doc if not str(k).startswith("_")]
@@ -170,6 +175,71 @@ def ScenarioNames(filename: str | Path = SCENARIOS_FILE) -> list[str]:
 def DumpScenario(scenario: Scenario) -> str:
     """The fully resolved scenario as YAML (for `lapclip scenario --print` and the logs)."""
     return yaml_dump_typed(scenario)
+
+
+def _yaml_error(e, where: str) -> str:
+    """One line for a YAML syntax error, with its line and column."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or _first_line(e)
+    at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"bad YAML in {where}{at}: {problem}"
+
+
+def _type_name(tp) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(tp, str(tp))
+
+
+def _check_fields(schema, node, path: str) -> None:
+    """Walk YAML data against the dataclass schema; a scalar of the wrong type names its field."""
+    import typing
+
+    if not dataclasses.is_dataclass(schema) or not isinstance(node, dict):
+        return
+    hints = typing.get_type_hints(schema)
+    for key, value in node.items():
+        if key not in hints or str(key).startswith("<<"):
+            continue
+        tp = hints[key]
+        name = f"{path}{key}"
+        origin = typing.get_origin(tp)
+        args = typing.get_args(tp)
+        if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+            inner = [a for a in args if a is not type(None)]
+            if value is None or len(inner) != 1:
+                continue
+            tp, origin, args = inner[0], typing.get_origin(inner[0]), typing.get_args(inner[0])
+        if tp in (float, int, bool, str):
+            ok = (isinstance(value, bool) if tp is bool else
+                  isinstance(value, str) if tp is str else
+                  isinstance(value, int) and not isinstance(value, bool) if tp is int else
+                  isinstance(value, (int, float)) and not isinstance(value, bool))
+            if not ok:
+                raise ScenarioError(f"field '{name}': expected {_type_name(tp)}, got {value!r}")
+        elif origin is list and isinstance(value, list) and args and args[0] in (float, int):
+            for v in value:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or (args[0] is int and isinstance(v, float)):
+                    raise ScenarioError(f"field '{name}': expected a list of {_type_name(args[0])}s, got {value!r}")
+        elif origin is list and isinstance(value, list) and args and dataclasses.is_dataclass(args[0]):
+            for i, v in enumerate(value):
+                _check_fields(args[0], v, f"{name}[{i}].")
+        elif dataclasses.is_dataclass(tp):
+            _check_fields(tp, value, f"{name}.")
+
+
+def _precheck_yaml(text: str, where: str, child: str | None, prefix: str = "") -> None:
+    """YAML syntax (with position) and field types (with the field's name) before Drake's loader."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ScenarioError(prefix + _yaml_error(e, where)) from None
+    if child is not None:
+        doc = doc.get(child) if isinstance(doc, dict) else None
+    try:
+        _check_fields(Scenario, doc, "")
+    except ScenarioError as e:
+        raise ScenarioError(f"{prefix}{'' if prefix else f'bad scenario {child or chr(32)} in {where}: '}{e}") from None
 
 
 def _first_line(e: Exception) -> str:
@@ -189,6 +259,10 @@ def _validate(s: Scenario) -> None:
     vec("phantom.rpy_deg", s.phantom.rpy_deg, 3)
     if s.time_step <= 0:
         raise ScenarioError(f"time_step must be positive, got {s.time_step}")
+    if not (math.isfinite(s.simulation_duration) and s.simulation_duration > 0):
+        raise ScenarioError(f"simulation_duration must be a positive number of seconds, got {s.simulation_duration}")
+    if s.station not in ("sim", "hardware"):
+        raise ScenarioError(f"station must be 'sim' or 'hardware', got '{s.station}'")
     if s.phantom.kind not in ("phantom", "synthetic"):
         raise ScenarioError(f"phantom.kind must be 'phantom' or 'synthetic', got '{s.phantom.kind}'")
 

@@ -35,9 +35,32 @@ def scenario_from_args(args) -> Scenario:
     return scenario
 
 
-def prepare_out_dir(out: str | Path) -> Path:
-    """Creates --out and checks it is writable (one clear error otherwise)."""
+RUN_OUTPUTS = ("report.json", "log.mcap", "replay.html", "summary.json")
+
+
+class OutDirError(ValueError):
+    """--out holds an earlier run and --overwrite was not given."""
+
+
+def prepare_out_dir(out: str | Path, overwrite: bool = False) -> Path:
+    """Creates --out and checks it is writable; refuses a non-empty folder unless ``overwrite``.
+
+    With ``overwrite`` the earlier run's outputs (report.json, log.mcap, replay.html, summary.json and
+    the phantom_<seed>/ folders of --phantoms) are removed first, so a new run, even one killed early,
+    never leaves an old report beside a new log.
+    """
+    import shutil
+
     path = Path(out)
+    if path.is_dir() and any(path.iterdir()):
+        if not overwrite:
+            raise OutDirError(f"--out {path} is not empty (an earlier run?); choose another folder or add "
+                              "--overwrite to replace it")
+        for name in RUN_OUTPUTS:
+            (path / name).unlink(missing_ok=True)
+        for sub in path.glob("phantom_*"):
+            if sub.is_dir():
+                shutil.rmtree(sub)
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".lapclip-write-test"
@@ -52,13 +75,24 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_scenario_arguments(parser)
     parser.add_argument("--phantoms", type=int, default=1,
                         help="run this many novel phantoms (seeds phantom-seed, +1, ...) and summarize")
-    parser.add_argument("--out", default="out/simulate", help="output directory (default out/simulate)")
+    parser.add_argument("--out", default="out/simulate", help="output directory (default out/simulate); "
+                        "must be empty unless --overwrite")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view")
 
 
 def run_simulate(args) -> int:
-    out = prepare_out_dir(args.out)
+    """Exit codes (diagrams/exitcodes.py): 0 completed, every clip succeeded; 2 not completed (fault,
+    abort, interrupt, timeout); 3 completed with failed or skipped clips; 1 a user mistake."""
+    from .exitcodes import EXIT_NOT_COMPLETED, procedure_exit_code
+
     scenario = scenario_from_args(args)
+    if scenario.station == "hardware":
+        raise ValueError(f"scenario '{args.scenario}' drives the real arm (station: hardware): use "
+                         "`lapclip run`, not `lapclip simulate`")
+    if args.phantoms < 1:
+        raise ValueError(f"--phantoms must be >= 1, got {args.phantoms}")
+    out = prepare_out_dir(args.out, overwrite=args.overwrite)
     from .procedure import RunProcedure, RunProcedures
 
     meshcat = None
@@ -69,9 +103,12 @@ def run_simulate(args) -> int:
         print(f"Meshcat: {meshcat.web_url()}")
     if args.phantoms > 1:
         summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
-        return 0 if summary["clip_count"] > 0 else 1
+        codes = [procedure_exit_code(s, 1, 1) for s in summary["statuses"]]
+        if any(codes):
+            return EXIT_NOT_COMPLETED
+        return procedure_exit_code("completed", summary["success_count"], summary["clip_count"])
     report = RunProcedure(scenario, out_dir=out, meshcat=meshcat)
-    return 0 if report["clip_count"] > 0 else 1
+    return procedure_exit_code(report["status"], report["success_count"], report["clip_count"])
 
 
 def add_diagram_arguments(parser: argparse.ArgumentParser) -> None:

@@ -147,6 +147,34 @@ def _filter_all_collisions(scene_graph) -> None:
         CollisionFilterDeclaration().ExcludeWithin(GeometrySet(list(ids))))
 
 
+# Clip bodies a run can place (three per vessel).
+MAX_PLACED_CLIPS = 6
+
+
+def _add_clip_bodies(scene_graph, source_id) -> list:
+    """Registers MAX_PLACED_CLIPS clip bodies (boxes, class background, grey) on their own frames."""
+    from pydrake.geometry import (Box, GeometryFrame, GeometryInstance, IllustrationProperties,
+                                  PerceptionProperties, RenderLabel, Rgba)
+
+    from lapclip.systems.clips.evaluate import CLIP_SIZE_M
+    from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
+
+    frames = []
+    for k in range(MAX_PLACED_CLIPS):
+        frame_id = scene_graph.RegisterFrame(source_id, GeometryFrame(f"placed_clip_{k}"))
+        gid = scene_graph.RegisterGeometry(source_id, frame_id,
+                                           GeometryInstance(RigidTransform(), Box(*CLIP_SIZE_M), f"placed_clip_{k}"))
+        perception = PerceptionProperties()
+        perception.AddProperty("label", "id", RenderLabel(CLASS_RENDER_LABEL_OFFSET + BACKGROUND))
+        perception.AddProperty("phong", "diffuse", Rgba(0.75, 0.75, 0.8, 1.0))
+        scene_graph.AssignRole(source_id, gid, perception)
+        illustration = IllustrationProperties()
+        illustration.AddProperty("phong", "diffuse", Rgba(0.75, 0.75, 0.8, 1.0))
+        scene_graph.AssignRole(source_id, gid, illustration)
+        frames.append(frame_id)
+    return frames
+
+
 def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, phantom=None,
                 return_parts: bool = False, lcm=None):
     """Builds the station Diagram (see the module docstring for its ports).
@@ -183,6 +211,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
         phantom = LoadScenarioPhantom(scenario)
     AddPhantomGeometry(scene_graph, phantom, X_WP(scenario))
     clip_source_id = scene_graph.RegisterSource("placed_clips")
+    clip_frames = _add_clip_bodies(scene_graph, clip_source_id)
     _filter_all_collisions(scene_graph)
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
 
@@ -216,6 +245,12 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     builder.ExportOutput(sensor.label_image_output_port(), "camera.label_image")
     builder.ExportOutput(sensor.depth_image_32F_output_port(), "camera.depth_image")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+    # Sim-only: the clips placed during a run (ClipEvaluator's placed_clips) become visible bodies.
+    from lapclip.systems.clips.system import ClipPoses
+
+    clip_poses = builder.AddNamedSystem("clips.poses", ClipPoses(clip_frames))
+    builder.Connect(clip_poses.get_output_port(), scene_graph.get_source_pose_port(clip_source_id))
+    builder.ExportInput(clip_poses.get_input_port(), "clips.placed")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
 
     if meshcat is not None:

@@ -9,6 +9,8 @@ Examples::
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import logging
 import sys
@@ -69,13 +71,13 @@ def run_train(args: argparse.Namespace) -> int:
     for name, v in (("--epochs", args.epochs), ("--batch", args.batch)):
         if v is not None and v < 1:
             print(f"lapclip train: error: {name} must be >= 1", file=sys.stderr)
-            return 2
+            return EXIT_USER_ERROR
     try:
         summary = train(config_from_args(args), args.data, args.out, init=args.init, resume=args.resume,
                         progress=not args.no_progress, device=args.device)
     except TrainError as e:
         print(f"lapclip train: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     if summary["log"]:
         print(f"done: {args.out}/model.pt  last epoch {summary['log']}")
     return 0

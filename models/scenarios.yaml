@@ -43,6 +43,7 @@ Sim:
 # The real arm through drake-franka-driver (LCM); same diagram, the station swapped.
 Hardware:
   <<: *bench
+  station: hardware
   hardware:
     lcm_url: "udpm://239.255.76.67:7667?ttl=0"
     status_channel: PANDA_STATUS
@@ -60,6 +61,7 @@ OneClip:
 OneOfEverything:
   <<: *bench
   random_seed: 7
+  station: sim
   simulation_duration: 30.0
   time_step: 0.001
   robot:

@@ -35,7 +35,7 @@ def test_simulate_user_mistakes_are_one_line(argv, message, tmp_path):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     proc = subprocess.run([sys.executable, "-m", "lapclip.diagrams.cli", *argv], capture_output=True,
                           text=True, timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode == 1
     assert message in proc.stderr
     assert proc.stderr.strip().count("\n") == 0, proc.stderr
     assert "Traceback" not in proc.stderr

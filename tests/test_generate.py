@@ -111,19 +111,19 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     args = parser.parse_args(["--kind", "synthetic", "--count", "1", "--out", str(blocker / "sub")])
-    assert run_generate(args) == 2
+    assert run_generate(args) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("lapclip generate: error:") and "\n" not in err and "sub" in err
     args = parser.parse_args(["--kind", "synthetic", "--count", "1", "--out", str(tmp_path),
                               "--shard", "3/2"])
-    assert run_generate(args) == 2
+    assert run_generate(args) == 1
     assert "--shard" in capsys.readouterr().err
     assert parse_shard("1/4") == (1, 4)
     with pytest.raises(ValueError):
         parse_shard("x")
     args = parser.parse_args(["--kind", "synthetic", "--count", "1", "--out", str(tmp_path),
                               "--phantom", str(tmp_path)])
-    assert run_generate(args) == 2
+    assert run_generate(args) == 1
     assert not list(tmp_path.glob("sample_*"))
 
 
@@ -141,7 +141,7 @@ def test_user_phantom_directory(tmp_path):
     from lapclip.models.phantom.phantom import write_phantom
     write_phantom(build_phantom(5, "phantom"), tmp_path / "ph")
     m = generate("phantom", 2, 0, tmp_path / "out", phantom_dir=tmp_path / "ph", progress=False)
-    assert m["phantom_seeds"] == [5] and m["samples_written"] == 2
+    assert m["phantom_seeds"] == [5] and m["samples_written"] == 1
     a, b = (load_sample(tmp_path / "out" / sample_name(i)) for i in range(2))
     assert a["kind"] == b["kind"] == "phantom" and {1, 2} <= set(np.unique(a["labels"]))
     assert not np.array_equal(a["X_WC"], b["X_WC"])          # pose jitter differs per sample

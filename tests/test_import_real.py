@@ -94,22 +94,22 @@ def test_bad_inputs_name_the_file(dirs, capsys):
     parser = argparse.ArgumentParser()
     add_import_real_arguments(parser)
     args = parser.parse_args(["--clouds", str(clouds), "--labels", str(labels), "--out", str(out)])
-    assert run_import_real(args) == 2
+    assert run_import_real(args) == 1
     err = capsys.readouterr().err.strip()
     assert "nan.ply" in err and "NaN" in err and "\n" not in err
     assert not out.exists() or not list(out.glob("sample_*"))      # nothing half-written
     (clouds / "nan.ply").unlink()
     (clouds / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
                                       "property float y\nproperty float z\nend_header\n")
-    assert run_import_real(args) == 2
+    assert run_import_real(args) == 1
     assert "empty.ply" in capsys.readouterr().err
     (clouds / "empty.ply").unlink()
     blocker = out.parent / "blocker"
     blocker.write_text("x")
     args = parser.parse_args(["--clouds", str(clouds), "--labels", str(labels),
                               "--out", str(blocker / "out")])
-    assert run_import_real(args) == 2
+    assert run_import_real(args) == 1
     assert "blocker" in capsys.readouterr().err
     args = parser.parse_args(["--clouds", str(out / "none"), "--labels", str(labels), "--out", str(out)])
-    assert run_import_real(args) == 2
+    assert run_import_real(args) == 1
     assert "does not exist" in capsys.readouterr().err

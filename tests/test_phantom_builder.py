@@ -339,6 +339,6 @@ def test_cli_writes_a_phantom_directory(tmp_path, capsys):
     q = load_phantom(tmp_path / "p")
     assert q.seed == 5 and q.kind == "synthetic" and len(q.clips) == 2
     assert "phantom.json" in capsys.readouterr().out
-    assert main(["--seed", "-1", "--out", str(tmp_path / "bad")]) == 2
+    assert main(["--seed", "-1", "--out", str(tmp_path / "bad")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "seed" in err[0]

@@ -63,7 +63,7 @@ def test_a_different_segmenter_is_flagged(tmp_path, capsys):
     results = replay_captures(captures, shifted, fake_localize)
     assert all(0.5 < r.agreement < 0.99 for r in results)
     assert all(r.max_shift_m > 1e-3 for r in results)
-    assert run_replay(_args(tmp_path / "log.mcap"), segment_fn=shifted, localize_fn=fake_localize) == 1
+    assert run_replay(_args(tmp_path / "log.mcap"), segment_fn=shifted, localize_fn=fake_localize) == 3
     assert "beyond thresholds: captures [0, 1, 2]" in capsys.readouterr().out
     # With generous thresholds the same replay passes.
     assert run_replay(_args(tmp_path / "log.mcap", max_disagreement=60, max_target_shift_mm=100),
@@ -95,17 +95,17 @@ def test_interrupted_log_replays_its_complete_captures(tmp_path, capsys):
         mlog.close()
 
 
-def test_user_mistakes_exit_two(tmp_path, capsys):
-    assert run_replay(_args(tmp_path / "missing.mcap"), segment_fn=fake_labels) == 2
+def test_user_mistakes_exit_one(tmp_path, capsys):
+    assert run_replay(_args(tmp_path / "missing.mcap"), segment_fn=fake_labels) == 1
     assert "no such log" in capsys.readouterr().err
     (tmp_path / "junk.mcap").write_bytes(b"junk junk junk")
-    assert run_replay(_args(tmp_path / "junk.mcap"), segment_fn=fake_labels) == 2
+    assert run_replay(_args(tmp_path / "junk.mcap"), segment_fn=fake_labels) == 1
     assert "not an MCAP file" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     with McapLog(empty / "log.mcap") as mlog:
         mlog.log_status(0.0, "gate", "hold")
-    assert run_replay(_args(empty), segment_fn=fake_labels) == 2
+    assert run_replay(_args(empty), segment_fn=fake_labels) == 1
     assert "holds no clouds" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _args(tmp_path, max_disagreement="lots")

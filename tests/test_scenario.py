@@ -71,7 +71,7 @@ def test_cli_scenario_print_and_errors(capsys):
     assert main(["scenario", "--print", "Nope"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unknown scenario 'Nope'" in err
-    assert main(["frobnicate"]) == 2
+    assert main(["frobnicate"]) == 1
 
 
 def test_console_script_help_is_fast_and_lists_commands():

@@ -124,7 +124,7 @@ def test_evaluate_oracle_and_cli(tmp_path, weights):
     js = json.loads(out.read_text())
     for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate", "per_target"):
         assert k in js
-    assert run_evaluate(p.parse_args(["--data", str(tmp_path / "nope"), "--json", str(out)])) == 2
+    assert run_evaluate(p.parse_args(["--data", str(tmp_path / "nope"), "--json", str(out)])) == 1
     assert run_evaluate(p.parse_args(["--data", str(data), "--weights", str(tmp_path / "x.pt"),
                                       "--json", str(out)])) == 2
 

@@ -49,8 +49,8 @@ def test_draw_splines_targets_plan_clip(meshcat):
     loc.targets = [t if t.vessel == "cystic_duct" else t.replace(found=False) for t in loc.targets]
     draw_splines(meshcat, "/test/splines", loc.splines_W)
     draw_targets(meshcat, "/test/targets", loc.targets)
-    draw_plan(meshcat, make_plan("p1"), "/test/plan")
-    draw_plan(meshcat, "/test/plan2", make_plan("p2", ok=False))  # the (meshcat, path, value) order works too
+    draw_plan(meshcat, "/test/plan", make_plan("p1"))
+    draw_plan(meshcat, "/test/plan2", make_plan("p2", ok=False))
     draw_clip(meshcat, "/test/clips/0", RigidTransform([0.6, 0.0, 0.04]))
     assert _drawn(meshcat, "/test/splines/cystic_duct")
     assert not _drawn(meshcat, "/test/splines/cystic_artery")

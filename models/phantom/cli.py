@@ -32,7 +32,7 @@ def run_build_phantom(args: argparse.Namespace) -> int:
         phantom = build_phantom(args.seed, args.kind, args.out, n_clips=args.clips)
     except (PhantomError, MeshError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
+        return 1
     lengths = ", ".join(f"{n} {v.length * 1e3:.0f} mm (d {2e3 * v.radius:.1f} mm)"
                         for n, v in phantom.vessels.items())
     n_meshes = sum(len(m) for m in phantom.meshes.values())

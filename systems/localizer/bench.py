@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import argparse
 import json
 import sys
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
             out["ground_truth"] = evaluate_ground_truth(a.data, limit=a.limit, radius_from_sample=a.known_radius)
         except (FileNotFoundError, OSError, KeyError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
-            return 2
+            return EXIT_USER_ERROR
     summary = {k: v for k, v in out.get("ground_truth", {}).items() if k != "per_target"}
     print(json.dumps({"bench": out["bench"], "ground_truth": summary}, indent=1))
     if a.json:

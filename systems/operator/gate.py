@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common.value import Value
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.types import ClipTarget, Localization, Plan, swap_localization
 
@@ -74,6 +74,8 @@ class GateState:
     reason: str = ""
     # The operator swapped perception's duct/artery identity (holds until swapped back).
     identity_swapped: bool = False
+    # How the procedure ended: "completed" | "aborted" | "fault" ("" while running).
+    outcome: str = ""
 
     def __deepcopy__(self, memo):
         # Drake clones abstract state on every update: copy the containers, share the (immutable) values.
@@ -97,11 +99,16 @@ class OperatorGate(LeafSystem):
         - plan
         - events
         - status
+        - records
 
     ``localization`` carries lapclip.systems.types.Localization; ``controller_status`` a dict with at
     least "done_plan_id" (the last plan the controller finished) and "holding"/"reason" (why it holds).
     ``capture_request`` is a counter: the point-cloud source captures when it increases. ``plan`` is the
-    approved Plan or None (hold).
+    approved Plan or None (hold). ``records`` the list of ClipRecord so far (the report's rows).
+
+    When the procedure is done (all clips, operator finished or aborted, a fault), the gate's
+    termination event ends the simulation (``EventStatus.ReachedTermination`` with the reason), so a
+    run is just ``Simulator.AdvanceTo(duration)``: the same code runs the simulated and the real arm.
     """
 
     def __init__(self, operator, planner, *, clips: list[tuple[str, int]], adjust_fn=None,
@@ -122,6 +129,10 @@ class OperatorGate(LeafSystem):
         self.DeclareAbstractOutputPort("plan", lambda: Value[object](None), self._calc_plan)
         self.DeclareAbstractOutputPort("events", lambda: Value[object]([]), self._calc_events)
         self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(""), self._calc_status)
+        self.DeclareAbstractOutputPort("records", lambda: Value[object]([]),
+                                       lambda c, o: o.set_value(list(self._gs(c).records)))
+        # Ends the simulation once done; offset by half a period so the final update has landed.
+        self.DeclarePeriodicPublishEvent(period_s, 0.5 * period_s, self._check_done)
 
     # ---- outputs only read state ----
     def _gs(self, context) -> GateState:
@@ -140,6 +151,17 @@ class OperatorGate(LeafSystem):
         s = self._gs(context)
         clip = f"{s.clip[0]}:{s.clip[1]}" if s.clip else "-"
         output.set_value(f"{s.mode} clip={clip}" + (f" ({s.reason})" if s.reason else ""))
+
+    def _check_done(self, context):
+        s = self._gs(context)
+        if s.mode == DONE:
+            return EventStatus.ReachedTermination(self, s.reason or "done")
+        return EventStatus.DidNothing()
+
+    def outcome(self, context) -> tuple[str, str]:
+        """(outcome, reason): ("completed" | "aborted" | "fault", why) once done, ("", "") while running."""
+        s = self._gs(context)
+        return (s.outcome, s.reason) if s.mode == DONE else ("", "")
 
     def records(self, context) -> list[ClipRecord]:
         return self._gs(context).records
@@ -161,7 +183,7 @@ class OperatorGate(LeafSystem):
         except Exception as e:  # A stage failed: hold and end with a report that says why.
             s.approved = None
             self._event(s, t, "fault", reason=f"{type(e).__name__}: {e}")
-            self._finish(s, t, f"fault: {e}")
+            self._finish(s, t, f"{type(e).__name__}: {e}", "fault")
         if s.mode != mode:
             s.mode_since = t
         state.get_mutable_abstract_state(self._state_index).set_value(s)
@@ -181,9 +203,9 @@ class OperatorGate(LeafSystem):
         s.records.append(r)
         return r
 
-    def _finish(self, s: GateState, t: float, reason: str = ""):
-        s.mode, s.approved, s.reason = DONE, None, reason
-        self._event(s, t, "done", reason=reason)
+    def _finish(self, s: GateState, t: float, reason: str = "", outcome: str = "completed"):
+        s.mode, s.approved, s.reason, s.outcome = DONE, None, reason, outcome
+        self._event(s, t, "done", reason=reason, outcome=outcome)
 
     def _request_capture(self, s: GateState, t: float):
         s.capture_request += 1
@@ -306,14 +328,14 @@ class OperatorGate(LeafSystem):
             record = self._record(s)
             if record.status == "pending":
                 record.status, record.reason = "aborted", d.note or "operator aborted"
-            self._finish(s, t, "operator aborted")
+            self._finish(s, t, "operator aborted", "aborted")
 
     def _fail_clip(self, s: GateState, t: float, reason: str):
         record = self._record(s)
         record.status, record.reason = "failed", reason
         s.approved = None
         self._event(s, t, "clip_failed", reason=reason)
-        self._finish(s, t, reason)
+        self._finish(s, t, reason, "fault")
 
     def _plan_retract(self, s: GateState, t: float, q: np.ndarray):
         s.plan = self._planner.plan_retract(q, self._scene_query, vessel=s.clip[0], index=int(s.clip[1]))
@@ -321,6 +343,6 @@ class OperatorGate(LeafSystem):
         if not s.plan.ok:
             # The tool is in the body and cannot back out on a verified path: hold and say why; never
             # go on to the next clip with the jaws at the vessel.
-            self._finish(s, t, f"retraction failed, holding: {s.plan.reason}")
+            self._finish(s, t, f"retraction failed, holding: {s.plan.reason}", "fault")
             return
         s.mode = RETRACT_REVIEW

@@ -11,6 +11,8 @@ show the cost without the other processes' share.
 
 from __future__ import annotations
 
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
 import functools
 import time
 
@@ -191,8 +193,8 @@ def run_reach(args) -> int:
                 json.dump(rows, f, indent=1)
         except OSError as exc:
             print(f"error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
-            return 2
-    return 0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in ("x", "y")) else 1
+            return EXIT_USER_ERROR
+    return 0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in ("x", "y")) else 3
 
 
 if __name__ == "__main__":   # pragma: no cover - manual run

@@ -93,14 +93,10 @@ def draw_targets(meshcat: Meshcat, path: str, targets: list, *, length: float = 
         meshcat.SetTransform(f"{sub}/point", RigidTransform(p))
 
 
-def draw_plan(meshcat: Meshcat, plan, path="/lapclip/plan", *, line_width: float = 3.0) -> None:
+def draw_plan(meshcat: Meshcat, path: str, plan, *, line_width: float = 3.0) -> None:
     """Draw a types.Plan: the tip path p_WT as a polyline (green when verified ok, red otherwise) at
-    ``path/tip_path`` and the target pose X_WT_target as a triad at ``path/X_WT_target``.
-
-    Also accepts the argument order of the other drawing functions: ``draw_plan(meshcat, path, plan)``.
-    """
-    if isinstance(plan, str):
-        plan, path = path, plan
+    ``path/tip_path`` and the target pose X_WT_target as a triad at ``path/X_WT_target`` (the argument
+    order of the other drawing functions)."""
     pts = np.asarray(plan.p_WT, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) >= 2:
