@@ -141,7 +141,17 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
                                   crop_max=list(c + REFERENCE_CROP_SIZE / 2),
                                   plane_max_tilt_deg=90.0, plane_height_min=0.0, plane_height_max=0.0)
     X_WC = X_WC or RigidTransform()
-    samples, infos = [], []
+    if out.is_dir() and (any(out.glob("sample_*.npz")) or (out / "manifest.json").exists()):
+        raise RealImportError(f"{out}: already holds a dataset; import into an empty folder (datasets never mix)")
+    expected = {f"{p.stem}{suffix}.ply" for p in files for _, suffix in SEGMENTS}
+    cloud_names = {p.name for p in files}
+    stray = sorted(p.name for p in labels.iterdir()
+                   if p.suffix.lower() in CLOUD_SUFFIXES and p.name not in expected and p.name not in cloud_names)
+    if stray:
+        raise RealImportError(f"{labels}: {stray[0]} matches no recording's target name"
+                              + (f" (and {len(stray) - 1} more)" if len(stray) > 1 else "")
+                              + "; expected <cloud name>_target1.ply (duct) or <cloud name>_target2.ply (artery)")
+    samples, infos, warnings = [], [], []
     for i, path in enumerate(files):
         pts, lab, info = label_recording(path, labels, units, tolerance)
         p, l = preprocess(pts, lab, X_WC, config)
@@ -149,6 +159,9 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
             raise RealImportError(f"{path}: no points left after preprocessing (crop box misses the cloud?)")
         info["points"] = len(p)
         info["sample"] = sample_name(i)
+        if not np.isin(l, (TARGET_DUCT, TARGET_ARTERY)).any():
+            warnings.append(f"{path.name}: no target points (no {path.stem}_target1.ply or _target2.ply in "
+                            f"{labels}, or none survived preprocessing)")
         samples.append(make_sample(p, l, X_WC, [np.nan] * 6, "real", seed=-1))
         infos.append(info)
     try:
@@ -170,8 +183,10 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
                 "class_counts": {CLASS_NAMES[k]: int(counts[k]) for k in range(NUM_CLASSES)},
                 "class_frequencies": {CLASS_NAMES[k]: (float(counts[k]) / total if total else 0.0)
                                       for k in range(NUM_CLASSES)},
-                "tolerance_m": tolerance}
+                "tolerance_m": tolerance, "warnings": warnings}
     write_manifest(out / "manifest.json", manifest)
+    for w in warnings:  # after everything succeeded, so an error stays the only line
+        print(f"lapclip import-real: warning: {w}", file=sys.stderr)
     return manifest
 
 

@@ -144,6 +144,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     # Simulation only: each closed clip is scored against the true vessel and becomes a clip body.
     evaluator = None
     if not hardware:
+        check_phantom_in_view(parts.phantom, scenario)
         from lapclip.systems.clips.system import ClipEvaluator
 
         eval_plant, _, _ = MakePandaPlant()
@@ -192,6 +193,29 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     diagram = builder.Build()
     return ProcedureDiagram(diagram, station, parts, source, segmenter, localizer, gate, controller, logger,
                             planner, evaluator)
+
+
+def check_phantom_in_view(phantom, scenario) -> None:
+    """Raises ValueError when neither vessel's target region is in the simulated camera's view
+    (in front of the camera, within its depth range and its image): such a run could only end in
+    captures with "no spline"."""
+    from lapclip.systems.pointcloud.camera import camera_pose, render_intrinsics
+
+    X_CW = camera_pose(scenario.camera).inverse()
+    w, h, fx, fy, cx, cy = render_intrinsics(scenario.camera, 1.0)
+    X = X_WP(scenario)
+    for vessel in VESSELS:
+        line = phantom.vessels[vessel].centreline
+        p_C = X_CW.multiply(X.multiply(np.asarray(line, float).T)).T
+        z = p_C[:, 2]
+        ok = (z > scenario.camera.depth_min) & (z < scenario.camera.depth_max)
+        u = fx * p_C[:, 0] / np.where(ok, z, 1.0) + cx
+        v = fy * p_C[:, 1] / np.where(ok, z, 1.0) + cy
+        if np.any(ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)):
+            return
+    raise ValueError("nothing of the phantom is in view of the camera (neither vessel projects into its "
+                     f"image from camera.position {list(scenario.camera.position)}): check camera and "
+                     "phantom.position")
 
 
 def _centrelines_W(phantom, scenario) -> dict:

@@ -44,9 +44,10 @@ def test_synthetic_samples_have_every_class_and_sane_sizes(synthetic):
         assert 1000 < len(d["points"]) < 20000
         seen |= np.bincount(d["labels"], minlength=NUM_CLASSES) > 0
         radii += [d["radius_cystic_duct"], d["radius_cystic_artery"]]
-        assert d["intrinsics"][0] == 480 and d["intrinsics"][1] == 300
+        # close views at a quarter, bench-like views at half the Zivid resolution (wide recipe)
+        assert (d["intrinsics"][0], d["intrinsics"][1]) in ((480, 300), (960, 600))
     assert seen.all()
-    assert all(0.001 - 1e-9 <= r <= 0.002 + 1e-9 for r in radii)   # diameters U[2, 4] mm
+    assert all(0.001 - 1e-9 <= r <= 0.003 + 1e-9 for r in radii)   # diameters U[2, 6] mm (wide recipe)
     assert sum(manifest["class_counts"].values()) == sum(len(d["points"]) for d in ds)
 
 
@@ -141,7 +142,7 @@ def test_user_phantom_directory(tmp_path):
     from lapclip.models.phantom.phantom import write_phantom
     write_phantom(build_phantom(5, "phantom"), tmp_path / "ph")
     m = generate("phantom", 2, 0, tmp_path / "out", phantom_dir=tmp_path / "ph", progress=False)
-    assert m["phantom_seeds"] == [5] and m["samples_written"] == 1
+    assert m["phantom_seeds"] == [5] and m["samples_written"] == 2
     a, b = (load_sample(tmp_path / "out" / sample_name(i)) for i in range(2))
     assert a["kind"] == b["kind"] == "phantom" and {1, 2} <= set(np.unique(a["labels"]))
     assert not np.array_equal(a["X_WC"], b["X_WC"])          # pose jitter differs per sample

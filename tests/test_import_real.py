@@ -113,3 +113,31 @@ def test_bad_inputs_name_the_file(dirs, capsys):
     args = parser.parse_args(["--clouds", str(out / "none"), "--labels", str(labels), "--out", str(out)])
     assert run_import_real(args) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_stray_label_files_and_an_existing_dataset_are_refused(dirs, capsys):
+    clouds, labels, out = dirs
+    pts, duct, artery = _recording()
+    _write(clouds / "a.ply", pts)
+    _write(labels / "a_duct.ply", pts[duct])                        # not a target name: refused
+    with pytest.raises(RealImportError, match="a_duct.ply matches no recording's target name"):
+        import_real(clouds, labels, out)
+    (labels / "a_duct.ply").unlink()
+    m = import_real(clouds, labels, out)                            # no target files: a warning
+    assert m["count"] == 1 and "no target points" in capsys.readouterr().err
+    _write(labels / "a_target1.ply", pts[duct])
+    with pytest.raises(RealImportError, match="already holds a dataset"):
+        import_real(clouds, labels, out)                            # never into an existing dataset
+
+
+def test_evaluate_refuses_a_folder_that_mixes_datasets(tmp_path):
+    from lapclip.systems.pointcloud.samples import make_sample, write_sample
+    from lapclip.systems.segmenter.evaluate import evaluate_dataset
+
+    pts = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
+    write_sample(tmp_path / "sample_000000.npz", make_sample(pts, np.zeros(100, np.uint8), np.eye(4), [0] * 6,
+                                                             "real", -1))
+    write_sample(tmp_path / "sample_000001.npz", make_sample(pts, np.zeros(100, np.uint8), np.eye(4), [0] * 6,
+                                                             "phantom", 5))
+    with pytest.raises(ValueError, match="mixes datasets"):
+        evaluate_dataset(tmp_path, segmenter=object())

@@ -90,6 +90,9 @@ def test_read_pairs_with_and_without_header(tmp_path):
         read_pairs(tmp_path / "txt.csv")
     with pytest.raises(CalibrationError, match="no such file"):
         read_pairs(tmp_path / "missing.csv")
+    # Millimetres are refused, naming the line.
+    with pytest.raises(CalibrationError, match=r"mm.csv:2: .*must be in metres"):
+        read_pairs(_write(tmp_path / "mm.csv", p_C * 1000, p_W * 1000))
 
 
 def test_cli(tmp_path, capsys):

@@ -126,7 +126,7 @@ def test_evaluate_oracle_and_cli(tmp_path, weights):
         assert k in js
     assert run_evaluate(p.parse_args(["--data", str(tmp_path / "nope"), "--json", str(out)])) == 1
     assert run_evaluate(p.parse_args(["--data", str(data), "--weights", str(tmp_path / "x.pt"),
-                                      "--json", str(out)])) == 2
+                                      "--json", str(out)])) == 1
 
 
 def test_configs_load_from_yaml():

@@ -102,6 +102,10 @@ def fit_camera_pose(p_C, p_W) -> Calibration:
     return Calibration(X_WC=X, residuals_m=res)
 
 
+# Largest plausible coordinate of a calibration point, m.
+MAX_COORDINATE_M = 5.0
+
+
 def read_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(p_C, p_W) from a pairs CSV (module docstring). Raises CalibrationError with the file and line."""
     path = Path(path)
@@ -126,4 +130,12 @@ def read_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         except (ValueError, IndexError):
             raise CalibrationError(f"{path}:{i + first}: expected six numbers {', '.join(COLUMNS)}, "
                                    f"got {','.join(r)!r}") from None
+    # Metres: a bench camera sees points 0.3-2 m away and the robot reaches ~0.9 m, so a coordinate
+    # beyond MAX_COORDINATE_M is a unit mistake (millimetres), not a far point.
+    far = np.abs(data) > MAX_COORDINATE_M
+    if far.any():
+        i = int(np.flatnonzero(far.any(axis=1))[0])
+        raise CalibrationError(f"{path}:{i + first}: coordinate {data[i][far[i]][0]:g} is over "
+                               f"{MAX_COORDINATE_M:g} m away: the pairs must be in metres (millimetres? "
+                               "divide by 1000)")
     return data[:, :3], data[:, 3:]

@@ -143,6 +143,33 @@ def draw_predictions(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     return out
 
 
+def check_one_dataset(data_dir, paths) -> None:
+    """Refuse a folder that mixes datasets: manifests of different kinds/seeds/versions, or samples of
+    different kinds or generator versions (ValueError naming what differs)."""
+    from lapclip.systems.pointcloud.samples import load_sample
+
+    manifests = sorted(Path(data_dir).glob("manifest*.json"))
+    ids = set()
+    for m in manifests:
+        try:
+            d = json.loads(m.read_text())
+        except (OSError, ValueError):
+            continue
+        ids.add((d.get("kind"), d.get("seed"), d.get("generator_version"), d.get("family")))
+    if len(ids) > 1:
+        raise ValueError(f"{data_dir}: holds more than one dataset ({sorted(map(str, ids))[:2]}); "
+                         "evaluate one dataset per folder")
+    first = None
+    for p in paths:
+        with np.load(p, allow_pickle=False) as z:
+            key = (str(z["kind"]) if "kind" in z else "", str(z["generator_version"]) if "generator_version" in z else "")
+        if first is None:
+            first = (key, p)
+        elif key != first[0]:
+            raise ValueError(f"{data_dir}: mixes datasets ({first[1].name}: {first[0]}, {Path(p).name}: {key}); "
+                             "evaluate one dataset per folder")
+
+
 def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, spline_metrics: bool = True,
                      progress: bool = False, figure=None, figure_clouds: int = 5) -> dict:
     """Segment every sample of a folder and compute the architecture.md evaluate JSON.
@@ -166,6 +193,7 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
     paths = sample_paths(data_dir)
     if not paths:
         raise FileNotFoundError(f"{data_dir}: no sample_*.npz files")
+    check_one_dataset(data_dir, paths)
     if limit:
         paths = paths[:limit]
     seg = segmenter or Segmenter(weights=weights)
