@@ -34,6 +34,7 @@ demo: system-packages $(STAMP)
 	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo
 
 test: system-packages $(STAMP)
+	$(VENV)/bin/ruff check systems diagrams models tests
 	$(PY) -m pytest -q --durations=15
 
 test-fast: system-packages $(STAMP)

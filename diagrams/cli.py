@@ -34,6 +34,8 @@ COMMANDS = {
     "evaluate": ("lapclip.diagrams.evaluate", "evaluate", "perception metrics on a dataset (JSON)"),
     "bench": ("lapclip.diagrams.bench", "bench", "measure the speed figures (JSON)"),
     "replay": ("lapclip.diagrams.replay", "replay", "re-run perception on a recorded log and compare"),
+    "repair-log": ("lapclip.diagrams.repair_log", "repair_log",
+                   "make an interrupted run's MCAP log complete and indexed again"),
     "calibrate": ("lapclip.diagrams.calibrate", "calibrate", "camera-to-world transform X_WC from point pairs"),
     "reach": ("lapclip.systems.rcm.bench", "reach", "which typical clip targets plan through the trocar"),
 }

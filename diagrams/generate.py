@@ -40,7 +40,6 @@ from __future__ import annotations
 from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
 
 import argparse
-import dataclasses
 import logging
 import multiprocessing
 import os

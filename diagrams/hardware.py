@@ -220,7 +220,7 @@ def MakeHardwareStation(scenario, *, lcm=None):
     """The hardware station Diagram (module docstring). ``lcm``: a DrakeLcm (default from the scenario)."""
     from drake import lcmt_panda_command, lcmt_panda_status
 
-    from .station import CameraPose
+    from lapclip.systems.pointcloud.camera import camera_pose
 
     hw = scenario.hardware
     builder = DiagramBuilder()
@@ -243,7 +243,7 @@ def MakeHardwareStation(scenario, *, lcm=None):
         builder.ExportOutput(decoder.GetOutputPort(name), name)
     camera = builder.AddNamedSystem("camera.files", NewestCloudFile(hw.cloud_dir))
     builder.ExportOutput(camera.get_output_port(), "camera.point_cloud")
-    pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(CameraPose(scenario))))
+    pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(camera_pose(scenario.camera))))
     builder.ExportOutput(pose.get_output_port(), "camera.X_WC")
     builder.ExportOutput(guard.GetOutputPort("status"), "panda.status")
     diagram = builder.Build()

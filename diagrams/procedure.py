@@ -21,20 +21,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydrake.geometry import Box, GeometryInstance, PerceptionProperties, IllustrationProperties, RenderLabel, Rgba
-from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from lapclip.models.robot import MakePandaPlant
-from lapclip.systems.types import CLASS_RENDER_LABEL_OFFSET, BACKGROUND, VESSELS
+from lapclip.systems.types import VESSELS
 
 from .scenario import DumpScenario, Scenario, X_WP, X_WR
 from .station import MakeStation
@@ -126,7 +123,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         return move_target(target, spline, shift_m, p_WR, loc_config.min_clip_angle_rad)
 
     if operator is None:
-        operator = MakeOperator(scenario.operator)
+        operator = MakeOperator(scenario.operator, meshcat=meshcat, p_WR=p_WR)
     gate = builder.AddNamedSystem("operator_gate", OperatorGate(
         operator, planner, clips=operator.order, adjust_fn=adjust,
         scene_query=scene_query))
@@ -218,6 +215,20 @@ def check_phantom_in_view(phantom, scenario) -> None:
                      "phantom.position")
 
 
+def look_at_phantom(meshcat, phantom, scenario) -> None:
+    """Points the Meshcat camera at the target regions (they fill the view), from the bench camera's side."""
+    from lapclip.systems.pointcloud.camera import camera_pose
+
+    X = X_WP(scenario)
+    if phantom is not None:
+        target = np.mean([X.multiply(np.asarray(c, float)) for c in phantom.target_centres.values()], axis=0)
+    else:
+        target = X.translation() + [0.05, 0.0, 0.04]
+    eye = camera_pose(scenario.camera).translation()
+    d = eye - target
+    meshcat.SetCameraPose(target + 0.22 * d / np.linalg.norm(d), target)
+
+
 def _centrelines_W(phantom, scenario) -> dict:
     X = X_WP(scenario)
     return {name: X.multiply(np.asarray(v.centreline, float).T).T for name, v in phantom.vessels.items()}
@@ -290,7 +301,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log.mcap" if out is not None else None
     record_html = out is not None and not hardware
-    if meshcat is None and record_html:
+    interactive = operator is None and scenario.operator.kind == "meshcat"
+    if interactive and realtime_rate is None:
+        realtime_rate = 1.0  # the operator clicks in wall-clock time; sim time must not run away
+    if meshcat is None and (record_html or interactive):
         from pydrake.geometry import StartMeshcat
 
         meshcat = StartMeshcat()
@@ -309,6 +323,11 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         simulator.set_target_realtime_rate(realtime_rate)
     root = simulator.get_mutable_context()
     gate_context = built.gate.GetMyContextFromRoot(root)
+    if meshcat is not None:
+        look_at_phantom(meshcat, built.parts.phantom if built.parts else None, scenario)
+    if interactive and not quiet:
+        print(f"operator: open {meshcat.web_url()} and answer in the page (Ctrl-C ends the run, arm holding)",
+              flush=True)
     if meshcat is not None and record_html:
         meshcat.StartRecording(set_visualizations_while_recording=False)
     restore = _sigterm_as_interrupt()

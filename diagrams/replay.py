@@ -42,7 +42,7 @@ from lapclip.systems.logger.mcap_log import (LogReadResult, TOPIC_CAPTURE, TOPIC
                                              TOPIC_SCENARIO, TOPIC_SEGMENTATION, TOPIC_SEGMENTATION_INFO,
                                              decode_point_cloud,
                                              iter_log)
-from lapclip.systems.types import Localization, Segmentation, to_three_labels
+from lapclip.systems.types import Segmentation, to_three_labels
 
 log = logging.getLogger(__name__)
 

@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-import time
 from pathlib import Path
 
-import numpy as np
 
 from .scenario import LoadScenario, Scenario
 
@@ -78,6 +74,9 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/simulate", help="output directory (default out/simulate); "
                         "must be empty unless --overwrite")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
+    parser.add_argument("--operator", choices=("scripted", "terminal", "meshcat"), default=None,
+                        help="who approves: the scenario's (default), the terminal, or buttons in the "
+                             "Meshcat page (prints its URL and waits, at wall-clock rate)")
     parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view")
 
 
@@ -92,6 +91,8 @@ def run_simulate(args) -> int:
                          "`lapclip run`, not `lapclip simulate`")
     if args.phantoms < 1:
         raise ValueError(f"--phantoms must be >= 1, got {args.phantoms}")
+    if args.operator:
+        scenario.operator.kind = args.operator
     out = prepare_out_dir(args.out, overwrite=args.overwrite)
     from .procedure import RunProcedure, RunProcedures
 

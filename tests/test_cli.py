@@ -1,6 +1,5 @@
 """The command line: diagram pictures, simulate's outputs and its one-line errors."""
 
-import json
 import subprocess
 import sys
 

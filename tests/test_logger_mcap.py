@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import struct
@@ -200,6 +199,17 @@ def test_sigkilled_writer_leaves_a_readable_file(tmp_path):
     msgs = list(iter_log(path, result=result))
     assert result.truncated and len(msgs) == n
     assert [m.sequence for m in msgs if m.topic == "/camera/points"] == list(range(n // 2 + n % 2))
+    # `lapclip repair-log` rewrites it as a complete file that the indexed reader opens.
+    from lapclip.systems.logger.mcap_log import repair_log
+    with open(path, "rb") as f:
+        with pytest.raises(Exception):
+            make_reader(f).get_summary().statistics    # no summary before the repair
+    info = repair_log(path)
+    assert info["truncated"] and info["messages"] == n
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count == n
+    assert [m.sequence for m in iter_log(path) if m.topic == "/camera/points"] == list(range(n // 2 + n % 2))
 
 
 _INTERRUPTED = textwrap.dedent("""

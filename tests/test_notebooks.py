@@ -1,6 +1,5 @@
 """The notebooks run, in their shortened form (LAPCLIP_NOTEBOOK_SHORT=1)."""
 
-import os
 from pathlib import Path
 
 import nbformat

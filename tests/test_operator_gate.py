@@ -6,7 +6,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from lapclip.systems.operator.config import ClipAdjustment, OperatorConfig
-from lapclip.systems.operator.gate import DONE, OperatorGate
+from lapclip.systems.operator.gate import OperatorGate
 from lapclip.systems.operator.operators import Decision, ScriptedOperator, TerminalOperator, parse_order
 from lapclip.systems.types import ClipTarget, Localization, Plan
 
@@ -266,3 +266,46 @@ def test_terminal_operator_says_what_is_valid_and_offers_swap():
     text = out.getvalue()
     assert "'x' is not an answer here: type one of a, m, r, s, w, q" in text
     assert "adjust needs a distance in mm" in text
+
+
+class _Slow(ScriptedOperator):
+    """An interactive operator: answers None ("not yet") to each question for a few updates."""
+
+    def __init__(self, config, delay=3):
+        super().__init__(config)
+        self.delay, self.asked = delay, {}
+
+    def _later(self, key, answer):
+        self.asked[key] = self.asked.get(key, 0) + 1
+        return answer() if self.asked[key] > self.delay else None
+
+    def review_target(self, target, localization):
+        return self._later(("t", target.vessel, target.index), lambda: super(_Slow, self).review_target(target, localization))
+
+    def review_plan(self, plan):
+        return self._later(("p", plan.plan_id), lambda: super(_Slow, self).review_plan(plan))
+
+    def close_clip(self, target):
+        return self._later(("c", target.vessel, target.index), lambda: True)
+
+
+def test_an_operator_that_has_not_answered_yet_holds_the_gate():
+    planner = FakePlanner()
+    op = _Slow(OperatorConfig(max_clips=1))
+    h = Harness(op, planner, clips=[("cystic_duct", 0)])
+    h.step(2)
+    h.set(localization(0))
+    h.step(3)
+    assert h.out("plan") is None and not planner.calls          # the target question is still open
+    h.step(3)
+    assert planner.calls and h.out("plan") is None              # planned, the plan question is open
+    h.step(4)
+    plan = h.out("plan")
+    assert plan is not None
+    h.set(ctrl={"done_plan_id": plan.plan_id})
+    for _ in range(400):
+        h.step()
+        if op.asked.get(("c", "cystic_duct", 0), 0) > op.delay:
+            break
+    assert op.asked[("c", "cystic_duct", 0)] > op.delay
+    assert any(e["type"] == "close" for e in h.out("events"))

@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from lapclip.diagrams.exitcodes import (EXIT_COMPLETED_WITH_FAILURES, EXIT_NOT_COMPLETED, EXIT_OK,

@@ -11,7 +11,6 @@ from pydrake.systems.primitives import ConstantValueSource
 
 from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
 from lapclip.systems.rcm.bench import bench_trocar, clip_pose_through_trocar
-from lapclip.systems.rcm.config import ControllerConfig
 from lapclip.systems.rcm.controller import (DONE, EXECUTING, FAULT, HOLD, IDLE, ControllerMemory,
                                             RcmController, RcmTracker, plan_reference)
 from lapclip.systems.rcm.kinematics import RcmKinematics

@@ -222,6 +222,6 @@ def test_reach_cli_hook(tmp_path, capsys):
     rc = run_reach(parser.parse_args(["--json", str(out)]))
     rows = json.loads(out.read_text())
     assert len(rows) == 12 and sum(r["ok"] for r in rows) >= 6
-    assert rc == (0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in "xy") else 1)
+    assert rc == (0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in "xy") else 3)
     assert "normal y" in capsys.readouterr().out
     assert run_reach(parser.parse_args(["--json", str(tmp_path / "missing" / "r.json")])) == 1

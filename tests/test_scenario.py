@@ -3,11 +3,10 @@
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from lapclip.diagrams.cli import main
-from lapclip.diagrams.scenario import (SCENARIOS_FILE, DumpScenario, LoadScenario, Scenario, ScenarioError,
+from lapclip.diagrams.scenario import (DumpScenario, LoadScenario, Scenario, ScenarioError,
                                        ScenarioNames, X_WR)
 
 

@@ -23,7 +23,7 @@ def station():
 def test_port_names_are_the_contract(station):
     _, diagram, *_ = station
     inputs, outputs = StationPortNames(diagram)
-    assert inputs == ["panda.position"]
+    assert inputs == ["panda.position", "clips.placed"]   # clips.placed: sim only (placed clip bodies)
     assert outputs == EXPECTED_OUTPUTS + SIM_ONLY_OUTPUTS
 
 
@@ -76,3 +76,21 @@ def test_label_image_shows_the_phantom_classes(station):
     assert {0, 3, 5, 6} <= present  # background, gallbladder, duct, artery
     raw = diagram.GetOutputPort("camera.label_image").Eval(context).data
     assert np.any(raw == CLASS_RENDER_LABEL_OFFSET + 5)
+
+
+def test_placed_clips_become_bodies_the_camera_sees(station):
+    """A clip placed through clips.placed appears in the depth image; unplaced ones stay parked."""
+    from pydrake.math import RigidTransform
+
+    from lapclip.systems.pointcloud.camera import camera_pose
+
+    scenario, diagram, _, _, context = station
+    ctx = context.Clone()
+    depth0 = np.array(diagram.GetOutputPort("camera.depth_image").Eval(ctx).data, copy=True)
+    # A clip hovering 2 cm in front of the camera's look-at point, facing the camera.
+    X_WC = camera_pose(scenario.camera)
+    p = X_WC.translation() + 0.6 * (np.asarray(scenario.camera.look_at) - X_WC.translation())
+    diagram.GetInputPort("clips.placed").FixValue(ctx, [{"X_WT": RigidTransform(X_WC.rotation(), p)}])
+    depth1 = np.array(diagram.GetOutputPort("camera.depth_image").Eval(ctx).data, copy=True)
+    changed = np.isfinite(depth1) & (np.abs(depth1 - depth0) > 0.05)
+    assert changed.sum() > 20

@@ -612,3 +612,56 @@ def iter_log(path: str | Path, topics: Iterable[str] | None = None,
             result.truncated = True
             result.error = f"{type(e).__name__}: {e}"
             log.warning("MCAP log %s ends early (interrupted run?): %s", path, result.error)
+
+
+def repair_log(src: str | Path, dst: str | Path | None = None) -> dict:
+    """Rewrite an interrupted (e.g. SIGKILLed) MCAP log as a complete, indexed file.
+
+    A killed run leaves chunks but no summary: only streaming readers can read it. This copies every
+    complete message (schemas, channels, times and sequence numbers unchanged) into a new file with a
+    summary and indexes, written atomically to ``dst`` (default: ``src`` itself, replaced once the copy
+    is complete; the original bytes are never lost half-way).
+
+    Returns:
+        {"messages", "channels", "truncated", "error"}.
+    Raises:
+        FileNotFoundError, ValueError (not an MCAP file).
+    """
+    import os
+    import struct
+
+    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+    from mcap.reader import NonSeekingReader
+    from mcap.writer import CompressionType, Writer
+
+    src = Path(src)
+    dst = Path(dst) if dst is not None else src
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no such file")
+    tmp = dst.with_name(f".{dst.name}.repair-tmp")
+    n, truncated, error = 0, False, ""
+    schemas, channels = {}, {}
+    with open(src, "rb") as f, open(tmp, "wb") as out:
+        writer = Writer(out, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="lapclip repair_log")
+        reader = NonSeekingReader(f)
+        try:
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                if channel.id not in channels:
+                    channels[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0),
+                        dict(channel.metadata))
+                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
+                                   message.sequence)
+                n += 1
+        except InvalidMagic as e:
+            out.close()
+            tmp.unlink(missing_ok=True)
+            raise ValueError(f"{src} is not an MCAP file ({e})") from None
+        except (EndOfFile, McapError, EOFError, struct.error) as e:
+            truncated, error = True, f"{type(e).__name__}: {e}"
+        writer.finish()
+    os.replace(tmp, dst)
+    return {"messages": n, "channels": len(channels), "truncated": truncated, "error": error}

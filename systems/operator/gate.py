@@ -5,7 +5,8 @@ The gate runs the clipping procedure as a small state machine, clip by clip:
     capture -> localize -> review target -> plan -> review plan -> execute -> close clip
             -> plan retraction -> review -> execute retraction -> (next clip: capture again)
 
-It asks the operator (operators.py) at each decision; an "approve" of a plan names its plan id, and the
+It asks the operator (operators.py) at each decision (an interactive operator may answer None: "not yet",
+and is asked again at the next update while the arm holds); an "approve" of a plan names its plan id, and the
 gate forwards exactly that plan; any change (an adjusted target, a new capture) makes a new plan with a
 new id, which needs a new approval. While anything else happens the ``plan`` output is None and the
 controller holds position. Planning is injected (``planner``: an object with ``plan_clip(q, X_WT, ...)``
@@ -240,6 +241,8 @@ class OperatorGate(LeafSystem):
             self._review_target(s, t, q, loc)
         elif s.mode in (REVIEW_PLAN, RETRACT_REVIEW):
             d: Decision = self._operator.review_plan(s.plan)
+            if d is None:  # an interactive operator has not answered yet: hold and ask again
+                return
             self._event(s, t, f"review_{'retract' if s.mode == RETRACT_REVIEW else 'plan'}", action=d.action,
                         plan_id=s.plan.plan_id, approved_id=d.plan_id, note=d.note, plan_ok=bool(s.plan.ok))
             if d.action == "approve" and d.plan_id == s.plan.plan_id and s.plan.ok:
@@ -271,7 +274,10 @@ class OperatorGate(LeafSystem):
             if not settled and t - s.mode_since < SETTLE_TIMEOUT_S:
                 return
             record = self._record(s)
-            if self._operator.close_clip(s.target):
+            close = self._operator.close_clip(s.target)
+            if close is None:  # not answered yet
+                return
+            if close:
                 record.status, record.t_close, record.q_close = "closed", t, q.copy()
                 record.target, record.plan_id = s.target, s.plan.plan_id
                 record.X_WT_planned = s.plan.X_WT_target
@@ -289,6 +295,8 @@ class OperatorGate(LeafSystem):
 
     def _review_target(self, s: GateState, t: float, q: np.ndarray, loc: Localization):
         d = self._operator.review_target(s.target, loc)
+        if d is None:  # an interactive operator has not answered yet: hold and ask again
+            return
         self._event(s, t, "review_target", action=d.action, shift_m=d.shift_m, note=d.note,
                     found=bool(s.target.found))
         if d.action == "swap":

@@ -194,10 +194,17 @@ class TerminalOperator:
         return self._ask(f"close the clip on {target.vessel} {target.index}?", "yn")[0] == "y"
 
 
-def MakeOperator(config: OperatorConfig):
-    """The operator named by config.kind."""
+def MakeOperator(config: OperatorConfig, *, meshcat=None, p_WR=None):
+    """The operator named by config.kind ("scripted", "terminal" or "meshcat": buttons in the Meshcat
+    page, which needs ``meshcat``; ``p_WR`` is the trocar point for its plan preview)."""
     if config.kind == "scripted":
         return ScriptedOperator(config)
     if config.kind == "terminal":
         return TerminalOperator(config)
-    raise ValueError(f"unknown operator kind '{config.kind}' (scripted or terminal)")
+    if config.kind == "meshcat":
+        if meshcat is None:
+            raise ValueError("operator kind 'meshcat' needs a Meshcat (lapclip simulate --operator meshcat)")
+        from .meshcat_ui import MeshcatOperator
+
+        return MeshcatOperator(meshcat, config, p_WR=p_WR)
+    raise ValueError(f"unknown operator kind '{config.kind}' (scripted, terminal or meshcat)")

@@ -187,18 +187,18 @@ class RcmTracker:
 
     Args:
         plant: the controller's own finalized Panda + tool MultibodyPlant.
-        p_WC: (3,) trocar point in W (m).
+        p_WR: (3,) trocar point in W (m).
         config: ControllerConfig.
         limits: PandaLimits-like (q_min, q_max, v_max arrays).
     """
 
-    def __init__(self, plant, p_WC, config: ControllerConfig | None = None, limits=None):
+    def __init__(self, plant, p_WR, config: ControllerConfig | None = None, limits=None):
         if limits is None:
             from lapclip.models.robot import PandaLimits
             limits = PandaLimits()
         self.config = c = config or ControllerConfig()
         self.limits = limits
-        self.kin = RcmKinematics(plant, p_WC)
+        self.kin = RcmKinematics(plant, p_WR)
         self.v_max = np.asarray(limits.v_max, float)
         self._neg_v_max = -self.v_max
         self._tables: dict[int, PlanTable] = {}
@@ -387,14 +387,14 @@ class RcmController(LeafSystem):
 
     Args:
         plant: the controller's own finalized Panda + tool MultibodyPlant (not the simulation plant).
-        p_WC: (3,) trocar point in W.
+        p_WR: (3,) trocar point in W.
         config: ControllerConfig.
         limits: PandaLimits-like.
     """
 
-    def __init__(self, plant, p_WC, config: ControllerConfig | None = None, limits=None):
+    def __init__(self, plant, p_WR, config: ControllerConfig | None = None, limits=None):
         super().__init__()
-        self.tracker = RcmTracker(plant, p_WC, config, limits)
+        self.tracker = RcmTracker(plant, p_WR, config, limits)
         c = self.tracker.config
         self._state_port = self.DeclareVectorInputPort(name="panda.state_estimated", size=14)
         self._plan_port = self.DeclareAbstractInputPort(name="plan", model_value=AbstractValue.Make(None))

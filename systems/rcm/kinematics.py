@@ -54,17 +54,17 @@ class RcmKinematics:
 
     Args:
         plant: a finalized MultibodyPlant holding the arm (7 positions; the controller's own plant).
-        p_WC: (3,) trocar / RCM point in W (m).
+        p_WR: (3,) trocar / RCM point in W (m).
         shaft_frame, tip_frame: frame names on the tool ("clip_shaft", "clip_tip").
     """
 
-    def __init__(self, plant, p_WC, shaft_frame: str = "clip_shaft", tip_frame: str = "clip_tip"):
+    def __init__(self, plant, p_WR, shaft_frame: str = "clip_shaft", tip_frame: str = "clip_tip"):
         self.plant = plant
         self.context = plant.CreateDefaultContext()
         self.frame_S = plant.GetFrameByName(shaft_frame)
         self.frame_T = plant.GetFrameByName(tip_frame)
         self.world = plant.world_frame()
-        self.p_WC = np.asarray(p_WC, float).copy()
+        self.p_WR = np.asarray(p_WR, float).copy()
         X_ST = self.frame_T.CalcPose(self.context, self.frame_S)   # fixed offset (same body)
         self.R_ST = X_ST.rotation().matrix()
         self.p_ST = X_ST.translation().copy()
@@ -79,14 +79,14 @@ class RcmKinematics:
             raise ValueError(f"RcmKinematics needs a 7-joint arm plant, got {nq} positions")
 
     @property
-    def p_WC(self) -> np.ndarray:
+    def p_WR(self) -> np.ndarray:
         """(3,) trocar point in W (m)."""
-        return self._p_WC
+        return self._p_WR
 
-    @p_WC.setter
-    def p_WC(self, value):
-        self._p_WC = np.asarray(value, float).copy()
-        self._p_WC_list = self._p_WC.tolist()
+    @p_WR.setter
+    def p_WR(self, value):
+        self._p_WR = np.asarray(value, float).copy()
+        self._p_WR_list = self._p_WR.tolist()
 
     def X_WT(self, q: np.ndarray) -> RigidTransform:
         """Tip pose in W at q (7,)."""
@@ -122,7 +122,7 @@ class RcmKinematics:
         ox = r00 * sx + r01 * sy + r02 * sz
         oy = r10 * sx + r11 * sy + r12 * sz
         oz = r20 * sx + r21 * sy + r22 * sz
-        cx, cy, cz = self._p_WC_list
+        cx, cy, cz = self._p_WR_list
         dx, dy, dz = cx - px, cy - py, cz - pz
         lam = dx * r02 + dy * r12 + dz * r22
         lx, ly, lz = lam * r02, lam * r12, lam * r22
@@ -148,7 +148,7 @@ class RcmKinematics:
 
     def _rcm_error_of(self, M: np.ndarray) -> float:
         (_, _, nx, px), (_, _, ny, py), (_, _, nz, pz) = M.tolist()
-        cx, cy, cz = self._p_WC_list
+        cx, cy, cz = self._p_WR_list
         dx, dy, dz = cx - px, cy - py, cz - pz
         lam = dx * nx + dy * ny + dz * nz
         ex, ey, ez = dx - lam * nx, dy - lam * ny, dz - lam * nz

@@ -97,7 +97,6 @@ class ClipPlanner:
         self.X_WR = X_WR
         self.R_WR = X_WR.rotation().matrix()
         self.p_WR = X_WR.translation().copy()
-        c = self.config
         self.ik_qp = self._make_ik_qp()
         self.ptsd_limits = ptsd_limits_from_config(self.config)
         self._q_centre = 0.5 * (np.asarray(limits.q_min) + np.asarray(limits.q_max))

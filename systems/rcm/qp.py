@@ -22,21 +22,21 @@ import scipy.sparse as sp
 from lapclip.systems.rcm.ptsd import skew
 
 
-def rcm_point_error(p_WS: np.ndarray, n_W: np.ndarray, p_WC: np.ndarray):
+def rcm_point_error(p_WS: np.ndarray, n_W: np.ndarray, p_WR: np.ndarray):
     """Closest shaft point to the trocar point.
 
     Args:
         p_WS: (3,) origin of the shaft frame S in W (m).
         n_W: (3,) unit shaft axis (S_z) in W.
-        p_WC: (3,) trocar point in W (m).
+        p_WR: (3,) trocar point in W (m).
 
     Returns:
         (lam, p_WP, e_W): signed distance along the shaft from S to P (m), P (3,), and the lateral error
         e = p_C - p_P (3,), perpendicular to n (its norm is the RCM error, m).
     """
-    lam = float((p_WC - p_WS) @ n_W)
+    lam = float((p_WR - p_WS) @ n_W)
     p_WP = p_WS + lam * n_W
-    return lam, p_WP, p_WC - p_WP
+    return lam, p_WP, p_WR - p_WP
 
 
 def lateral_basis(n_W: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Segmenter and training configs (Drake yaml_load_typed dataclasses; nested as Scenario.segmenter)."""
 
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 @dataclass

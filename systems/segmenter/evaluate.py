@@ -146,7 +146,6 @@ def draw_predictions(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]
 def check_one_dataset(data_dir, paths) -> None:
     """Refuse a folder that mixes datasets: manifests of different kinds/seeds/versions, or samples of
     different kinds or generator versions (ValueError naming what differs)."""
-    from lapclip.systems.pointcloud.samples import load_sample
 
     manifests = sorted(Path(data_dir).glob("manifest*.json"))
     ids = set()
