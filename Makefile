@@ -13,16 +13,22 @@ $(PY):
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (lapclip needs Python 3.11)"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 
-# System packages: open3d needs libusb-1.0-0; `lapclip diagram --svg` needs graphviz's dot.
+# System packages: open3d needs libusb-1.0-0; `lapclip diagram --svg` needs graphviz's dot; the
+# operator-screen test drives Debian's chromium through chromium-driver.
 system-packages:
 	@missing=""; \
 	dpkg -s libusb-1.0-0 >/dev/null 2>&1 || missing="$$missing libusb-1.0-0"; \
 	command -v dot >/dev/null 2>&1 || missing="$$missing graphviz"; \
-	if [ -n "$$missing" ]; then \
+	optional=""; \
+	command -v chromium >/dev/null 2>&1 || optional="$$optional chromium"; \
+	command -v chromedriver >/dev/null 2>&1 || optional="$$optional chromium-driver"; \
+	if [ -n "$$missing$$optional" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "installing system packages:$$missing"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
-	  else echo "error: missing system packages:$$missing (install them: sudo apt-get install$$missing)"; exit 1; fi; \
+	    echo "installing system packages:$$missing$$optional"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing $$optional >/dev/null; \
+	  elif [ -n "$$missing" ]; then \
+	    echo "error: missing system packages:$$missing (install them: sudo apt-get install$$missing)"; exit 1; \
+	  else echo "note: without$$optional the operator-screen browser test is skipped (sudo apt-get install$$optional)"; fi; \
 	fi
 
 $(STAMP): $(PY) pyproject.toml constraints.txt
@@ -35,7 +41,7 @@ demo: system-packages $(STAMP)
 
 test: system-packages $(STAMP)
 	$(VENV)/bin/ruff check systems diagrams models tests
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -rs --durations=15
 
 test-fast: system-packages $(STAMP)
 	$(PY) -m pytest -q -m "not slow"

@@ -19,7 +19,7 @@ from pathlib import Path
 
 KEYS = ("segmenter_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50", "perception_ms_p50",
         "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "sim_realtime_factor",
-        "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms")
+        "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms", "reachability_planned_of_ik")
 
 
 def _machine() -> dict:
@@ -71,7 +71,7 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="Sim", help="scenario for the pipeline figures (default Sim)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--skip", default="", help="comma-separated stages to skip: "
-                        "segmenter,localizer,rcm,generate,perception,procedure")
+                        "segmenter,localizer,rcm,reachability,generate,perception,procedure")
     parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke test)")
 
 
@@ -119,6 +119,12 @@ def run_bench(args) -> int:
 
         return bench_rcm(**({"repeats": 1, "steps": 500} if quick else {}))
 
+    def reachability():
+        from lapclip.systems.rcm.bench import reachability_sweep
+
+        r = reachability_sweep(ik_seeds=2 if quick else 3)
+        return {"reachability_planned_of_ik": r["planned_of_ik_reachable"], "reachability": r}
+
     def generate():
         from .generate import bench_generate
 
@@ -127,6 +133,7 @@ def run_bench(args) -> int:
     stage("segmenter", segmenter)
     stage("localizer", localizer)
     stage("rcm", rcm)
+    stage("reachability", reachability)
     stage("generate", generate)
     stage("perception", lambda: bench_perception(scenario, repeats=2 if quick else 5))
     stage("procedure", lambda: bench_procedure(scenario))

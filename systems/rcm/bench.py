@@ -203,3 +203,74 @@ if __name__ == "__main__":   # pragma: no cover - manual run
     print(json.dumps(bench_rcm(), indent=1))
     for row in reachability_report():
         print(row)
+
+
+def _ik_clip_pose(plant, X_WR: RigidTransform, p_WT: np.ndarray, tangent_W: np.ndarray, seeds) -> bool:
+    """Independent check: does Drake's InverseKinematics find joint angles (within limits) that put the
+    tip at p_WT, the shaft through the trocar (point-to-line distance <= 0.2 mm) and the vessel within
+    10 deg of the jaw normal T_y (either sign: the jaws are symmetric)?"""
+    from pydrake.multibody.inverse_kinematics import InverseKinematics
+    from pydrake.solvers import Solve
+
+    W = plant.world_frame()
+    T = plant.GetFrameByName("clip_tip")
+    S = plant.GetFrameByName("clip_shaft")
+    p_WT = np.asarray(p_WT, float)
+    t = np.asarray(tangent_W, float) / np.linalg.norm(tangent_W)
+    for sign in (1.0, -1.0):
+        for q0 in seeds:
+            ik = InverseKinematics(plant)
+            ik.AddPositionConstraint(T, np.zeros(3), W, p_WT - 2e-4, p_WT + 2e-4)
+            ik.AddPointToLineDistanceConstraint(W, X_WR.translation(), S, np.zeros(3), np.array([0.0, 0.0, 1.0]),
+                                                0.0, 2e-4)
+            ik.AddAngleBetweenVectorsConstraint(T, np.array([0.0, 1.0, 0.0]), W, sign * t, 0.0, np.radians(10.0))
+            prog = ik.get_mutable_prog()
+            prog.SetInitialGuess(ik.q(), q0)
+            if Solve(prog).is_success():
+                return True
+    return False
+
+
+def sweep_targets(X_WR: RigidTransform | None = None):
+    """Targets over the phantom workspace x vessel directions: 3 x 3 x 2 points about the bench phantom's
+    target regions (P at W (0.55, 0, 0): x 0.57-0.63, y -0.02..0.02, z 0.025/0.04 m) x 4 in-plane vessel
+    directions (0, 45, 90, 135 deg from W's x, descending 13 deg as the phantoms' vessels do).
+    Yields (name, p_WT, tangent_W)."""
+    for x in (0.57, 0.60, 0.63):
+        for y in (-0.02, 0.0, 0.02):
+            for z in (0.025, 0.04):
+                for a in (0, 45, 90, 135):
+                    r = np.radians(a)
+                    t = np.array([np.cos(r), np.sin(r), -np.tan(np.radians(13.0))])
+                    yield f"({x:.2f},{y:+.2f},{z:.3f}) {a:3d}deg", np.array([x, y, z]), t / np.linalg.norm(t)
+
+
+def reachability_sweep(X_WR: RigidTransform | None = None, ik_seeds: int = 3) -> dict:
+    """The planner against an independent IK (``lapclip bench``: reachability). For every sweep target the
+    clip pose is X_WT with T_z along the line from the trocar and T_y the vessel direction made
+    perpendicular to it (the localizer's clip_rotation); the planner plans it from Q_HOME. Returns
+    {"targets", "ik_reachable", "planned", "planned_of_ik_reachable" (goal >= 0.99), "failures": [...]}."""
+    from lapclip.models.robot import MakePandaPlant, Q_HOME
+    from lapclip.systems.localizer.targets import clip_rotation
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(plant, X_WR)
+    rng = np.random.default_rng(0)
+    seeds = [np.asarray(Q_HOME, float)] + [np.asarray(Q_HOME, float) + rng.normal(0, 0.3, 7)
+                                           for _ in range(ik_seeds - 1)]
+    n = n_ik = n_plan = n_plan_ik = 0
+    failures = []
+    for name, p, t in sweep_targets(X_WR):
+        R, _ = clip_rotation(t, p - X_WR.translation())
+        plan = planner.plan_clip(Q_HOME, RigidTransform(RotationMatrix(R), p))
+        reachable = plan.ok or _ik_clip_pose(plant, X_WR, p, t, seeds)
+        n += 1
+        n_ik += reachable
+        n_plan += plan.ok
+        n_plan_ik += plan.ok and reachable
+        if reachable and not plan.ok:
+            failures.append({"target": name, "reason": plan.reason})
+    return {"targets": n, "ik_reachable": n_ik, "planned": n_plan,
+            "planned_of_ik_reachable": (n_plan_ik / n_ik) if n_ik else None, "failures": failures}

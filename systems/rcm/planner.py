@@ -203,23 +203,29 @@ class ClipPlanner:
             return failed_plan(f"target shaft direction {math.degrees(mis):.1f} deg off the line through "
                                f"the trocar (max {math.degrees(c.max_target_misalignment_rad):.1f} deg)",
                                X_WT_target, vessel, index)
-        # The jaws are symmetric: the pose turned by pi about T_z places the same clip. Try the spin
-        # needing less rotation first, and the other when the first is infeasible (e.g. joint 7's limits).
-        spins = [ptsd_t[2]]
-        if jaw_symmetric:
-            alt = wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])
-            spins = sorted([ptsd_t[2], alt], key=lambda a: abs(a - ptsd0[2]))
+        # The jaws are symmetric: the pose turned by pi about T_z places the same clip. Spins that
+        # differ by 2 pi are the same pose reached by a different winding of the wrist. Candidates, in
+        # order of the rotation they need: each spin with the align phase at the waypoint (the paper's
+        # order), then with the spin spread over the approach instead (no joint-7 sweep at the
+        # waypoint). The first verified plan wins; otherwise the first failure is reported.
+        bases = [ptsd_t[2]] + ([wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])] if jaw_symmetric else [])
+        spins = sorted({round(b + k * 2 * np.pi, 12) for b in bases for k in (-1, 0, 1)},
+                       key=lambda a: abs(a - ptsd0[2]))
+        spins = [a for a in spins if abs(a - ptsd0[2]) <= 1.5 * np.pi] or spins[:1]
         first_failure = None
-        for spin in spins:
-            ptsd_s = ptsd_t.copy()
-            ptsd_s[2] = spin
-            plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target)
-            if plan.ok:
-                return plan
-            first_failure = first_failure or plan
+        for spin_in_approach in (False, True):
+            for spin in spins:
+                ptsd_s = ptsd_t.copy()
+                ptsd_s[2] = spin
+                plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
+                                            spin_in_approach=spin_in_approach)
+                if plan.ok:
+                    return plan
+                first_failure = first_failure or plan
         return first_failure
 
-    def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target) -> Plan:
+    def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target, *,
+                        spin_in_approach: bool = False) -> Plan:
         c = self.config
         ptsd_w = ptsd_t.copy()
         ptsd_w[3] -= c.standoff_m
@@ -228,7 +234,8 @@ class ClipPlanner:
             if why:
                 return failed_plan(f"{name} beyond the ptsd limits: {why}", X_WT_target, vessel, index)
         ptsd_a = ptsd_w.copy()
-        ptsd_a[2] = ptsd0[2]
+        if not spin_in_approach:
+            ptsd_a[2] = ptsd0[2]
         phases = [("approach", ptsd0, ptsd_a), ("align", ptsd_a, ptsd_w), ("insert", ptsd_w, ptsd_t)]
         R_reached, p_reached = self.pose_of(ptsd_t)
         X_reached = RigidTransform(RotationMatrix(R_reached), p_reached)
