@@ -25,6 +25,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 COMMANDS = {
     "simulate": ("lapclip.diagrams.simulate", "simulate",
                  "run the whole clipping procedure in simulation (report.json, log.mcap, replay.html)"),
+    "run": ("lapclip.diagrams.run", "run",
+            "run the same diagram against the real arm (hardware station, wall clock, LCM)"),
     "scenario": ("lapclip.diagrams.cli", "scenario", "list scenarios or print one fully resolved"),
     "diagram": ("lapclip.diagrams.simulate", "diagram", "draw the diagram (or the station) as SVG"),
     "generate": ("lapclip.diagrams.generate", "generate", "generate synthetic or phantom point-cloud datasets"),

@@ -125,3 +125,40 @@ def test_the_same_builder_makes_the_hardware_procedure():
     with pytest.raises(ValueError, match="use_ground_truth needs the simulated station"):
         MakeClipPositioningDiagram(LoadScenario(scenario_name="Hardware", data=(
             "{hardware: {lcm_url: 'memq://'}, segmenter: {use_ground_truth: true}}")), hardware=True)
+
+
+def test_lapclip_run_refuses_without_robot_status_and_sim_scenarios(tmp_path, capsys):
+    from lapclip.diagrams.cli import main
+
+    rc = main(["run", "--set", "{hardware: {lcm_url: 'memq://'}}", "--wait-status-s", "0.2",
+               "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "no PANDA_STATUS within 0.2 s" in err and err.count("\n") == 1
+    assert main(["run", "--scenario", "OneClip", "--out", str(tmp_path / "s")]) == 1
+    assert "use `lapclip simulate`" in capsys.readouterr().err
+
+
+def test_lapclip_run_waits_for_status_then_runs_the_hardware_diagram(tmp_path):
+    """With a status already published (memq delivers on the next handling) the run starts, holds when
+    the status goes stale (no driver keeps publishing), and reports a timeout with a readable log."""
+    import json
+
+    from pydrake.lcm import DrakeLcm
+
+    from lapclip.diagrams.procedure import RunProcedure
+    from lapclip.diagrams.run import wait_for_status
+
+    scenario = LoadScenario(scenario_name="Hardware",
+                            data="{hardware: {lcm_url: 'memq://'}, simulation_duration: 0.3}")
+    import threading
+
+    lcm = DrakeLcm("memq://")
+    driver = FakeDriver(lcm, Q_HOME)
+    threading.Timer(0.2, driver.publish_status).start()      # the driver comes up a moment later
+    assert 0.1 < wait_for_status(lcm, "PANDA_STATUS", 2.0) < 2.0
+    report = RunProcedure(scenario, out_dir=tmp_path, hardware=True, lcm=lcm, realtime_rate=1.0, quiet=True)
+    assert report["status"] == "timeout" and report["sim_s"] == pytest.approx(0.3)
+    assert json.loads((tmp_path / "report.json").read_text())["status"] == "timeout"
+    from mcap.reader import make_reader
+    with open(tmp_path / "log.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None

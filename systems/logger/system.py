@@ -182,7 +182,8 @@ class McapLogger(LeafSystem):
             x = np.asarray(self._state_port.Eval(context), dtype=float)
             q, v = x[:7], x[7:]
             self._log.log_joint_states(t, q, v)
-            if self._plant is not None and self._frames:
+            # (On hardware the state is NaN until the first robot status arrives: no transforms then.)
+            if self._plant is not None and self._frames and np.all(np.isfinite(q)):
                 self._plant.SetPositions(self._plant_context, q)
                 self._log.log_transforms(t, [(WORLD_FRAME, f.name(), f.CalcPoseInWorld(self._plant_context))
                                              for f in self._frames])

@@ -1,0 +1,79 @@
+"""``lapclip run --scenario Hardware [--operator terminal|meshcat|scripted] [--out DIR]``: the real arm.
+
+The same diagram as ``simulate`` with the hardware station (drake-franka-driver's LCM contract,
+diagrams/hardware.py), run in wall-clock time (Drake's ``SimulatorConfig``, target_realtime_rate 1) on
+the scenario's LCM (Drake's ``DrakeLcmParams``: ``hardware.lcm_url``). Before anything else it waits
+for a fresh PANDA_STATUS (``--wait-status-s``, default 5 s; none: exit 1, nothing was sent). The first
+command equals the measured position (the hardware station's CommandGuard); every command is checked
+against the Panda's limits before it leaves. The run ends when the operator is done or aborts, on
+Ctrl-C or SIGTERM, or at ``simulation_duration``; the driver then holds the last command (position
+mode), so the arm holds. Writes report.json and log.mcap as ``simulate`` does; same exit codes.
+
+The operator defaults to the terminal: on the real arm every target and every plan is approved by a
+person. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from lapclip.diagrams.exitcodes import procedure_exit_code
+
+
+class NoRobotStatus(RuntimeError):
+    """No PANDA_STATUS arrived in time (the driver is not running, or another LCM URL/channel)."""
+
+
+def wait_for_status(lcm, channel: str, timeout_s: float) -> float:
+    """Blocks until one message arrives on ``channel`` of ``lcm``; returns the wait in seconds.
+
+    Raises:
+        NoRobotStatus: none within timeout_s.
+    """
+    got = []
+    # (pydrake's DrakeLcm cannot unsubscribe; the handler only records the first arrival.)
+    lcm.Subscribe(channel, lambda data: got.append(time.monotonic()) if not got else None)
+    t0 = time.monotonic()
+    while not got and time.monotonic() - t0 < timeout_s:
+        lcm.HandleSubscriptions(50)
+    if not got:
+        raise NoRobotStatus(f"no {channel} within {timeout_s:g} s on {lcm.get_lcm_url()}: is the robot-side "
+                            "driver running (lapclip driver franka / drake-franka-driver)?")
+    return got[0] - t0
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    from .simulate import add_common_scenario_arguments
+
+    add_common_scenario_arguments(parser, default="Hardware")
+    parser.add_argument("--operator", choices=("terminal", "meshcat", "scripted"), default="terminal",
+                        help="who approves every target and plan (default terminal; scripted: robot simulators only)")
+    parser.add_argument("--out", default="out/run", help="output directory (default out/run); must be empty "
+                        "unless --overwrite")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
+    parser.add_argument("--wait-status-s", type=float, default=5.0,
+                        help="how long to wait for the first PANDA_STATUS (default 5 s)")
+
+
+def run_run(args) -> int:
+    from pydrake.lcm import DrakeLcm, DrakeLcmParams
+    from pydrake.systems.analysis import SimulatorConfig
+
+    from .procedure import RunProcedure
+    from .simulate import prepare_out_dir, scenario_from_args
+
+    scenario = scenario_from_args(args)
+    if scenario.station != "hardware":
+        raise ValueError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
+                         "`lapclip simulate`, or a scenario with station: hardware")
+    scenario.operator.kind = args.operator
+    out = prepare_out_dir(args.out, overwrite=args.overwrite)
+    lcm = DrakeLcm(DrakeLcmParams(lcm_url=scenario.hardware.lcm_url))
+    waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s)
+    print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
+          flush=True)
+    config = SimulatorConfig(target_realtime_rate=1.0)
+    report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm,
+                          realtime_rate=config.target_realtime_rate)
+    return procedure_exit_code(report["status"], report["success_count"], report["clip_count"])
