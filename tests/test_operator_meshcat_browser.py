@@ -53,14 +53,21 @@ def _status(driver) -> str:
     return driver.execute_script(_LABELS + ".map(e => e.textContent).find(t => t.startsWith('Status:')) || ''")
 
 
-def _wait(predicate, what: str, timeout: float = 240.0):
+SEEN: list = []  # every distinct status line the person saw (printed when the test fails)
+
+
+def _wait(predicate, what: str, timeout: float = 240.0, driver=None):
     deadline = time.time() + timeout
     while time.time() < deadline:
         value = predicate()
+        if driver is not None:
+            st = _status(driver)
+            if not SEEN or SEEN[-1] != st:
+                SEEN.append(st)
         if value:
             return value
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what}; statuses seen: {SEEN}")
 
 
 def _click(driver, label: str) -> None:
@@ -86,15 +93,15 @@ def _operate(url: str, screenshot: Path, log: list) -> None:
     driver = _browser()
     try:
         driver.get(url)
-        _wait(lambda: "target of the duct clip 0" in _status(driver), "the target question")
+        _wait(lambda: "target of the duct clip 0" in _status(driver), "the target question", driver=driver)
         _set_slider(driver, ADJUST_SLIDER, 1.5)
         _click(driver, "Apply adjustment")
         log.append("adjust")
         time.sleep(1.0)
-        _wait(lambda: "target of the duct clip 0" in _status(driver), "the adjusted target")
+        _wait(lambda: "target of the duct clip 0" in _status(driver), "the adjusted target", driver=driver)
         _click(driver, "Approve target")
         log.append("approve target")
-        _wait(lambda: "previewed" in _status(driver), "the plan preview")
+        _wait(lambda: "previewed" in _status(driver), "the plan preview", driver=driver)
         time.sleep(1.5)                                        # the arm must keep holding while we look
         driver.execute_script("[...document.querySelectorAll('div')].filter(e => e.textContent === 'Open Controls')"
                               ".forEach(e => e.click())")
@@ -103,10 +110,10 @@ def _operate(url: str, screenshot: Path, log: list) -> None:
         log.append(f"before approve plan: {_status(driver)}")
         _click(driver, "Approve plan")
         log.append("approve plan")
-        _wait(lambda: "jaws are at" in _status(driver), "the close question")
+        _wait(lambda: "jaws are at" in _status(driver), "the close question", driver=driver)
         _click(driver, "Close clip")
         log.append("close")
-        _wait(lambda: "previewed" in _status(driver) and "retract" in _status(driver), "the retraction plan")
+        _wait(lambda: "previewed" in _status(driver) and "retract" in _status(driver), "the retraction plan", driver=driver)
         _click(driver, "Approve plan")
         log.append("approve retraction")
     except BaseException as e:
@@ -130,7 +137,7 @@ def test_operator_clicks_one_clip_through_the_meshcat_page(tmp_path):
     report = RunProcedure(scenario, out_dir=tmp_path / "run", meshcat=meshcat, quiet=True, realtime_rate=4.0)
     person.join(timeout=60)
     assert not any(entry.startswith("error") for entry in log), log
-    assert report["status"] == "completed", (report, log)
+    assert report["status"] == "completed", (report["status"], report["clips"][0]["note"], log, SEEN)
     clip = report["clips"][0]
     assert clip["status"] == "closed" and clip["lateral_error_mm"] is not None
     assert meshcat.HasPath("/drake/perception/cloud") and meshcat.HasPath("/drake/perception/targets")
