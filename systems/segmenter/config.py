@@ -99,6 +99,9 @@ class TrainConfig:
     # background into its 5 classes held to the initial model, whose duct/artery identity is aligned per
     # cloud to the labels), so region decoding keeps the vessel classes it reads; 0 = the paper's loss.
     keep_classes: float = 1.0
+    # Network outputs: 7 (the architecture's classes) or 3 (background, target duct, target artery:
+    # the "no additional classes" ablation, pre-trained on the 3-label view of synthetic data).
+    num_classes: int = 7
     # DataLoader worker processes (0 = load in the training process).
     workers: int = 0
     # torch intra-op threads per process (0 leaves torch's default).

@@ -256,7 +256,9 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
 
-    num_labels = NUM_CLASSES if cfg.stage == "pretrain" else 3
+    if cfg.num_classes not in (3, NUM_CLASSES):
+        raise TrainError(f"num_classes must be 3 or {NUM_CLASSES}, got {cfg.num_classes}")
+    num_labels = cfg.num_classes if cfg.stage == "pretrain" else 3
     aug = cfg.augment or (pretrain_augment() if cfg.stage == "pretrain" else finetune_augment())
     tr_idx, va_idx = split_indices(len(paths), cfg.hold_out, cfg.seed)
     train_ds = CloudDataset([paths[i] for i in tr_idx], num_labels, cfg.points, aug, cfg.seed)
@@ -267,11 +269,11 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     # Model.
     if init:
         try:
-            model, ck = load_checkpoint(init, arch=cfg.arch or None, num_classes=NUM_CLASSES)
+            model, ck = load_checkpoint(init, arch=cfg.arch or None, num_classes=cfg.num_classes)
         except CheckpointError as e:
             raise TrainError(str(e)) from None
     else:
-        model = make_network(cfg.arch, NUM_CLASSES)
+        model = make_network(cfg.arch, cfg.num_classes)
     model.to(dev)
     teacher = None
     if cfg.stage == "finetune" and cfg.keep_classes > 0 and init:
@@ -368,7 +370,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
                 f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items() if k != "epoch"))
             print(summary_line, file=sys.stderr, flush=True)
             tinfo = dict(info, epochs_done=epoch + 1, wall_s=row["wall_s"], last=row, config=dataclasses.asdict(cfg))
-            save_checkpoint(out / "model.pt", model, num_classes=NUM_CLASSES, config={"train": dataclasses.asdict(cfg)},
+            save_checkpoint(out / "model.pt", model, num_classes=cfg.num_classes, config={"train": dataclasses.asdict(cfg)},
                             class_weights=weights.cpu().tolist(),
                             merge_mode=cfg.merge_mode if cfg.stage == "finetune" else "probability",
                             train_info=tinfo)

@@ -1,0 +1,285 @@
+"""``lapclip ablate TABLE``: the seed paper's ablation tables, re-run on our data (issue 16).
+
+Every run is the 60-cloud fine-tuning workflow ("Adapt to your phantom"): fine-tune on ``--ft-data``
+(3-label clouds), evaluate on ``--test-data`` (the held-out phantom family), over ``--seeds N``
+fine-tuning seeds. A variant changes one thing (TABLES below). Variants that need their own
+pre-training (no additional classes, data size) get one pre-training each, on ``--synthetic`` (seed
+0, ``--pretrain-epochs``), recorded with its time in OUT/pretrain/<name>/.
+
+Runs are resumable and skip what is done (OUT/<table>/<variant>/seed<k>/metrics.json); ``--shard i/n``
+takes every n-th (variant, seed) run, so a cluster job array can spread them; ``--collect`` builds the
+table from what the shards wrote: OUT/<table>/table.json, table.md (mean and 95 % interval, Student t,
+per metric) and table.png.
+
+TABLE:
+- ``merging``: pretrained only (no fine-tuning), logit merging, probability merging, no additional
+  classes (3-class pre-training), no pre-training (fine-tuning from random weights).
+- ``augmentation``: all (the fine-tuning set plus RandomPatches), w/o shear/stretch, w/o VariableJitter,
+  w/o RandomPatches, none.
+- ``depth``: fine-tune the head and 1, 2, 3 up stages, or the whole network.
+- ``data-size``: pre-training on 10 / 50 / 100 % of the synthetic set.
+- ``regression``: not implemented yet (the target-point regression network); refused with one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
+
+METRICS = ("miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
+           "target_miou_any_identity", "success_rate_any_identity")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of a table: what differs from the default fine-tuning."""
+
+    name: str
+    finetune: bool = True                 # False: evaluate the initial weights as they are
+    merge: str = "logit"
+    up_stages: int = 3
+    augment: dict = field(default_factory=dict)   # AugmentConfig field overrides on finetune_augment()
+    pretrain: str = "shared"              # "shared" (--init) | "none" (random) | "3class" | "data:<fraction>"
+
+    @property
+    def slug(self) -> str:
+        return "".join(c if c.isalnum() else "-" for c in self.name.lower()).strip("-")
+
+
+_RP = {"max_patches": 30, "max_patch_points": 200}
+TABLES = {
+    "merging": [Variant("pretrained only", finetune=False), Variant("logit merging"),
+                Variant("probability merging", merge="probability"),
+                Variant("no additional classes", pretrain="3class"), Variant("no pre-training", pretrain="none")],
+    "augmentation": [Variant("all", augment=_RP), Variant("w/o shear-stretch", augment=dict(_RP, shear=0.0, stretch=0.0)),
+                     Variant("w/o VariableJitter", augment=dict(_RP, variable_jitter=False)),
+                     Variant("w/o RandomPatches", augment={"max_patches": 0, "max_patch_points": 0}),
+                     Variant("none", augment={"max_patches": 0, "max_patch_points": 0, "rotate_deg": 0.0,
+                                              "shear": 0.0, "stretch": 0.0, "jitter_m": 0.0})],
+    "depth": [Variant("1 up stage", up_stages=1), Variant("2 up stages", up_stages=2),
+              Variant("3 up stages", up_stages=3), Variant("whole network", up_stages=-1)],
+    "data-size": [Variant("10 %", pretrain="data:0.1"), Variant("50 %", pretrain="data:0.5"),
+                  Variant("100 %", pretrain="data:1.0")],
+}
+
+
+class AblateError(ValueError):
+    """A user mistake (one line)."""
+
+
+@dataclass
+class AblateSettings:
+    table: str
+    out: Path
+    ft_data: Path
+    test_data: Path
+    init: Path
+    synthetic: Path | None = None
+    seeds: int = 5
+    epochs: int = 30
+    pretrain_epochs: int = 4
+    points: int = 7000
+    threads: int = 2
+    max_steps: int = 0
+    device: str = "auto"
+
+
+def runs_of(table: str, seeds: int) -> list[tuple[Variant, int]]:
+    """All (variant, seed) runs of a table, in a fixed order (shards take every n-th)."""
+    if table == "regression":
+        raise AblateError("table 'regression' is not implemented yet (needs the target-point regression network)")
+    if table not in TABLES:
+        raise AblateError(f"unknown table {table!r} (choose from {', '.join(list(TABLES) + ['regression'])})")
+    return [(v, s) for v in TABLES[table] for s in range(seeds)]
+
+
+def _train_config(st: AblateSettings, variant: Variant, seed: int, num_classes: int):
+    from lapclip.systems.segmenter.config import TrainConfig, finetune_augment
+
+    aug = dataclasses.replace(finetune_augment(), **variant.augment)
+    return TrainConfig(stage="finetune", epochs=st.epochs, points=st.points, seed=seed, merge_mode=variant.merge,
+                       finetune_up_stages=-1 if variant.pretrain == "none" else variant.up_stages,
+                       threads=st.threads, max_steps_per_epoch=st.max_steps, augment=aug,
+                       num_classes=num_classes, keep_classes=1.0 if num_classes == 7 else 0.0)
+
+
+def pretrained(st: AblateSettings, variant: Variant) -> tuple[Path | None, int]:
+    """(initial weights, their class count) of a variant; its own pre-training is run once and reused."""
+    from lapclip.systems.segmenter.checkpoint import read_checkpoint
+
+    if variant.pretrain == "shared":
+        return st.init, int(read_checkpoint(st.init)["num_classes"])
+    if variant.pretrain == "none":
+        return None, 7
+    if st.synthetic is None:
+        raise AblateError(f"variant '{variant.name}' needs its own pre-training: give --synthetic DIR")
+    from lapclip.systems.pointcloud.samples import sample_paths
+    from lapclip.systems.segmenter.config import TrainConfig
+    from lapclip.systems.segmenter.train import train
+
+    name = variant.pretrain.replace(":", "-")
+    out = st.out / "pretrain" / name
+    classes = 3 if variant.pretrain == "3class" else 7
+    if not (out / "done.json").exists():
+        data = st.synthetic
+        if variant.pretrain.startswith("data:"):
+            frac = float(variant.pretrain.split(":")[1])
+            paths = sample_paths(st.synthetic)
+            subset = out / "data"
+            subset.mkdir(parents=True, exist_ok=True)
+            for p in paths[: max(2, int(round(frac * len(paths))))]:   # the first fraction (seeded set)
+                link = subset / p.name
+                if not link.exists():
+                    link.symlink_to(p.resolve())
+            data = subset
+        t0 = time.perf_counter()
+        cfg = TrainConfig(stage="pretrain", epochs=st.pretrain_epochs, points=st.points, seed=0, threads=st.threads,
+                          max_steps_per_epoch=st.max_steps, num_classes=classes, class_weight_power=0.5)
+        train(cfg, data, out, init=None, resume=True, progress=False, device=st.device)
+        (out / "done.json").write_text(json.dumps({"variant": variant.name, "seed": 0, "epochs": st.pretrain_epochs,
+                                                   "wall_s": time.perf_counter() - t0, "data": str(data)}))
+    return out / "model.pt", classes
+
+
+def run_one(st: AblateSettings, variant: Variant, seed: int) -> dict:
+    """One fine-tuning run and its evaluation (skipped when its metrics.json exists)."""
+    from lapclip.systems.segmenter.config import SegmenterConfig
+    from lapclip.systems.segmenter.evaluate import evaluate_dataset
+    from lapclip.systems.segmenter.segmenter import Segmenter
+    from lapclip.systems.segmenter.train import train
+
+    run = st.out / st.table / variant.slug / f"seed{seed}"
+    done = run / "metrics.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    run.mkdir(parents=True, exist_ok=True)
+    init, classes = pretrained(st, variant)
+    t0 = time.perf_counter()
+    cfg = _train_config(st, variant, seed, classes)
+    weights = init
+    log_last = None
+    if variant.finetune:
+        summary = train(cfg, st.ft_data, run, init=init, resume=True, progress=False, device=st.device)
+        weights, log_last = run / "model.pt", summary["log"]
+    res = evaluate_dataset(st.test_data, segmenter=Segmenter(SegmenterConfig(threads=st.threads), weights=weights))
+    out = {"table": st.table, "variant": variant.name, "seed": seed, "config": dataclasses.asdict(cfg),
+           "finetuned": variant.finetune, "init": None if init is None else str(init), "last_epoch": log_last,
+           "wall_s": time.perf_counter() - t0, **{k: res.get(k) for k in METRICS}}
+    tmp = done.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(done)
+    return out
+
+
+def interval(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95 % Student-t interval); half-width NaN with fewer than 2 values."""
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    if not vals:
+        return float("nan"), float("nan")
+    m = sum(vals) / len(vals)
+    if len(vals) < 2:
+        return m, float("nan")
+    from scipy import stats
+
+    sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1))
+    return m, float(stats.t.ppf(0.975, len(vals) - 1) * sd / math.sqrt(len(vals)))
+
+
+def collect(out: Path, table: str) -> dict:
+    """table.json / table.md / table.png from the runs on disk."""
+    rows = []
+    for variant in TABLES[table]:
+        runs = [json.loads(p.read_text()) for p in sorted((out / table / variant.slug).glob("seed*/metrics.json"))]
+        row = {"variant": variant.name, "seeds": len(runs)}
+        for k in METRICS:
+            row[k] = dict(zip(("mean", "ci95"), interval([r.get(k) for r in runs])))
+        rows.append(row)
+    result = {"table": table, "rows": rows}
+    d = out / table
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "table.json").write_text(json.dumps(result, indent=1))
+    lines = ["| variant | seeds | " + " | ".join(METRICS) + " |", "|---|---|" + "---|" * len(METRICS)]
+    for r in rows:
+        cells = [f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" if math.isfinite(r[k]["mean"]) else "-" for k in METRICS]
+        lines.append(f"| {r['variant']} | {r['seeds']} | " + " | ".join(cells) + " |")
+    (d / "table.md").write_text("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 2, 3.2))
+        x = range(len(rows))
+        ax.bar(x, [r["success_rate"]["mean"] for r in rows],
+               yerr=[0 if not math.isfinite(r["success_rate"]["ci95"]) else r["success_rate"]["ci95"] for r in rows],
+               capsize=4)
+        ax.set_xticks(list(x), [r["variant"] for r in rows], rotation=20, ha="right", fontsize=8)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1)
+        ax.set_title(f"ablation: {table}")
+        fig.tight_layout()
+        fig.savefig(d / "table.png", dpi=90)
+        plt.close(fig)
+    except ImportError:  # pragma: no cover
+        pass
+    return result
+
+
+def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("table", help="merging | augmentation | depth | data-size | regression")
+    parser.add_argument("--seeds", type=int, default=5, help="fine-tuning seeds per variant (the paper: 20)")
+    parser.add_argument("--out", type=Path, default=Path("runs/ablate"), help="output folder (resumable)")
+    parser.add_argument("--ft-data", type=Path, required=True, help="the 60 three-label fine-tuning clouds")
+    parser.add_argument("--test-data", type=Path, required=True, help="held-out clouds of the test family")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="the shared pre-trained weights (default models/weights/ptnet_synthetic.pt)")
+    parser.add_argument("--synthetic", type=Path, default=None, help="synthetic set for the variants' own pre-training")
+    parser.add_argument("--epochs", type=int, default=30, help="fine-tuning epochs (default 30)")
+    parser.add_argument("--pretrain-epochs", type=int, default=4, help="epochs of a variant's own pre-training")
+    parser.add_argument("--points", type=int, default=7000)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-steps", type=int, default=0, help="steps per epoch (smoke runs)")
+    parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (variant, seed) from i")
+    parser.add_argument("--collect", action="store_true", help="only build the table from the runs on disk")
+
+
+def run_ablate(args: argparse.Namespace) -> int:
+    from .generate import parse_shard
+
+    try:
+        runs = runs_of(args.table, args.seeds)
+        if args.collect:
+            result = collect(args.out, args.table)
+            print((args.out / args.table / "table.md").read_text(), end="")
+            return 0 if result["rows"] else EXIT_USER_ERROR
+        i, n = parse_shard(args.shard)
+        init = args.init
+        if init is None:
+            from lapclip.systems.segmenter.segmenter import resolve_weights
+            init = resolve_weights("ptnet_synthetic.pt")
+        for d, what in ((args.ft_data, "--ft-data"), (args.test_data, "--test-data")):
+            if not Path(d).is_dir():
+                raise AblateError(f"{what} {d}: no such folder")
+        st = AblateSettings(args.table, args.out, args.ft_data, args.test_data, Path(init), args.synthetic, args.seeds,
+                            args.epochs, args.pretrain_epochs, args.points, args.threads, args.max_steps, args.device)
+        mine = runs[i::n]
+        for k, (variant, seed) in enumerate(mine):
+            print(f"[{k + 1}/{len(mine)}] {args.table}: {variant.name}, seed {seed}", file=sys.stderr, flush=True)
+            r = run_one(st, variant, seed)
+            print(f"    success {r['success_rate']}, target mIoU {r['target_miou']}", file=sys.stderr, flush=True)
+        if n == 1:
+            collect(args.out, args.table)
+            print((args.out / args.table / "table.md").read_text(), end="")
+    except (AblateError, ValueError, FileNotFoundError) as e:
+        print(f"lapclip ablate: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    return 0
