@@ -120,6 +120,7 @@ class OperatorGate(LeafSystem):
         self._adjust_fn = adjust_fn
         self._scene_query = scene_query
         self._timeout = execution_timeout_s
+        self._period = period_s
         self._clips = list(clips)
         self._loc_port = self.DeclareAbstractInputPort("localization", AbstractValue.Make(Localization()))
         self._ctrl_port = self.DeclareAbstractInputPort("controller_status", AbstractValue.Make({}))
@@ -155,7 +156,9 @@ class OperatorGate(LeafSystem):
 
     def _check_done(self, context):
         s = self._gs(context)
-        if s.mode == DONE:
+        # Two periods after finishing, so that systems reading the final events (the clip evaluator,
+        # the logger) have run their own updates on them.
+        if s.mode == DONE and context.get_time() - s.mode_since >= 2 * self._period - 1e-9:
             return EventStatus.ReachedTermination(self, s.reason or "done")
         return EventStatus.DidNothing()
 

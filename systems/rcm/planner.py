@@ -220,7 +220,13 @@ class ClipPlanner:
                 plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
                                             spin_in_approach=spin_in_approach)
                 if plan.ok:
-                    return plan
+                    # The tool must also be able to back out from where this plan ends: a clip plan
+                    # whose retraction is infeasible would leave the jaws at the vessel.
+                    back = self.plan_retract(plan.q[-1], scene_query, vessel=vessel, index=index)
+                    if back.ok:
+                        return plan
+                    plan = failed_plan(f"no retraction from this clip pose: {back.reason}", X_WT_target, vessel,
+                                       index, plan.plan_id)
                 first_failure = first_failure or plan
         return first_failure
 
