@@ -106,26 +106,28 @@ def sample_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
 
 
-def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
-    """X_WC on the sphere about ``p_Wcentre``: incline U[30, 70] deg above the table, distance
-    U[0.30, 0.40] m, azimuth U[-180, 180] deg, looking at the centre jittered by U[-5, 5] mm per axis."""
-    inc = np.radians(rng.uniform(30.0, 70.0))
-    dist = rng.uniform(0.30, 0.40)
+def _orbit_pose(rng: np.random.Generator, p_Wcentre: np.ndarray, incline_deg, distance_m,
+                jitter_m: float) -> RigidTransform:
+    """X_WC on the sphere about ``p_Wcentre``: incline above the table, distance and azimuth
+    U[-180, 180] deg drawn in that order, looking at the centre jittered by U[-jitter, jitter] per axis."""
+    inc = np.radians(rng.uniform(*incline_deg))
+    dist = rng.uniform(*distance_m)
     az = np.radians(rng.uniform(-180.0, 180.0))
-    look = np.asarray(p_Wcentre, float) + rng.uniform(-0.005, 0.005, 3)
+    look = np.asarray(p_Wcentre, float) + rng.uniform(-jitter_m, jitter_m, 3)
     p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
     return look_at_pose(p, look)
+
+
+def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
+    """The paper's synthetic view: incline U[30, 70] deg, distance U[0.30, 0.40] m, any azimuth,
+    look-at jitter U[-5, 5] mm per axis."""
+    return _orbit_pose(rng, p_Wcentre, (30.0, 70.0), (0.30, 0.40), 0.005)
 
 
 def bench_like_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
     """A view like the bench camera's from any side: incline U[25, 55] deg, distance U[0.9, 1.6] m,
     azimuth U[-180, 180] deg, look-at jitter U[-10, 10] mm per axis."""
-    inc = np.radians(rng.uniform(25.0, 55.0))
-    dist = rng.uniform(0.9, 1.6)
-    az = np.radians(rng.uniform(-180.0, 180.0))
-    look = np.asarray(p_Wcentre, float) + rng.uniform(-0.01, 0.01, 3)
-    p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
-    return look_at_pose(p, look)
+    return _orbit_pose(rng, p_Wcentre, (25.0, 55.0), (0.9, 1.6), 0.01)
 
 
 def synthetic_scene_pose(rng: np.random.Generator) -> RigidTransform:
@@ -145,6 +147,16 @@ def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_j
     dR = RotationMatrix(RollPitchYaw(np.radians(rng.uniform(-angle_jitter_deg, angle_jitter_deg, 3))))
     return RigidTransform(X.rotation() @ dR, X.translation() + rng.uniform(-position_jitter,
                                                                            position_jitter, 3))
+
+
+def check_family_recipe(kind: str, family: str, recipe: str) -> None:
+    """ValueError (one line) for an unknown family/recipe or a family given for synthetic data."""
+    if family not in FAMILIES:
+        raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    if recipe not in RECIPES:
+        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+    if family != "procedural" and kind != "phantom":
+        raise ValueError("--family is for --kind phantom only (synthetic scenes have their own recipe)")
 
 
 def _add_table(scene_graph):
@@ -172,12 +184,7 @@ class SampleGenerator:
     def __init__(self, kind: str, phantom_dir: Path | None = None, scene: str = "procedural",
                  preprocess_config: PreprocessConfig | None = None, family: str = "procedural",
                  recipe: str = "wide"):
-        if family not in FAMILIES:
-            raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
-        if recipe not in RECIPES:
-            raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
-        if family != "procedural" and kind != "phantom":
-            raise ValueError("--family is for --kind phantom only (synthetic scenes have their own recipe)")
+        check_family_recipe(kind, family, recipe)
         if kind not in ("synthetic", "phantom"):
             raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
         if scene not in SCENES:
@@ -386,12 +393,7 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
     Raises:
         SampleError: ``out`` holds another dataset (never mixed) or is not writable.
     """
-    if family not in FAMILIES:
-        raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
-    if recipe not in RECIPES:
-        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
-    if family != "procedural" and kind != "phantom":
-        raise ValueError("--family is for --kind phantom only")
+    check_family_recipe(kind, family, recipe)
     if count < 0:
         raise ValueError(f"--count must be >= 0, got {count}")
     if workers < 1:

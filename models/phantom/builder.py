@@ -35,11 +35,11 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from lapclip.models.phantom.config import PhantomBuilderConfig
-from lapclip.models.phantom.mesh import (DECIMALS, DisplacementField, TriMesh, box, check_mesh, icosphere,
+from lapclip.models.phantom.mesh import (DECIMALS, DisplacementField, TriMesh, box, check_meshes, icosphere,
                                          merge, points_inside, ray_hits, torus, tube)
 from lapclip.models.phantom.phantom import (Phantom, PhantomError, PlacedClip, TARGET_HALF_LENGTH, Vessel,
-                                            centreline_arclength, load_phantom, point_at_arclength,
-                                            write_phantom)
+                                            centreline_arclength, load_phantom, min_curvature_radius,
+                                            point_at_arclength, resample_polyline, write_phantom)
 
 log = logging.getLogger(__name__)
 
@@ -132,21 +132,7 @@ def _bspline_centreline(ctrl: np.ndarray) -> np.ndarray:
     k = len(ctrl)
     knots = np.concatenate([np.zeros(3), np.linspace(0.0, 1.0, k - 2), np.ones(3)])
     spline = BSpline(knots, ctrl, 3)
-    dense = spline(np.linspace(0.0, 1.0, 400))
-    s = centreline_arclength(dense)
-    n = max(int(np.ceil(s[-1] / CENTRELINE_SPACING)) + 1, 20)
-    return point_at_arclength(dense, np.linspace(0.0, s[-1], n))
-
-
-def _min_curvature_radius(c: np.ndarray) -> float:
-    d = np.diff(c, axis=0)
-    ds = np.linalg.norm(d, axis=1)
-    t = d / ds[:, None]
-    cosang = np.clip(np.einsum("ij,ij->i", t[:-1], t[1:]), -1.0, 1.0)
-    ang = np.arccos(cosang)
-    with np.errstate(divide="ignore"):
-        radius = 0.5 * (ds[:-1] + ds[1:]) / ang
-    return float(np.min(radius)) if len(radius) else np.inf
+    return resample_polyline(spline(np.linspace(0.0, 1.0, 400)), CENTRELINE_SPACING)
 
 
 def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_clips: int | None) -> Phantom:
@@ -219,8 +205,8 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
         length = centreline_arclength(c)[-1]
         if not cfg.vessel_length_limits[0] <= length <= cfg.vessel_length_limits[1]:
             raise _Reject(f"{name} length {length * 1e3:.1f} mm")
-        if _min_curvature_radius(c) < max(3.0 * r, 0.006):
-            raise _Reject(f"{name} kinks (curvature radius {_min_curvature_radius(c) * 1e3:.1f} mm)")
+        if min_curvature_radius(c) < max(3.0 * r, 0.006):
+            raise _Reject(f"{name} kinks (curvature radius {min_curvature_radius(c) * 1e3:.1f} mm)")
         if np.min(c[:, 2]) - r < 0.004:
             raise _Reject(f"{name} touches the table")
         centrelines[name] = c
@@ -301,13 +287,7 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
               "cystic_artery": [tube(vessels["cystic_artery"].centreline, vessels["cystic_artery"].radius,
                                      TUBE_SEGMENTS, "artery")],
               "other": other}
-    meshes = {k: [m.rounded() for m in ms] for k, ms in meshes.items()}
-    for key, ms in meshes.items():
-        for m in ms:
-            try:
-                check_mesh(m, f"{key}/{m.name}", closed=True)
-            except ValueError as e:
-                raise _Reject(str(e)) from None
+    meshes = check_meshes(meshes, _Reject)
     return Phantom(meshes=meshes, vessels=vessels, target_centres=targets, seed=seed, kind=kind,
                    generator_version=GENERATOR_VERSION, clips=clips, bench=bench, info=info)
 

@@ -312,6 +312,19 @@ def check_mesh(mesh: TriMesh, label: str, *, closed: bool = False, min_area: flo
             raise MeshError(f"{label}: normals point inwards (negative enclosed volume)")
 
 
+def check_meshes(meshes: dict, reject) -> dict:
+    """Rounds every mesh of ``{key: [TriMesh]}`` and checks it is closed; raises ``reject(message)``
+    (the caller's retry exception) for the first bad one. Returns the rounded dict."""
+    meshes = {k: [m.rounded() for m in ms] for k, ms in meshes.items()}
+    for key, ms in meshes.items():
+        for m in ms:
+            try:
+                check_mesh(m, f"{key}/{m.name}", closed=True)
+            except ValueError as e:
+                raise reject(str(e)) from None
+    return meshes
+
+
 def _plane_basis(d: np.ndarray) -> np.ndarray:
     d = np.asarray(d, float) / np.linalg.norm(d)
     if d[0] == 0.0 and d[1] == 0.0:

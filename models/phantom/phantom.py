@@ -173,6 +173,24 @@ def point_at_arclength(vessel: "Vessel | np.ndarray", s: float | np.ndarray) -> 
     return out[0] if np.ndim(s) == 0 else out
 
 
+def resample_polyline(dense: np.ndarray, spacing: float, min_points: int = 20) -> np.ndarray:
+    """A densely sampled curve (K, 3) resampled at equal arc-length steps of about ``spacing`` m."""
+    s = centreline_arclength(dense)
+    n = max(int(np.ceil(s[-1] / spacing)) + 1, min_points)
+    return point_at_arclength(dense, np.linspace(0.0, s[-1], n))
+
+
+def min_curvature_radius(c: np.ndarray) -> float:
+    """Smallest discrete curvature radius of a polyline (M, 3), m (inf for a straight one)."""
+    d = np.diff(c, axis=0)
+    ds = np.linalg.norm(d, axis=1)
+    t = d / ds[:, None]
+    ang = np.arccos(np.clip(np.einsum("ij,ij->i", t[:-1], t[1:]), -1.0, 1.0))
+    with np.errstate(divide="ignore"):
+        radius = 0.5 * (ds[:-1] + ds[1:]) / ang
+    return float(np.min(radius)) if len(radius) else np.inf
+
+
 def arclength_middle(vessel: "Vessel | np.ndarray") -> np.ndarray:
     """(3,) the point halfway along the centreline by arc length."""
     s = centreline_arclength(vessel)

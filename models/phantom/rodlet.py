@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_mesh, icosphere, points_inside, ray_hits, tube
+from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_meshes, icosphere, points_inside, ray_hits, tube
 from lapclip.models.phantom.phantom import (Phantom, PhantomError, Vessel, centreline_arclength,
-                                            point_at_arclength)
+                                            min_curvature_radius, point_at_arclength, resample_polyline)
 
 GENERATOR_VERSION = "lapclip-rodlet-family/1"
 VESSEL_RADIUS = 0.0025
@@ -65,19 +65,7 @@ def _catmull_rom(points: np.ndarray, n_per: int = 60, alpha: float = 0.5) -> np.
         b2 = (t3 - t) / (t3 - t1) * a2 + (t - t1) / (t3 - t1) * a3
         out.append((t2 - t) / (t2 - t1) * b1 + (t - t1) / (t2 - t1) * b2)
     out.append(p[-1][None])
-    dense = np.vstack(out)
-    s = centreline_arclength(dense)
-    n = max(int(np.ceil(s[-1] / SPACING)) + 1, 20)
-    return point_at_arclength(dense, np.linspace(0.0, s[-1], n))
-
-
-def _bend_radius(c: np.ndarray) -> float:
-    d = np.diff(c, axis=0)
-    ds = np.linalg.norm(d, axis=1)
-    t = d / ds[:, None]
-    ang = np.arccos(np.clip(np.einsum("ij,ij->i", t[:-1], t[1:]), -1.0, 1.0))
-    with np.errstate(divide="ignore"):
-        return float(np.min(0.5 * (ds[:-1] + ds[1:]) / ang)) if len(ang) else np.inf
+    return resample_polyline(np.vstack(out), SPACING)
 
 
 class _Lens:
@@ -241,7 +229,7 @@ def _attempt(seed: int, attempt: int) -> Phantom:
         L = centreline_arclength(line)[-1]
         if not 0.080 <= L <= 0.135:
             raise _Retry(f"{name} length {L * 1e3:.0f} mm")
-        if _bend_radius(line) < 3 * r:
+        if min_curvature_radius(line) < 3 * r:
             raise _Retry(f"{name} kinks")
         if line[:, 2].min() - r < 0.004:
             raise _Retry(f"{name} touches the table")
@@ -299,13 +287,7 @@ def _attempt(seed: int, attempt: int) -> Phantom:
     meshes = {"liver": [liver], "gallbladder": [gb], "fat": fat,
               "cystic_duct": [tube(cd, r, 16, "duct")], "cystic_artery": [tube(ca, r, 16, "artery")],
               "other": [cbd] + rods}
-    meshes = {k: [m.rounded() for m in ms] for k, ms in meshes.items()}
-    for key, ms in meshes.items():
-        for m in ms:
-            try:
-                check_mesh(m, f"{key}/{m.name}", closed=True)
-            except ValueError as e:
-                raise _Retry(str(e)) from None
+    meshes = check_meshes(meshes, _Retry)
     targets = {}
     for name, v in vessels.items():
         s = centreline_arclength(v.centreline)
