@@ -108,7 +108,7 @@ def _train_config(st: AblateSettings, variant: Variant, seed: int, num_classes: 
     return TrainConfig(stage="finetune", epochs=st.epochs, points=st.points, seed=seed, merge_mode=variant.merge,
                        finetune_up_stages=-1 if variant.pretrain == "none" else variant.up_stages,
                        threads=st.threads, max_steps_per_epoch=st.max_steps, augment=aug,
-                       num_classes=num_classes, keep_classes=1.0 if num_classes == 7 else 0.0)
+                       num_classes=num_classes)
 
 
 def pretrained(st: AblateSettings, variant: Variant) -> tuple[Path | None, int]:

@@ -97,8 +97,10 @@ class TrainConfig:
     finetune_up_stages: int = 3
     # Fine-tuning: weight of the keep-classes term (losses.keep_classes_loss: the split of the merged
     # background into its 5 classes held to the initial model, whose duct/artery identity is aligned per
-    # cloud to the labels), so region decoding keeps the vessel classes it reads; 0 = the paper's loss.
-    keep_classes: float = 1.0
+    # cloud to the labels); 0 = the paper's loss alone. Chosen on the rodlet validation set (36 clouds,
+    # seed 51; ptnet_synthetic init, 30 epochs, 3 up stages): 0 -> target mIoU 0.712 / success 70.8 %,
+    # 1 -> 0.693 / 68.1 %; with decoder_probabilities region decoding no longer collapses without it.
+    keep_classes: float = 0.0
     # Network outputs: 7 (the architecture's classes) or 3 (background, target duct, target artery:
     # the "no additional classes" ablation, pre-trained on the 3-label view of synthetic data).
     num_classes: int = 7
