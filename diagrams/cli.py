@@ -33,7 +33,7 @@ COMMANDS = {
     "import-real": ("lapclip.diagrams.import_real", "import_real",
                     "import real recordings (PLY/PCD + per-target segments) as samples"),
     "train": ("lapclip.diagrams.train", "train", "pre-train or fine-tune the segmentation network"),
-    "ablate": ("lapclip.diagrams.ablate", "ablate", "re-run the seed paper's ablation tables (mean, 95 % interval)"),
+    "ablate": ("lapclip.diagrams.ablate", "ablate", "re-run the seed paper's ablation tables (mean and 95 %% interval)"),
     "evaluate": ("lapclip.diagrams.evaluate", "evaluate", "perception metrics on a dataset (JSON)"),
     "bench": ("lapclip.diagrams.bench", "bench", "measure the speed figures (JSON)"),
     "replay": ("lapclip.diagrams.replay", "replay", "re-run perception on a recorded log and compare"),

@@ -39,7 +39,7 @@ def _browser():
     options = Options()
     for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-              "--no-first-run", f"--user-data-dir={tempfile.mkdtemp()}", "--window-size=1400,900"):
+              "--no-first-run", f"--user-data-dir={tempfile.mkdtemp()}", "--window-size=1000,650"):
         options.add_argument(a)
     options.binary_location = CHROMIUM
     return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
@@ -54,11 +54,12 @@ def _status(driver) -> str:
 
 
 SEEN: list = []  # every distinct status line the person saw (printed when the test fails)
+STOP = threading.Event()  # set when the run has ended: the person stops waiting and closes the browser
 
 
 def _wait(predicate, what: str, timeout: float = 240.0, driver=None):
     deadline = time.time() + timeout
-    while time.time() < deadline:
+    while time.time() < deadline and not STOP.is_set():
         value = predicate()
         if driver is not None:
             st = _status(driver)
@@ -129,12 +130,14 @@ def test_operator_clicks_one_clip_through_the_meshcat_page(tmp_path):
     from lapclip.diagrams.scenario import LoadScenario
 
     meshcat = StartMeshcat()
+    STOP.clear()
     scenario = LoadScenario(scenario_name="OneClip", data="{operator: {kind: meshcat}, simulation_duration: 400}")
     screenshot, log = tmp_path / "operator_ui.png", []
     person = threading.Thread(target=_operate, args=(meshcat.web_url(), screenshot, log), daemon=True)
     person.start()
     # Faster than wall clock (the test's "person" answers in well under a second); a person gets rate 1.
     report = RunProcedure(scenario, out_dir=tmp_path / "run", meshcat=meshcat, quiet=True, realtime_rate=4.0)
+    STOP.set()                      # the run is over: the person's browser closes either way
     person.join(timeout=60)
     assert not any(entry.startswith("error") for entry in log), log
     assert report["status"] == "completed", (report["status"], report["clips"][0]["note"], log, SEEN)

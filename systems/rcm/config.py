@@ -81,8 +81,11 @@ class PlannerConfig:
     joint_limit_margin_rad: float = 0.01
     # Every n-th plan sample is checked with the (possibly slow) scene_query callback.
     clearance_every: int = 5
-    # Retraction: depth (m) of the tip beyond the trocar at the end of a retraction.
-    retract_depth_m: float = 0.05
+    # Retraction: depth (m) of the tip beyond the trocar at the end of a retraction. 12 cm (6-8 cm back
+    # from the targets): clear of the tissue, and a path the wrist can follow without leaving its
+    # configuration branch; at 5 cm the retraction of most bench clips jumps by 80+ deg in joint space,
+    # and the planner (which checks the retraction of every clip plan) then refuses the clip.
+    retract_depth_m: float = 0.12
     # Rejection: the start pose must already pass the shaft through the trocar within this (m).
     max_start_rcm_error_m: float = 1e-3
     # Largest misalignment (rad) between the target's z axis and the shaft through the trocar.
