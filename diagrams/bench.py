@@ -79,10 +79,10 @@ def run_bench(args) -> int:
     import torch
 
     from .scenario import LoadScenario
-    from .simulate import prepare_out_dir
+    from .simulate import writable_dir
 
     out = Path(args.json)
-    prepare_out_dir(out.parent if str(out.parent) else ".")
+    writable_dir(out.parent if str(out.parent) else ".")
     torch.set_num_threads(args.threads)
     scenario = LoadScenario(scenario_name=args.scenario)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}

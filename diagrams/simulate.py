@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 
@@ -36,6 +37,20 @@ RUN_OUTPUTS = ("report.json", "log.mcap", "replay.html", "summary.json")
 
 class OutDirError(ValueError):
     """--out holds an earlier run and --overwrite was not given."""
+
+
+def writable_dir(out: str | Path) -> Path:
+    """Creates a folder for a single output file (bench JSON, diagram SVG) and checks it is writable;
+    what else is in it is left alone."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".lapclip-write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise PermissionError(f"cannot write to {path}: {e.strerror or e}") from None
+    return path
 
 
 def prepare_out_dir(out: str | Path, overwrite: bool = False) -> Path:
@@ -136,7 +151,7 @@ def run_diagram(args) -> int:
         diagram = MakeClipPositioningDiagram(scenario).diagram
     dot = diagram.GetGraphvizString(max_depth=args.depth)
     out = Path(args.svg)
-    prepare_out_dir(out.parent if str(out.parent) else ".")
+    writable_dir(out.parent if str(out.parent) else ".")
     svg = subprocess.run(["dot", "-Tsvg"], input=dot.encode(), capture_output=True, check=True).stdout
     out.write_bytes(svg)
     print(f"wrote {out} ({len(svg) // 1024} KB)")

@@ -114,9 +114,10 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
 
 
 def test_out_refuses_an_earlier_run_unless_overwrite(tmp_path):
-    from lapclip.diagrams.simulate import OutDirError, prepare_out_dir
+    from lapclip.diagrams.simulate import OutDirError, prepare_out_dir, writable_dir
 
     (tmp_path / "report.json").write_text("{}")
+    writable_dir(tmp_path)                                   # a single-file output (bench JSON) may share it
     (tmp_path / "phantom_3").mkdir()
     with pytest.raises(OutDirError, match="--overwrite"):
         prepare_out_dir(tmp_path)
