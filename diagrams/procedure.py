@@ -3,18 +3,21 @@
 ``MakeClipPositioningDiagram(scenario, *, meshcat=None, hardware=False)`` wires
 
     station ─ camera.point_cloud, camera.X_WC ─▶ PointCloudSource ─▶ Segmenter ─▶ SplineLocalizer
-    station ─ panda.state_estimated ─▶ OperatorGate ◀─ localization        (operator: scripted | terminal)
-                                           │ approved plan (or None = hold)
+    station ─ panda.state_estimated ─▶ OperatorGate ◀─ localization  (operator: scripted | terminal | meshcat)
+                                           │ approved plan (or None = hold); termination event when done
                                       RcmController ─ panda.position ─▶ station
-    McapLogger taps every stage's output.
+    sim only: ClipEvaluator (gate events + arm state) ─ placed_clips ─▶ station clips.placed
+    with Meshcat: MeshcatPerception (cloud, splines, targets, plans)
+    McapLogger taps every stage's output (placed clips included).
 
-``RunProcedure(scenario, out_dir=...)`` simulates it until the gate is done: clip by clip the gate asks
-for a capture (so placed clips and the moved tool appear in later clouds, as in the paper, which took
-clouds before each clip), the operator approves a target and then a verified plan, the controller
-executes it, the operator closes the clip, and the simulation evaluates the clip against the phantom's
-true centreline (architecture.md "Metrics": lateral error along T's x axis < 0.75 mm and the vessel
-within 20 deg of T's y axis) and places a clip body there that the camera sees from then on. It writes
-``report.json``, ``log.mcap`` and ``replay.html`` and prints a per-clip table.
+``RunProcedure(scenario, out_dir=...)`` builds it and calls ``Simulator.AdvanceTo``; the loop is the
+diagram's: clip by clip the gate asks for a capture (so placed clips and the moved tool appear in later
+clouds, as in the paper, which took clouds before each clip), the operator approves a target and then a
+verified plan, the controller executes it, the operator closes the clip, the ClipEvaluator scores it
+against the phantom's true centreline (architecture.md "Metrics": lateral error along T's x axis
+< 0.75 mm and the vessel within 20 deg of T's y axis) and the station shows a clip body there from then
+on; when the procedure is done the gate's termination event ends the simulation. It writes
+``report.json`` (true status), ``log.mcap`` and ``replay.html`` and prints a per-clip table.
 """
 
 from __future__ import annotations

@@ -1,12 +1,15 @@
 """The station: the simulated bench (or, with hardware=True, the real arm's interface).
 
 ``MakeStation(scenario, meshcat=None, *, hardware=False)`` returns a Diagram whose ports are the
-contract of architecture.md, identical for both variants, so everything downstream is wired once:
+contract of architecture.md, identical for both variants (plus the sim-only ports below), so everything
+downstream is wired once:
 
 - input ``panda.position`` (7, rad): joint position command.
 - outputs ``panda.position_measured`` (7), ``panda.velocity_estimated`` (7), ``panda.state_estimated``
   (14), ``panda.torque_external`` (7; zeros in simulation), ``camera.point_cloud`` (Drake PointCloud in the
   camera frame C, with Zivid-like noise), ``camera.X_WC`` (RigidTransform);
+- simulation-only input ``clips.placed`` (list of dicts with ``X_WT``: the ClipEvaluator's placed
+  clips, shown as clip bodies the camera sees; unconnected: none);
 - simulation-only ground truth: ``camera.label_image`` (class ids per pixel, uint8 in an ImageLabel16I
   image: see ``lapclip.systems.types.render_labels_to_classes``), ``camera.depth_image``,
   ``query_object`` (SceneGraph), ``body_poses`` (MultibodyPlant).
