@@ -37,7 +37,7 @@ $(STAMP): $(PY) pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: system-packages $(STAMP)
-	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo
+	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo --overwrite
 
 test: system-packages $(STAMP)
 	$(VENV)/bin/ruff check systems diagrams models tests
