@@ -213,7 +213,8 @@ def test_sigkilled_writer_leaves_a_readable_file(tmp_path):
 
 
 _INTERRUPTED = textwrap.dedent("""
-    import sys, time
+    import signal, sys, time
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even when started with SIGINT ignored (nohup &)
     from lapclip.systems.logger.mcap_log import McapLog
     mlog = McapLog(sys.argv[1])
     for i in range(10):

@@ -113,7 +113,7 @@ def test_keep_classes_loss_is_zero_at_the_teacher_and_pulls_a_drifted_split_back
     with torch.no_grad():
         drift[..., 5] -= 5.0                                    # vessel class collapsed into background
     loss = losses.keep_classes_loss(drift, t)
-    assert float(loss) > 0.1
+    assert float(loss.detach()) > 0.1
     loss.backward()
     assert float(drift.grad[..., 5].mean()) < 0                 # gradient descent raises class 5 again
     # The target classes are left to the 3-label loss.

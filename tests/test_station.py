@@ -92,5 +92,6 @@ def test_placed_clips_become_bodies_the_camera_sees(station):
     p = X_WC.translation() + 0.6 * (np.asarray(scenario.camera.look_at) - X_WC.translation())
     diagram.GetInputPort("clips.placed").FixValue(ctx, [{"X_WT": RigidTransform(X_WC.rotation(), p)}])
     depth1 = np.array(diagram.GetOutputPort("camera.depth_image").Eval(ctx).data, copy=True)
-    changed = np.isfinite(depth1) & (np.abs(depth1 - depth0) > 0.05)
+    far = 1e3  # no return (inf) counts as far away
+    changed = np.abs(np.nan_to_num(depth1, posinf=far) - np.nan_to_num(depth0, posinf=far)) > 0.05
     assert changed.sum() > 20
