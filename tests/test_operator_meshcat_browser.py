@@ -143,7 +143,7 @@ def test_operator_clicks_one_clip_through_the_meshcat_page(tmp_path):
     assert report["status"] == "completed", (report["status"], report["clips"][0]["note"], log, SEEN)
     clip = report["clips"][0]
     assert clip["status"] == "closed" and clip["lateral_error_mm"] is not None
-    assert meshcat.HasPath("/drake/perception/cloud") and meshcat.HasPath("/drake/perception/targets")
+    assert meshcat.HasPath("/drake/perception/capture_0/cloud") and meshcat.HasPath("/drake/perception/capture_0/targets")
     # From the gate's events in the log: the adjustment came first, and no plan was approved (so nothing
     # moved) before the approve click, which answered the plan's review question.
     from lapclip.systems.logger.mcap_log import iter_log

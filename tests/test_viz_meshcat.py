@@ -114,3 +114,23 @@ def test_segmentation_localization_and_timed_visibility_in_a_recording():
     assert any(b"/rec/localization/2/targets/cystic_artery/0/X_WT" in c for c in commands)
     animation = [c for c in commands if b"set_animation" in c]
     assert len(animation) == 1 and b"/rec/segmentation/2" in animation[0] and b"visible" in animation[0]
+
+
+def test_meshcat_perception_system_draws_each_capture_and_hides_the_previous(meshcat):
+    from pydrake.systems.analysis import Simulator
+
+    from lapclip.systems.viz.system import MeshcatPerception
+
+    system = MeshcatPerception(meshcat, prefix="/test/perception")
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    system.GetInputPort("plan").FixValue(ctx, None)
+    for k in (0, 1):
+        cloud = make_cloud(k)
+        seg = fake_segment(cloud.points, k)
+        loc = fake_localize(seg)
+        system.GetInputPort("segmentation").FixValue(ctx, seg)
+        system.GetInputPort("localization").FixValue(ctx, loc)
+        sim.AdvanceTo(0.06 * (k + 1))
+        assert _drawn(meshcat, f"/test/perception/capture_{k}/cloud")
+    assert _drawn(meshcat, "/test/perception/capture_0/cloud")     # kept for the replay, hidden live
