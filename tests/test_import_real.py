@@ -139,5 +139,7 @@ def test_evaluate_refuses_a_folder_that_mixes_datasets(tmp_path):
                                                              "real", -1))
     write_sample(tmp_path / "sample_000001.npz", make_sample(pts, np.zeros(100, np.uint8), np.eye(4), [0] * 6,
                                                              "phantom", 5))
+    from lapclip.systems.segmenter.segmenter import OracleSegmenter
+
     with pytest.raises(ValueError, match="mixes datasets"):
-        evaluate_dataset(tmp_path, segmenter=object())
+        evaluate_dataset(tmp_path, segmenter=OracleSegmenter(), spline_metrics=False)

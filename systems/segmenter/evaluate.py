@@ -143,13 +143,11 @@ def draw_predictions(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     return out
 
 
-def check_one_dataset(data_dir, paths) -> None:
-    """Refuse a folder that mixes datasets: manifests of different kinds/seeds/versions, or samples of
-    different kinds or generator versions (ValueError naming what differs)."""
-
-    manifests = sorted(Path(data_dir).glob("manifest*.json"))
+def check_one_dataset(data_dir) -> None:
+    """Refuse a folder whose manifests describe more than one dataset (kind, seed, version, family);
+    the samples themselves are checked as they are read (``_same_dataset``)."""
     ids = set()
-    for m in manifests:
+    for m in sorted(Path(data_dir).glob("manifest*.json")):
         try:
             d = json.loads(m.read_text())
         except (OSError, ValueError):
@@ -158,15 +156,17 @@ def check_one_dataset(data_dir, paths) -> None:
     if len(ids) > 1:
         raise ValueError(f"{data_dir}: holds more than one dataset ({sorted(map(str, ids))[:2]}); "
                          "evaluate one dataset per folder")
-    first = None
-    for p in paths:
-        with np.load(p, allow_pickle=False) as z:
-            key = (str(z["kind"]) if "kind" in z else "", str(z["generator_version"]) if "generator_version" in z else "")
-        if first is None:
-            first = (key, p)
-        elif key != first[0]:
-            raise ValueError(f"{data_dir}: mixes datasets ({first[1].name}: {first[0]}, {Path(p).name}: {key}); "
-                             "evaluate one dataset per folder")
+
+
+def _same_dataset(data_dir, first: tuple | None, sample: dict, path) -> tuple:
+    """(kind, generator version) of the first sample; ValueError when a later one differs."""
+    key = (str(sample.get("kind", "")), str(sample.get("generator_version", "")))
+    if first is None:
+        return key, Path(path).name
+    if key != first[0]:
+        raise ValueError(f"{data_dir}: mixes datasets ({first[1]}: {first[0]}, {Path(path).name}: {key}); "
+                         "evaluate one dataset per folder")
+    return first
 
 
 def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, spline_metrics: bool = True,
@@ -192,7 +192,7 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
     paths = sample_paths(data_dir)
     if not paths:
         raise FileNotFoundError(f"{data_dir}: no sample_*.npz files")
-    check_one_dataset(data_dir, paths)
+    check_one_dataset(data_dir)
     if limit:
         paths = paths[:limit]
     seg = segmenter or Segmenter(weights=weights)
@@ -209,8 +209,10 @@ def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, 
         from tqdm import tqdm
         it = tqdm(paths, desc="evaluate", unit="cloud")
     model_id = ""
+    first = None
     for path in it:
         sample = load_sample(path)
+        first = _same_dataset(data_dir, first, sample, path)
         t0 = time.perf_counter()
         result = seg.segment(sample["points"], labels=sample["labels"]) if getattr(seg, "needs_labels", False) \
             else seg.segment(sample["points"])
