@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.lapclip-installed
 export DRAKE_DEPRECATION_RUNTIME_SEVERITY := error
 
-.PHONY: demo test test-fast bench train-data system-packages clean-venv
+.PHONY: demo test test-fast bench train-data system-packages clean-venv franka-sim
 
 $(PY):
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (lapclip needs Python 3.11)"; exit 1; }
@@ -33,13 +33,23 @@ system-packages:
 
 $(STAMP): $(PY) pyproject.toml constraints.txt
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test,franka]'
 	touch $(STAMP)
+
+# franka-sim (the FCI server the driver is tested against) pins numpy 1.26.4 and mujoco < 3.3, so it
+# gets its own venv. If it cannot be installed, the franka-sim tests skip and say why (pytest -rs).
+SIMVENV := .venv-franka-sim
+SIMSTAMP := $(SIMVENV)/.lapclip-installed
+franka-sim: $(SIMSTAMP)
+$(SIMSTAMP): tests/franka_sim/requirements.txt
+	@command -v $(PYTHON) >/dev/null 2>&1 && $(PYTHON) -m venv $(SIMVENV) && \
+	$(SIMVENV)/bin/python -m pip install -q -r tests/franka_sim/requirements.txt && touch $(SIMSTAMP) || \
+	echo "note: franka-sim could not be installed into $(SIMVENV): its tests will be skipped"
 
 demo: system-packages $(STAMP)
 	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo --overwrite
 
-test: system-packages $(STAMP)
+test: system-packages $(STAMP) $(SIMSTAMP)
 	$(VENV)/bin/ruff check systems diagrams models tests
 	$(PY) -m pytest -q -rs --durations=15
 
@@ -50,4 +60,4 @@ bench: system-packages $(STAMP)
 	$(VENV)/bin/lapclip bench --json out/bench.json
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(SIMVENV)

@@ -83,6 +83,7 @@ class AblateSettings:
     test_data: Path
     init: Path
     synthetic: Path | None = None
+    pretrain_init: Path | None = None
     seeds: int = 5
     epochs: int = 30
     pretrain_epochs: int = 4
@@ -90,6 +91,7 @@ class AblateSettings:
     threads: int = 2
     max_steps: int = 0
     device: str = "auto"
+    pretrain_points: int = 5500
 
 
 def runs_of(table: str, seeds: int) -> list[tuple[Variant, int]]:
@@ -122,7 +124,8 @@ def pretrained(st: AblateSettings, variant: Variant) -> tuple[Path | None, int]:
     if st.synthetic is None:
         raise AblateError(f"variant '{variant.name}' needs its own pre-training: give --synthetic DIR")
     from lapclip.systems.pointcloud.samples import sample_paths
-    from lapclip.systems.segmenter.config import TrainConfig
+    from lapclip.systems.segmenter.checkpoint import with_new_head
+    from lapclip.systems.segmenter.config import TrainConfig, finetune_augment
     from lapclip.systems.segmenter.train import train
 
     name = variant.pretrain.replace(":", "-")
@@ -141,10 +144,19 @@ def pretrained(st: AblateSettings, variant: Variant) -> tuple[Path | None, int]:
                     link.symlink_to(p.resolve())
             data = subset
         t0 = time.perf_counter()
-        cfg = TrainConfig(stage="pretrain", epochs=st.pretrain_epochs, points=st.points, seed=0, threads=st.threads,
-                          max_steps_per_epoch=st.max_steps, num_classes=classes, class_weight_power=0.5)
-        train(cfg, data, out, init=None, resume=True, progress=False, device=st.device)
+        init = None
+        if st.pretrain_init is not None:   # the same warm start as the shared pre-training; new head if 3 classes
+            init = out / "init.pt"
+            if not init.exists():
+                with_new_head(st.pretrain_init, classes, init)
+        # The shared pre-training's second stage (ptnet_synthetic.md): the fine-tuning augmentations.
+        cfg = TrainConfig(stage="pretrain", epochs=st.pretrain_epochs, points=st.pretrain_points, seed=0,
+                          threads=st.threads, max_steps_per_epoch=st.max_steps, num_classes=classes,
+                          class_weight_power=0.5, augment=finetune_augment())
+        train(cfg, data, out, init=init, resume=True, progress=False, device=st.device)
         (out / "done.json").write_text(json.dumps({"variant": variant.name, "seed": 0, "epochs": st.pretrain_epochs,
+                                                   "points": st.pretrain_points, "classes": classes,
+                                                   "init": None if st.pretrain_init is None else str(st.pretrain_init),
                                                    "wall_s": time.perf_counter() - t0, "data": str(data)}))
     return out / "model.pt", classes
 
@@ -244,6 +256,10 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic", type=Path, default=None, help="synthetic set for the variants' own pre-training")
     parser.add_argument("--epochs", type=int, default=30, help="fine-tuning epochs (default 30)")
     parser.add_argument("--pretrain-epochs", type=int, default=4, help="epochs of a variant's own pre-training")
+    parser.add_argument("--pretrain-init", type=Path, default=None,
+                        help="warm start of a variant's own pre-training (its head is re-made for 3 classes); "
+                             "default: from random weights")
+    parser.add_argument("--pretrain-points", type=int, default=5500, help="points per cloud in that pre-training")
     parser.add_argument("--points", type=int, default=7000)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-steps", type=int, default=0, help="steps per epoch (smoke runs)")
@@ -269,8 +285,11 @@ def run_ablate(args: argparse.Namespace) -> int:
         for d, what in ((args.ft_data, "--ft-data"), (args.test_data, "--test-data")):
             if not Path(d).is_dir():
                 raise AblateError(f"{what} {d}: no such folder")
-        st = AblateSettings(args.table, args.out, args.ft_data, args.test_data, Path(init), args.synthetic, args.seeds,
-                            args.epochs, args.pretrain_epochs, args.points, args.threads, args.max_steps, args.device)
+        if args.pretrain_init is not None and not Path(args.pretrain_init).is_file():
+            raise AblateError(f"--pretrain-init {args.pretrain_init}: no such file")
+        st = AblateSettings(args.table, args.out, args.ft_data, args.test_data, Path(init), args.synthetic,
+                            args.pretrain_init, args.seeds, args.epochs, args.pretrain_epochs, args.points,
+                            args.threads, args.max_steps, args.device, args.pretrain_points)
         mine = runs[i::n]
         for k, (variant, seed) in enumerate(mine):
             print(f"[{k + 1}/{len(mine)}] {args.table}: {variant.name}, seed {seed}", file=sys.stderr, flush=True)

@@ -27,6 +27,8 @@ COMMANDS = {
                  "run the whole clipping procedure in simulation (report.json, log.mcap, replay.html)"),
     "run": ("lapclip.diagrams.run", "run",
             "run the same diagram against the real arm (hardware station, wall clock, LCM)"),
+    "driver": ("lapclip.diagrams.driver", "driver",
+               "the robot-side driver: drake-franka-driver's LCM contract over franka-rs (optional extra)"),
     "scenario": ("lapclip.diagrams.cli", "scenario", "list scenarios or print one fully resolved"),
     "diagram": ("lapclip.diagrams.simulate", "diagram", "draw the diagram (or the station) as SVG"),
     "generate": ("lapclip.diagrams.generate", "generate", "generate synthetic or phantom point-cloud datasets"),

@@ -89,6 +89,25 @@ def load_checkpoint(path, *, arch: str | None = None, num_classes: int | None = 
     return model, ckpt
 
 
+def with_new_head(path, num_classes: int, out, *, seed: int = 0) -> Path:
+    """Write a copy of a checkpoint whose head (``mlp_output``) is freshly initialized for
+    ``num_classes`` outputs and whose body keeps the trained weights: a warm start for a pre-training
+    with another class count (e.g. the 3-class "no additional classes" ablation).
+
+    Raises:
+        CheckpointError when the file is unreadable.
+    """
+    ckpt = read_checkpoint(path)
+    torch.manual_seed(seed)
+    model = make_network(ckpt["arch"], int(num_classes))
+    own = model.state_dict()
+    body = {k: v.float() for k, v in ckpt["state_dict"].items()
+            if not k.startswith("mlp_output") and k in own and own[k].shape == v.shape}
+    model.load_state_dict(body, strict=False)
+    return save_checkpoint(out, model, num_classes=num_classes, config=ckpt.get("config"),
+                           train_info={"body_from": Path(path).name, "head": f"new, {num_classes} outputs"})
+
+
 def average_checkpoints(paths, out) -> Path:
     """Average the weights of several checkpoints of one network (e.g. the last epochs of a run: the
     mean of late-epoch weights is a cheap, steadier model than any single epoch). The metadata comes

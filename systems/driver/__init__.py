@@ -1,0 +1,1 @@
+"""The robot-side driver program (``lapclip driver franka``): drake-franka-driver's LCM contract."""

@@ -1,0 +1,319 @@
+"""The robot-side driver: drake-franka-driver's LCM contract over franka-rs (``lapclip driver franka``).
+
+It runs on the robot PC (or beside the diagram, on one PC) and speaks to the control box through
+franka-rs, whose 1 kHz loop runs on a Rust thread (hardware-notes.md: a 1 kHz loop in Python was
+unreliable). This module is the driver's Python side, in three parts that are tested alone:
+
+- ``CommandFilter``: which PANDA_COMMAND messages are obeyed. As drake-franka-driver in position mode:
+  the command's ``control_mode_expected`` must be position, ``num_joint_position`` 7 (and the array that
+  long), every value finite, and its ``utime`` within ``expire_sec`` of the driver's WALL clock (a
+  simulation-time stamp is decades off and is dropped). Beyond the contract it drops a command outside
+  the model's joint range (``--model panda|fr3``). A dropped command changes nothing: the robot keeps
+  the last accepted target, i.e. holds.
+- ``status_message``: the lcmt_panda_status of one robot state (robot_mode with libfranka's numbering,
+  4 = reflex; ``control_command_success_rate``; ``robot_utime`` from the robot's clock).
+- ``FrankaDriver``: the loop. It reads the robot once, starts a franka-rs joint target loop whose target
+  is the measured position (so the first motion is none), then every tick (``status_hz``, default 1 kHz)
+  takes the newest command, passes it through the filter, hands an accepted one to franka-rs
+  (``JointTargets.move_to``: franka-rs shapes it to ``fraction`` of the robot's velocity, acceleration
+  and jerk limits, so an unsmooth command never reaches the robot as a step) and publishes
+  PANDA_STATUS. When franka-rs's loop ends by itself (a reflex), the driver publishes the robot's mode
+  and stops with ``DriverFault``; on ``stop()`` (Ctrl-C, SIGTERM) the target loop is stopped, which
+  settles on the last target: the arm holds.
+
+franka-rs is an optional extra (``pip install -e '.[franka]'``); without it the command says so in one
+line. Tests: tests/test_driver_franka.py (the filter and messages alone; the loop against franka-sim
+on 127.0.0.1).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lapclip.models.robot import PandaLimits
+
+CONTROL_MODE_POSITION = 1     # drake-franka-driver's kPosition bit
+ROBOT_MODES = {"other": 0, "idle": 1, "move": 2, "guiding": 3, "reflex": 4, "user_stopped": 5,
+               "automatic_error_recovery": 6}   # libfranka's RobotMode, as lcmt_panda_status numbers it
+REFLEX = ROBOT_MODES["reflex"]
+# The FR3's joint range (its URDF, as franka-sim serves it; Franka's FR3 datasheet), rad.
+FR3_Q_MIN = np.array([-2.7501, -1.7918, -2.9065, -3.0481, -2.8101, 0.5409, -3.0196])
+FR3_Q_MAX = np.array([2.7501, 1.7918, 2.9065, -0.1458, 2.8101, 4.5205, 3.0196])
+RANGE_MARGIN_RAD = 0.01       # a command this close to a joint stop is still refused
+
+
+class DriverError(RuntimeError):
+    """A set-up problem (franka-rs missing, robot unreachable): one line for the user."""
+
+
+class DriverFault(RuntimeError):
+    """The robot ended the motion by itself (a reflex, a lost connection)."""
+
+
+def joint_range(model: str) -> tuple[np.ndarray, np.ndarray]:
+    """(q_min, q_max) the driver accepts for ``model`` ('panda' or 'fr3'), inside the stops by a margin."""
+    if model == "panda":
+        lim = PandaLimits()
+        lo, hi = lim.q_min, lim.q_max
+    elif model == "fr3":
+        lo, hi = FR3_Q_MIN, FR3_Q_MAX
+    else:
+        raise ValueError(f"unknown robot model {model!r} (panda or fr3)")
+    return lo + RANGE_MARGIN_RAD, hi - RANGE_MARGIN_RAD
+
+
+class CommandFilter:
+    """Decides which PANDA_COMMAND messages the driver obeys (module docstring)."""
+
+    def __init__(self, model: str = "panda", expire_sec: float = 0.1):
+        if not expire_sec > 0:
+            raise ValueError(f"expire_sec must be > 0, got {expire_sec}")
+        self.q_lo, self.q_hi = joint_range(model)
+        self.expire_us = int(expire_sec * 1e6)
+        self.counts: Counter = Counter()
+
+    def accept(self, msg, now_us: int) -> tuple[np.ndarray | None, str]:
+        """(joint target or None, reason); counts every reason in ``counts``."""
+        q, why = self._check(msg, now_us)
+        self.counts[why] += 1
+        return q, why
+
+    def _check(self, msg, now_us: int):
+        if not msg.control_mode_expected & CONTROL_MODE_POSITION:
+            return None, "wrong control mode"
+        if msg.num_joint_position != 7 or len(msg.joint_position) != 7:
+            return None, "wrong size"
+        if abs(int(msg.utime) - int(now_us)) > self.expire_us:
+            return None, "expired"
+        q = np.asarray(msg.joint_position, float)
+        if not np.all(np.isfinite(q)):
+            return None, "not finite"
+        if np.any(q < self.q_lo) or np.any(q > self.q_hi):
+            return None, "outside the joint range"
+        return q, "ok"
+
+    def success_rate(self) -> float:
+        n = sum(self.counts.values())
+        return 1.0 if n == 0 else self.counts["ok"] / n
+
+
+def status_message(state, q_target, now_us: int, command_success_rate: float | None = None):
+    """lcmt_panda_status of a franka-rs RobotState (or any object with q, dq, q_d, dq_d, ddq_d, tau_J,
+    tau_J_d, tau_ext_hat_filtered, robot_mode (str), time (s), control_command_success_rate)."""
+    from drake import lcmt_panda_status
+
+    msg = lcmt_panda_status()
+    msg.utime = int(now_us)
+    msg.num_joints = 7
+    msg.joint_position = [float(v) for v in state.q]
+    msg.joint_position_desired = [float(v) for v in (state.q_d if q_target is None else q_target)]
+    msg.joint_velocity = [float(v) for v in state.dq]
+    msg.joint_velocity_desired = [float(v) for v in state.dq_d]
+    msg.joint_acceleration_desired = [float(v) for v in state.ddq_d]
+    msg.joint_torque = [float(v) for v in state.tau_J]
+    msg.joint_torque_desired = [float(v) for v in state.tau_J_d]
+    msg.joint_torque_external = [float(v) for v in state.tau_ext_hat_filtered]
+    rate = state.control_command_success_rate if command_success_rate is None else command_success_rate
+    msg.control_command_success_rate = float(rate)
+    msg.robot_mode = ROBOT_MODES.get(str(state.robot_mode), 0)
+    msg.robot_utime = int(round(float(state.time) * 1e6))
+    msg.control_mode = CONTROL_MODE_POSITION
+    return msg
+
+
+@dataclass
+class DriverConfig:
+    robot_ip: str = "172.16.0.2"
+    lcm_url: str = "udpm://239.255.76.67:7667?ttl=0"
+    model: str = "panda"
+    expire_sec: float = 0.1
+    # Budget of franka-rs's target shaping: this fraction of the robot's velocity, acceleration and jerk
+    # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim).
+    fraction: float = 0.5
+    status_hz: float = 1000.0
+    status_channel: str = "PANDA_STATUS"
+    command_channel: str = "PANDA_COMMAND"
+    # "robot": the robot's own joint controller tracks the shaped target (drake-franka-driver's position
+    # mode); "impedance": franka-rs's joint impedance law.
+    backend: str = "robot"
+    realtime: str = ""            # "enforce" | "ignore" | "" (FRANKA_REALTIME decides)
+    # Robot simulators only: move here (rad) before serving LCM, e.g. the scenario's q_home with the
+    # instrument in the trocar. On the real bench a person guides the arm there; the driver never does.
+    start_at: tuple | None = None
+    start_timeout_s: float = 60.0
+
+
+@dataclass
+class DriverStats:
+    """What the loop measured (the closing figures of a run)."""
+
+    ticks: int = 0
+    wall_s: float = 0.0
+    max_gap_s: float = 0.0
+    max_tracking_rad: float = 0.0         # |q - q_d| (robot's desired) over the run
+    robot_success_rate_min: float = 1.0   # the robot's control_command_success_rate
+    modes: Counter = field(default_factory=Counter)
+    commands: Counter = field(default_factory=Counter)
+
+    @property
+    def loop_hz(self) -> float:
+        return self.ticks / self.wall_s if self.wall_s > 0 else 0.0
+
+    def as_dict(self) -> dict:
+        return {"ticks": self.ticks, "wall_s": round(self.wall_s, 3), "loop_hz": round(self.loop_hz, 1),
+                "max_gap_ms": round(1e3 * self.max_gap_s, 2), "max_tracking_mrad": round(1e3 * self.max_tracking_rad, 3),
+                "robot_command_success_rate_min": round(self.robot_success_rate_min, 4),
+                "robot_modes": dict(self.modes), "commands": dict(self.commands)}
+
+
+def import_franka():
+    try:
+        import franka  # noqa: PLC0415 - optional extra
+    except ImportError:
+        raise DriverError("the franka-rs package is not installed: pip install -e '.[franka]' "
+                          "(or pip install franka-rs==0.4.0)") from None
+    return franka
+
+
+class FrankaDriver:
+    """The driver loop (module docstring). ``lcm``: a DrakeLcm; ``pump``: whether this loop calls
+    ``lcm.HandleSubscriptions`` (False when another thread does, e.g. the diagram on the same memq://)."""
+
+    def __init__(self, config: DriverConfig, lcm, *, pump: bool = True, clock=time.time):
+        self.cfg = config
+        self.lcm = lcm
+        self.pump = pump
+        self.clock = clock
+        self.filter = CommandFilter(config.model, config.expire_sec)
+        self.stats = DriverStats()
+        self._lock = threading.Lock()
+        self._newest = None
+        self._stop = threading.Event()
+        self.started = threading.Event()
+        from drake import lcmt_panda_command
+
+        def on_command(data):
+            msg = lcmt_panda_command.decode(data)
+            with self._lock:
+                self._newest = msg
+        lcm.Subscribe(config.command_channel, on_command)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _connect(self):
+        franka = import_franka()
+        kwargs = {"realtime": self.cfg.realtime} if self.cfg.realtime else {}
+        try:
+            return franka, franka.Robot(self.cfg.robot_ip, **kwargs)
+        except franka.FrankaError as e:
+            raise DriverError(f"cannot connect to the robot at {self.cfg.robot_ip}: {e}") from None
+
+    def _publish(self, state, target) -> None:
+        now = int(self.clock() * 1e6)
+        msg = status_message(state, target, now)
+        self.lcm.Publish(self.cfg.status_channel, msg.encode())
+        s = self.stats
+        s.modes[msg.robot_mode] += 1
+        s.robot_success_rate_min = min(s.robot_success_rate_min, msg.control_command_success_rate)
+
+    def _go_to_start(self, arm) -> np.ndarray:
+        goal = np.asarray(self.cfg.start_at, float)
+        if goal.shape != (7,) or np.any(goal < self.filter.q_lo) or np.any(goal > self.filter.q_hi):
+            raise DriverError(f"start pose {goal.tolist()} is not 7 joint angles inside the {self.cfg.model}'s range")
+        arm.move_to(goal)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < self.cfg.start_timeout_s:
+            st = arm.state()
+            if not arm.running:
+                raise DriverFault(f"the robot ended the motion to the start pose (mode {st.robot_mode})")
+            if np.max(np.abs(np.asarray(st.q) - goal)) < 5e-3:   # (franka-sim chatters on joint 7: no dq test)
+                return goal
+            time.sleep(0.01)
+        raise DriverFault(f"the arm did not reach the start pose within {self.cfg.start_timeout_s:g} s")
+
+    def run(self, duration_s: float | None = None) -> DriverStats:
+        """Runs until ``stop()``, ``duration_s`` or a fault. Returns the stats.
+
+        Raises:
+            DriverError (set-up), DriverFault (the robot ended the motion: a reflex, a lost link).
+        """
+        franka, robot = self._connect()
+        state = robot.read_once()
+        target = np.asarray(state.q, float).copy()
+        period = 1.0 / self.cfg.status_hz
+        s = self.stats
+        try:
+            # max_deviation: franka-rs ends the loop when q strays this far from where it started; the
+            # procedure travels further than its default 1 rad, and the joint range is checked here.
+            with robot.joint_targets(fraction=self.cfg.fraction, backend=self.cfg.backend,
+                                     max_deviation=2 * np.pi) as arm:
+                arm.move_to(target)
+                if self.cfg.start_at is not None:
+                    target = self._go_to_start(arm)
+                self.started.set()
+                t0 = last = time.monotonic()
+                next_tick = t0
+                while not self._stop.is_set():
+                    if duration_s is not None and last - t0 >= duration_s:
+                        break
+                    if self.pump:
+                        self.lcm.HandleSubscriptions(0)
+                    with self._lock:
+                        msg, self._newest = self._newest, None
+                    if msg is not None:
+                        q, _ = self.filter.accept(msg, int(self.clock() * 1e6))
+                        if q is not None:
+                            target = q
+                            arm.move_to(target)
+                    state = arm.state()
+                    if not arm.running:
+                        self._publish(robot.read_once(), target)
+                        raise DriverFault(f"the robot ended the motion (mode {state.robot_mode}; "
+                                          f"errors: {', '.join(state.last_motion_errors) or 'none reported'})")
+                    self._publish(state, target)
+                    s.max_tracking_rad = max(s.max_tracking_rad, float(np.max(np.abs(np.asarray(state.q) - state.q_d))))
+                    s.ticks += 1
+                    now = time.monotonic()
+                    s.max_gap_s = max(s.max_gap_s, now - last)
+                    last = now
+                    next_tick += period
+                    if next_tick > now:
+                        time.sleep(next_tick - now)
+                    else:
+                        next_tick = now
+                s.wall_s = last - t0
+        except franka.ControlException as e:
+            raise DriverFault(f"the robot aborted the motion: {getattr(e, 'reason', e)}") from None
+        finally:
+            s.commands = Counter(self.filter.counts)
+        return s
+
+
+def run_in_thread(driver: FrankaDriver, timeout_s: float = 10.0) -> threading.Thread:
+    """Starts ``driver.run()`` in a daemon thread and waits until its target loop is running.
+    The thread's exception, if any, is kept in ``thread.error``."""
+    th = threading.Thread(target=lambda: _run_catching(driver, th), name="franka-driver", daemon=True)
+    th.error = None
+    th.start()
+    t0 = time.monotonic()
+    while not driver.started.is_set() and th.is_alive() and time.monotonic() - t0 < timeout_s:
+        time.sleep(0.01)
+    if th.error is not None:
+        raise th.error
+    if not driver.started.is_set():
+        driver.stop()
+        raise DriverError(f"the driver did not start within {timeout_s:g} s")
+    return th
+
+
+def _run_catching(driver, th):
+    try:
+        driver.run()
+    except Exception as e:  # noqa: BLE001 - handed to the caller
+        th.error = e

@@ -1,0 +1,40 @@
+"""Starts franka-sim (an FR3 control box over libfranka's FCI protocol) on 127.0.0.1, offline.
+
+Run with the franka-sim venv's python: ``serve.py WORKDIR``. It writes WORKDIR/fr3.xml (franky-sim's
+model with its mesh folder made absolute), points FR3_MJCF at it (franka-sim would download the model
+otherwise), binds 127.0.0.1 only (the CLI binds 0.0.0.0), enforces the robot's motion limits and
+communication constraints (so an unsmooth command is a reflex, as on the robot), prints READY and
+serves until SIGTERM / SIGINT.
+"""
+
+import os
+import signal
+import sys
+from pathlib import Path
+
+import franky_sim
+
+work = Path(sys.argv[1])
+work.mkdir(parents=True, exist_ok=True)
+assets = Path(franky_sim.__file__).parent / "assets"
+xml = (assets / "fr3.xml").read_text().replace('meshdir="assets"', f'meshdir="{assets / "meshes"}"')
+(work / "fr3.xml").write_text(xml)
+os.environ["FR3_MJCF"] = str(work / "fr3.xml")
+
+from franka_sim import FrankaSimServer  # noqa: E402 - after FR3_MJCF
+
+server = FrankaSimServer(host="127.0.0.1", enable_gripper=False, enforce_motion_limits=True,
+                         enforce_comm_constraints=True)
+
+
+def _bye(*_):
+    try:
+        server.stop()
+    finally:
+        os._exit(0)
+
+
+signal.signal(signal.SIGTERM, _bye)
+signal.signal(signal.SIGINT, _bye)
+print("READY", flush=True)
+server.start()

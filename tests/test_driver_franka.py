@@ -1,0 +1,166 @@
+"""`lapclip driver franka`: the command filter and status messages alone, then the driver loop against
+franka-sim (someone else's FCI server) on 127.0.0.1, with LCM in-process on memq://."""
+
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from drake import lcmt_panda_command, lcmt_panda_status
+from franka_sim_server import franka_sim  # noqa: F401 - the fixture
+from pydrake.lcm import DrakeLcm
+
+from lapclip.diagrams.cli import main
+from lapclip.models.robot import Q_HOME, PandaLimits
+from lapclip.systems.driver.franka_driver import (REFLEX, CommandFilter, DriverConfig, FrankaDriver, joint_range,
+                                                   run_in_thread, status_message)
+
+
+def command(q, utime=None, mode=1, n=7):
+    msg = lcmt_panda_command()
+    msg.utime = int(time.time() * 1e6) if utime is None else int(utime)
+    msg.control_mode_expected = mode
+    msg.num_joint_position = n
+    msg.joint_position = [float(v) for v in q]
+    return msg
+
+
+# ---- the filter and the messages, alone ----
+
+def test_filter_accepts_a_fresh_position_command():
+    f = CommandFilter("panda", expire_sec=0.1)
+    now = 1_700_000_000_000_000
+    q, why = f.accept(command(Q_HOME, utime=now - 50_000), now)
+    assert why == "ok" and np.allclose(q, Q_HOME)
+
+
+@pytest.mark.parametrize("msg, reason", [
+    (command(Q_HOME, utime=12_345_000), "expired"),                       # a simulation-time stamp (12 s)
+    (command(Q_HOME, utime=1_700_000_000_000_000 - 200_000), "expired"),   # 0.2 s old
+    (command(Q_HOME, utime=1_700_000_000_000_000 + 200_000), "expired"),   # from the future
+    (command(Q_HOME, mode=2), "wrong control mode"),                        # velocity mode
+    (command(Q_HOME[:6], n=6), "wrong size"),
+    (command(np.r_[Q_HOME[:6], np.nan]), "not finite"),
+    (command(np.r_[Q_HOME[:3], -0.01, Q_HOME[4:]]), "outside the joint range"),   # joint 4 above -0.0698
+])
+def test_filter_drops_what_drake_franka_driver_drops(msg, reason):
+    now = 1_700_000_000_000_000
+    if reason != "expired":
+        msg.utime = now
+    f = CommandFilter("panda", expire_sec=0.1)
+    q, why = f.accept(msg, now)
+    assert q is None and why == reason
+    assert f.success_rate() == 0.0
+
+
+def test_joint_ranges_of_the_two_models_differ_where_the_robots_do():
+    lo_p, hi_p = joint_range("panda")
+    lo_f, hi_f = joint_range("fr3")
+    assert np.allclose(lo_p, PandaLimits().q_min + 0.01) and np.allclose(hi_p, PandaLimits().q_max - 0.01)
+    assert lo_f[5] > 0.5 > lo_p[5]            # the FR3's joint 6 cannot go below 0.54 rad
+    assert CommandFilter("fr3").accept(command(np.r_[Q_HOME[:5], 0.2, Q_HOME[6]]), int(time.time() * 1e6))[0] is None
+    assert CommandFilter("panda").accept(command(np.r_[Q_HOME[:5], 0.2, Q_HOME[6]]), int(time.time() * 1e6))[0] is not None
+    with pytest.raises(ValueError):
+        joint_range("ur5")
+
+
+def test_status_message_carries_the_robot_state():
+    st = SimpleNamespace(q=np.arange(7) * 0.1, dq=np.ones(7) * 0.01, q_d=np.zeros(7), dq_d=np.zeros(7),
+                         ddq_d=np.zeros(7), tau_J=np.ones(7), tau_J_d=np.zeros(7), tau_ext_hat_filtered=np.ones(7) * 2,
+                         robot_mode="reflex", time=12.5, control_command_success_rate=0.97)
+    msg = lcmt_panda_status.decode(status_message(st, Q_HOME, 1_700_000_000_000_000).encode())
+    assert msg.num_joints == 7 and np.allclose(msg.joint_position, st.q)
+    assert np.allclose(msg.joint_position_desired, Q_HOME)           # the driver's target, not the robot's q_d
+    assert msg.robot_mode == REFLEX == 4
+    assert msg.robot_utime == 12_500_000 and msg.utime == 1_700_000_000_000_000
+    assert msg.control_command_success_rate == pytest.approx(0.97)
+
+
+def test_cli_refuses_bad_settings_in_one_line(capsys):
+    assert main(["driver", "franka", "--robot-ip", "127.0.0.1", "--fraction", "1.5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--fraction" in err[0]
+
+
+def test_cli_names_the_missing_extra(monkeypatch, capsys):
+    import sys
+    monkeypatch.setitem(sys.modules, "franka", None)   # as if franka-rs were not installed
+    assert main(["driver", "franka", "--robot-ip", "127.0.0.1"]) == 1
+    assert "pip install -e '.[franka]'" in capsys.readouterr().err
+
+
+# ---- the driver loop against franka-sim on 127.0.0.1 ----
+
+class Bench:
+    """The driver in a thread on a memq:// DrakeLcm; this side publishes commands and records status."""
+
+    def __init__(self, **cfg):
+        self.lcm = DrakeLcm("memq://")
+        self.status: list = []
+        self.lcm.Subscribe("PANDA_STATUS", lambda d: self.status.append(lcmt_panda_status.decode(d)))
+        self.driver = FrankaDriver(DriverConfig(robot_ip="127.0.0.1", lcm_url="memq://", model="fr3", **cfg),
+                                   self.lcm, pump=False)
+        self.thread = run_in_thread(self.driver, timeout_s=60)
+
+    def pump_for(self, seconds, publish=None, period=0.005):
+        t0 = time.monotonic()
+        while (t := time.monotonic() - t0) < seconds:
+            if publish is not None:
+                msg = publish(t)
+                if msg is not None:
+                    self.lcm.Publish("PANDA_COMMAND", msg.encode())
+            self.lcm.HandleSubscriptions(0)
+            time.sleep(period)
+
+    def q(self):
+        return np.asarray(self.status[-1].joint_position)
+
+    def close(self):
+        self.driver.stop()
+        self.thread.join(15)
+        assert not self.thread.is_alive()
+        if self.thread.error is not None:
+            raise self.thread.error
+
+
+@pytest.mark.slow
+def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
+    bench = Bench(start_at=tuple(Q_HOME))
+    try:
+        # 1. Connected and holding: status flows, the arm stays where it is.
+        bench.pump_for(1.0)
+        assert len(bench.status) > 500                      # ~1 kHz status
+        q0 = bench.q()
+        assert np.max(np.abs(q0 - Q_HOME)) < 5e-3
+        # 2. A smooth joint trajectory (0.15 rad sine on joints 1 and 4 at 0.4 Hz), stamped with the wall clock.
+        start = len(bench.status)
+
+        def smooth(t):
+            q = q0.copy()
+            q[[0, 3]] += 0.15 * np.sin(2 * np.pi * 0.4 * t)
+            return command(q)
+        bench.pump_for(5.0, smooth)
+        seen = bench.status[start:]
+        # Tracking: the measured position against the command of ~the same moment (the driver's target).
+        err = [np.max(np.abs(np.subtract(s.joint_position, s.joint_position_desired))) for s in seen[500:]]
+        assert max(err) < 0.05, f"tracking error {max(err):.4f} rad"
+        travelled = np.ptp([s.joint_position[0] for s in seen])
+        assert travelled > 0.25                               # it really followed the 0.3 rad peak-to-peak sine
+        # 3. Hold the last command when none is fresh.
+        last_cmd = np.asarray(seen[-1].joint_position_desired)
+        bench.pump_for(1.0)
+        assert np.max(np.abs(bench.q() - last_cmd)) < 0.01
+        # 4. Simulation-time stamps and stale commands are dropped: the arm does not move.
+        held = bench.q()
+        far = held + np.r_[0.3, np.zeros(6)]
+        bench.pump_for(1.0, lambda t: command(far, utime=int(t * 1e6)))                       # sim time
+        bench.pump_for(1.0, lambda t: command(far, utime=int((time.time() - 0.5) * 1e6)))     # 0.5 s old
+        assert np.max(np.abs(bench.q() - held)) < 0.01
+        assert bench.driver.filter.counts["expired"] > 100
+        # Never a reflex; the robot kept accepting the loop's commands.
+        assert all(s.robot_mode != REFLEX for s in bench.status)
+        assert min(s.control_command_success_rate for s in bench.status[start:]) > 0.9
+    finally:
+        bench.close()
+    stats = bench.driver.stats
+    assert stats.loop_hz > 500 and stats.modes.get(REFLEX, 0) == 0
