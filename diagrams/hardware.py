@@ -17,7 +17,8 @@
   measured position.
 - The camera: without a camera driver, ``NewestCloudFile`` serves the newest PLY/PCD file in
   ``hardware.cloud_dir`` (e.g. where the Zivid tool exports captures), in the camera frame, metres; the
-  camera pose comes from the scenario (a calibrated X_WC).
+  camera pose comes from the scenario (a calibrated X_WC). A sample .npz of ``lapclip generate`` is
+  served too: a stand-in capture for runs against a robot simulator (franka-sim).
 
 Tests run it in one process on ``memq://`` with a fake driver (tests/test_hardware_station.py): no
 network traffic.
@@ -203,7 +204,7 @@ class NewestCloudFile(LeafSystem):
         from lapclip.systems.pointcloud.source import read_cloud_file
 
         files = [] if self._folder is None or not self._folder.is_dir() else sorted(
-            (p for p in self._folder.iterdir() if p.suffix.lower() in (".ply", ".pcd")),
+            (p for p in self._folder.iterdir() if p.suffix.lower() in (".ply", ".pcd", ".npz")),
             key=lambda p: p.stat().st_mtime)
         points = np.zeros((0, 3))
         if files:

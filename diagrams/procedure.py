@@ -244,10 +244,14 @@ def _print_table(report: dict, stream=sys.stdout) -> None:
         lat = "-" if c["lateral_error_mm"] is None else f"{c['lateral_error_mm']:.3f}"
         ang = "-" if c["angle_error_deg"] is None else f"{c['angle_error_deg']:.1f}"
         rcm = "-" if c["rcm_max_error_mm"] is None else f"{c['rcm_max_error_mm']:.3f}"
-        print(f"{c['vessel']:<14} {c['index']:>4} {('ok' if c['success'] else 'FAIL'):>8} {lat:>10} {ang:>9} "
+        truth = report.get("ground_truth", True)
+        result = ("ok" if c["success"] else "FAIL") if truth else ("closed" if c["status"] == "closed" else "FAIL")
+        print(f"{c['vessel']:<14} {c['index']:>4} {result:>8} {lat:>10} {ang:>9} "
               f"{rcm:>10} {c['reacquisitions']:>6}  {c.get('note', '')}", file=stream)
-    print(f"clips succeeded: {report['success_count']} / {report['clip_count']}   "
-          f"sim {report['sim_s']:.1f} s in {report['wall_s']:.1f} s wall", file=stream)
+    counted = (f"clips succeeded: {report['success_count']} / {report['clip_count']}"
+               if report.get("ground_truth", True) else
+               f"clips closed: {report['closed_count']} / {report['clip_count']} (no ground truth on this station)")
+    print(f"{counted}   sim {report['sim_s']:.1f} s in {report['wall_s']:.1f} s wall", file=stream)
 
 
 def _num(x, scale=1.0):
@@ -277,6 +281,26 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     tmp.replace(path)
+
+
+def _never_catch_up(simulator, rate: float, slack_s: float = 0.02) -> None:
+    """On the real arm, a diagram that fell behind the wall clock (a long perception step) must not then
+    run faster than real time to catch up: the planned joint path would reach the robot faster than
+    planned. Drake's pacing catches up; this monitor re-anchors it (``ResetStatistics``) whenever the
+    diagram is more than ``slack_s`` behind, so sim time never runs ahead of its pace."""
+    from pydrake.systems.framework import EventStatus
+
+    def monitor(root_context):
+        sim_elapsed = root_context.get_time() - _anchor["t_sim"]
+        wall_elapsed = time.monotonic() - _anchor["t_wall"]
+        if wall_elapsed * rate - sim_elapsed > slack_s:
+            simulator.ResetStatistics()
+            _anchor.update(t_sim=root_context.get_time(), t_wall=time.monotonic())
+            _anchor["resets"] += 1
+        return EventStatus.DidNothing()
+
+    _anchor = {"t_sim": 0.0, "t_wall": time.monotonic(), "resets": 0}
+    simulator.set_monitor(monitor)
 
 
 def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshcat=None, phantom=None,
@@ -324,6 +348,8 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     simulator = Simulator(built.diagram)
     if realtime_rate is not None:
         simulator.set_target_realtime_rate(realtime_rate)
+        if hardware:
+            _never_catch_up(simulator, realtime_rate)
     root = simulator.get_mutable_context()
     gate_context = built.gate.GetMyContextFromRoot(root)
     if meshcat is not None:
@@ -416,7 +442,8 @@ def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
             "note": note,
         })
     return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),
-            "clip_count": len(clips), "wall_s": float(wall_s), "sim_s": float(sim_s),
+            "closed_count": int(sum(c["status"] == "closed" for c in clips)),
+            "ground_truth": built.evaluator is not None, "clip_count": len(clips), "wall_s": float(wall_s), "sim_s": float(sim_s),
             "phantom_seed": None if scenario.phantom.directory else int(scenario.phantom.seed),
             "status": status}
 

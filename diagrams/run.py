@@ -11,6 +11,13 @@ mode), so the arm holds. Writes report.json and log.mcap as ``simulate`` does; s
 
 The operator defaults to the terminal: on the real arm every target and every plan is approved by a
 person. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
+
+``--with-driver franka --robot-ip IP`` runs the robot-side driver (``lapclip driver franka``) in this
+process, on the same DrakeLcm (use ``hardware.lcm_url: memq://`` and no LCM traffic leaves the
+process): the one-PC set-up, and how the tests run the whole diagram against franka-sim.
+``--driver-start-home`` (robot simulators only) first moves the arm to ``robot.q_home``, the
+instrument in the trocar; on the real bench a person guides it there. The driver's measured figures
+(loop rate, command counts, tracking) are written to OUT/driver.json.
 """
 
 from __future__ import annotations
@@ -54,6 +61,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     parser.add_argument("--wait-status-s", type=float, default=5.0,
                         help="how long to wait for the first PANDA_STATUS (default 5 s)")
+    parser.add_argument("--with-driver", choices=["franka"], default=None,
+                        help="run the robot-side driver in this process (one PC; memq:// LCM)")
+    parser.add_argument("--robot-ip", default=None, help="with --with-driver: the control box's address")
+    parser.add_argument("--driver-model", choices=["panda", "fr3"], default="panda",
+                        help="with --with-driver: the joint range it checks (franka-sim: fr3)")
+    parser.add_argument("--driver-start-home", action="store_true",
+                        help="with --with-driver, robot simulators only: move to robot.q_home first")
 
 
 def run_run(args) -> int:
@@ -68,12 +82,55 @@ def run_run(args) -> int:
         raise ValueError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
                          "`lapclip simulate`, or a scenario with station: hardware")
     scenario.operator.kind = args.operator
+    if args.with_driver and not args.robot_ip:
+        raise ValueError("--with-driver needs --robot-ip")
+    if (args.robot_ip or args.driver_start_home) and not args.with_driver:
+        raise ValueError("--robot-ip / --driver-start-home only go with --with-driver (else start `lapclip driver`)")
     out = prepare_out_dir(args.out, overwrite=args.overwrite)
     lcm = DrakeLcm(DrakeLcmParams(lcm_url=scenario.hardware.lcm_url))
-    waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s)
-    print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
-          flush=True)
-    config = SimulatorConfig(target_realtime_rate=1.0)
-    report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm,
-                          realtime_rate=config.target_realtime_rate)
-    return procedure_exit_code(report["status"], report["success_count"], report["clip_count"])
+    driver = thread = None
+    if args.with_driver:
+        driver, thread = _start_driver(args, scenario, lcm)
+    try:
+        waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s)
+        print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
+              flush=True)
+        config = SimulatorConfig(target_realtime_rate=1.0)
+        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm,
+                              realtime_rate=config.target_realtime_rate)
+    finally:
+        fault = _stop_driver(driver, thread, out)
+    if fault:
+        print(f"lapclip run: the driver faulted: {fault}", flush=True)
+        return procedure_exit_code("fault", report["closed_count"], report["clip_count"])
+    # No ground truth on the real bench: a clip counts as done when it was closed (the operator judges it).
+    return procedure_exit_code(report["status"], report["closed_count"], report["clip_count"])
+
+
+def _start_driver(args, scenario, lcm):
+    from lapclip.systems.driver.franka_driver import DriverConfig, FrankaDriver, run_in_thread
+
+    hw = scenario.hardware
+    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=hw.lcm_url, model=args.driver_model,
+                       status_channel=hw.status_channel, command_channel=hw.command_channel,
+                       start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None)
+    driver = FrankaDriver(cfg, lcm, pump=False)   # the diagram's LcmInterfaceSystem pumps this DrakeLcm
+    thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10)
+    print(f"driver: connected to {args.robot_ip} ({args.driver_model})", flush=True)
+    return driver, thread
+
+
+def _stop_driver(driver, thread, out) -> str:
+    """Stops the in-process driver (the arm holds its last target); writes OUT/driver.json. Returns the
+    driver's fault ('' when none)."""
+    if driver is None:
+        return ""
+    import json
+
+    driver.stop()
+    thread.join(15)
+    fault = "" if thread.error is None else str(thread.error)
+    stats = {**driver.stats.as_dict(), "fault": fault}
+    (out / "driver.json").write_text(json.dumps(stats, indent=1))
+    print("driver: " + json.dumps(stats), flush=True)
+    return fault

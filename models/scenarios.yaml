@@ -44,6 +44,14 @@ Sim:
 Hardware:
   <<: *bench
   station: hardware
+  # Slower than the simulated bench: the planner's time-optimal paths switch acceleration in one step,
+  # and at 0.8 x the Panda's accelerations that is a jerk the robot's reflexes reject (franka-sim:
+  # acceleration discontinuity > 5000 rad/s^3). At these margins (0.43 rad/s, 1.5 rad/s^2) the path
+  # stays inside the driver's shaping budget (0.2 x the robot's limits), which then only smooths.
+  planner:
+    retract_depth_m: 0.12
+    velocity_margin: 0.2
+    acceleration_margin: 0.1
   hardware:
     lcm_url: "udpm://239.255.76.67:7667?ttl=0"
     status_channel: PANDA_STATUS

@@ -134,7 +134,7 @@ class DriverConfig:
     expire_sec: float = 0.1
     # Budget of franka-rs's target shaping: this fraction of the robot's velocity, acceleration and jerk
     # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim).
-    fraction: float = 0.5
+    fraction: float = 0.2
     status_hz: float = 1000.0
     status_channel: str = "PANDA_STATUS"
     command_channel: str = "PANDA_COMMAND"
@@ -258,6 +258,7 @@ class FrankaDriver:
                     target = self._go_to_start(arm)
                 self.started.set()
                 t0 = last = time.monotonic()
+                self._t0 = t0
                 next_tick = t0
                 while not self._stop.is_set():
                     if duration_s is not None and last - t0 >= duration_s:
@@ -287,11 +288,12 @@ class FrankaDriver:
                         time.sleep(next_tick - now)
                     else:
                         next_tick = now
-                s.wall_s = last - t0
         except franka.ControlException as e:
             raise DriverFault(f"the robot aborted the motion: {getattr(e, 'reason', e)}") from None
         finally:
             s.commands = Counter(self.filter.counts)
+            if getattr(self, "_t0", None) is not None:
+                s.wall_s = time.monotonic() - self._t0
         return s
 
 

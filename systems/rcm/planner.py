@@ -417,6 +417,12 @@ class ClipPlanner:
             sp = np.linalg.norm(np.diff(p_WT, axis=0), axis=1) / np.maximum(np.diff(t_s), 1e-9)
             near = np.linalg.norm(p_WT[1:] - p_tissue, axis=1) < c.near_tissue_m
             ver["max_tip_speed_near_tissue_m_s"] = float(sp[near].max()) if np.any(near) else 0.0
+        # A measured start a little off the trocar (a real arm, which holds its pose to a few mrad; at most
+        # max_start_rcm_error_m, checked before planning) is corrected within the first phase: the RCM
+        # error there may not exceed the start's own, and everywhere after it must be within tolerance.
+        rcm_bound = np.full(K, c.max_rcm_error_m)
+        first = np.asarray(phase) == phase[0]
+        rcm_bound[first] = max(c.max_rcm_error_m, float(rcm[0]) + 1e-5)
         reason = ""
         if ver["min_joint_limit_margin_rad"] < 0.0:
             k, j = np.unravel_index(np.argmin(margin), margin.shape)
@@ -429,9 +435,9 @@ class ClipPlanner:
             k, j = np.unravel_index(np.argmax(np.abs(Qdd) / lim.a_max), Qdd.shape)
             reason = (f"joint acceleration limit exceeded: panda_joint{j + 1} at "
                       f"{ver['max_acceleration_ratio']:.2f}x at t = {t_s[k]:.2f} s ({phase[k]})")
-        elif ver["max_rcm_error_m"] > c.max_rcm_error_m:
-            k = int(np.argmax(rcm))
-            reason = (f"RCM error {rcm[k] * 1e3:.2f} mm > {c.max_rcm_error_m * 1e3:.2f} mm at "
+        elif np.any(rcm > rcm_bound):
+            k = int(np.argmax(rcm - rcm_bound))
+            reason = (f"RCM error {rcm[k] * 1e3:.2f} mm > {rcm_bound[k] * 1e3:.2f} mm at "
                       f"t = {t_s[k]:.2f} s ({phase[k]})")
         if not reason and scene_query is not None:
             idx = sorted(set(range(0, K, max(1, c.clearance_every))) | {K - 1})
