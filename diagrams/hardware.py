@@ -15,7 +15,8 @@
   command is clamped to the limits and reported. Without a fresh status nothing new is sent: the last
   command is repeated (position mode holds it) and the status says why. The first command equals the
   measured position.
-- The camera: without a camera driver, ``NewestCloudFile`` serves the newest PLY/PCD file in
+- The camera: ``hardware.camera: zivid`` captures with a Zivid camera on request (``ZividCamera``, the
+  optional ``zivid`` package); ``folder`` (the default): ``NewestCloudFile`` serves the newest PLY/PCD file in
   ``hardware.cloud_dir`` (e.g. where the Zivid tool exports captures), in the camera frame, metres; the
   camera pose comes from the scenario (a calibrated X_WC). A sample .npz of ``lapclip generate`` is
   served too: a stand-in capture for runs against a robot simulator (franka-sim).
@@ -217,6 +218,66 @@ class NewestCloudFile(LeafSystem):
         output.set_value(cloud)
 
 
+class ZividCamera(LeafSystem):
+    """Captures with a Zivid camera (the ``zivid`` package over the Zivid SDK) whenever its output is
+    evaluated at a new time, i.e. when the point-cloud source asks for a capture; serves the cloud in
+    the camera frame, metres, without the points the camera could not measure (NaN).
+
+    .. pydrake_system::
+
+        name: ZividCamera
+        output_ports:
+        - point_cloud
+
+    ``settings``: a Zivid settings .yml (Zivid Studio exports them); empty: one default acquisition.
+    ``serial``: which camera; empty: the first one found.
+
+    Raises:
+        RuntimeError (one line) when the zivid package or the camera is missing.
+    """
+
+    def __init__(self, settings: str = "", serial: str = "", *, zivid_module=None):
+        super().__init__()
+        if zivid_module is None:
+            try:
+                import zivid as zivid_module  # noqa: PLC0415 - optional extra
+            except ImportError:
+                raise RuntimeError("hardware.camera 'zivid' needs the zivid package and the Zivid SDK: install the "
+                                   "SDK from zivid.com, then pip install zivid (or use camera: folder)") from None
+        self._zivid = zivid_module
+        try:
+            self._app = zivid_module.Application()
+            self._camera = (self._app.connect_camera(serial_number=serial) if serial
+                            else self._app.connect_camera())
+        except Exception as e:  # noqa: BLE001 - the SDK's own exception types
+            raise RuntimeError(f"no Zivid camera{' ' + serial if serial else ''} could be connected: "
+                               f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        if settings:
+            if not Path(settings).is_file():
+                raise RuntimeError(f"Zivid settings file {settings}: no such file")
+            self._settings = zivid_module.Settings.load(settings)
+        else:
+            self._settings = zivid_module.Settings(acquisitions=[zivid_module.Settings.Acquisition()])
+        self._last = (None, PointCloud(0))
+        self.DeclareAbstractOutputPort("point_cloud", lambda: AbstractValue.Make(PointCloud(0)), self._calc)
+
+    @staticmethod
+    def to_points_m(xyz_mm) -> np.ndarray:
+        """(H, W, 3) or (N, 3) millimetres with NaN for missing -> (M, 3) metres, finite only."""
+        pts = np.asarray(xyz_mm, np.float64).reshape(-1, 3)
+        return pts[np.all(np.isfinite(pts), axis=1)] * 1e-3
+
+    def _calc(self, context, output):
+        t = context.get_time()
+        if self._last[0] != t:
+            frame = self._camera.capture(self._settings)
+            points = self.to_points_m(frame.point_cloud().copy_data("xyz"))
+            cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
+            cloud.mutable_xyzs()[:] = points.T.astype(np.float32)
+            self._last = (t, cloud)
+        output.set_value(self._last[1])
+
+
 def MakeHardwareStation(scenario, *, lcm=None):
     """The hardware station Diagram (module docstring). ``lcm``: a DrakeLcm (default from the scenario)."""
     from drake import lcmt_panda_command, lcmt_panda_status
@@ -242,8 +303,17 @@ def MakeHardwareStation(scenario, *, lcm=None):
     for name in ("panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",
                  "panda.torque_external"):
         builder.ExportOutput(decoder.GetOutputPort(name), name)
-    camera = builder.AddNamedSystem("camera.files", NewestCloudFile(hw.cloud_dir))
+    if hw.camera == "zivid":
+        camera = builder.AddNamedSystem("camera.zivid", ZividCamera(hw.zivid_settings, hw.zivid_serial))
+    elif hw.camera == "folder":
+        camera = builder.AddNamedSystem("camera.files", NewestCloudFile(hw.cloud_dir))
+    else:
+        raise ValueError(f"hardware.camera must be 'folder' or 'zivid', got {hw.camera!r}")
     builder.ExportOutput(camera.get_output_port(), "camera.point_cloud")
+    err = scenario.camera.calibration_error
+    if any(err.position_m) or any(err.rpy_deg):
+        raise ValueError("camera.calibration_error is a simulation setting; on the real bench the calibration "
+                         "(lapclip calibrate) has its own error: remove the field")
     pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(camera_pose(scenario.camera))))
     builder.ExportOutput(pose.get_output_port(), "camera.X_WC")
     builder.ExportOutput(guard.GetOutputPort("status"), "panda.status")

@@ -82,6 +82,11 @@ class HardwareConfig:
     command_channel: str = "PANDA_COMMAND"
     # A status older than this (wall clock) is stale: commands are held, s.
     status_timeout_s: float = 0.1
+    # The camera: "folder" (the newest file of cloud_dir) or "zivid" (a Zivid camera through the zivid
+    # package, captured on request; zivid_settings: a settings .yml, zivid_serial: which camera).
+    camera: str = "folder"
+    zivid_settings: str = ""
+    zivid_serial: str = ""
     # Without a camera driver: a folder where the camera's tool exports captures (PLY/PCD, camera
     # frame, metres); the newest file is the station's camera.point_cloud. The camera pose is
     # scenario.camera's (a calibrated X_WC).
@@ -257,6 +262,8 @@ def _validate(s: Scenario) -> None:
     vec("trocar.rpy_deg", s.trocar.rpy_deg, 3)
     vec("phantom.position", s.phantom.position, 3)
     vec("phantom.rpy_deg", s.phantom.rpy_deg, 3)
+    vec("camera.calibration_error.position_m", s.camera.calibration_error.position_m, 3)
+    vec("camera.calibration_error.rpy_deg", s.camera.calibration_error.rpy_deg, 3)
     if s.time_step <= 0:
         raise ScenarioError(f"time_step must be positive, got {s.time_step}")
     if not (math.isfinite(s.simulation_duration) and s.simulation_duration > 0):

@@ -243,7 +243,11 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     X_WC = CameraPose(scenario)
     sensor, to_cloud, info = _add_camera(builder, scene_graph, scenario, X_WC)
     builder.ExportOutput(to_cloud.get_output_port(), "camera.point_cloud")
-    pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(X_WC)))
+    # The pipeline is told the believed pose (the scenario's calibration_error applied); the camera
+    # renders from the true one.
+    from lapclip.systems.pointcloud.camera import believed_camera_pose
+    pose = builder.AddNamedSystem("camera.pose", ConstantValueSource(AbstractValue.Make(
+        believed_camera_pose(scenario.camera))))
     builder.ExportOutput(pose.get_output_port(), "camera.X_WC")
     builder.ExportOutput(sensor.label_image_output_port(), "camera.label_image")
     builder.ExportOutput(sensor.depth_image_32F_output_port(), "camera.depth_image")

@@ -1,6 +1,7 @@
 """The hardware station on memq:// (in-process LCM, no network) against a fake drake-franka-driver."""
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -162,3 +163,52 @@ def test_lapclip_run_waits_for_status_then_runs_the_hardware_diagram(tmp_path):
     from mcap.reader import make_reader
     with open(tmp_path / "log.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None
+
+
+def test_zivid_camera_without_the_sdk_says_what_is_missing(monkeypatch):
+    import sys
+
+    from lapclip.diagrams.hardware import ZividCamera
+    monkeypatch.setitem(sys.modules, "zivid", None)
+    with pytest.raises(RuntimeError, match="pip install zivid"):
+        ZividCamera()
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://', camera: zivid}}")
+    with pytest.raises(RuntimeError, match="Zivid SDK"):
+        MakeStation(scenario, hardware=True, lcm=DrakeLcm("memq://"))
+
+
+class _FakeZivid:
+    """The part of the zivid API the camera system uses; a frame of 2 x 2 pixels in mm, one missing."""
+
+    captures = 0
+
+    class Settings:
+        class Acquisition:
+            pass
+
+        def __init__(self, acquisitions):
+            self.acquisitions = acquisitions
+
+    class Application:
+        def connect_camera(self, serial_number=None):
+            return _FakeZivid.Camera()
+
+    class Camera:
+        def capture(self, settings):
+            _FakeZivid.captures += 1
+            xyz = np.array([[[0.0, 0.0, 1000.0], [10.0, 0.0, 1000.0]], [[np.nan] * 3, [0.0, 5.0, 1200.0]]])
+            return SimpleNamespace(point_cloud=lambda: SimpleNamespace(copy_data=lambda kind: xyz))
+
+
+def test_zivid_camera_captures_on_request_in_metres():
+    from lapclip.diagrams.hardware import ZividCamera
+    cam = ZividCamera(zivid_module=_FakeZivid)
+    ctx = cam.CreateDefaultContext()
+    cloud = cam.get_output_port().Eval(ctx)
+    assert cloud.size() == 3                                   # the NaN pixel is dropped
+    assert np.allclose(cloud.xyzs().T[1], [0.010, 0.0, 1.0])   # mm -> m
+    cam.get_output_port().Eval(ctx)
+    assert _FakeZivid.captures == 1                            # one capture per request (time), not per Eval
+    ctx.SetTime(1.0)
+    cam.get_output_port().Eval(ctx)
+    assert _FakeZivid.captures == 2

@@ -157,3 +157,34 @@ def test_back_projection_matches_the_renderer():
 def test_render_before_scene_is_an_error():
     with pytest.raises(RuntimeError, match="set_scene"):
         CloudRenderer(CameraConfig(render_scale=0.1)).render(RigidTransform())
+
+
+def test_calibration_error_moves_the_believed_pose_not_the_rendered_one():
+    from lapclip.diagrams.scenario import LoadScenario
+    from lapclip.diagrams.station import MakeStation
+    from lapclip.systems.pointcloud.camera import believed_camera_pose, camera_pose
+
+    s = LoadScenario(scenario_name="Sim", data="{camera: {calibration_error: {position_m: [0.0005, 0, 0], "
+                                                "rpy_deg: [0, 0, 0.1]}}}")
+    X_true, X_bel = camera_pose(s.camera), believed_camera_pose(s.camera)
+    assert np.allclose(X_bel.translation() - X_true.translation(), [0.0005, 0, 0])
+    angle = X_true.rotation().inverse().multiply(X_bel.rotation()).ToAngleAxis().angle()
+    assert np.degrees(angle) == pytest.approx(0.1, abs=1e-9)
+    station = MakeStation(s)
+    ctx = station.CreateDefaultContext()
+    X_port = station.GetOutputPort("camera.X_WC").Eval(ctx)
+    assert np.allclose(X_port.GetAsMatrix4(), X_bel.GetAsMatrix4())
+    sensor = station.GetSubsystemByName("camera")
+    assert np.allclose(sensor.default_X_PB().GetAsMatrix4(), X_true.GetAsMatrix4())   # renders from the truth
+
+
+def test_calibration_error_is_refused_on_the_real_bench_and_checked_for_shape():
+    from lapclip.diagrams.scenario import LoadScenario, ScenarioError
+    from lapclip.diagrams.station import MakeStation
+
+    with pytest.raises(ScenarioError, match="calibration_error.position_m"):
+        LoadScenario(scenario_name="Sim", data="{camera: {calibration_error: {position_m: [0.001]}}}")
+    s = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}, camera: {calibration_error: "
+                                                    "{position_m: [0.001, 0, 0]}}}")
+    with pytest.raises(ValueError, match="simulation setting"):
+        MakeStation(s, hardware=True)

@@ -102,6 +102,22 @@ def camera_pose(camera) -> RigidTransform:
     return look_at_pose(camera.position, camera.look_at)
 
 
+
+def believed_camera_pose(camera) -> RigidTransform:
+    """The X_WC the pipeline is given in simulation: camera_pose(camera) with the scenario's
+    calibration_error applied (position in W, rotation about C's axes)."""
+    X = camera_pose(camera)
+    err = getattr(camera, "calibration_error", None)
+    if err is None:
+        return X
+    dp = np.asarray(err.position_m, float).reshape(3)
+    rpy = np.radians(np.asarray(err.rpy_deg, float).reshape(3))
+    if not np.any(dp) and not np.any(rpy):
+        return X
+    R = X.rotation().multiply(RotationMatrix(RollPitchYaw(rpy)))
+    return RigidTransform(R, X.translation() + dp)
+
+
 def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a depth image into camera-frame points.
 

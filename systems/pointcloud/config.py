@@ -34,6 +34,18 @@ class NoiseConfig:
 
 
 @dataclass
+class CalibrationErrorConfig:
+    """A systematic error of the camera calibration, for simulation: the X_WC the pipeline is given
+    differs from the pose that renders by this much (the seed paper's stated limitation: an offset of
+    the camera-to-robot transform moves every target by it). position_m: added to the believed
+    position, in W, m; rpy_deg: a rotation of the believed orientation about C's own axes, deg.
+    The real bench has its own error: there the field is ignored (the hardware station says so)."""
+
+    position_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
 class CameraConfig:
     """A pinhole depth camera (Drake RgbdSensor convention for frame C: +z forward, +x right, +y down).
 
@@ -63,6 +75,8 @@ class CameraConfig:
     rpy_deg: list[float] = field(default_factory=list)
     # Sensor imperfections.
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    # Simulation only: the calibration the pipeline believes is off by this much (zero: exact).
+    calibration_error: CalibrationErrorConfig = field(default_factory=CalibrationErrorConfig)
 
 
 @dataclass
