@@ -18,7 +18,10 @@ TABLE:
   w/o RandomPatches, none.
 - ``depth``: fine-tune the head and 1, 2, 3 up stages, or the whole network.
 - ``data-size``: pre-training on 10 / 50 / 100 % of the synthetic set.
-- ``regression``: not implemented yet (the target-point regression network); refused with one line.
+- ``regression``: the segmentation pipeline (logit merging, splines, targets) against the target-point
+  regression network (systems/segmenter/regression.py: six targets regressed directly, symmetric chamfer
+  loss), both scored by the distance of each of the six true targets to the nearest predicted one of its
+  vessel, success below 1 mm (``target_success_rate``, ``target_error_mm``: the median).
 """
 
 from __future__ import annotations
@@ -32,10 +35,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from lapclip.diagrams.exitcodes import EXIT_USER_ERROR
 
 METRICS = ("miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
-           "target_miou_any_identity", "success_rate_any_identity")
+           "target_miou_any_identity", "success_rate_any_identity", "target_success_rate", "target_error_mm")
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,7 @@ class Variant:
     up_stages: int = 3
     augment: dict = field(default_factory=dict)   # AugmentConfig field overrides on finetune_augment()
     pretrain: str = "shared"              # "shared" (--init) | "none" (random) | "3class" | "data:<fraction>"
+    method: str = "segmentation"          # "segmentation" (+ splines) | "regression" (the six targets directly)
 
     @property
     def slug(self) -> str:
@@ -68,6 +74,10 @@ TABLES = {
               Variant("3 up stages", up_stages=3), Variant("whole network", up_stages=-1)],
     "data-size": [Variant("10 %", pretrain="data:0.1"), Variant("50 %", pretrain="data:0.5"),
                   Variant("100 %", pretrain="data:1.0")],
+    "regression": [Variant("segmentation + splines"), Variant("target-point regression", method="regression",
+                                                              augment={"max_patches": 0, "max_patch_points": 0,
+                                                                       "rotate_deg": 0.0, "shear": 0.0,
+                                                                       "stretch": 0.0, "jitter_m": 0.0})],
 }
 
 
@@ -96,10 +106,8 @@ class AblateSettings:
 
 def runs_of(table: str, seeds: int) -> list[tuple[Variant, int]]:
     """All (variant, seed) runs of a table, in a fixed order (shards take every n-th)."""
-    if table == "regression":
-        raise AblateError("table 'regression' is not implemented yet (needs the target-point regression network)")
     if table not in TABLES:
-        raise AblateError(f"unknown table {table!r} (choose from {', '.join(list(TABLES) + ['regression'])})")
+        raise AblateError(f"unknown table {table!r} (choose from {', '.join(TABLES)})")
     return [(v, s) for v in TABLES[table] for s in range(seeds)]
 
 
@@ -178,10 +186,17 @@ def run_one(st: AblateSettings, variant: Variant, seed: int) -> dict:
     cfg = _train_config(st, variant, seed, classes)
     weights = init
     log_last = None
-    if variant.finetune:
-        summary = train(cfg, st.ft_data, run, init=init, resume=True, progress=False, device=st.device)
-        weights, log_last = run / "model.pt", summary["log"]
-    res = evaluate_dataset(st.test_data, segmenter=Segmenter(SegmenterConfig(threads=st.threads), weights=weights))
+    if variant.method == "regression":
+        res = _run_regression(st, init, seed, run)
+        log_last = res.pop("log")
+    else:
+        if variant.finetune:
+            summary = train(cfg, st.ft_data, run, init=init, resume=True, progress=False, device=st.device)
+            weights, log_last = run / "model.pt", summary["log"]
+        segmenter = Segmenter(SegmenterConfig(threads=st.threads), weights=weights)
+        res = evaluate_dataset(st.test_data, segmenter=segmenter)
+        if st.table == "regression":
+            res.update(_segmentation_target_errors(st.test_data, segmenter))
     out = {"table": st.table, "variant": variant.name, "seed": seed, "config": dataclasses.asdict(cfg),
            "finetuned": variant.finetune, "init": None if init is None else str(init), "last_epoch": log_last,
            "wall_s": time.perf_counter() - t0, **{k: res.get(k) for k in METRICS}}
@@ -189,6 +204,35 @@ def run_one(st: AblateSettings, variant: Variant, seed: int) -> dict:
     tmp.write_text(json.dumps(out, indent=1))
     tmp.replace(done)
     return out
+
+
+def _run_regression(st: AblateSettings, init, seed: int, run: Path) -> dict:
+    from lapclip.systems.pointcloud.samples import load_sample, sample_paths
+    from lapclip.systems.segmenter.regression import evaluate_regressor, train_regressor
+
+    r = train_regressor(st.ft_data, run, init=init, epochs=st.epochs, points=st.points, seed=seed,
+                        threads=st.threads, max_steps=st.max_steps)
+    res = evaluate_regressor(r["model"], [load_sample(p) for p in sample_paths(st.test_data)])
+    return {**res, "log": r["log"][-1] if r["log"] else None}
+
+
+def _segmentation_target_errors(test_data, segmenter) -> dict:
+    """The segmentation pipeline scored as the regression is: the six targets, 1 mm."""
+    from pydrake.math import RigidTransform
+
+    from lapclip.systems.pointcloud.samples import load_sample, sample_paths
+    from lapclip.systems.segmenter.regression import (summarize_target_errors, target_errors,
+                                                       targets_C_from_labels, true_targets_C)
+
+    errs = []
+    for p in sample_paths(test_data):
+        s = load_sample(p)
+        seg = segmenter.segment(s["points"])
+        X_WC = RigidTransform(np.asarray(s["X_WC"], float).reshape(4, 4))
+        labels = seg.labels if seg.ok else np.zeros(len(s["points"]), np.uint8)
+        pred = targets_C_from_labels(np.asarray(s["points"], float), labels, X_WC)
+        errs.append(target_errors(pred, true_targets_C(s)))
+    return summarize_target_errors(errs)
 
 
 def interval(values: list[float]) -> tuple[float, float]:
@@ -208,19 +252,22 @@ def interval(values: list[float]) -> tuple[float, float]:
 def collect(out: Path, table: str) -> dict:
     """table.json / table.md / table.png from the runs on disk."""
     rows = []
-    for variant in TABLES[table]:
-        runs = [json.loads(p.read_text()) for p in sorted((out / table / variant.slug).glob("seed*/metrics.json"))]
+    per_variant = [[json.loads(p.read_text()) for p in sorted((out / table / v.slug).glob("seed*/metrics.json"))]
+                   for v in TABLES[table]]
+    # Only the metrics some run of this table has (the regression table adds two, has no mIoU for one row).
+    metrics = [k for k in METRICS if any(r.get(k) is not None for runs in per_variant for r in runs)] or list(METRICS)
+    for variant, runs in zip(TABLES[table], per_variant):
         row = {"variant": variant.name, "seeds": len(runs)}
-        for k in METRICS:
+        for k in metrics:
             row[k] = dict(zip(("mean", "ci95"), interval([r.get(k) for r in runs])))
         rows.append(row)
     result = {"table": table, "rows": rows}
     d = out / table
     d.mkdir(parents=True, exist_ok=True)
     (d / "table.json").write_text(json.dumps(result, indent=1))
-    lines = ["| variant | seeds | " + " | ".join(METRICS) + " |", "|---|---|" + "---|" * len(METRICS)]
+    lines = ["| variant | seeds | " + " | ".join(metrics) + " |", "|---|---|" + "---|" * len(metrics)]
     for r in rows:
-        cells = [f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" if math.isfinite(r[k]["mean"]) else "-" for k in METRICS]
+        cells = [f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" if math.isfinite(r[k]["mean"]) else "-" for k in metrics]
         lines.append(f"| {r['variant']} | {r['seeds']} | " + " | ".join(cells) + " |")
     (d / "table.md").write_text("\n".join(lines) + "\n")
     try:
@@ -230,11 +277,12 @@ def collect(out: Path, table: str) -> dict:
 
         fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 2, 3.2))
         x = range(len(rows))
-        ax.bar(x, [r["success_rate"]["mean"] for r in rows],
-               yerr=[0 if not math.isfinite(r["success_rate"]["ci95"]) else r["success_rate"]["ci95"] for r in rows],
+        key = "target_success_rate" if table == "regression" else "success_rate"
+        ax.bar(x, [r[key]["mean"] for r in rows],
+               yerr=[0 if not math.isfinite(r[key]["ci95"]) else r[key]["ci95"] for r in rows],
                capsize=4)
         ax.set_xticks(list(x), [r["variant"] for r in rows], rotation=20, ha="right", fontsize=8)
-        ax.set_ylabel("success rate")
+        ax.set_ylabel("targets within 1 mm" if table == "regression" else "success rate")
         ax.set_ylim(0, 1)
         ax.set_title(f"ablation: {table}")
         fig.tight_layout()

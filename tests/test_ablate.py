@@ -70,5 +70,22 @@ def test_table_helpers_and_errors(capsys):
     assert m == pytest.approx(0.7) and 0.2 < h < 0.6          # t(0.975, 2) = 4.30: 4.30 * 0.2 / sqrt(3)
     assert len(runs_of("augmentation", 3)) == 15
     assert main(["ablate", "regression", "--ft-data", "x", "--test-data", "y"]) == 1
-    assert "not implemented" in capsys.readouterr().err
+    assert "--ft-data x: no such folder" in capsys.readouterr().err
     assert main(["ablate", "nope", "--ft-data", "x", "--test-data", "y"]) == 1
+
+
+def test_regression_table_scores_both_methods_at_1_mm(tiny):
+    root, *_ = tiny
+    assert _run(root, "regression") == 0
+    table = json.loads((root / "out" / "regression" / "table.json").read_text())
+    assert [r["variant"] for r in table["rows"]] == ["segmentation + splines", "target-point regression"]
+    seg, reg = (json.loads((root / "out" / "regression" / v.slug / "seed0" / "metrics.json").read_text())
+                for v in TABLES["regression"])
+    for r in (seg, reg):
+        assert r["target_success_rate"] is not None and 0.0 <= r["target_success_rate"] <= 1.0
+    assert reg["miou"] is None and "train_chamfer_mm" in reg["last_epoch"]     # it really trained the regressor
+    assert (root / "out" / "regression" / "target-point-regression" / "seed0" / "regressor.pt").is_file()
+    md = (root / "out" / "regression" / "table.md").read_text()
+    assert "target_success_rate" in md
+    # Tables show only the metrics their runs have: the merging table has no 1 mm target scores.
+    assert "target_success_rate" not in (root / "out" / "merging" / "table.md").read_text()
