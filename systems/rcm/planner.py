@@ -102,6 +102,7 @@ class ClipPlanner:
         self._q_centre = 0.5 * (np.asarray(limits.q_min) + np.asarray(limits.q_max))
         self._toppra_limits = None
         self._count = 0
+        self._clip_plans: list[Plan] = []   # recent verified clip plans: a retraction may go back their way
 
     def _make_ik_qp(self) -> RcmQp:
         # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
@@ -130,12 +131,14 @@ class ClipPlanner:
         R_RT, p_RT = ptsd_to_pose(ptsd)
         return self.R_WR @ R_RT, self.p_WR + self.R_WR @ p_RT
 
-    def ik_to_pose(self, q: np.ndarray, R_WTd: np.ndarray, p_WTd: np.ndarray):
+    def ik_to_pose(self, q: np.ndarray, R_WTd: np.ndarray, p_WTd: np.ndarray, *, q_nominal=None,
+                   centring_iterations: int = 2, iterations: int | None = None):
         """Iterated RCM diff-IK from q to a tip pose; returns (q, position error m, rotation error rad,
-        RCM error m)."""
+        RCM error m). The redundancy is pulled towards ``q_nominal`` (default: the middle of the joint
+        ranges) on the first ``centring_iterations`` steps."""
         c = self.config
-        q_mid = self._q_centre
-        for it in range(c.ik_iterations):
+        q_mid = self._q_centre if q_nominal is None else q_nominal
+        for it in range(c.ik_iterations if iterations is None else iterations):
             st = self.kin.evaluate(q)
             e_R = rotation_error(st.R_WT, R_WTd)
             e_p = p_WTd - st.p_WT
@@ -143,7 +146,7 @@ class ClipPlanner:
                     and st.rcm_error < 0.1 * c.ik_tol_m):
                 return q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_R)), st.rcm_error
             # Centring (null-space use of the redundant DoF) on the first steps, then polish without it.
-            w_c = None if it < 2 else 0.0
+            w_c = None if it < centring_iterations else 0.0
             v, _ = self.ik_qp.solve(st.J_T, np.concatenate((e_R, e_p)), st.J_P, st.B, st.e_W, q,
                                     q_nominal=q_mid, centring_weight=w_c)
             if v is None:
@@ -222,6 +225,7 @@ class ClipPlanner:
                 if plan.ok:
                     # The tool must also be able to back out from where this plan ends: a clip plan
                     # whose retraction is infeasible would leave the jaws at the vessel.
+                    self._clip_plans = (self._clip_plans + [plan])[-8:]
                     back = self.plan_retract(plan.q[-1], scene_query, vessel=vessel, index=index)
                     if back.ok:
                         return plan
@@ -271,12 +275,37 @@ class ClipPlanner:
             R_e, p_e = self.pose_of(ptsd_e)
             _, p_tissue = self.pose_of(ptsd0)
             plan_id = self._plan_id("retract", vessel, index, q0, ptsd_e)
-            return self._plan_phases(q0, [("retract", ptsd0, ptsd_e)], p_tissue,
+            plan = self._plan_phases(q0, [("retract", ptsd0, ptsd_e)], p_tissue,
                                      RigidTransform(RotationMatrix(R_e), p_e), scene_query, vessel, index,
                                      plan_id, insert_end=False)
+            if not plan.ok:
+                # Straight out along the shaft runs into a joint limit from here: go back the way a clip
+                # plan that ended here came (its verified path, reversed), to where it started, shallower.
+                for last in reversed(self._clip_plans):
+                    if len(last.q) > 1 and float(np.max(np.abs(last.q[-1] - q0))) < 0.02:
+                        back = self._reversed_retraction(last, scene_query, vessel, index)
+                        if back.ok:
+                            return back
+            return plan
         except Exception as exc:
             log.exception("plan_retract failed")
             return failed_plan(f"planner error: {exc}", None, vessel, index)
+
+    def _reversed_retraction(self, clip_plan: Plan, scene_query, vessel, index) -> Plan:
+        """The clip plan's joint path backwards in time, as a retraction (verified like any plan)."""
+        t = np.asarray(clip_plan.t_s, float)
+        t_r = t[-1] - t[::-1]
+        Q = np.asarray(clip_plan.q, float)[::-1].copy()
+        Qd = np.gradient(Q, t_r, axis=0)
+        Qdd = np.gradient(Qd, t_r, axis=0)
+        phase = np.full(len(t_r), "retract", dtype=object)
+        X_end = RigidTransform(RotationMatrix(np.asarray(clip_plan.R_WT[0])), np.asarray(clip_plan.p_WT[0]))
+        ptsd_end, _ = self.ptsd_of(np.asarray(clip_plan.R_WT[0]), np.asarray(clip_plan.p_WT[0]))
+        plan_id = self._plan_id("retract", vessel, index, Q[0], ptsd_end)
+        plan = self._verify(t_r, Q, Qd, Qdd, phase, X_end, np.asarray(clip_plan.p_WT[-1]), scene_query, vessel,
+                            index, plan_id, float(t_r[-1]))
+        plan.verification["reversed_clip_plan"] = clip_plan.plan_id
+        return plan
 
     def _plan_id(self, kind, vessel, index, q0, ptsd_end) -> str:
         """Unique per planning call (a counter), plus a hash of the inputs: re-planning the same motion
@@ -294,6 +323,60 @@ class ClipPlanner:
         n = max(1, int(math.ceil(max(travel / c.path_step_m, rot / c.path_step_rad))))
         s = np.linspace(0.0, 1.0, n + 1)
         return a[None, :] + s[:, None] * (b - a)[None, :]
+
+    def _track(self, q, samples, name, goal=None):
+        """Joint path along ptsd samples by diff-IK from q. With ``goal`` (a joint solution of the last
+        sample's pose) the redundancy is pulled, at every sample, towards the straight joint-space line
+        from q to goal. Returns (qs (N, 7), tip positions (N, 3), failure reason or '', max tip error)."""
+        c = self.config
+        q_start = np.asarray(q, float)
+        qs = [q_start]
+        p_path = [self.pose_of(samples[0])[1]]
+        max_err = 0.0
+        n = len(samples) - 1
+        for i, x in enumerate(samples[1:], start=1):
+            R_d, p_d = self.pose_of(x)
+            q_prev = q
+            if goal is None:
+                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d)
+            else:
+                nominal = q_start + (i / n) * (goal - q_start)
+                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d, q_nominal=nominal,
+                                                     centring_iterations=c.ik_iterations // 2)
+            jump = float(np.max(np.abs(q - q_prev)))
+            if jump > c.max_joint_step_rad:
+                return None, None, (f"unreachable: the joint path jumps {math.degrees(jump):.0f} deg in the "
+                                    f"{name} phase at depth {x[3] * 1e3:.1f} mm (joint limits force a "
+                                    "configuration change)"), max_err
+            max_err = max(max_err, e_p)
+            if e_p > c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.2 * c.max_rcm_error_m:
+                return None, None, (f"unreachable: {name} pose at depth {x[3] * 1e3:.1f} mm has no joint "
+                                    f"solution through the trocar (tip error {e_p * 1e3:.2f} mm, "
+                                    f"RCM {e_rcm * 1e3:.2f} mm)"), max_err
+            qs.append(q)
+            p_path.append(p_d)
+        return np.array(qs), np.array(p_path), "", max_err
+
+    def _goal_configurations(self, q, ptsd_end, n_seeds: int = 12) -> list[np.ndarray]:
+        """Distinct joint solutions of a ptsd pose (diff-IK from seeds around q and the joint-range
+        middle; deterministic), nearest to q first."""
+        c = self.config
+        lim = self.limits
+        R_d, p_d = self.pose_of(ptsd_end)
+        rng = np.random.default_rng(12345)
+        seeds = [np.asarray(q, float), self._q_centre.copy()]
+        seeds += [np.clip(q + rng.normal(0.0, 0.6, 7), lim.q_min, lim.q_max) for _ in range(n_seeds - 2)]
+        found: list[np.ndarray] = []
+        for seed in seeds:
+            g, e_p, e_R, e_rcm = self.ik_to_pose(seed, R_d, p_d, q_nominal=seed, centring_iterations=5,
+                                                 iterations=3 * c.ik_iterations)
+            if e_p > 0.5 * c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.1 * c.max_rcm_error_m:
+                continue
+            if np.any(g < lim.q_min) or np.any(g > lim.q_max):
+                continue
+            if all(np.max(np.abs(g - f)) > 0.05 for f in found):
+                found.append(g)
+        return sorted(found, key=lambda g: float(np.max(np.abs(g - q))))
 
     def _plan_phases(self, q0, phases, p_tissue, X_reached, scene_query, vessel, index, plan_id,
                      insert_end: bool) -> Plan:
@@ -318,26 +401,19 @@ class ClipPlanner:
             samples = self._sample_phase(a, b)
             if np.max(np.abs(b - a)) < 1e-9:
                 continue
-            qs = [q]
-            p_path = [self.pose_of(samples[0])[1]]
-            for x in samples[1:]:
-                R_d, p_d = self.pose_of(x)
-                q_prev = q
-                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d)
-                jump = float(np.max(np.abs(q - q_prev)))
-                if jump > c.max_joint_step_rad:
-                    return failed_plan(f"unreachable: the joint path jumps {math.degrees(jump):.0f} deg in the "
-                                       f"{name} phase at depth {x[3] * 1e3:.1f} mm (joint limits force a "
-                                       "configuration change)", X_reached, vessel, index, plan_id)
-                max_ik_err = max(max_ik_err, e_p)
-                if e_p > c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.2 * c.max_rcm_error_m:
-                    return failed_plan(f"unreachable: {name} pose at depth {x[3] * 1e3:.1f} mm has no joint "
-                                       f"solution through the trocar (tip error {e_p * 1e3:.2f} mm, "
-                                       f"RCM {e_rcm * 1e3:.2f} mm)", X_reached, vessel, index, plan_id)
-                qs.append(q)
-                p_path.append(p_d)
-            qs = np.array(qs)
-            p_path = np.array(p_path)
+            qs, p_path, why, err = self._track(q, samples, name)
+            if why:
+                # The redundancy followed from the start ran into a joint limit (a jump) or lost the
+                # pose: steer it instead towards each other joint solution of the phase's end pose.
+                for goal in self._goal_configurations(q, samples[-1]):
+                    qs, p_path, why2, err = self._track(q, samples, name, goal=goal)
+                    if not why2:
+                        why = ""
+                        break
+            if why:
+                return failed_plan(why, X_reached, vessel, index, plan_id)
+            max_ik_err = max(max_ik_err, err)
+            q = qs[-1]
             ss = np.linspace(0.0, 1.0, len(qs))
             path = ta.SplineInterpolator(ss, qs)
             # Path-speed bound from the tip speed and angular speed limits (ptsd lines: constant rates).
