@@ -216,12 +216,12 @@ class ClipPlanner:
                        key=lambda a: abs(a - ptsd0[2]))
         spins = [a for a in spins if abs(a - ptsd0[2]) <= 1.5 * np.pi] or spins[:1]
         first_failure = None
-        for spin_in_approach in (False, True):
+        for order in ("paper", "spin_in_approach", "spin_first"):
             for spin in spins:
                 ptsd_s = ptsd_t.copy()
                 ptsd_s[2] = spin
                 plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
-                                            spin_in_approach=spin_in_approach)
+                                            order=order)
                 if plan.ok:
                     # The tool must also be able to back out from where this plan ends: a clip plan
                     # whose retraction is infeasible would leave the jaws at the vessel.
@@ -235,7 +235,7 @@ class ClipPlanner:
         return first_failure
 
     def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target, *,
-                        spin_in_approach: bool = False) -> Plan:
+                        order: str = "paper") -> Plan:
         c = self.config
         ptsd_w = ptsd_t.copy()
         ptsd_w[3] -= c.standoff_m
@@ -243,10 +243,19 @@ class ClipPlanner:
             why = self.ptsd_limits.violation(x)
             if why:
                 return failed_plan(f"{name} beyond the ptsd limits: {why}", X_WT_target, vessel, index)
-        ptsd_a = ptsd_w.copy()
-        if not spin_in_approach:
-            ptsd_a[2] = ptsd0[2]
-        phases = [("approach", ptsd0, ptsd_a), ("align", ptsd_a, ptsd_w), ("insert", ptsd_w, ptsd_t)]
+        # The order of the motions: "paper": pan/tilt to the waypoint (approach), then the spin there
+        # (align), then the insertion; "spin_in_approach": the spin spread over the approach;
+        # "spin_first": the spin where the tool is (shallower, where the arm has more room), then the
+        # pan/tilt and depth to the waypoint, then the insertion.
+        if order == "spin_first":
+            ptsd_s = ptsd0.copy()
+            ptsd_s[2] = ptsd_w[2]
+            phases = [("align", ptsd0, ptsd_s), ("approach", ptsd_s, ptsd_w), ("insert", ptsd_w, ptsd_t)]
+        else:
+            ptsd_a = ptsd_w.copy()
+            if order == "paper":
+                ptsd_a[2] = ptsd0[2]
+            phases = [("approach", ptsd0, ptsd_a), ("align", ptsd_a, ptsd_w), ("insert", ptsd_w, ptsd_t)]
         R_reached, p_reached = self.pose_of(ptsd_t)
         X_reached = RigidTransform(RotationMatrix(R_reached), p_reached)
         plan_id = self._plan_id("clip", vessel, index, q0, ptsd_t)
