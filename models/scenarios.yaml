@@ -70,7 +70,7 @@ OneOfEverything:
   <<: *bench
   random_seed: 7
   station: sim
-  simulation_duration: 30.0
+  simulation_duration: 45.0
   time_step: 0.001
   robot:
     q_home: [-0.50565, 0.61187, 0.36214, -1.27421, 1.31734, 1.43095, 1.51158]
