@@ -267,3 +267,25 @@ def test_ctrl_c_leaves_the_arm_holding_and_the_report_interrupted(franka_sim, ca
     time.sleep(0.5)
     q2 = np.asarray(robot.read_once().q)
     assert np.max(np.abs(q2 - q1)) < 2e-3
+
+
+@pytest.mark.slow
+def test_driver_command_runs_until_sigterm_and_reports(franka_sim, tmp_path):  # noqa: F811
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    exe = Path(sys.executable).with_name("lapclip")
+    stats = tmp_path / "driver.json"
+    proc = subprocess.Popen([str(exe), "driver", "franka", "--robot-ip", "127.0.0.1", "--lcm-url", "memq://",
+                             "--model", "fr3", "--stats-json", str(stats)],
+                            env=dict(os.environ, FRANKA_REALTIME="ignore"), stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err[-1500:]
+    figures = json.loads(stats.read_text())
+    assert figures["loop_hz"] > 500 and figures["ticks"] > 1000
+    assert "4" not in figures["robot_modes"]
