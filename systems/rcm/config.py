@@ -90,6 +90,10 @@ class PlannerConfig:
     max_start_rcm_error_m: float = 1e-3
     # Largest misalignment (rad) between the target's z axis and the shaft through the trocar.
     max_target_misalignment_rad: float = 0.05
+    # The jaw may close up to this far (rad) from the exact spin when the exact one has no continuous
+    # joint path: the clip still succeeds within 20 deg of the vessel, and the independent IK of the
+    # reachability sweep allows 10 deg. Tried after every exact candidate failed, smallest first.
+    spin_tolerance_rad: float = 0.1745
     # ptsd limits.
     limits: PtsdLimitsConfig = field(default_factory=PtsdLimitsConfig)
     qp: QpConfig = field(default_factory=QpConfig)

@@ -209,29 +209,34 @@ class ClipPlanner:
         # The jaws are symmetric: the pose turned by pi about T_z places the same clip. Spins that
         # differ by 2 pi are the same pose reached by a different winding of the wrist. Candidates, in
         # order of the rotation they need: each spin with the align phase at the waypoint (the paper's
-        # order), then with the spin spread over the approach instead (no joint-7 sweep at the
-        # waypoint). The first verified plan wins; otherwise the first failure is reported.
+        # order), then with the spin spread over the approach, then with the spin first; then the same
+        # with the spin off by up to spin_tolerance_rad. The first verified plan wins; otherwise the
+        # first failure is reported.
         bases = [ptsd_t[2]] + ([wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])] if jaw_symmetric else [])
         spins = sorted({round(b + k * 2 * np.pi, 12) for b in bases for k in (-1, 0, 1)},
                        key=lambda a: abs(a - ptsd0[2]))
         spins = [a for a in spins if abs(a - ptsd0[2]) <= 1.5 * np.pi] or spins[:1]
+        tol = max(0.0, float(c.spin_tolerance_rad))
+        offsets = [0.0] + [o for d in (0.5 * tol, tol) for o in (-d, d) if d > 0]
         first_failure = None
-        for order in ("paper", "spin_in_approach", "spin_first"):
-            for spin in spins:
-                ptsd_s = ptsd_t.copy()
-                ptsd_s[2] = spin
-                plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
-                                            order=order)
-                if plan.ok:
-                    # The tool must also be able to back out from where this plan ends: a clip plan
-                    # whose retraction is infeasible would leave the jaws at the vessel.
-                    self._clip_plans = (self._clip_plans + [plan])[-8:]
-                    back = self.plan_retract(plan.q[-1], scene_query, vessel=vessel, index=index)
-                    if back.ok:
-                        return plan
-                    plan = failed_plan(f"no retraction from this clip pose: {back.reason}", X_WT_target, vessel,
-                                       index, plan.plan_id)
-                first_failure = first_failure or plan
+        candidates = [(order, spin, off) for off in offsets for order in ("paper", "spin_in_approach", "spin_first")
+                      for spin in spins]
+        for order, spin, off in candidates:
+            spin = spin + off
+            ptsd_s = ptsd_t.copy()
+            ptsd_s[2] = spin
+            plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
+                                        order=order)
+            if plan.ok:
+                # The tool must also be able to back out from where this plan ends: a clip plan
+                # whose retraction is infeasible would leave the jaws at the vessel.
+                self._clip_plans = (self._clip_plans + [plan])[-8:]
+                back = self.plan_retract(plan.q[-1], scene_query, vessel=vessel, index=index)
+                if back.ok:
+                    return plan
+                plan = failed_plan(f"no retraction from this clip pose: {back.reason}", X_WT_target, vessel,
+                                   index, plan.plan_id)
+            first_failure = first_failure or plan
         return first_failure
 
     def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target, *,
