@@ -18,11 +18,15 @@ Z_R = X_WR.rotation().matrix()[:, 2]   # insertion direction
 
 def reachable_target(planner, p_WT):
     """Clip pose at p_WT with the shaft through the trocar and a jaw normal (W y, else W x) that the
-    arm reaches from Q_HOME."""
+    arm reaches from Q_HOME in the paper's order of motions, at the exact spin (or the jaw-symmetric one)."""
     for normal in (Y, X):
         T = clip_pose_through_trocar(np.asarray(p_WT, float), normal, X_WR)
-        if planner.plan_clip(Q_HOME, T).ok:
-            return T
+        plan = planner.plan_clip(Q_HOME, T)
+        if plan.ok and str(plan.phase[0]) == "approach":
+            z = plan.X_WT_target.rotation().col(2) @ T.rotation().col(2)
+            y = abs(plan.X_WT_target.rotation().col(1) @ T.rotation().col(1))
+            if z > 1 - 1e-6 and y > 1 - 1e-6:
+                return T
     pytest.fail(f"no jaw orientation reachable at {p_WT}")
 
 
@@ -52,8 +56,12 @@ def test_plan_reaches_target_through_the_trocar(planner, good_plan, target):
     c = planner.config
     # Phases in order, each present.
     names = [str(p) for p in plan.phase]
-    order = [names.index(n) for n in ("approach", "align", "insert")]
-    assert order == sorted(order)
+    firsts = sorted(("approach", "align", "insert"), key=names.index)
+    # The paper's order, or the spin first where the tool is (then pan/tilt to the waypoint); each phase
+    # one contiguous stretch; the insertion last.
+    assert firsts in (["approach", "align", "insert"], ["align", "approach", "insert"])
+    runs = [n for k, n in enumerate(names) if k == 0 or names[k - 1] != n]
+    assert runs == firsts
     assert names[-1] == "insert"
     # Ends at the target (the tip pose of the last joint sample).
     R, p, rcm = planner.kin.tip_and_rcm(plan.q[-1])
@@ -136,9 +144,15 @@ def test_verification_catches_joint_limit(plant, target):
     tight = ClipPlanner(plant, X_WR, limits=Tight(LIM.q_min.copy(), q_max))
     tight.ik_qp.q_max = LIM.q_max.copy()   # let the path cross the (pretend) limit
     tight.ik_qp.q_min = LIM.q_min.copy()
-    bad = tight.plan_clip(Q_HOME, target)
+    # The verification itself, on exactly that path (plan_clip would now look for another way round).
+    Qd = np.gradient(plan.q, plan.t_s, axis=0)
+    bad = tight._verify(plan.t_s, plan.q, Qd, np.gradient(Qd, plan.t_s, axis=0), plan.phase, plan.X_WT_target,
+                        plan.p_WT[-1], None, "", -1, "test", plan.t_insert_end_s)
     assert not bad.ok
     assert f"joint limit exceeded: panda_joint{moved + 1}" in bad.reason
+    # And the planner does not hand out a plan that crosses the limit: whatever it returns is inside it.
+    other = tight.plan_clip(Q_HOME, target)
+    assert not other.ok or other.q[:, moved].max() <= q_max[moved]
 
 
 def test_verification_catches_velocity_and_acceleration(plant, target):
