@@ -36,6 +36,8 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
                              "impedance law")
     parser.add_argument("--realtime", choices=["enforce", "ignore"], default=None,
                         help="libfranka's real-time check (default: FRANKA_REALTIME, else enforce; franka-sim: ignore)")
+    parser.add_argument("--rt-priority", type=int, default=None,
+                        help="SCHED_FIFO priority of the 1 kHz thread (default: franka-rs's)")
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until "
                         "Ctrl-C / SIGTERM)")
     parser.add_argument("--stats-json", type=Path, default=None, help="write the loop's measured figures here")
@@ -60,7 +62,7 @@ def run_driver(args) -> int:
         return EXIT_USER_ERROR
     cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, model=args.model, expire_sec=args.expire_sec,
                        fraction=args.fraction, status_hz=args.status_hz, backend=args.backend,
-                       realtime=args.realtime or "")
+                       realtime=args.realtime or "", realtime_priority=args.rt_priority)
     driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
     previous = signal.signal(signal.SIGTERM, lambda *_: driver.stop())
     signal.signal(signal.SIGINT, lambda *_: driver.stop())

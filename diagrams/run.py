@@ -66,6 +66,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot-ip", default=None, help="with --with-driver: the control box's address")
     parser.add_argument("--driver-model", choices=["panda", "fr3"], default="panda",
                         help="with --with-driver: the joint range it checks (franka-sim: fr3)")
+    parser.add_argument("--driver-rt-priority", type=int, default=None,
+                        help="with --with-driver: SCHED_FIFO priority of its 1 kHz thread (default: franka-rs's)")
     parser.add_argument("--driver-start-home", action="store_true",
                         help="with --with-driver, robot simulators only: move to robot.q_home first")
 
@@ -113,7 +115,8 @@ def _start_driver(args, scenario, lcm):
     hw = scenario.hardware
     cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=hw.lcm_url, model=args.driver_model,
                        status_channel=hw.status_channel, command_channel=hw.command_channel,
-                       start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None)
+                       start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None,
+                       realtime_priority=args.driver_rt_priority)
     driver = FrankaDriver(cfg, lcm, pump=False)   # the diagram's LcmInterfaceSystem pumps this DrakeLcm
     thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10)
     print(f"driver: connected to {args.robot_ip} ({args.driver_model})", flush=True)

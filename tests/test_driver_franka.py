@@ -177,7 +177,7 @@ def _run_cmd(tmp_path, out, capture):
     return [str(exe), "run", "--scenario", "Hardware", "--operator", "scripted",
             "--set", f"{{hardware: {{lcm_url: 'memq://', cloud_dir: '{capture}'}}, operator: {{max_clips: 1}}}}",
             "--with-driver", "franka", "--robot-ip", "127.0.0.1", "--driver-model", "fr3", "--driver-start-home",
-            "--out", str(out)]
+            "--driver-rt-priority", "80", "--out", str(out)]
 
 
 @pytest.fixture
@@ -191,17 +191,20 @@ def capture(tmp_path):
 def _commands(log):
     """(times, commanded q, measured q at the same log time, controller phases seen) from a run's log."""
     from lapclip.systems.logger.mcap_log import iter_log
-    t, q, meas, phases = [], [], {}, set()
+    t, q, meas, phases, moving = [], [], {}, set(), []
+    phase = "idle"
     for m in iter_log(log):
         if m.topic == "/panda/command":
             t.append(m.log_time_ns)
             q.append([j.position for j in m.value.joints])
+            moving.append(phase in ("approach", "align", "insert", "retract"))
         elif m.topic == "/panda/joint_states":
             meas[m.log_time_ns] = [j.position for j in m.value.joints]
         elif m.topic == "/status/rcm_controller":
-            phases.add(m.value.get("phase"))
+            phase = m.value.get("phase")
+            phases.add(phase)
     measured = np.asarray([meas.get(k, [np.nan] * 7) for k in t])
-    return np.asarray(t) * 1e-9, np.asarray(q), measured, phases
+    return np.asarray(t) * 1e-9, np.asarray(q), measured, phases, np.asarray(moving)
 
 
 @pytest.mark.slow
@@ -220,13 +223,13 @@ def test_lapclip_run_places_a_clip_motion_on_franka_sim(franka_sim, capture, tmp
     assert driver["fault"] == "" and "4" not in driver["robot_modes"]          # never a reflex
     assert driver["commands"]["ok"] > 1000
     # The commanded joint path, recomputed from the log, within the Panda's limits (and a real motion).
-    t, q, measured, phases = _commands(out / "log.mcap")
+    t, q, measured, phases, moving = _commands(out / "log.mcap")
     assert {"approach", "align", "insert", "retract"} <= phases
     # (Before the controller's first update its logged output is all zero; the hardware station's guard
     # sends the measured position then, never that.)
     ok = np.all(np.isfinite(q), axis=1) & np.any(q != 0.0, axis=1) & np.all(np.isfinite(measured), axis=1)
     assert ok[-10:].all()
-    t, q, measured = t[ok], q[ok], measured[ok]
+    t, q, measured, moving = t[ok], q[ok], measured[ok], moving[ok]
     tracking = np.max(np.abs(measured - q), axis=1)
     print(f"tracking |q_measured - q_commanded|: median {np.median(tracking) * 1e3:.2f} mrad, "
           f"max {tracking.max() * 1e3:.2f} mrad; driver {driver}")
@@ -235,6 +238,11 @@ def test_lapclip_run_places_a_clip_motion_on_franka_sim(franka_sim, capture, tmp
     assert np.all(q >= lim.q_min) and np.all(q <= lim.q_max)
     v = np.diff(q, axis=0) / np.diff(t)[:, None]
     assert np.all(np.abs(v) <= lim.v_max)
+    # Accelerations along the clip motion (the controller's phases; 50 Hz log samples).
+    a = np.diff(v, axis=0) / np.diff(t)[1:, None]
+    a = a[moving[1:-1] & moving[2:] & moving[:-2]]
+    assert len(a) > 100
+    assert np.all(np.abs(a) <= lim.a_max), f"max |a| / a_max {np.max(np.abs(a) / lim.a_max):.2f}"
     assert np.ptp(q, axis=0).max() > 0.05
     assert "clips closed: 1 / 1" in res.stdout
 

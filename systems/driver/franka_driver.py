@@ -142,6 +142,8 @@ class DriverConfig:
     # mode); "impedance": franka-rs's joint impedance law.
     backend: str = "robot"
     realtime: str = ""            # "enforce" | "ignore" | "" (FRANKA_REALTIME decides)
+    # SCHED_FIFO priority of franka-rs's 1 kHz thread (None: franka-rs's default).
+    realtime_priority: int | None = None
     # Robot simulators only: move here (rad) before serving LCM, e.g. the scenario's q_home with the
     # instrument in the trocar. On the real bench a person guides the arm there; the driver never does.
     start_at: tuple | None = None
@@ -251,8 +253,9 @@ class FrankaDriver:
         try:
             # max_deviation: franka-rs ends the loop when q strays this far from where it started; the
             # procedure travels further than its default 1 rad, and the joint range is checked here.
+            extra = {} if self.cfg.realtime_priority is None else {"realtime_priority": self.cfg.realtime_priority}
             with robot.joint_targets(fraction=self.cfg.fraction, backend=self.cfg.backend,
-                                     max_deviation=2 * np.pi) as arm:
+                                     max_deviation=2 * np.pi, **extra) as arm:
                 arm.move_to(target)
                 if self.cfg.start_at is not None:
                     target = self._go_to_start(arm)

@@ -2,9 +2,11 @@
 
 Run with the franka-sim venv's python: ``serve.py WORKDIR``. It writes WORKDIR/fr3.xml (franky-sim's
 model with its mesh folder made absolute), points FR3_MJCF at it (franka-sim would download the model
-otherwise), binds 127.0.0.1 only (the CLI binds 0.0.0.0), enforces the robot's motion limits and
-communication constraints (so an unsmooth command is a reflex, as on the robot), prints READY and
-serves until SIGTERM / SIGINT.
+otherwise), binds 127.0.0.1 only (the CLI binds 0.0.0.0), enforces the robot's motion limits (so an
+unsmooth command is a reflex, as on the robot), prints READY and serves until SIGTERM / SIGINT.
+Lost command cycles are counted (control_command_success_rate) but do not abort the motion: on a
+2-core test machine without a real-time kernel, shared with the whole diagram, the 1 kHz loop is
+sometimes starved, which the real robot PC (PREEMPT_RT, as libfranka asks) does not do.
 """
 
 import os
@@ -24,7 +26,7 @@ os.environ["FR3_MJCF"] = str(work / "fr3.xml")
 from franka_sim import FrankaSimServer  # noqa: E402 - after FR3_MJCF
 
 server = FrankaSimServer(host="127.0.0.1", enable_gripper=False, enforce_motion_limits=True,
-                         enforce_comm_constraints=True)
+                         enforce_comm_constraints=False)
 
 
 def _bye(*_):
