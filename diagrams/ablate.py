@@ -81,6 +81,20 @@ TABLES = {
 }
 
 
+# The seed paper's success rates per row (its ablation tables and text; real phantom, 20 seeds), shown
+# beside ours in table.md. Its augmentation table varies the pre-training augmentations (RandomPatches
+# "is never enabled during fine-tuning"); ours varies the fine-tuning ones (see the README).
+PAPER_SUCCESS = {
+    "merging": {"pretrained only": None, "logit merging": 0.949, "probability merging": 0.414,
+                "no additional classes": 0.633, "no pre-training": 0.076},
+    "augmentation": {"all": 0.949, "w/o shear-stretch": 0.811, "w/o VariableJitter": 0.625,
+                     "w/o RandomPatches": 0.588, "none": 0.168},
+    "depth": {"1 up stage": 0.022, "2 up stages": 0.081, "3 up stages": 0.949, "whole network": 0.593},
+    "data-size": {"10 %": 0.607, "50 %": 0.882, "100 %": 0.949},
+    "regression": {"segmentation + splines": None, "target-point regression": 0.01},
+}
+
+
 class AblateError(ValueError):
     """A user mistake (one line)."""
 
@@ -264,11 +278,15 @@ def collect(out: Path, table: str) -> dict:
     result = {"table": table, "rows": rows}
     d = out / table
     d.mkdir(parents=True, exist_ok=True)
-    (d / "table.json").write_text(json.dumps(result, indent=1))
-    lines = ["| variant | seeds | " + " | ".join(metrics) + " |", "|---|---|" + "---|" * len(metrics)]
+    lines = ["| variant | seeds | " + " | ".join(metrics) + " | paper's success |",
+             "|---|---|" + "---|" * len(metrics) + "---|"]
     for r in rows:
         cells = [f"{r[k]['mean']:.3f} ± {r[k]['ci95']:.3f}" if math.isfinite(r[k]["mean"]) else "-" for k in metrics]
-        lines.append(f"| {r['variant']} | {r['seeds']} | " + " | ".join(cells) + " |")
+        paper = PAPER_SUCCESS.get(table, {}).get(r["variant"])
+        r["paper_success"] = paper
+        lines.append(f"| {r['variant']} | {r['seeds']} | " + " | ".join(cells) + f" | {'-' if paper is None else paper} |")
+    result["metrics"] = metrics
+    (d / "table.json").write_text(json.dumps(result, indent=1))
     (d / "table.md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib
