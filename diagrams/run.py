@@ -32,8 +32,9 @@ class NoRobotStatus(RuntimeError):
     """No PANDA_STATUS arrived in time (the driver is not running, or another LCM URL/channel)."""
 
 
-def wait_for_status(lcm, channel: str, timeout_s: float) -> float:
+def wait_for_status(lcm, channel: str, timeout_s: float, before_handle=None) -> float:
     """Blocks until one message arrives on ``channel`` of ``lcm``; returns the wait in seconds.
+    ``before_handle``: called before each handling (an in-process driver's ``flush``).
 
     Raises:
         NoRobotStatus: none within timeout_s.
@@ -43,7 +44,9 @@ def wait_for_status(lcm, channel: str, timeout_s: float) -> float:
     lcm.Subscribe(channel, lambda data: got.append(time.monotonic()) if not got else None)
     t0 = time.monotonic()
     while not got and time.monotonic() - t0 < timeout_s:
-        lcm.HandleSubscriptions(50)
+        if before_handle is not None:
+            before_handle()
+        lcm.HandleSubscriptions(10 if before_handle is not None else 50)
     if not got:
         raise NoRobotStatus(f"no {channel} within {timeout_s:g} s on {lcm.get_lcm_url()}: is the robot-side "
                             "driver running (lapclip driver franka / drake-franka-driver)?")
@@ -94,7 +97,8 @@ def run_run(args) -> int:
     if args.with_driver:
         driver, thread = _start_driver(args, scenario, lcm)
     try:
-        waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s)
+        waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s,
+                                 before_handle=None if driver is None else driver.flush)
         print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
               flush=True)
         config = SimulatorConfig(target_realtime_rate=1.0)

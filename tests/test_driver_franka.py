@@ -103,12 +103,14 @@ class Bench:
         self.thread = run_in_thread(self.driver, timeout_s=60)
 
     def pump_for(self, seconds, publish=None, period=0.005):
+        """This thread alone publishes and handles the DrakeLcm (the driver's status comes via flush)."""
         t0 = time.monotonic()
         while (t := time.monotonic() - t0) < seconds:
             if publish is not None:
                 msg = publish(t)
                 if msg is not None:
                     self.lcm.Publish("PANDA_COMMAND", msg.encode())
+            self.driver.flush()
             self.lcm.HandleSubscriptions(0)
             time.sleep(period)
 
@@ -129,7 +131,7 @@ def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
     try:
         # 1. Connected and holding: status flows, the arm stays where it is.
         bench.pump_for(1.0)
-        assert len(bench.status) > 500                      # ~1 kHz status
+        assert len(bench.status) > 100                      # one status per handling (every 5 ms here)
         q0 = bench.q()
         assert np.max(np.abs(q0 - Q_HOME)) < 5e-3
         # 2. A smooth joint trajectory (0.15 rad sine on joints 1 and 4 at 0.25 Hz), stamped with the wall clock.
@@ -177,7 +179,7 @@ def _run_cmd(tmp_path, out, capture):
     return [str(exe), "run", "--scenario", "Hardware", "--operator", "scripted",
             "--set", f"{{hardware: {{lcm_url: 'memq://', cloud_dir: '{capture}'}}, operator: {{max_clips: 1}}}}",
             "--with-driver", "franka", "--robot-ip", "127.0.0.1", "--driver-model", "fr3", "--driver-start-home",
-            "--driver-rt-priority", "80", "--out", str(out)]
+            "--out", str(out)]
 
 
 @pytest.fixture

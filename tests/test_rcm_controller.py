@@ -28,12 +28,14 @@ def plant():
 
 @pytest.fixture(scope="module")
 def target_and_plan(plant):
-    """A clip at W (0.60, 0.02, 0.04), jaw normal along W y or else W x (whichever Q_HOME reaches)."""
+    """A clip at W (0.60, 0.02, 0.04), jaw normal along W y or else W x (whichever Q_HOME reaches in the
+    paper's order of motions at the exact spin: an ordinary plan, not one of the planner's fallbacks)."""
     planner = ClipPlanner(plant, X_WR)
     for normal in ([0.0, 1.0, 0.0], [1.0, 0.0, 0.0]):
         T = clip_pose_through_trocar(np.array([0.60, 0.02, 0.04]), np.array(normal), X_WR)
         p = planner.plan_clip(Q_HOME, T, vessel="cystic_duct", index=1)
-        if p.ok:
+        if p.ok and str(p.phase[0]) == "approach" and \
+                abs(p.X_WT_target.rotation().col(1) @ T.rotation().col(1)) > 1 - 1e-6:
             return T, p
     pytest.fail(p.reason)
 

@@ -184,7 +184,8 @@ def import_franka():
 
 class FrankaDriver:
     """The driver loop (module docstring). ``lcm``: a DrakeLcm; ``pump``: whether this loop calls
-    ``lcm.HandleSubscriptions`` (False when another thread does, e.g. the diagram on the same memq://)."""
+    ``lcm.HandleSubscriptions`` and publishes (False when another thread handles that DrakeLcm, e.g. the
+    diagram on the same memq://: then status is queued and published by that thread, see ``flush``)."""
 
     def __init__(self, config: DriverConfig, lcm, *, pump: bool = True, clock=time.time):
         self.cfg = config
@@ -199,10 +200,14 @@ class FrankaDriver:
         self.started = threading.Event()
         from drake import lcmt_panda_command
 
+        self._outbox: list[bytes] = []
+
         def on_command(data):
             msg = lcmt_panda_command.decode(data)
             with self._lock:
                 self._newest = msg
+            if not self.pump:
+                self.flush()   # the thread that handles this DrakeLcm publishes our status too
         lcm.Subscribe(config.command_channel, on_command)
 
     def stop(self) -> None:
@@ -216,10 +221,25 @@ class FrankaDriver:
         except franka.FrankaError as e:
             raise DriverError(f"cannot connect to the robot at {self.cfg.robot_ip}: {e}") from None
 
+    def flush(self) -> None:
+        """With ``pump=False``: publish the status messages this loop queued, from the calling thread,
+        which must be the one that handles the DrakeLcm's subscriptions (DrakeLcm is not thread-safe:
+        one thread publishing while another handles crashed the process). Called from the command
+        callback and by whoever waits for the first status."""
+        with self._lock:
+            out, self._outbox = self._outbox, []
+        for data in out[-1:]:          # only the newest status matters
+            self.lcm.Publish(self.cfg.status_channel, data)
+
     def _publish(self, state, target) -> None:
         now = int(self.clock() * 1e6)
         msg = status_message(state, target, now)
-        self.lcm.Publish(self.cfg.status_channel, msg.encode())
+        if self.pump:
+            self.lcm.Publish(self.cfg.status_channel, msg.encode())
+        else:
+            with self._lock:
+                self._outbox.append(msg.encode())
+                del self._outbox[:-4]
         s = self.stats
         s.modes[msg.robot_mode] += 1
         s.robot_success_rate_min = min(s.robot_success_rate_min, msg.control_command_success_rate)
