@@ -184,8 +184,9 @@ def import_franka():
 
 class FrankaDriver:
     """The driver loop (module docstring). ``lcm``: a DrakeLcm; ``pump``: whether this loop calls
-    ``lcm.HandleSubscriptions`` and publishes (False when another thread handles that DrakeLcm, e.g. the
-    diagram on the same memq://: then status is queued and published by that thread, see ``flush``)."""
+    ``lcm.HandleSubscriptions`` and publishes. False when another thread handles that DrakeLcm (the
+    diagram on the same memq://): then each command is obeyed, and a status published, inside that
+    thread's command callback (see ``flush``); this loop only watches the robot."""
 
     def __init__(self, config: DriverConfig, lcm, *, pump: bool = True, clock=time.time):
         self.cfg = config
@@ -200,14 +201,17 @@ class FrankaDriver:
         self.started = threading.Event()
         from drake import lcmt_panda_command
 
-        self._outbox: list[bytes] = []
+        self._arm = None          # the running franka-rs target loop
+        self._target = None
 
         def on_command(data):
             msg = lcmt_panda_command.decode(data)
-            with self._lock:
-                self._newest = msg
-            if not self.pump:
-                self.flush()   # the thread that handles this DrakeLcm publishes our status too
+            if self.pump:
+                with self._lock:
+                    self._newest = msg
+            else:
+                self._obey(msg)
+                self.flush()
         lcm.Subscribe(config.command_channel, on_command)
 
     def stop(self) -> None:
@@ -221,25 +225,34 @@ class FrankaDriver:
         except franka.FrankaError as e:
             raise DriverError(f"cannot connect to the robot at {self.cfg.robot_ip}: {e}") from None
 
+    def _obey(self, msg) -> None:
+        """One command through the filter to franka-rs (``move_to`` is one write into its loop's slot)."""
+        arm = self._arm
+        if arm is None:
+            return
+        q, _ = self.filter.accept(msg, int(self.clock() * 1e6))
+        if q is not None:
+            with self._lock:
+                self._target = q
+            arm.move_to(q)
+
     def flush(self) -> None:
-        """With ``pump=False``: publish the status messages this loop queued, from the calling thread,
-        which must be the one that handles the DrakeLcm's subscriptions (DrakeLcm is not thread-safe:
-        one thread publishing while another handles crashed the process). Called from the command
-        callback and by whoever waits for the first status."""
+        """With ``pump=False`` (in-process, see the class doc): publish the robot's current status from the
+        calling thread, which must be the one that handles the DrakeLcm (DrakeLcm is not thread-safe: a
+        second thread publishing while another handled crashed the process). Called from the command
+        callback, so commands reach the robot and status reaches the diagram at the diagram's own rate
+        even when this driver's thread waits for the GIL, and by whoever waits for the first status."""
+        arm = self._arm
+        if arm is None or not self.started.is_set():
+            return
         with self._lock:
-            out, self._outbox = self._outbox, []
-        for data in out[-1:]:          # only the newest status matters
-            self.lcm.Publish(self.cfg.status_channel, data)
+            target = self._target
+        self._publish(arm.state(), target)
 
     def _publish(self, state, target) -> None:
         now = int(self.clock() * 1e6)
         msg = status_message(state, target, now)
-        if self.pump:
-            self.lcm.Publish(self.cfg.status_channel, msg.encode())
-        else:
-            with self._lock:
-                self._outbox.append(msg.encode())
-                del self._outbox[:-4]
+        self.lcm.Publish(self.cfg.status_channel, msg.encode())
         s = self.stats
         s.modes[msg.robot_mode] += 1
         s.robot_success_rate_min = min(s.robot_success_rate_min, msg.control_command_success_rate)
@@ -279,6 +292,8 @@ class FrankaDriver:
                 arm.move_to(target)
                 if self.cfg.start_at is not None:
                     target = self._go_to_start(arm)
+                self._target = target
+                self._arm = arm
                 self.started.set()
                 t0 = last = time.monotonic()
                 self._t0 = t0
@@ -288,19 +303,19 @@ class FrankaDriver:
                         break
                     if self.pump:
                         self.lcm.HandleSubscriptions(0)
-                    with self._lock:
-                        msg, self._newest = self._newest, None
-                    if msg is not None:
-                        q, _ = self.filter.accept(msg, int(self.clock() * 1e6))
-                        if q is not None:
-                            target = q
-                            arm.move_to(target)
+                        with self._lock:
+                            msg, self._newest = self._newest, None
+                        if msg is not None:
+                            self._obey(msg)
                     state = arm.state()
                     if not arm.running:
-                        self._publish(robot.read_once(), target)
+                        self._arm = None
+                        if self.pump:
+                            self._publish(robot.read_once(), self._target)
                         raise DriverFault(f"the robot ended the motion (mode {state.robot_mode}; "
                                           f"errors: {', '.join(state.last_motion_errors) or 'none reported'})")
-                    self._publish(state, target)
+                    if self.pump:   # (in-process: the command callback publishes, see flush)
+                        self._publish(state, self._target)
                     s.max_tracking_rad = max(s.max_tracking_rad, float(np.max(np.abs(np.asarray(state.q) - state.q_d))))
                     s.ticks += 1
                     now = time.monotonic()
@@ -314,6 +329,7 @@ class FrankaDriver:
         except franka.ControlException as e:
             raise DriverFault(f"the robot aborted the motion: {getattr(e, 'reason', e)}") from None
         finally:
+            self._arm = None
             s.commands = Counter(self.filter.counts)
             if getattr(self, "_t0", None) is not None:
                 s.wall_s = time.monotonic() - self._t0
