@@ -134,7 +134,7 @@ class DriverConfig:
     expire_sec: float = 0.1
     # Budget of franka-rs's target shaping: this fraction of the robot's velocity, acceleration and jerk
     # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim).
-    fraction: float = 0.2
+    fraction: float = 0.5
     status_hz: float = 1000.0
     status_channel: str = "PANDA_STATUS"
     command_channel: str = "PANDA_COMMAND"
