@@ -172,23 +172,48 @@ def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
 
 # ---- the whole diagram (`lapclip run`) against franka-sim, the driver in the same process on memq:// ----
 
+def _can_realtime() -> bool:
+    """Whether this process may use SCHED_FIFO (tried on a short-lived thread of its own)."""
+    import os
+    import threading
+    ok = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok.append(True)
+        except OSError:
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return bool(ok)
+
+
 def _run_cmd(tmp_path, out, capture):
     import sys
     from pathlib import Path
     exe = Path(sys.executable).with_name("lapclip")
+    # The robot PC runs franka-rs's 1 kHz thread real-time (libfranka asks for it); so does this test where
+    # the OS lets it, beside franka-sim's own loop (serve.py), on a machine the whole diagram shares.
+    rt = ["--driver-rt-priority", "40"] if _can_realtime() else []
     return [str(exe), "run", "--scenario", "Hardware", "--operator", "scripted",
             "--set", f"{{hardware: {{lcm_url: 'memq://', cloud_dir: '{capture}'}}, operator: {{max_clips: 1}}}}",
             "--with-driver", "franka", "--robot-ip", "127.0.0.1", "--driver-model", "fr3", "--driver-start-home",
-            "--out", str(out)]
+            *rt, "--out", str(out)]
 
 
-# The whole diagram against franka-sim passes about 2 runs in 3 on the 2-core machine; the others end in a
-# safe fault (the controller holds: "measured state jumped 2.9 deg" or "stale", the arm holding). Until that
-# is understood they run on request only, and say so (pytest -rs).
+# The whole diagram against franka-sim: with the driver's fraction 0.4 and franka-sim / franka-rs real-time
+# (serve.py, _run_cmd) it passed 9 runs of 11 (2026-12-16; 5 of 6 beside two training jobs, 4 of 5 alone;
+# the Ctrl-C test 5 of 5). The two others ended, both 0.5-1 s into the slow insert phase, in franka-sim's
+# "joint_motion_generator_velocity_discontinuity" reflex on joint 4 (13-18 rad/s^2 of 10), which the driver
+# and the controller reported as a safe fault with the arm holding. Until that is understood they run on
+# request only, and say so (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim is not yet reliable on 2 cores (about 1 run in 3 ends in a safe "
-           "fault): set LAPCLIP_FRANKA_E2E=1 to run it")
+    reason="lapclip run against franka-sim is not yet reliable (about 1 run in 5 ends in a safe fault: "
+           "franka-sim's velocity-discontinuity reflex in the insert phase): set LAPCLIP_FRANKA_E2E=1 to run it")
 
 
 @pytest.fixture

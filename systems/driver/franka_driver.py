@@ -133,8 +133,13 @@ class DriverConfig:
     model: str = "panda"
     expire_sec: float = 0.1
     # Budget of franka-rs's target shaping: this fraction of the robot's velocity, acceleration and jerk
-    # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim).
-    fraction: float = 0.5
+    # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim). A lost command packet is
+    # extrapolated by the control box at frozen acceleration, and the next real packet then reads as a jerk
+    # of about (fraction x the acceleration limit) / 1 ms: the jerk limit is 500 x the acceleration limit on
+    # every joint of both robots, so 0.5 sits exactly at the reflex (measured against franka-sim: 6 runs of
+    # 6 tripped at 5,012-5,094 rad/s^3 of 5,000). 0.4 leaves 20 %; at 0.2 the lag behind a 0.43 rad/s path was
+    # ~2.7 deg, near the controller's 0.05 rad (2.9 deg) deviation limit.
+    fraction: float = 0.4
     status_hz: float = 1000.0
     status_channel: str = "PANDA_STATUS"
     command_channel: str = "PANDA_COMMAND"

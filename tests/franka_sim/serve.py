@@ -7,6 +7,14 @@ unsmooth command is a reflex, as on the robot), prints READY and serves until SI
 Lost command cycles are counted (control_command_success_rate) but do not abort the motion: on a
 2-core test machine without a real-time kernel, shared with the whole diagram, the 1 kHz loop is
 sometimes starved, which the real robot PC (PREEMPT_RT, as libfranka asks) does not do.
+
+A control box is a machine of its own; here it shares 2 cores with the diagram (and whatever else runs),
+and a starved server loop reads a late command packet as a jump (an acceleration or jerk "discontinuity"
+reflex that the client never sent). So the server's threads run under SCHED_FIFO (priority
+``LAPCLIP_FRANKA_SIM_RT_PRIORITY``, default 30; 0 turns it off) when the OS allows it, as a control box's
+loop has a core to itself; where it does not (no CAP_SYS_NICE) it says so and runs as it is. The
+server's physics and network threads share one GIL: at Python's default 5 ms switch interval a command
+datagram can wait several 1 ms cycles for it, which the server then reads as lost cycles; 0.2 ms here.
 """
 
 import os
@@ -16,6 +24,20 @@ from pathlib import Path
 
 import franky_sim
 
+def _realtime() -> None:
+    """SCHED_FIFO for this thread and every thread started after it (the server's physics and network)."""
+    prio = int(os.environ.get("LAPCLIP_FRANKA_SIM_RT_PRIORITY", "30"))
+    if prio <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        print(f"franka-sim: SCHED_FIFO priority {prio}", flush=True)
+    except (PermissionError, OSError) as e:
+        print(f"franka-sim: no real-time priority ({e}); a loaded machine may starve the 1 kHz loop", flush=True)
+
+
+_realtime()
+sys.setswitchinterval(2e-4)
 work = Path(sys.argv[1])
 work.mkdir(parents=True, exist_ok=True)
 assets = Path(franky_sim.__file__).parent / "assets"
