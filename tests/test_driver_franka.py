@@ -205,8 +205,8 @@ def _run_cmd(tmp_path, out, capture):
 
 
 # The whole diagram against franka-sim: with the driver's fraction 0.4 and franka-sim / franka-rs real-time
-# (serve.py, _run_cmd) it passed 9 runs of 11 (2026-12-16; 5 of 6 beside two training jobs, 4 of 5 alone;
-# the Ctrl-C test 5 of 5). The two others ended, both 0.5-1 s into the slow insert phase, in franka-sim's
+# (serve.py, _run_cmd) it passed 17 runs of 19 (2026-12-16; 13 of 14 beside two training jobs, 4 of 5
+# alone; the Ctrl-C test 5 of 5). The two others ended, both 0.5-1 s into the slow insert phase, in franka-sim's
 # "joint_motion_generator_velocity_discontinuity" reflex on joint 4 (13-18 rad/s^2 of 10), which the driver
 # and the controller reported as a safe fault with the arm holding. Until that is understood they run on
 # request only, and say so (pytest -rs).

@@ -47,6 +47,42 @@ os.environ["FR3_MJCF"] = str(work / "fr3.xml")
 
 from franka_sim import FrankaSimServer  # noqa: E402 - after FR3_MJCF
 
+
+def _trace(path: Path) -> None:
+    """LAPCLIP_FRANKA_SIM_TRACE=FILE: the last 3,000 received / extrapolated joint commands, written as JSON
+    when a command breaks a motion limit (what the client sent at 1 kHz around a reflex)."""
+    import collections
+    import json
+    import time
+
+    from franka_sim.limits.checker import MotionLimitChecker
+
+    events = collections.deque(maxlen=3000)
+    absorb, extrapolate = MotionLimitChecker.absorb_command, MotionLimitChecker.extrapolate
+
+    def absorb_command(self, command, joint_positions=None, *, fresh, enforce=False):
+        out = absorb(self, command, joint_positions, fresh=fresh, enforce=enforce)
+        events.append({"t": time.perf_counter(), "kind": "rx", "id": command.get("message_id"),
+                       "q_c": list(command.get("q_c") or []), "fresh": fresh, "rewound": out.rewound,
+                       "violation": None if out.violation is None else out.violation.describe()})
+        if out.violation is not None:
+            path.write_text(json.dumps(list(events)))
+        return out
+
+    def extrapolate_(self, message_id):
+        out = extrapolate(self, message_id)
+        if out is not None:
+            events.append({"t": time.perf_counter(), "kind": "ex", "id": message_id,
+                           "q_c": list(out[0].get("q_c") or [])})
+        return out
+
+    MotionLimitChecker.absorb_command = absorb_command
+    MotionLimitChecker.extrapolate = extrapolate_
+
+
+if os.environ.get("LAPCLIP_FRANKA_SIM_TRACE"):
+    _trace(Path(os.environ["LAPCLIP_FRANKA_SIM_TRACE"]))
+
 server = FrankaSimServer(host="127.0.0.1", enable_gripper=False, enforce_motion_limits=True,
                          enforce_comm_constraints=False)
 
