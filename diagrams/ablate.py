@@ -22,6 +22,9 @@ TABLE:
   regression network (systems/segmenter/regression.py: six targets regressed directly, symmetric chamfer
   loss), both scored by the distance of each of the six true targets to the nearest predicted one of its
   vessel, success below 1 mm (``target_success_rate``, ``target_error_mm``: the median).
+
+``lapclip ablate summary --collect`` draws every table on disk in one figure (OUT/summary.png, or
+``--figure PATH``): success per variant with its 95 % interval beside the paper's figure.
 """
 
 from __future__ import annotations
@@ -311,12 +314,45 @@ def collect(out: Path, table: str) -> dict:
     return result
 
 
+def summary_figure(out: Path, path: Path) -> list[str]:
+    """One panel per table.json under ``out``: our success (mean, 95 % interval) and the paper's. Returns the
+    tables drawn."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = [t for t in TABLES if (out / t / "table.json").is_file()]
+    if not tables:
+        raise AblateError(f"no table.json under {out}: run lapclip ablate TABLE first")
+    fig, axes = plt.subplots(1, len(tables), figsize=(3.2 * len(tables), 3.4), squeeze=False)
+    for ax, table in zip(axes[0], tables):
+        rows = json.loads((out / table / "table.json").read_text())["rows"]
+        key = "target_success_rate" if table == "regression" else "success_rate"
+        x = np.arange(len(rows))
+        mean = [r[key]["mean"] if math.isfinite(r[key]["mean"]) else 0.0 for r in rows]
+        ci = [r[key]["ci95"] if math.isfinite(r[key]["ci95"]) else 0.0 for r in rows]
+        ax.bar(x - 0.2, mean, 0.4, yerr=ci, capsize=3, label="lapclip (95 % CI)")
+        paper = [PAPER_SUCCESS.get(table, {}).get(r["variant"]) for r in rows]
+        ax.bar(x + 0.2, [np.nan if v is None else v for v in paper], 0.4, color="0.7", label="paper")
+        ax.set_xticks(x, [r["variant"] for r in rows], rotation=35, ha="right", fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"{table} ({rows[0]['seeds']} seeds)", fontsize=9)
+    axes[0][0].set_ylabel("success (regression: targets within 1 mm)", fontsize=8)
+    axes[0][0].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return tables
+
+
 def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("table", help="merging | augmentation | depth | data-size | regression")
+    parser.add_argument("table", help="merging | augmentation | depth | data-size | regression "
+                                      "(summary --collect: all tables in one figure)")
     parser.add_argument("--seeds", type=int, default=5, help="fine-tuning seeds per variant (the paper: 20)")
     parser.add_argument("--out", type=Path, default=Path("runs/ablate"), help="output folder (resumable)")
-    parser.add_argument("--ft-data", type=Path, required=True, help="the 60 three-label fine-tuning clouds")
-    parser.add_argument("--test-data", type=Path, required=True, help="held-out clouds of the test family")
+    parser.add_argument("--ft-data", type=Path, default=None, help="the 60 three-label fine-tuning clouds (required)")
+    parser.add_argument("--test-data", type=Path, default=None, help="held-out clouds of the test family (required)")
     parser.add_argument("--init", type=Path, default=None,
                         help="the shared pre-trained weights (default models/weights/ptnet_synthetic.pt)")
     parser.add_argument("--synthetic", type=Path, default=None, help="synthetic set for the variants' own pre-training")
@@ -332,12 +368,19 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--shard", default="0/1", help="i/n: run every n-th (variant, seed) from i")
     parser.add_argument("--collect", action="store_true", help="only build the table from the runs on disk")
+    parser.add_argument("--figure", type=Path, default=None, help="summary: where to write it (default OUT/summary.png)")
 
 
 def run_ablate(args: argparse.Namespace) -> int:
     from .generate import parse_shard
 
     try:
+        if args.table == "summary":
+            if not args.collect:
+                raise AblateError("summary only draws what is on disk: add --collect")
+            path = args.figure or args.out / "summary.png"
+            print(f"{', '.join(summary_figure(args.out, path))} -> {path}")
+            return 0
         runs = runs_of(args.table, args.seeds)
         if args.collect:
             result = collect(args.out, args.table)
@@ -349,6 +392,8 @@ def run_ablate(args: argparse.Namespace) -> int:
             from lapclip.systems.segmenter.segmenter import resolve_weights
             init = resolve_weights("ptnet_synthetic.pt")
         for d, what in ((args.ft_data, "--ft-data"), (args.test_data, "--test-data")):
+            if d is None:
+                raise AblateError(f"{what} DIR is required")
             if not Path(d).is_dir():
                 raise AblateError(f"{what} {d}: no such folder")
         if args.pretrain_init is not None and not Path(args.pretrain_init).is_file():

@@ -89,3 +89,14 @@ def test_regression_table_scores_both_methods_at_1_mm(tiny):
     assert "target_success_rate" in md
     # Tables show only the metrics their runs have: the merging table has no 1 mm target scores.
     assert "target_success_rate" not in (root / "out" / "merging" / "table.md").read_text()
+
+
+def test_summary_draws_every_table_on_disk(tiny, capsys):
+    root, *_ = tiny
+    assert _run(root, "depth") == 0                       # (resumable: done already when the test above ran)
+    fig = root / "summary.png"
+    assert main(["ablate", "summary", "--collect", "--out", str(root / "out"), "--figure", str(fig)]) == 0
+    assert "depth" in capsys.readouterr().out and fig.stat().st_size > 10_000
+    assert main(["ablate", "summary", "--out", str(root / "out")]) == 1             # nothing runs without --collect
+    assert main(["ablate", "summary", "--collect", "--out", str(root / "empty")]) == 1
+    assert "no table.json" in capsys.readouterr().err
