@@ -212,7 +212,7 @@ def _run_cmd(tmp_path, out, capture):
 # request only, and say so (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim is not yet reliable (about 1 run in 5 ends in a safe fault: "
+    reason="lapclip run against franka-sim is not yet reliable (2 runs of 19 ended in a safe fault: "
            "franka-sim's velocity-discontinuity reflex in the insert phase): set LAPCLIP_FRANKA_E2E=1 to run it")
 
 
