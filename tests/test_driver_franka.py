@@ -205,15 +205,16 @@ def _run_cmd(tmp_path, out, capture):
 
 
 # The whole diagram against franka-sim: with the driver's fraction 0.4 and franka-sim / franka-rs real-time
-# (serve.py, _run_cmd) it passed 17 runs of 19 (2026-12-16; 13 of 14 beside two training jobs, 4 of 5
-# alone; the Ctrl-C test 5 of 5). The two others ended, both 0.5-1 s into the slow insert phase, in franka-sim's
-# "joint_motion_generator_velocity_discontinuity" reflex on joint 4 (13-18 rad/s^2 of 10), which the driver
-# and the controller reported as a safe fault with the arm holding. Until that is understood they run on
-# request only, and say so (pytest -rs).
+# (serve.py, _run_cmd) it passed 21 runs of 24 (2026-12-16; 13 of 14 beside two training jobs, 8 of 10
+# alone; the Ctrl-C test 5 of 5). The three others ended (two in the slow insert, one early in the approach) in franka-sim's
+# "joint_motion_generator_velocity_discontinuity" reflex on joint 4 (13-24 rad/s^2 of 10), which the driver
+# and the controller reported as a safe fault with the arm holding. A traced failure (README) shows franka-rs
+# itself sending the step after one of its packets was late. Until that is fixed they run on request only,
+# and say so (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim is not yet reliable (2 runs of 19 ended in a safe fault: "
-           "franka-sim's velocity-discontinuity reflex in the insert phase): set LAPCLIP_FRANKA_E2E=1 to run it")
+    reason="lapclip run against franka-sim is not yet reliable (3 runs of 24 ended in a safe fault: "
+           "franka-rs steps after a late cycle, franka-sim's velocity-discontinuity reflex): set LAPCLIP_FRANKA_E2E=1 to run it")
 
 
 @pytest.fixture
