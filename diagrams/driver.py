@@ -29,7 +29,7 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expire-sec", type=float, default=d.expire_sec,
                         help="drop commands whose utime is further than this from the wall clock (default 0.1)")
     parser.add_argument("--fraction", type=float, default=d.fraction,
-                        help="fraction of the robot's velocity/acceleration/jerk limits for shaping (default 0.4)")
+                        help=f"fraction of the robot's velocity/acceleration/jerk limits for shaping (default {d.fraction})")
     parser.add_argument("--status-hz", type=float, default=d.status_hz, help="PANDA_STATUS rate (default 1000)")
     parser.add_argument("--backend", choices=["robot", "impedance"], default=d.backend,
                         help="who tracks the shaped target: the robot's joint controller (default) or franka-rs's "
