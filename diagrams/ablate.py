@@ -297,21 +297,29 @@ def collect(out: Path, table: str) -> dict:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 2, 3.2))
-        x = range(len(rows))
-        key = "target_success_rate" if table == "regression" else "success_rate"
-        ax.bar(x, [r[key]["mean"] for r in rows],
-               yerr=[0 if not math.isfinite(r[key]["ci95"]) else r[key]["ci95"] for r in rows],
-               capsize=4)
-        ax.set_xticks(list(x), [r["variant"] for r in rows], rotation=20, ha="right", fontsize=8)
+        _success_bars(ax, table, rows)
         ax.set_ylabel("targets within 1 mm" if table == "regression" else "success rate")
-        ax.set_ylim(0, 1)
-        ax.set_title(f"ablation: {table}")
+        ax.legend(fontsize=7, loc="upper right")
         fig.tight_layout()
         fig.savefig(d / "table.png", dpi=90)
         plt.close(fig)
     except ImportError:  # pragma: no cover
         pass
     return result
+
+
+def _success_bars(ax, table: str, rows: list[dict]) -> None:
+    """One table's success per variant (mean, 95 % interval) beside the paper's, on ``ax``."""
+    key = "target_success_rate" if table == "regression" else "success_rate"
+    x = np.arange(len(rows))
+    mean = [r[key]["mean"] if math.isfinite(r[key]["mean"]) else 0.0 for r in rows]
+    ci = [r[key]["ci95"] if math.isfinite(r[key]["ci95"]) else 0.0 for r in rows]
+    ax.bar(x - 0.2, mean, 0.4, yerr=ci, capsize=3, label="lapclip (95 % CI)")
+    paper = [PAPER_SUCCESS.get(table, {}).get(r["variant"]) for r in rows]
+    ax.bar(x + 0.2, [np.nan if v is None else v for v in paper], 0.4, color="0.7", label="paper")
+    ax.set_xticks(x, [r["variant"] for r in rows], rotation=35, ha="right", fontsize=7)
+    ax.set_ylim(0, 1)
+    ax.set_title(f"{table} ({rows[0]['seeds'] if rows else 0} seeds)", fontsize=9)
 
 
 def summary_figure(out: Path, path: Path) -> list[str]:
@@ -326,17 +334,7 @@ def summary_figure(out: Path, path: Path) -> list[str]:
         raise AblateError(f"no table.json under {out}: run lapclip ablate TABLE first")
     fig, axes = plt.subplots(1, len(tables), figsize=(3.2 * len(tables), 3.4), squeeze=False)
     for ax, table in zip(axes[0], tables):
-        rows = json.loads((out / table / "table.json").read_text())["rows"]
-        key = "target_success_rate" if table == "regression" else "success_rate"
-        x = np.arange(len(rows))
-        mean = [r[key]["mean"] if math.isfinite(r[key]["mean"]) else 0.0 for r in rows]
-        ci = [r[key]["ci95"] if math.isfinite(r[key]["ci95"]) else 0.0 for r in rows]
-        ax.bar(x - 0.2, mean, 0.4, yerr=ci, capsize=3, label="lapclip (95 % CI)")
-        paper = [PAPER_SUCCESS.get(table, {}).get(r["variant"]) for r in rows]
-        ax.bar(x + 0.2, [np.nan if v is None else v for v in paper], 0.4, color="0.7", label="paper")
-        ax.set_xticks(x, [r["variant"] for r in rows], rotation=35, ha="right", fontsize=7)
-        ax.set_ylim(0, 1)
-        ax.set_title(f"{table} ({rows[0]['seeds']} seeds)", fontsize=9)
+        _success_bars(ax, table, json.loads((out / table / "table.json").read_text())["rows"])
     axes[0][0].set_ylabel("success (regression: targets within 1 mm)", fontsize=8)
     axes[0][0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import franky_sim
 
+
 def _realtime() -> None:
     """SCHED_FIFO for this thread and every thread started after it (the server's physics and network)."""
     prio = int(os.environ.get("LAPCLIP_FRANKA_SIM_RT_PRIORITY", "30"))
