@@ -34,6 +34,12 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=["robot", "impedance"], default=d.backend,
                         help="who tracks the shaped target: the robot's joint controller (default) or franka-rs's "
                              "impedance law")
+    parser.add_argument("--feed", choices=["playback", "direct"], default=d.feed,
+                        help="how commands reach franka-rs: replayed as a 1 kHz ramp a fixed delay behind the newest "
+                             "(playback, default) or each one a new target (direct)")
+    parser.add_argument("--playback-delay-s", type=float, default=d.playback_delay_s,
+                        help=f"with --feed playback: how far playback runs behind the newest command (default "
+                             f"{d.playback_delay_s})")
     parser.add_argument("--realtime", choices=["enforce", "ignore"], default=None,
                         help="libfranka's real-time check (default: FRANKA_REALTIME, else enforce; franka-sim: ignore)")
     parser.add_argument("--rt-priority", type=int, default=None,
@@ -52,8 +58,9 @@ def run_driver(args) -> int:
     if not 0 < args.fraction <= 1:
         print(f"lapclip driver: error: --fraction must be in (0, 1], got {args.fraction}", file=sys.stderr)
         return EXIT_USER_ERROR
-    if not args.status_hz > 0 or not args.expire_sec > 0:
-        print("lapclip driver: error: --status-hz and --expire-sec must be > 0", file=sys.stderr)
+    if not args.status_hz > 0 or not args.expire_sec > 0 or not 0 <= args.playback_delay_s < args.expire_sec:
+        print("lapclip driver: error: --status-hz and --expire-sec must be > 0, --playback-delay-s in "
+              "[0, --expire-sec)", file=sys.stderr)
         return EXIT_USER_ERROR
     try:
         import_franka()
@@ -62,7 +69,7 @@ def run_driver(args) -> int:
         return EXIT_USER_ERROR
     cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, model=args.model, expire_sec=args.expire_sec,
                        fraction=args.fraction, status_hz=args.status_hz, backend=args.backend,
-                       realtime=args.realtime or "", realtime_priority=args.rt_priority)
+                       feed=args.feed, playback_delay_s=args.playback_delay_s, realtime=args.realtime or "", realtime_priority=args.rt_priority)
     driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
     previous = signal.signal(signal.SIGTERM, lambda *_: driver.stop())
     signal.signal(signal.SIGINT, lambda *_: driver.stop())

@@ -23,10 +23,10 @@ Kinds:
   bench-like view (incline U[25, 55] deg, distance U[0.9, 1.6] m, any azimuth, half resolution 960 x 600),
   all with the Zivid-like noise. Version 2's narrow synthetic set (the phantom recipe with 2-4 mm
   vessels, close views only) is ``--recipe narrow``.
-* ``phantom``: 12 distinct procedural phantoms (``--family procedural``, the default; ``--family rodlet``
+* ``phantom``: 12 distinct procedural phantoms (``--phantoms N``: N) (``--family procedural``, the default; ``--family rodlet``
   builds them with the independent rodlet recipe of lapclip.models.phantom.rodlet, the transfer test
   family that no training set uses) of kind "phantom" (5 mm vessels, RCM ring, grasper,
-  0-5 placed clips; phantom seed ``S * 1000 + i % 12``) or the user phantom of ``--phantom DIR``, with
+  0-5 placed clips; phantom seed ``S * 1000 + i % N``) or the user phantom of ``--phantom DIR``, with
   a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera
   with +-5 mm / +-0.5 deg jitter, rendered at half the Zivid resolution (960 x 600: ~1 mm pixels at
   1.3 m, still 3x finer than the voxels).
@@ -183,8 +183,11 @@ class SampleGenerator:
 
     def __init__(self, kind: str, phantom_dir: Path | None = None, scene: str = "procedural",
                  preprocess_config: PreprocessConfig | None = None, family: str = "procedural",
-                 recipe: str = "wide"):
+                 recipe: str = "wide", phantoms: int = PHANTOMS_PER_DATASET):
         check_family_recipe(kind, family, recipe)
+        if phantoms < 1:
+            raise ValueError(f"--phantoms must be >= 1, got {phantoms}")
+        self.phantoms = int(phantoms)
         if kind not in ("synthetic", "phantom"):
             raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
         if scene not in SCENES:
@@ -253,7 +256,7 @@ class SampleGenerator:
         elif self.kind == "synthetic":
             phantom_seed = int(rng.integers(0, 2**31 - 1))
         else:
-            phantom_seed = int(seed) * 1000 + int(index) % PHANTOMS_PER_DATASET
+            phantom_seed = int(seed) * 1000 + int(index) % self.phantoms
         phantom = self._phantom(phantom_seed)
         if self.kind == "phantom":
             yaw = np.radians(rng.uniform(-3.0, 3.0))
@@ -315,11 +318,12 @@ class SampleGenerator:
 _WORKER: SampleGenerator | None = None
 
 
-def _init_worker(kind, phantom_dir, scene, single_thread, family="procedural", recipe="wide"):
+def _init_worker(kind, phantom_dir, scene, single_thread, family="procedural", recipe="wide",
+                 phantoms=PHANTOMS_PER_DATASET):
     global _WORKER
     if single_thread:
         os.environ["OMP_NUM_THREADS"] = "1"
-    _WORKER = SampleGenerator(kind, phantom_dir, scene, family=family, recipe=recipe)
+    _WORKER = SampleGenerator(kind, phantom_dir, scene, family=family, recipe=recipe, phantoms=phantoms)
 
 
 def _make_one(job):
@@ -340,13 +344,17 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def dataset_identity(kind: str, seed: int, phantom_dir, scene: str, family: str, recipe: str) -> dict:
+def dataset_identity(kind: str, seed: int, phantom_dir, scene: str, family: str, recipe: str,
+                     phantoms: int = PHANTOMS_PER_DATASET) -> dict:
     """The fields that say which dataset a folder holds; a folder never mixes two identities. (The
     count is not one of them: sample i depends on (seed, i) only, so a dataset may grow.)"""
     return {"generator_version": GENERATOR_VERSION, "kind": kind, "seed": int(seed),
             "phantom_dir": None if phantom_dir is None else str(Path(phantom_dir).resolve()),
             "scene": scene, "family": family if kind == "phantom" else None,
-            "recipe": recipe if kind == "synthetic" else None}
+            "recipe": recipe if kind == "synthetic" else None,
+            # (only where it differs from the default, so that older folders keep their identity)
+            **({"phantoms": int(phantoms)} if kind == "phantom" and phantom_dir is None
+               and phantoms != PHANTOMS_PER_DATASET else {})}
 
 
 def check_same_dataset(out: Path, identity: dict) -> None:
@@ -381,7 +389,8 @@ def check_same_dataset(out: Path, identity: dict) -> None:
 
 def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int, int] = (0, 1),
              workers: int = 1, phantom_dir: Path | str | None = None, progress: bool = True,
-             scene: str = "procedural", family: str = "procedural", recipe: str = "wide") -> dict:
+             scene: str = "procedural", family: str = "procedural", recipe: str = "wide",
+             phantoms: int = PHANTOMS_PER_DATASET) -> dict:
     """Generate samples ``0 .. count-1`` (this shard's share) into ``out``; returns the manifest.
 
     Args:
@@ -390,6 +399,7 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         workers: processes (1: in this process). phantom_dir: user phantom (phantom kind).
         progress: show a tqdm bar. scene: "procedural" or "test" (see SampleGenerator).
         family: phantom kind's builder ("procedural" | "rodlet"). recipe: synthetic ("wide" | "narrow").
+        phantoms: phantom kind: how many distinct phantoms the samples cycle through (default 12).
     Raises:
         SampleError: ``out`` holds another dataset (never mixed) or is not writable.
     """
@@ -398,6 +408,8 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         raise ValueError(f"--count must be >= 0, got {count}")
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    if phantoms < 1:
+        raise ValueError(f"--phantoms must be >= 1, got {phantoms}")
     if kind not in ("synthetic", "phantom"):
         raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
     if phantom_dir is not None:
@@ -407,7 +419,7 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         load_phantom(Path(phantom_dir))  # fail here, with the loader's one-line error, not in a worker
     i_shard, n_shard = shard
     out = Path(out)
-    identity = dataset_identity(kind, seed, phantom_dir, scene, family, recipe)
+    identity = dataset_identity(kind, seed, phantom_dir, scene, family, recipe, phantoms)
     if out.is_dir():
         check_same_dataset(out, identity)
     try:
@@ -448,11 +460,11 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
             bar.update(1)
 
     if workers == 1 or len(jobs) <= 1:
-        _init_worker(kind, phantom_dir, scene, False, family, recipe)
+        _init_worker(kind, phantom_dir, scene, False, family, recipe, phantoms)
         for job in jobs:
             account(_make_one(job))
     else:
-        with _pool(workers, kind, phantom_dir, scene, family, recipe) as pool:
+        with _pool(workers, kind, phantom_dir, scene, family, recipe, phantoms) as pool:
             for result in pool.imap_unordered(_make_one, jobs):
                 account(result)
     if bar is not None:
@@ -483,13 +495,13 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
 
 
 def _pool(workers: int, kind: str, phantom_dir, scene: str, family: str = "procedural",
-          recipe: str = "wide"):
+          recipe: str = "wide", phantoms: int = PHANTOMS_PER_DATASET):
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["lapclip.systems.pointcloud.camera",
                                 "lapclip.systems.pointcloud.preprocess",
                                 "lapclip.models.phantom.scene"])
     return ctx.Pool(workers, initializer=_init_worker,
-                    initargs=(kind, phantom_dir, scene, True, family, recipe))
+                    initargs=(kind, phantom_dir, scene, True, family, recipe, phantoms))
 
 
 def bench_generate(n: int = 40, workers: int = 2, seed: int = 0, scene: str = "procedural") -> float:
@@ -534,6 +546,9 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
                              "(the transfer test family, never for training)")
     parser.add_argument("--recipe", choices=RECIPES, default="wide",
                         help="synthetic kind: wide (default, generator version 3) or version 2's narrow set")
+    parser.add_argument("--phantoms", type=int, default=PHANTOMS_PER_DATASET,
+                        help=f"--kind phantom: distinct phantoms the samples cycle through (default "
+                             f"{PHANTOMS_PER_DATASET}; phantom seeds SEED*1000 + i %% N)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--scene", choices=SCENES, default="procedural", help=argparse.SUPPRESS)
 
@@ -544,7 +559,8 @@ def run_generate(args: argparse.Namespace) -> int:
         shard = parse_shard(args.shard)
         m = generate(args.kind, args.count, args.seed, args.out, shard=shard, workers=args.workers,
                      phantom_dir=args.phantom, progress=not args.no_progress,
-                     scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe)
+                     scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe,
+                     phantoms=args.phantoms)
     except (ValueError, OSError) as e:  # SampleError, PhantomError are ValueErrors
         print(f"lapclip generate: error: {e}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -76,6 +76,72 @@ def test_status_message_carries_the_robot_state():
     assert msg.control_command_success_rate == pytest.approx(0.97)
 
 
+def _played(pushes, dt, t_end):
+    """The target franka-rs follows at each millisecond: the rows of the latest follow(), row i at i * dt."""
+    out, j = [], 0
+    for t in np.arange(pushes[0][0], t_end, dt):
+        while j + 1 < len(pushes) and pushes[j + 1][0] <= t + 1e-9:
+            j += 1
+        t_push, rows = pushes[j]
+        out.append(rows[min(int(round((t - t_push) / dt)), len(rows) - 1)])
+    return np.asarray(out)
+
+
+def _bursty_ramp(player, v, burst=14, n_bursts=80, stall=None):
+    """The diagram's stream: one command per ms of its time, published `burst` at once every `burst` ms
+    (`stall`: (burst number, seconds) without any command)."""
+    pushes, t, k = [], 0.0, 0
+    for b in range(n_bursts):
+        if stall and b == stall[0]:
+            t += stall[1]
+        for j in range(burst):
+            pushes.append((t + 1e-6 * j, player.push(np.full(7, v * 1e-3 * k), t + 1e-6 * j)))
+            k += 1
+        t += burst * 1e-3
+    return pushes, t, v * 1e-3 * (k - 1)
+
+
+def test_player_turns_a_bursty_stream_into_a_ramp():
+    from lapclip.systems.driver.franka_driver import CommandPlayer
+    player = CommandPlayer(period_s=1e-3, delay_s=0.02)
+    first = player.push(np.zeros(7), 0.0)
+    assert first.shape == (1, 7) and not first.any()           # the first command: itself, held
+    player = CommandPlayer(period_s=1e-3, delay_s=0.02)
+    pushes, t_end, newest = _bursty_ramp(player, v=0.02)
+    q = _played(pushes, 1e-3, t_end)[:, 3]
+    v = np.diff(q) / 1e-3
+    steady = v[300:]                                           # after the lag has built up
+    assert np.all(np.abs(steady - 0.02) < 0.002), (steady.min(), steady.max())   # a ramp, not stairs
+    # ... where the stairs of move_to() stood still for 13 ms of every 14 and jumped in one:
+    stairs = np.diff(_played([(t, r[-1:]) for t, r in pushes], 1e-3, t_end)[:, 3]) / 1e-3
+    assert np.sum(np.abs(stairs) < 1e-9) > 0.8 * len(stairs)
+    assert q.max() <= newest + 1e-12                           # never past the newest command
+    lag = newest - q[-1]
+    assert 0 < lag < 0.02 * 0.03                               # behind by less than ~1.5 x the 20 ms delay
+
+
+def test_player_holds_through_a_stall_and_resumes_without_a_jump():
+    from lapclip.systems.driver.franka_driver import CommandPlayer
+    player = CommandPlayer(period_s=1e-3, delay_s=0.02)
+    pushes, t_end, newest = _bursty_ramp(player, v=0.05, stall=(40, 0.3))
+    q = _played(pushes, 1e-3, t_end)[:, 0]
+    v = np.diff(q) / 1e-3
+    assert np.all(v >= -1e-12)                                 # never backwards
+    assert np.all(v <= 0.05 * 1.25 + 1e-9)                     # at most the player's top rate
+    held = (v == 0.0)
+    assert held.sum() > 250                                    # it held at the newest command during the stall
+    assert abs(q[-1] - newest) < 0.05 * 0.03                   # and caught up with the lag afterwards
+
+
+def test_player_refuses_bad_settings():
+    from lapclip.systems.driver.franka_driver import CommandPlayer
+    for bad in ({"period_s": 0}, {"delay_s": -1}, {"min_rate": 1.2}, {"max_rate": 0.5}):
+        with pytest.raises(ValueError):
+            CommandPlayer(**bad)
+    with pytest.raises(ValueError, match="feed"):
+        FrankaDriver(DriverConfig(feed="fast"), DrakeLcm("memq://"))
+
+
 def test_cli_refuses_bad_settings_in_one_line(capsys):
     assert main(["driver", "franka", "--robot-ip", "127.0.0.1", "--fraction", "1.5"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
@@ -204,17 +270,16 @@ def _run_cmd(tmp_path, out, capture):
             *rt, "--out", str(out)]
 
 
-# The whole diagram against franka-sim: with the driver's fraction 0.4 and franka-sim / franka-rs real-time
-# (serve.py, _run_cmd) it passed 21 runs of 24 (2026-12-16; 13 of 14 beside two training jobs, 8 of 10
-# alone; the Ctrl-C test 5 of 5). The three others ended (two in the slow insert, one early in the approach) in franka-sim's
-# "joint_motion_generator_velocity_discontinuity" reflex on joint 4 (13-24 rad/s^2 of 10), which the driver
-# and the controller reported as a safe fault with the arm holding. A traced failure (README) shows franka-rs
-# itself sending the step after one of its packets was late. Until that is fixed they run on request only,
-# and say so (pytest -rs).
+# The whole diagram against franka-sim. With each command a new franka-rs target (feed "direct") they passed 21
+# runs of 24; the three others ended in franka-sim's velocity-discontinuity reflex after a late control cycle
+# while franka-rs braked onto one stair of the bursty command stream (README, "the real arm"). With the driver's
+# default feed (CommandPlayer: the stream replayed as a 1 kHz ramp) 14 of 14 and the Ctrl-C test 3 of 3 passed (2026-12-16). They take about a
+# minute each and share the machine with franka-sim and the rest of the suite, so they run on request and say so
+# (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim is not yet reliable (3 runs of 24 ended in a safe fault: "
-           "franka-rs steps after a late cycle, franka-sim's velocity-discontinuity reflex): set LAPCLIP_FRANKA_E2E=1 to run it")
+    reason="lapclip run against franka-sim (a minute each, timing-sensitive on a shared machine; 14 of 14 passed, Ctrl-C 3 of 3): "
+           "set LAPCLIP_FRANKA_E2E=1 to run them")
 
 
 @pytest.fixture

@@ -106,6 +106,20 @@ def test_phantom_kind_fixed_camera_and_5mm_vessels():
                            X_nominal.GetAsMatrix4())
 
 
+def test_phantoms_sets_how_many_distinct_phantoms_a_dataset_cycles_through():
+    from lapclip.diagrams.generate import dataset_identity
+    gen = SampleGenerator("phantom", phantoms=2)
+    assert [gen.phantoms, gen.make(7, 4)["phantom_seed"]] == [2, 7000]      # 4 % 2
+    # a dataset of another phantom count is another dataset (never mixed into one folder) ...
+    a = dataset_identity("phantom", 7, None, "procedural", "procedural", "wide", 60)
+    b = dataset_identity("phantom", 7, None, "procedural", "procedural", "wide")
+    assert a["phantoms"] == 60 and a != b
+    # ... while the default keeps the identity of folders made before the option existed
+    assert "phantoms" not in b
+    with pytest.raises(ValueError, match="--phantoms"):
+        SampleGenerator("phantom", phantoms=0)
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     add_generate_arguments(parser)

@@ -14,10 +14,13 @@ unreliable). This module is the driver's Python side, in three parts that are te
   4 = reflex; ``control_command_success_rate``; ``robot_utime`` from the robot's clock).
 - ``FrankaDriver``: the loop. It reads the robot once, starts a franka-rs joint target loop whose target
   is the measured position (so the first motion is none), then every tick (``status_hz``, default 1 kHz)
-  takes the newest command, passes it through the filter, hands an accepted one to franka-rs
-  (``JointTargets.move_to``: franka-rs shapes it to ``fraction`` of the robot's velocity, acceleration
-  and jerk limits, so an unsmooth command never reaches the robot as a step) and publishes
-  PANDA_STATUS. When franka-rs's loop ends by itself (a reflex), the driver publishes the robot's mode
+  takes the newest command, passes it through the filter, hands an accepted one to franka-rs and
+  publishes PANDA_STATUS. franka-rs shapes every target to ``fraction`` of the robot's velocity,
+  acceleration and jerk limits, so an unsmooth command never reaches the robot as a step. By default
+  the accepted commands are replayed to it as a 1 kHz ramp a fixed delay behind the newest
+  (``CommandPlayer``, ``JointTargets.follow``), not as one new target each (``feed="direct"``,
+  ``move_to``): the diagram's stream comes in bursts, and a staircase target is what tripped franka-sim's
+  reflexes after late control cycles (``CommandPlayer``'s docstring). When franka-rs's loop ends by itself (a reflex), the driver publishes the robot's mode
   and stops with ``DriverFault``; on ``stop()`` (Ctrl-C, SIGTERM) the target loop is stopped, which
   settles on the last target: the arm holds.
 
@@ -126,6 +129,77 @@ def status_message(state, q_target, now_us: int, command_success_rate: float | N
     return msg
 
 
+class CommandPlayer:
+    """Plays the command stream back at its own rate, a fixed delay behind the newest command.
+
+    The diagram publishes one command per ``period_s`` of its time, but in bursts: its simulator runs
+    ahead and sleeps, so a dozen commands arrive within a millisecond and then none for ten. Handed to
+    franka-rs one by one (``move_to``), such a stream is a staircase: franka-rs's generator catches up
+    with each stair and brakes onto it, and a control cycle that is late at that moment (the control
+    box then extrapolates, and franka-rs re-anchors on that echo, past the stair) turned into a
+    velocity step the robot refused (franka-sim: ``joint_motion_generator_velocity_discontinuity``,
+    13-24 rad/s^2 of 10, 3 runs of 24 at low joint speed). Played back as a ramp, one row per
+    millisecond (``JointTargets.follow``), the target never stops ahead of a moving generator.
+
+    ``push`` takes each accepted command and returns the rows to follow from now (row i at i x
+    ``period_s``): from where playback is, through every buffered command, to the newest, which is then
+    held. Playback runs ``delay_s`` behind the newest command, at a rate nudged within
+    [``min_rate``, ``max_rate``] to keep that lag (a diagram that stalls drains the buffer, the target
+    holds, and playback then resumes slower until the lag is rebuilt). The rows are the commands
+    themselves, linearly interpolated: the target never passes the newest accepted command.
+    """
+
+    def __init__(self, period_s: float = 0.001, delay_s: float = 0.02, min_rate: float = 0.8,
+                 max_rate: float = 1.25, capacity: int = 2000):
+        if not (period_s > 0 and delay_s >= 0 and 0 < min_rate <= 1 <= max_rate):
+            raise ValueError("CommandPlayer needs period_s > 0, delay_s >= 0 and 0 < min_rate <= 1 <= max_rate")
+        self.period = float(period_s)
+        self.lag = float(delay_s) / self.period          # in commands
+        self.min_rate, self.max_rate = float(min_rate), float(max_rate)
+        self.capacity = int(capacity)
+        self._q: list[np.ndarray] = []   # buffered commands; index 0 is command number self._k0
+        self._k0 = 0
+        self._s = 0.0                    # playback position (command number) at time self._t
+        self._t = 0.0
+        self._rate = 1.0
+
+    @property
+    def newest(self) -> int:
+        return self._k0 + len(self._q) - 1
+
+    def position(self, now: float) -> float:
+        """Where playback is at ``now`` (command number, fractional), never past the newest command."""
+        if not self._q:
+            return 0.0
+        return min(self._s + self._rate * (now - self._t) / self.period, float(self.newest))
+
+    def _at(self, s: float) -> np.ndarray:
+        i = min(max(s - self._k0, 0.0), len(self._q) - 1.0)
+        lo = int(np.floor(i))
+        hi = min(lo + 1, len(self._q) - 1)
+        w = i - lo
+        return (1.0 - w) * self._q[lo] + w * self._q[hi]
+
+    def push(self, q, now: float) -> np.ndarray:
+        q = np.asarray(q, float).copy()
+        if not self._q:
+            self._q, self._k0, self._s, self._t = [q], 0, 0.0, now
+            return q[None, :]
+        s = self.position(now)
+        self._q.append(q)
+        behind = self.newest - s
+        self._rate = float(np.clip(1.0 + 0.5 * (behind - self.lag) / max(self.lag, 1.0), self.min_rate, self.max_rate))
+        self._s, self._t = s, now
+        drop = int(np.floor(s)) - self._k0 - 1
+        if drop > 0 or len(self._q) > self.capacity:
+            drop = max(drop, len(self._q) - self.capacity)
+            del self._q[:drop]
+            self._k0 += drop
+        n = int(np.ceil(behind / self._rate)) + 1
+        ss = np.minimum(s + self._rate * np.arange(n), self.newest)
+        return np.array([self._at(x) for x in ss])
+
+
 @dataclass
 class DriverConfig:
     robot_ip: str = "172.16.0.2"
@@ -146,6 +220,11 @@ class DriverConfig:
     # "robot": the robot's own joint controller tracks the shaped target (drake-franka-driver's position
     # mode); "impedance": franka-rs's joint impedance law.
     backend: str = "robot"
+    # How accepted commands reach franka-rs: "playback" (CommandPlayer: the stream replayed as a ramp,
+    # ``playback_delay_s`` behind the newest command) or "direct" (each command its new target, move_to).
+    feed: str = "playback"
+    playback_delay_s: float = 0.02
+    command_period_s: float = 0.001   # the diagram's publish period (scenario time_step)
     realtime: str = ""            # "enforce" | "ignore" | "" (FRANKA_REALTIME decides)
     # SCHED_FIFO priority of franka-rs's 1 kHz thread (None: franka-rs's default).
     realtime_priority: int | None = None
@@ -206,8 +285,12 @@ class FrankaDriver:
         self.started = threading.Event()
         from drake import lcmt_panda_command
 
+        if config.feed not in ("playback", "direct"):
+            raise ValueError(f"feed must be 'playback' or 'direct', got {config.feed!r}")
         self._arm = None          # the running franka-rs target loop
         self._target = None
+        self._player = CommandPlayer(config.command_period_s, config.playback_delay_s) \
+            if config.feed == "playback" else None
 
         def on_command(data):
             msg = lcmt_panda_command.decode(data)
@@ -235,11 +318,15 @@ class FrankaDriver:
         arm = self._arm
         if arm is None:
             return
-        q, _ = self.filter.accept(msg, int(self.clock() * 1e6))
+        now = self.clock()
+        q, _ = self.filter.accept(msg, int(now * 1e6))
         if q is not None:
             with self._lock:
                 self._target = q
-            arm.move_to(q)
+            if self._player is None:
+                arm.move_to(q)
+            else:
+                arm.follow(self._player.push(q, time.monotonic()), dt=self.cfg.command_period_s)
 
     def flush(self) -> None:
         """With ``pump=False`` (in-process, see the class doc): publish the robot's current status from the
