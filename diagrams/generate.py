@@ -12,10 +12,12 @@ are skipped; files appear atomically) and shardable (``--shard i/n`` takes indic
 
 Kinds:
 
-* ``synthetic`` (generator version 3: the wide recipe, issue 12): a new procedural phantom of the
+* ``synthetic`` (generator version 3: the wide recipe, issue 12; version 4 adds support rods and a
+  junction tube): a new procedural phantom of the
   wide recipe per sample (``lapclip.models.phantom.builder.synthetic_wide_config``: either vessel on
   either side, parallel or diverging, gaps from 0.5 mm, tilted courses, diameters U[2, 6] mm, varied
-  gallbladder/liver sizes, grasper, RCM ring and placed clips as occluders), the whole phantom turned
+  gallbladder/liver sizes, grasper, RCM ring, placed clips, support rods and a common-bile-duct-like
+  junction tube as occluders), the whole phantom turned
   about the table normal by U[-180, 180] deg (vessel courses in any direction) and tilted by up to
   U[-10, 10] deg about x and y. Half the views use the paper's synthetic camera (incline U[30, 70] deg,
   distance U[0.30, 0.40] m, any azimuth, look-at jitter U[-5, 5] mm, rendered at a quarter of the Zivid
@@ -545,7 +547,7 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="phantom kind: procedural builder (default) or the independent rodlet recipe "
                              "(the transfer test family, never for training)")
     parser.add_argument("--recipe", choices=RECIPES, default="wide",
-                        help="synthetic kind: wide (default, generator version 3) or version 2's narrow set")
+                        help="synthetic kind: wide (default, generator version 4) or version 2's narrow set")
     parser.add_argument("--phantoms", type=int, default=PHANTOMS_PER_DATASET,
                         help=f"--kind phantom: distinct phantoms the samples cycle through (default "
                              f"{PHANTOMS_PER_DATASET}; phantom seeds SEED*1000 + i %% N)")

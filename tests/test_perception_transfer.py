@@ -43,6 +43,23 @@ def test_wide_recipe_puts_either_vessel_on_either_side_with_varied_spacing_and_r
     assert all(_end_offset(build_phantom(s, "phantom")) < 0 for s in range(4))
 
 
+def test_wide_recipe_adds_support_rods_and_a_junction_tube_in_some_scenes(wide):
+    from lapclip.models.phantom.mesh import points_inside
+    names = [[m.name for m in p.meshes["other"]] for p in wide]
+    with_rods = [p for p, n in zip(wide, names) if any(x.startswith("support_") for x in n)]
+    with_junction = [n for n in names if "junction" in n]
+    assert 0 < len(with_rods) < len(wide) and 0 < len(with_junction) < len(wide)
+    for p in with_rods:   # each rod starts just under a vessel and ends lower, near the table
+        for rod in (m for m in p.meshes["other"] if m.name.startswith("support_")):
+            z = rod.vertices[:, 2]
+            assert z.min() < 0.006 and z.max() > z.min() + 0.004
+            centre = rod.vertices.mean(axis=0)
+            assert not any(points_inside(centre[None], p.meshes[v][0])[0] for v in ("cystic_duct", "cystic_artery"))
+    # the procedural phantom recipe (and our shipped data) draws none of them
+    assert not any(m.name.startswith(("support_", "junction")) for s in range(4)
+                   for m in build_phantom(s, "phantom").meshes["other"])
+
+
 def test_wide_scene_poses_turn_the_course_in_any_direction_and_views_vary():
     from lapclip.diagrams.generate import bench_like_camera_pose, synthetic_camera_pose, synthetic_scene_pose
     yaws = []

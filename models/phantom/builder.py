@@ -265,6 +265,15 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
             np.eye(3), np.asarray(cfg.trocar_p_P, float))
         other.append(ring)
         bench["ring"] = ["ring.obj"]
+    if cfg.support_rod_prob > 0 and rng.uniform() < cfg.support_rod_prob:
+        n = int(rng.integers(cfg.support_rods[0], cfg.support_rods[1] + 1))
+        rods = [_support_rod(rng, vessels, cfg.support_rod_radius, f"support_{i}") for i in range(n)]
+        other += rods
+        occluders += rods
+    if cfg.junction_prob > 0 and rng.uniform() < cfg.junction_prob:
+        junction = _junction_tube(rng, vessels, cfg.junction_radius)
+        other.append(junction)
+        occluders.append(junction)
     for name, origins in checks.items():
         if _hidden(origins, occluders, camera):
             raise _Reject(f"{name} target region hidden")
@@ -295,6 +304,31 @@ def _attempt(seed: int, attempt: int, kind: str, cfg: PhantomBuilderConfig, n_cl
 def _mid(v: Vessel) -> np.ndarray:
     s = centreline_arclength(v)
     return np.round(point_at_arclength(v, 0.5 * s[-1]), DECIMALS)
+
+
+def _support_rod(rng, vessels: dict[str, Vessel], radius_range, name: str) -> TriMesh:
+    """A thin straight rod from just under a vessel (20-90 % of its length) down to the table, leaning
+    10-50 deg in a random direction (synthetic recipe; class other)."""
+    v = vessels[str(rng.choice(sorted(vessels)))]
+    s = centreline_arclength(v)
+    r = _u(rng, radius_range)
+    top = point_at_arclength(v, _u(rng, (0.2, 0.9)) * s[-1]) - np.array([0.0, 0.0, v.radius + r + 2e-4])
+    lean, az = np.radians(_u(rng, (10.0, 50.0))), _u(rng, (0.0, 2 * np.pi))
+    drop = max(top[2], 0.004)
+    bottom = top + np.array([np.cos(az) * np.tan(lean) * drop, np.sin(az) * np.tan(lean) * drop, -drop])
+    return tube(np.stack([top, bottom]), r, 10, name)
+
+
+def _junction_tube(rng, vessels: dict[str, Vessel], radius_range) -> TriMesh:
+    """A straight tube through both vessels' far ends, 10-30 mm beyond each (a common bile duct
+    stand-in of the synthetic recipe; class other)."""
+    a, b = (vessels[n].centreline[-1] for n in sorted(vessels))
+    d = b - a
+    if np.linalg.norm(d[:2]) < 1e-3:
+        d = np.array([0.0, 1.0, 0.0])
+    d = d / np.linalg.norm(d)
+    ends = np.stack([a - _u(rng, (0.010, 0.030)) * d, b + _u(rng, (0.010, 0.030)) * d])
+    return tube(ends, _u(rng, radius_range), 16, "junction")
 
 
 def _visibility_origins(v: Vessel, target: np.ndarray) -> np.ndarray:
@@ -473,7 +507,9 @@ def synthetic_wide_config() -> PhantomBuilderConfig:
     ~45 mm from the axis, wall gaps down to 0.5 mm, far ends 12-60 mm above the table (level to
     steeply tilted courses), diameters 2-6 mm (the paper's 2-4 mm synthetic vessels and the phantom's
     5 mm tubes), gallbladders of 60-130 mm x 15-32 mm, livers of 0.8-1.3x the default size, the
-    grasper in 80 % and the RCM ring in 50 % of the scenes, 0-5 placed clips. The in-plane direction
+    grasper in 80 % and the RCM ring in 50 % of the scenes, 1-4 thin support rods under the vessels in
+    50 % and a junction tube across their far ends (a common bile duct stand-in) in 40 % (generator
+    version 4), 0-5 placed clips. The in-plane direction
     of the whole course and a tilt of the phantom come from the scene pose (diagrams/generate.py).
     """
     return PhantomBuilderConfig(
@@ -481,7 +517,7 @@ def synthetic_wide_config() -> PhantomBuilderConfig:
         vessel_end_height=[0.012, 0.060], vessel_reach=[0.080, 0.110], vessel_length_limits=[0.075, 0.135],
         min_vessel_gap=0.0005, parallel_prob=0.3, gallbladder_length=[0.06, 0.13],
         gallbladder_radius=[0.015, 0.032], liver_scale=[0.8, 1.3], grasper_prob=0.8, ring_prob=0.5,
-        max_attempts=40)
+        support_rod_prob=0.5, junction_prob=0.4, max_attempts=40)
 
 
 def build_phantom(seed: int, kind: str = "phantom", out_dir: Path | None = None, *,

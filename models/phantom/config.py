@@ -77,3 +77,12 @@ class PhantomBuilderConfig:
     # ring_kinds (0 = never).
     grasper_prob: float = 1.0
     ring_prob: float = 0.0
+    # Support rods (as on bench phantoms: thin rods holding a vessel up from the table, class other):
+    # probability per scene, count (inclusive range) and radius range, m (0 = never; no draw).
+    support_rod_prob: float = 0.0
+    support_rods: list[int] = field(default_factory=lambda: [1, 4])
+    support_rod_radius: list[float] = field(default_factory=lambda: [0.001, 0.002])
+    # A junction tube across the vessels' far ends (a common bile duct stand-in, class other):
+    # probability per scene and radius range, m (0 = never; no draw).
+    junction_prob: float = 0.0
+    junction_radius: list[float] = field(default_factory=lambda: [0.003, 0.005])

@@ -40,7 +40,7 @@ import numpy as np
 
 from lapclip.systems.types import NUM_CLASSES, VESSELS, to_three_labels
 
-GENERATOR_VERSION = "lapclip-generate/3"
+GENERATOR_VERSION = "lapclip-generate/4"
 KINDS = ("synthetic", "phantom", "real")
 SAMPLE_PREFIX = "sample_"
 _FIXED_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
