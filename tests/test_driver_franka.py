@@ -87,13 +87,14 @@ def _played(pushes, dt, t_end):
     return np.asarray(out)
 
 
-def _bursty_ramp(player, v, burst=14, n_bursts=80, stall=None):
+def _bursty_ramp(player, v, burst=14, n_bursts=80, stall=None, lengths=None):
     """The diagram's stream: one command per ms of its time, published `burst` at once every `burst` ms
-    (`stall`: (burst number, seconds) without any command)."""
+    (`lengths`: one burst length per burst instead; `stall`: (burst number, seconds) without any command)."""
     pushes, t, k = [], 0.0, 0
     for b in range(n_bursts):
         if stall and b == stall[0]:
             t += stall[1]
+        burst = burst if lengths is None else int(lengths[b])
         for j in range(burst):
             pushes.append((t + 1e-6 * j, player.push(np.full(7, v * 1e-3 * k), t + 1e-6 * j)))
             k += 1
@@ -118,6 +119,12 @@ def test_player_turns_a_bursty_stream_into_a_ramp():
     assert q.max() <= newest + 1e-12                           # never past the newest command
     lag = newest - q[-1]
     assert 0 < lag < 0.02 * 0.03                               # behind by less than ~1.5 x the 20 ms delay
+    # Irregular bursts (6-24 ms, as a loaded diagram publishes): the played velocity stays within 15 %.
+    player = CommandPlayer(period_s=1e-3, delay_s=0.02)
+    lengths = np.random.default_rng(0).integers(6, 25, 200)
+    pushes, t_end, _ = _bursty_ramp(player, v=0.02, n_bursts=200, lengths=lengths)
+    v = np.diff(_played(pushes, 1e-3, t_end)[:, 3]) / 1e-3
+    assert np.all(np.abs(v[500:] - 0.02) < 0.003), (v[500:].min(), v[500:].max())
 
 
 def test_player_holds_through_a_stall_and_resumes_without_a_jump():
@@ -193,8 +200,12 @@ class Bench:
 
 @pytest.mark.slow
 def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
+    import os
     bench = Bench(start_at=tuple(Q_HOME))
     try:
+        # franka-rs's Robot() moved the driver's Python thread to SCHED_FIFO 99 (above franka-rs's own 1 kHz
+        # thread) where the OS allows it; the driver put it back.
+        assert os.sched_getscheduler(bench.thread.native_id) == os.SCHED_OTHER
         # 1. Connected and holding: status flows, the arm stays where it is.
         bench.pump_for(1.0)
         assert len(bench.status) > 100                      # one status per handling (every 5 ms here)

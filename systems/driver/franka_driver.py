@@ -188,7 +188,11 @@ class CommandPlayer:
         s = self.position(now)
         self._q.append(q)
         behind = self.newest - s
-        self._rate = float(np.clip(1.0 + 0.5 * (behind - self.lag) / max(self.lag, 1.0), self.min_rate, self.max_rate))
+        # The rate follows the lag slowly (each burst of the diagram moves the instantaneous lag by its own
+        # length: a fast rate law turned that jitter into +-25 % of the commanded velocity, which franka-rs
+        # then shaped as stop-and-go again), and at once when the buffer runs low.
+        want = float(np.clip(1.0 + 0.25 * (behind - self.lag) / max(self.lag, 1.0), self.min_rate, self.max_rate))
+        self._rate = want if behind < 0.5 * self.lag else self._rate + 0.01 * (want - self._rate)
         self._s, self._t = s, now
         drop = int(np.floor(s)) - self._k0 - 1
         if drop > 0 or len(self._q) > self.capacity:
@@ -370,6 +374,7 @@ class FrankaDriver:
         Raises:
             DriverError (set-up), DriverFault (the robot ended the motion: a reflex, a lost link).
         """
+        policy = _scheduling()
         franka, robot = self._connect()
         state = robot.read_once()
         target = np.asarray(state.q, float).copy()
@@ -382,6 +387,7 @@ class FrankaDriver:
             with robot.joint_targets(fraction=self.cfg.fraction, backend=self.cfg.backend,
                                      max_deviation=2 * np.pi, **extra) as arm:
                 arm.move_to(target)
+                _after_start(policy, self.cfg.realtime_priority)
                 if self.cfg.start_at is not None:
                     target = self._go_to_start(arm)
                 self._target = target
@@ -426,6 +432,47 @@ class FrankaDriver:
             if getattr(self, "_t0", None) is not None:
                 s.wall_s = time.monotonic() - self._t0
         return s
+
+
+def _scheduling():
+    """This thread's (policy, priority), or None where the OS does not say."""
+    import os
+    try:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    except (AttributeError, OSError):
+        return None
+
+
+def _after_start(policy, loop_priority: int | None) -> None:
+    """Undo what connecting did to this Python thread, and keep franka-rs's helper below its loop.
+
+    franka-rs's Robot() (as libfranka) moves the calling thread to SCHED_FIFO 99 where the OS allows it.
+    For this thread, which runs Python (and its garbage collector) at 1 kHz beside the whole diagram,
+    that is above franka-rs's own 1 kHz control thread (``realtime_priority``, e.g. 40): a long Python step
+    there starved the control loop for 7 ms once (6 command packets lost in a row, then a velocity-
+    discontinuity reflex). So this thread goes back to its own policy, and the ``follow`` helper thread,
+    started from it at 99, gets the loop's priority (it only wakes to hand over one row per ms).
+    """
+    import os
+    if policy is not None:
+        try:
+            os.sched_setscheduler(0, policy[0], os.sched_param(policy[1]))
+        except (AttributeError, OSError):
+            pass
+    if loop_priority is None:
+        return
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if name.startswith("franka-py-") and os.sched_getparam(int(tid)).sched_priority > loop_priority:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(loop_priority))
+        except (OSError, ValueError):
+            continue
 
 
 def run_in_thread(driver: FrankaDriver, timeout_s: float = 10.0) -> threading.Thread:
