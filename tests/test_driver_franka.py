@@ -285,12 +285,13 @@ def _run_cmd(tmp_path, out, capture):
 # runs of 24; the three others ended in franka-sim's velocity-discontinuity reflex after a late control cycle
 # while franka-rs braked onto one stair of the bursty command stream (README, "the real arm"). With the driver's
 # default feed (CommandPlayer: the stream replayed as a 1 kHz ramp) 14 of 14 and the Ctrl-C test 3 of 3 passed
-# (2026-12-16); beside a 2-worker generation or a 2-thread training 13 of 16 (each failure a burst of 5-6 lost
-# control cycles) and Ctrl-C 3 of 3. They take about a minute each and their timing depends on what else the
-# machine runs, so they run on request and say so (pytest -rs).
+# (2026-12-16); later, beside a 2-worker generation or a 2-thread training 13 of 16 and Ctrl-C 3 of 3, idle 5 of
+# 6 and Ctrl-C 1 of 2. Each failure began with 3-7 ms without a control packet: this VM's virtual CPUs stall
+# (tests/franka_sim/latency.py: a SCHED_FIFO thread on the idle machine wakes up to 5-12 ms late), which no
+# priority in the guest prevents. So they run on request and say so (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim (a minute each, timing-sensitive on a shared machine: 14 of 14 passed, 13 of 16 under heavy load): "
+    reason="lapclip run against franka-sim (a minute each, timing-sensitive: this VM's CPUs stall 5-12 ms now and then, see tests/franka_sim/latency.py; 32 of 36 passed): "
            "set LAPCLIP_FRANKA_E2E=1 to run them")
 
 

@@ -363,7 +363,10 @@ class FrankaDriver:
             st = arm.state()
             if not arm.running:
                 raise DriverFault(f"the robot ended the motion to the start pose (mode {st.robot_mode})")
-            if np.max(np.abs(np.asarray(st.q) - goal)) < 5e-3:   # (franka-sim chatters on joint 7: no dq test)
+            # At the goal and with franka-rs's generator at rest (its desired velocity; the measured one
+            # chatters on franka-sim's joint 7): the diagram then latches a position the arm holds, not one
+            # it is still braking past (a first command behind a moving generator).
+            if np.max(np.abs(np.asarray(st.q) - goal)) < 5e-3 and np.max(np.abs(np.asarray(st.dq_d))) < 1e-3:
                 return goal
             time.sleep(0.01)
         raise DriverFault(f"the arm did not reach the start pose within {self.cfg.start_timeout_s:g} s")
