@@ -67,7 +67,7 @@ def test_overfit_one_batch():
     net.eval()
     with torch.inference_mode():
         acc = float((net(x).argmax(-1) == y).float().mean())
-    assert float(loss) < 0.3 * first and acc > 0.9
+    assert float(loss.detach()) < 0.3 * first and acc > 0.9
 
 
 def test_split_is_seeded_and_disjoint():
