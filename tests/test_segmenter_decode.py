@@ -46,6 +46,18 @@ def test_region_has_the_defined_length_where_the_evidence_is():
     assert s[arg == 1].max() - s[arg == 1].min() < 0.062 and (arg == 1).sum() < (lab == 1).sum()
 
 
+def test_middle_places_the_window_on_the_vessels_middle_not_where_the_evidence_is():
+    pts, s = _tube(n_along=160, length=0.16)
+    # Target evidence on 10-70 mm of a 160 mm vessel (a network that learnt another phantom's habit);
+    # the definition puts the region at 50-110 mm, 30 mm either side of the vessel's middle.
+    probs = _probs(len(s), np.where((s > 0.010) & (s < 0.070), 1, 5))
+    region, _ = decode_target_regions(pts, probs)
+    middle, _ = decode_target_regions(pts, probs, place="middle")
+    assert s[region == 1].min() == pytest.approx(0.010, abs=0.003)
+    sel = s[middle == 1]
+    assert sel.min() == pytest.approx(0.050, abs=0.004) and sel.max() == pytest.approx(0.110, abs=0.004)
+
+
 def test_stray_target_points_off_the_vessel_are_dropped_and_vessels_kept_apart():
     duct, s = _tube()
     artery, sa = _tube(y=0.03, seed=1)

@@ -22,7 +22,9 @@ class SegmenterConfig:
     merge_mode: str = ""
     # Labels of a 7-class network: "region" decodes one contiguous target region of target_length_m
     # per vessel from the 7-class probabilities (decode.py: the definition of a target region imposed
-    # on the network's evidence); "argmax" keeps the per-point argmax of the merged scores.
+    # on the network's evidence); "middle" places that window on the middle of the predicted vessel (the
+    # definition applied to the vessel's geometry, decode.py); "argmax" keeps the per-point argmax of the
+    # merged scores.
     decode: str = "region"
     # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.

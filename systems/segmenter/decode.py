@@ -20,6 +20,16 @@ definition:
    (p_target <= ``tissue_odds`` x p(background + gallbladder + fat)) are left out: fat or liver
    touching the vessel would pull the fitted spline off the vessel.
 
+``place="middle"`` (``--decode middle``) puts the window on the middle of the predicted vessel instead of
+where the target evidence is: the definition applied to the vessel's geometry, for a network whose idea of
+the target comes from other phantoms. On ground-truth labels the middle of the visible vessel lies within
+6 mm of the true target centre on all 72 rodlet validation targets (11 mm on our own family). Measured
+(2026-12-16, success / target mIoU, any-identity where marked): ``ptnet_phantom.pt`` zero-shot on the rodlet
+validation set 58.3 % / 0.651 any-identity against 47.2 % / 0.601 with "region", but on the rodlet test set
+42.4 % / 0.535 against 43.1 % / 0.516; on our own validation set 95.8 % / 0.806 against 100 % / 0.834; the
+rodlet fine-tuned network (README) 87.5 % / 0.795 against 86.1 % / 0.790 on validation. So "region" stays
+the default.
+
 When a vessel has fewer than ``min_points`` vessel points or no target evidence, that vessel keeps the
 network's argmax labels (the localizer then reports why no spline). Only a
 7-class network carries the vessel classes; a 3-output network is not decoded.
@@ -96,7 +106,7 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
 
 def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
                           gap_m: float = 0.015, tissue_odds: float = 3.0,
-                          min_points: int = 15) -> tuple[np.ndarray, list[str]]:
+                          min_points: int = 15, place: str = "region") -> tuple[np.ndarray, list[str]]:
     """Labels {0, 1, 2} with one contiguous target region per vessel (module docstring).
 
     Args:
@@ -105,6 +115,9 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
         tissue_odds: window points whose target probability is below this multiple of their
             background + gallbladder + fat probability are left out (tissue touching the vessel).
         min_points: fewer vessel points keep the network's labels for that vessel.
+        place: "region": the window where the summed target log-odds is largest (step 4); "middle": the
+            window centred on the middle of the vessel's arc length (its 1st to 99th percentile), the
+            definition of a target region applied to the whole predicted vessel.
     Returns:
         (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
     """
@@ -132,7 +145,13 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
         best = int(np.lexsort((-sizes, -counts))[0])  # most target points, then the larger component
         member = np.flatnonzero(comp == best)
         s = vessel_arc_length(P[idx[member]])
-        win = member[best_window(s, log_odds[member], length_m)]
-        win = win[p[idx[win], _TARGET[v]] > tissue_odds * p[idx[win]][:, _BACKGROUND].sum(1)]
+        if place == "middle":
+            lo, hi = np.percentile(s, [1.0, 99.0])
+            win = member[np.abs(s - 0.5 * (lo + hi)) <= 0.5 * length_m]
+        else:
+            win = member[best_window(s, log_odds[member], length_m)]
+        # (placed by the vessel's geometry, "middle" holds a window point to the whole vessel's probability)
+        mine = p[idx[win], _TARGET[v]] + (p[idx[win], _NON_TARGET[v]] if place == "middle" else 0.0)
+        win = win[mine > tissue_odds * p[idx[win]][:, _BACKGROUND].sum(1)]
         out[idx[win]] = v
     return out, notes

@@ -103,11 +103,11 @@ class Segmenter:
         if self.num_classes == 3:
             mode = "none"
         self.merge_mode = mode
-        if self.config.decode not in ("region", "argmax"):
-            raise ValueError(f"segmenter decode must be 'region' or 'argmax', got {self.config.decode!r}")
+        if self.config.decode not in ("region", "middle", "argmax"):
+            raise ValueError(f"segmenter decode must be 'region', 'middle' or 'argmax', got {self.config.decode!r}")
         # Region decoding needs the vessel classes of a 7-class network.
         self.decode = self.config.decode if self.num_classes == 7 else "argmax"
-        self.model_id = f"{ckpt['arch']}:{path.name}" + ("+region" if self.decode == "region" else "")
+        self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}")
         self.min_points = int(getattr(self.model, "min_points", 64))
 
     def segment(self, points_C, *, capture_id: int = -1, X_WC=None) -> Segmentation:
@@ -138,12 +138,13 @@ class Segmenter:
                 scores, labels = merged_scores(logits, self.merge_mode)
                 scores = scores.float().cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
-                if self.decode == "region":
+                if self.decode != "argmax":
                     probs7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
-            if self.decode == "region":
+            if self.decode != "argmax":
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
-                                                  tissue_odds=self.config.region_tissue_odds)
+                                                  tissue_odds=self.config.region_tissue_odds,
+                                                  place=self.decode)
                 for note in notes:  # a vessel that kept the argmax labels (the localizer says why no spline)
                     log.debug("capture %d: region decoding: %s", capture_id, note)
         except RuntimeError as e:  # e.g. out of memory: a status, not a crash
