@@ -21,8 +21,8 @@ unreliable). This module is the driver's Python side, in three parts that are te
   (``CommandPlayer``, ``JointTargets.follow``), not as one new target each (``feed="direct"``,
   ``move_to``): the diagram's stream comes in bursts, and a staircase target is what tripped franka-sim's
   reflexes after late control cycles (``CommandPlayer``'s docstring). When franka-rs's loop ends by
-  itself (a reflex), the driver publishes the robot's mode and stops with ``DriverFault``; on ``stop()`` (Ctrl-C, SIGTERM) the target loop is stopped, which
-  settles on the last target: the arm holds.
+  itself (a reflex), the driver publishes the robot's mode and stops with ``DriverFault``; on ``stop()``
+  (Ctrl-C, SIGTERM) the target loop is stopped, which settles on the last target: the arm holds.
 
 franka-rs is an optional extra (``pip install -e '.[franka]'``); without it the command says so in one
 line. Tests: tests/test_driver_franka.py (the filter and messages alone; the loop against franka-sim
