@@ -80,6 +80,9 @@ def franka_sim(tmp_path, monkeypatch):
     if why:
         pytest.skip(why)
     monkeypatch.setenv("FRANKA_REALTIME", "ignore")   # franka-sim is no PREEMPT_RT box
+    if not os.environ.get("LAPCLIP_FRANKA_SIM_TRACE"):   # what the server received around a broken limit
+        monkeypatch.setenv("LAPCLIP_FRANKA_SIM_TRACE", str(tmp_path / "trace.json"))
     sim = FrankaSim(tmp_path)
+    sim.trace = Path(os.environ["LAPCLIP_FRANKA_SIM_TRACE"])
     yield sim
     sim.stop()
