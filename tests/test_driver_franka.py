@@ -289,7 +289,8 @@ def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
         assert bench.driver.filter.counts["expired"] > 100
         # Never a reflex; the robot kept accepting the loop's commands.
         assert all(s.robot_mode != REFLEX for s in bench.status)
-        assert min(s.control_command_success_rate for s in bench.status[start:]) > 0.9
+        # (at least 90 %; the rate is a float32 on the wire, where 0.9 reads 0.8999999762)
+        assert min(s.control_command_success_rate for s in bench.status[start:]) >= 0.9 - 1e-6
     except Exception:
         why = bench.starved(getattr(franka_sim, "trace", None))
         if why:

@@ -462,19 +462,24 @@ def _after_start(policy, loop_priority: int | None) -> None:
             os.sched_setscheduler(0, policy[0], os.sched_param(policy[1]))
         except (AttributeError, OSError):
             pass
-    if loop_priority is None:
-        return
     try:
-        tasks = os.listdir("/proc/self/task")
-    except OSError:
-        return
-    for tid in tasks:
-        try:
+        names = {}
+        for tid in os.listdir("/proc/self/task"):
             with open(f"/proc/self/task/{tid}/comm") as f:
-                name = f.read().strip()
-            if name.startswith("franka-py-") and os.sched_getparam(int(tid)).sched_priority > loop_priority:
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(loop_priority))
-        except (OSError, ValueError):
+                names[int(tid)] = f.read().strip()
+    except (OSError, ValueError):
+        return
+    if loop_priority is None:   # franka-rs's default: read it off its control thread
+        loops = [os.sched_getparam(t).sched_priority for t, n in names.items() if n.startswith("franka-joint")]
+        if not loops:
+            return
+        loop_priority = min(loops)
+    for tid, name in names.items():
+        try:
+            if name.startswith("franka-py-") and os.sched_getparam(tid).sched_priority > loop_priority:
+                os.sched_setscheduler(tid, os.SCHED_FIFO if loop_priority > 0 else os.SCHED_OTHER,
+                                      os.sched_param(loop_priority))
+        except OSError:
             continue
 
 
