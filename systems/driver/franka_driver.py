@@ -31,6 +31,7 @@ on 127.0.0.1).
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import Counter
@@ -439,7 +440,6 @@ class FrankaDriver:
 
 def _scheduling():
     """This thread's (policy, priority), or None where the OS does not say."""
-    import os
     try:
         return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
     except (AttributeError, OSError):
@@ -451,12 +451,12 @@ def _after_start(policy, loop_priority: int | None) -> None:
 
     franka-rs's Robot() (as libfranka) moves the calling thread to SCHED_FIFO 99 where the OS allows it.
     For this thread, which runs Python (and its garbage collector) at 1 kHz beside the whole diagram,
-    that is above franka-rs's own 1 kHz control thread (``realtime_priority``, e.g. 40): a long Python step
-    there starved the control loop for 7 ms once (6 command packets lost in a row, then a velocity-
-    discontinuity reflex). So this thread goes back to its own policy, and the ``follow`` helper thread,
-    started from it at 99, gets the loop's priority (it only wakes to hand over one row per ms).
+    that is above franka-rs's own 1 kHz control thread (``realtime_priority``, e.g. 40), where a long Python
+    step could hold off the control loop. (The lost-cycle bursts seen against franka-sim turned out to be
+    this VM's own stalls, tests/franka_sim/latency.py; the priority is wrong either way.) So this thread
+    goes back to its own policy, and the ``follow`` helper thread, started from it at 99, gets no more than
+    the loop's priority (it only wakes to hand over one row per ms).
     """
-    import os
     if policy is not None:
         try:
             os.sched_setscheduler(0, policy[0], os.sched_param(policy[1]))
