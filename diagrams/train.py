@@ -41,6 +41,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-classes", type=float, default=0.0,
                         help="fine-tuning: weight of a term holding the merged classes' split to --init "
                              "(default 0: the paper's loss alone, chosen on a validation set)")
+    parser.add_argument("--decode", default="", choices=["", "region", "middle", "argmax"],
+                        help="how the Segmenter decodes the trained network by default, recorded in the "
+                             "checkpoint (default: region after pretrain, middle after finetune)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=0, help="data-loader processes (default 0)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -60,7 +63,7 @@ def config_from_args(args: argparse.Namespace):
     return TrainConfig(augment=augment, stage=args.stage, arch=args.arch, epochs=epochs, batch=args.batch, points=args.points,
                        lr=args.lr, hold_out=args.hold_out, seed=args.seed, merge_mode=args.merge,
                        finetune_up_stages=args.up_stages, keep_classes=getattr(args, "keep_classes", 0.0),
-                       class_weight_power=args.weight_power,
+                       class_weight_power=args.weight_power, decode=getattr(args, "decode", ""),
                        workers=args.workers, threads=args.threads, max_steps_per_epoch=args.max_steps)
 
 

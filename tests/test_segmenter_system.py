@@ -58,6 +58,25 @@ def test_region_decoding_is_the_default_and_argmax_matches_the_scores(weights):
         Segmenter(SegmenterConfig(decode="crf"), weights=weights)
 
 
+def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
+    """A fine-tuned checkpoint records "middle" (train.DEFAULT_DECODE): the Segmenter follows it unless the
+    config names a decoding, and an older file without the field decodes by region."""
+    torch.manual_seed(0)
+    net = make_network("ptnet", 7)
+    middle = save_checkpoint(tmp_path / "ft.pt", net, num_classes=7, merge_mode="probability", decode="middle")
+    assert Segmenter(SegmenterConfig(threads=1), weights=middle).decode == "middle"
+    assert Segmenter(SegmenterConfig(threads=1, decode="region"), weights=middle).model_id.endswith("+region")
+    old = tmp_path / "old.pt"
+    ck = torch.load(middle, weights_only=True)
+    del ck["decode"]
+    torch.save(ck, old)
+    assert Segmenter(SegmenterConfig(threads=1), weights=old).decode == "region"
+    ck["decode"] = "crf"
+    torch.save(ck, old)
+    with pytest.raises(CheckpointError, match="unknown decode 'crf'"):
+        Segmenter(SegmenterConfig(threads=1), weights=old)
+
+
 def test_checkpoint_errors_are_clear(weights, tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         Segmenter(weights=tmp_path / "missing.pt")

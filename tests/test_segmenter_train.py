@@ -13,7 +13,8 @@ import torch
 
 from lapclip.systems.pointcloud.samples import make_sample, write_sample
 from lapclip.systems.segmenter import losses
-from lapclip.systems.segmenter.checkpoint import CheckpointError, average_checkpoints, load_checkpoint, save_checkpoint
+from lapclip.systems.segmenter.checkpoint import (CheckpointError, average_checkpoints, load_checkpoint, read_checkpoint,
+                                                    save_checkpoint)
 from lapclip.systems.segmenter.config import TrainConfig
 from lapclip.systems.segmenter.networks import make_network
 from lapclip.systems.segmenter.train import CloudDataset, split_indices, train
@@ -135,6 +136,8 @@ def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path, capsys):
     train(ft_cfg, data, tmp_path / "ft", init=tmp_path / "pre" / "model.pt", progress=False)
     ft, ck = load_checkpoint(tmp_path / "ft" / "model.pt")
     assert ck["merge_mode"] == "logit" and ck["train_info"]["stage"] == "finetune"
+    # Each stage records how its network is decoded by default (a TrainConfig.decode overrides it).
+    assert read_checkpoint(tmp_path / "pre" / "model.pt")["decode"] == "region" and ck["decode"] == "middle"
     assert len(ck["class_weights"]) == 3  # weights of the 3 fine-tuning labels
     sp, sf = pre.state_dict(), ft.state_dict()
     for name in sp:

@@ -3,7 +3,9 @@
 A checkpoint is a ``torch.save`` dict:
 ``{"format": "lapclip-segmenter/1", "arch": str, "num_classes": int, "config": dict (network kwargs and
 the TrainConfig as a dict), "state_dict": {name: tensor} (fp16 parameters when compact), "class_weights":
-list[float] | None, "merge_mode": str ("logit" | "probability" | "none"), "train_info": dict}``.
+list[float] | None, "merge_mode": str ("logit" | "probability" | "none"), "decode": str (how the Segmenter
+decodes this network's target regions unless told otherwise: "region" | "middle" | "argmax"; absent in
+older files = "region"), "train_info": dict}``.
 Training resume state (optimizer, epoch, log) lives in a separate ``last.pt`` written by train.py.
 """
 
@@ -32,7 +34,7 @@ def state_dict_fp16(model: torch.nn.Module) -> dict:
 
 def save_checkpoint(path, model: torch.nn.Module, *, num_classes: int, config: dict | None = None,
                     class_weights=None, merge_mode: str = "logit", train_info: dict | None = None,
-                    compact: bool = True) -> Path:
+                    compact: bool = True, decode: str = "region") -> Path:
     """Write a checkpoint atomically (temporary file + rename). Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -40,7 +42,7 @@ def save_checkpoint(path, model: torch.nn.Module, *, num_classes: int, config: d
     ckpt = {"format": FORMAT, "arch": model.arch, "num_classes": int(num_classes), "config": dict(config or {}),
             "state_dict": sd,
             "class_weights": None if class_weights is None else [float(w) for w in class_weights],
-            "merge_mode": merge_mode, "train_info": dict(train_info or {})}
+            "merge_mode": merge_mode, "decode": decode, "train_info": dict(train_info or {})}
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(ckpt, tmp)
     tmp.replace(path)
@@ -139,4 +141,4 @@ def average_checkpoints(paths, out) -> Path:
     info["averaged_from"] = [p.name for p in paths]
     return save_checkpoint(out, model, num_classes=last["num_classes"], config=last.get("config"),
                            class_weights=last.get("class_weights"), merge_mode=last.get("merge_mode", "logit"),
-                           train_info=info)
+                           train_info=info, decode=last.get("decode", "region"))

@@ -24,8 +24,8 @@ class SegmenterConfig:
     # per vessel from the 7-class probabilities (decode.py: the definition of a target region imposed
     # on the network's evidence); "middle" places that window on the middle of the predicted vessel (the
     # definition applied to the vessel's geometry, decode.py); "argmax" keeps the per-point argmax of the
-    # merged scores.
-    decode: str = "region"
+    # merged scores; "" = what the checkpoint records (its training chose it; "region" for files without).
+    decode: str = ""
     # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = 0.060
@@ -112,5 +112,8 @@ class TrainConfig:
     threads: int = 1
     # Stop after this many optimizer steps per epoch (0 = the whole epoch); for smoke tests.
     max_steps_per_epoch: int = 0
+    # How the Segmenter decodes the trained network's target regions by default, recorded in the
+    # checkpoint ("region" | "middle" | "argmax"; "" = the stage's default, see DEFAULT_DECODE).
+    decode: str = ""
     # Augmentations; empty default picks the stage's paper set.
     augment: AugmentConfig | None = None

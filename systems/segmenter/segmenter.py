@@ -89,7 +89,7 @@ class Segmenter:
     def __init__(self, config: SegmenterConfig | None = None, *, weights: str | Path | None = None):
         import torch
 
-        from .checkpoint import load_checkpoint
+        from .checkpoint import CheckpointError, load_checkpoint
 
         self.config = config or SegmenterConfig()
         path = resolve_weights(weights if weights is not None else self.config.weights)
@@ -103,10 +103,14 @@ class Segmenter:
         if self.num_classes == 3:
             mode = "none"
         self.merge_mode = mode
-        if self.config.decode not in ("region", "middle", "argmax"):
-            raise ValueError(f"segmenter decode must be 'region', 'middle' or 'argmax', got {self.config.decode!r}")
+        if self.config.decode not in ("", "region", "middle", "argmax"):
+            raise ValueError(f"segmenter decode must be 'region', 'middle', 'argmax' or '' (the checkpoint's), "
+                             f"got {self.config.decode!r}")
+        decode = self.config.decode or ckpt.get("decode") or "region"
+        if decode not in ("region", "middle", "argmax"):
+            raise CheckpointError(f"{path}: records an unknown decode {decode!r}")
         # Region decoding needs the vessel classes of a 7-class network.
-        self.decode = self.config.decode if self.num_classes == 7 else "argmax"
+        self.decode = decode if self.num_classes == 7 else "argmax"
         self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}")
         self.min_points = int(getattr(self.model, "min_points", 64))
 

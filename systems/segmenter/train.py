@@ -41,6 +41,15 @@ from .networks import finetune_modules, make_network
 log = logging.getLogger(__name__)
 
 
+# How the Segmenter decodes a network by default, by the stage that made it (TrainConfig.decode overrides).
+# A pre-training on 7-label clouds learns where a target region lies on the vessel: "region" decodes the
+# window where that evidence is (our held-out phantoms, decode.py). A fine-tuning learns the target window
+# from 60 three-label clouds while the vessel classes come from pre-training: "middle" places the window on
+# the middle of the predicted vessel, the target's definition. Chosen on the rodlet validation set (36
+# clouds, seed 51) over four fine-tunings, see decode.py; never on a test set.
+DEFAULT_DECODE = {"pretrain": "region", "finetune": "middle"}
+
+
 class TrainError(ValueError):
     """A user mistake in the training set-up (one line)."""
 
@@ -231,6 +240,9 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
         raise TrainError(f"--points {cfg.points} < 64 (the networks need at least 64 points)")
     if cfg.stage == "finetune" and not init and not resume:
         log.warning("fine-tuning without --init: training a fresh 7-output network on 3 labels")
+    if cfg.decode not in ("", "region", "middle", "argmax"):
+        raise TrainError(f"decode must be 'region', 'middle' or 'argmax', got {cfg.decode!r}")
+    decode = cfg.decode or DEFAULT_DECODE[cfg.stage]
     out = Path(out_dir)
     paths = []
     for part in str(data_dir).split("+"):  # several folders: DIR1+DIR2
@@ -373,7 +385,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
             save_checkpoint(out / "model.pt", model, num_classes=cfg.num_classes, config={"train": dataclasses.asdict(cfg)},
                             class_weights=weights.cpu().tolist(),
                             merge_mode=cfg.merge_mode if cfg.stage == "finetune" else "probability",
-                            train_info=tinfo)
+                            train_info=tinfo, decode=decode)
             state = {"arch": model.arch, "model": model.state_dict(), "optimizer": opt.state_dict(),
                      "scheduler": sched.state_dict(), "epoch": epoch, "log": rows, "wall_s": row["wall_s"]}
             torch.save(state, out / ".last.pt.tmp")
