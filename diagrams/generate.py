@@ -27,7 +27,8 @@ Kinds:
   vessels, close views only) is ``--recipe narrow``.
 * ``phantom``: 12 distinct procedural phantoms (``--phantoms N``: N) (``--family procedural``, the default; ``--family rodlet``
   builds them with the independent rodlet recipe of lapclip.models.phantom.rodlet, the transfer test
-  family that no training set uses) of kind "phantom" (5 mm vessels, RCM ring, grasper,
+  family that no training set uses; ``--family wide`` with the procedural builder and the wide recipe's
+  anatomy, ``builder.phantom_wide_config``) of kind "phantom" (5 mm vessels, RCM ring, grasper,
   0-5 placed clips; phantom seed ``S * 1000 + i % N``) or the user phantom of ``--phantom DIR``, with
   a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera
   with +-5 mm / +-0.5 deg jitter, rendered at half the Zivid resolution (960 x 600: ~1 mm pixels at
@@ -87,8 +88,9 @@ TARGET_TOLERANCE = 0.0015
 PHANTOMS_PER_DATASET = 12
 CAMERA_RETRIES = 4
 SCENES = ("procedural", "test")
-# Phantom families (kind phantom): the procedural builder and the independent rodlet recipe.
-FAMILIES = ("procedural", "rodlet")
+# Phantom families (kind phantom): the procedural builder, the same builder with the wide recipe's
+# anatomy at the bench (builder.phantom_wide_config), and the independent rodlet recipe.
+FAMILIES = ("procedural", "wide", "rodlet")
 # Synthetic recipes: the wide one (version 3 default) and version 2's narrow one.
 RECIPES = ("wide", "narrow")
 
@@ -224,7 +226,9 @@ class SampleGenerator:
         if self.family == "rodlet":
             from lapclip.models.phantom.rodlet import build_rodlet_phantom
             return build_rodlet_phantom(phantom_seed)
-        from lapclip.models.phantom.builder import build_phantom, synthetic_wide_config
+        from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
+        if self.family == "wide":
+            return build_phantom(phantom_seed, self.kind, config=phantom_wide_config())
         return build_phantom(phantom_seed, self.kind, config=synthetic_wide_config() if self.wide else None)
 
     def _set_scene(self, phantom, X_WP: RigidTransform, key, renderer=None):
@@ -544,8 +548,9 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phantom", type=Path, default=None,
                         help="user phantom directory (phantom.json + meshes), --kind phantom only")
     parser.add_argument("--family", choices=FAMILIES, default="procedural",
-                        help="phantom kind: procedural builder (default) or the independent rodlet recipe "
-                             "(the transfer test family, never for training)")
+                        help="phantom kind: procedural builder (default), the builder with the wide "
+                             "recipe's anatomy (wide), or the independent rodlet recipe (the transfer test "
+                             "family, never for training)")
     parser.add_argument("--recipe", choices=RECIPES, default="wide",
                         help="synthetic kind: wide (default, generator version 4) or version 2's narrow set")
     parser.add_argument("--phantoms", type=int, default=PHANTOMS_PER_DATASET,

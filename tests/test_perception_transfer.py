@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from lapclip.models.phantom.builder import build_phantom, synthetic_wide_config
+from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
 from lapclip.models.phantom.phantom import centreline_arclength
 from lapclip.models.phantom.rodlet import GENERATOR_VERSION as RODLET_VERSION, build_rodlet_phantom
 from lapclip.systems.segmenter import losses
@@ -58,6 +58,20 @@ def test_wide_recipe_adds_support_rods_and_a_junction_tube_in_some_scenes(wide):
     # the procedural phantom recipe (and our shipped data) draws none of them
     assert not any(m.name.startswith(("support_", "junction")) for s in range(4)
                    for m in build_phantom(s, "phantom").meshes["other"])
+
+
+def test_wide_phantom_family_varies_the_anatomy_but_keeps_the_bench_tubes_and_the_duct_side():
+    """--family wide: the wide recipe's anatomy built as bench phantoms (5 mm tubes, ring, duct towards +y)."""
+    ph = [build_phantom(70000 + s, "phantom", config=phantom_wide_config()) for s in range(16)]
+    assert all(_end_offset(p) < 0 for p in ph)                 # the duct's far end on +y: one convention
+    assert all(abs(v.radius - 0.0025) < 1e-9 for p in ph for v in p.vessels.values())
+    ends = [np.linalg.norm(p.vessels["cystic_duct"].centreline[-1] - p.vessels["cystic_artery"].centreline[-1])
+            for p in ph]
+    assert min(ends) < 0.02 and max(ends) > 0.04                # parallel ... diverging
+    names = [m.name for p in ph for m in p.meshes["other"]]
+    assert any(n.startswith("support_") for n in names) and "junction" in names
+    lengths = [np.ptp(p.meshes["gallbladder"][0].vertices[:, 0]) for p in ph]
+    assert max(lengths) - min(lengths) > 0.02                   # gallbladders of different sizes
 
 
 def test_wide_scene_poses_turn_the_course_in_any_direction_and_views_vary():

@@ -27,6 +27,8 @@ the next sub-seed ``np.random.default_rng([seed, attempt])`` and raises PhantomE
 
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -518,6 +520,19 @@ def synthetic_wide_config() -> PhantomBuilderConfig:
         min_vessel_gap=0.0005, parallel_prob=0.3, gallbladder_length=[0.06, 0.13],
         gallbladder_radius=[0.015, 0.032], liver_scale=[0.8, 1.3], grasper_prob=0.8, ring_prob=0.5,
         support_rod_prob=0.5, junction_prob=0.4, max_attempts=40)
+
+
+def phantom_wide_config() -> PhantomBuilderConfig:
+    """The wide recipe's anatomy as a bench phantom (``generate --kind phantom --family wide``).
+
+    What synthetic_wide_config varies in the anatomy (parallel or diverging courses, far ends a few mm
+    to ~45 mm from the axis, wall gaps from 0.5 mm, level to steep courses, gallbladders of 60-130 mm,
+    livers of 0.8-1.3x, support rods, a junction tube, the grasper in 80 % of the scenes), but the
+    phantom kind's 5 mm tubes, RCM ring and bench camera, and the duct towards +y as in our phantoms
+    (so the duct/artery convention of the 7-label training data stays one). For training the network on
+    the task that transfers: telling the two vessels from everything else at the bench, wherever they run.
+    """
+    return dataclasses.replace(synthetic_wide_config(), duct_side=1.0)
 
 
 def build_phantom(seed: int, kind: str = "phantom", out_dir: Path | None = None, *,
