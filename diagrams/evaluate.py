@@ -21,10 +21,11 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--oracle", action="store_true", help="use ground-truth labels (OracleSegmenter)")
     parser.add_argument("--merge", default="", choices=["", "logit", "probability", "raw_argmax"],
                         help="inference merge mode (default: as the checkpoint was trained)")
-    parser.add_argument("--decode", default="", choices=["", "region", "middle", "argmax"],
+    parser.add_argument("--decode", default="", choices=["", "region", "middle", "argmax", "debiased"],
                         help="labels: one contiguous target region per vessel where the network's evidence is "
                              "(region), the same window on the middle of the predicted vessel (middle), "
-                             "or per-point argmax (default: what the checkpoint records, else region)")
+                             "per-point argmax, or argmax with the training's class weights divided out to "
+                             "the power 0.5 (debiased) (default: what the checkpoint records, else region)")
     parser.add_argument("--figure", default=None, help="also draw the first clouds (truth vs prediction) to this PNG")
     parser.add_argument("--limit", type=int, default=0, help="evaluate only the first N clouds")
     parser.add_argument("--no-splines", action="store_true", help="skip the localizer's spline metrics")

@@ -113,11 +113,40 @@ def test_collinear_and_partly_bad_points_still_fit():
     assert r2.spline_W.distance(trimmed(centre_W)).mean() < 0.0003
 
 
+def test_points_off_the_tube_are_left_out_and_the_spline_made_again():
+    """A stretch of points 8 mm beside the vessel (a support rod or tissue the segmentation let into the
+    region) bends a plain fit by a millimetre; the refit leaves the points farther than outlier_m from
+    the spline out and says so."""
+    pts_C, X_WC, centre_W = region("straight", seed=2)
+    centre_C = X_WC.inverse().multiply(centre_W.T).T
+    axis = centre_C[-1] - centre_C[0]
+    length = np.linalg.norm(axis)
+    axis /= length
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.6, 0.9, 20) * length
+    beside = centre_C[0] + t[:, None] * axis + 0.008 * side + rng.normal(0, 5e-4, (20, 3))
+    dirty = np.vstack([pts_C, beside])
+    plain = localize_vessel(dirty, X_WC, "cystic_duct", LocalizerConfig(outlier_m=0.0))
+    robust = localize_vessel(dirty, X_WC, "cystic_duct", LocalizerConfig())
+    err = {k: r.spline_W.distance(trimmed(centre_W)).mean() for k, r in (("plain", plain), ("robust", robust))}
+    assert err["plain"] > 0.0008 and err["robust"] < 0.0003, err
+    assert any("farther than 5.0 mm from the spline left out" in n for n in robust.notes)
+    clean = localize_vessel(pts_C, X_WC, "cystic_duct", LocalizerConfig())
+    assert not any("left out" in n for n in clean.notes)  # a clean tube loses no point
+    # a refit that would drop over outlier_max_fraction of the points keeps the spline it has
+    capped = localize_vessel(dirty, X_WC, "cystic_duct", LocalizerConfig(outlier_max_fraction=0.05))
+    assert capped.spline_W.distance(trimmed(centre_W)).mean() == pytest.approx(err["plain"])
+
+
 def test_validate_config_rejects_bad_settings():
     with pytest.raises(ValueError, match="surface_correction"):
         validate_config(LocalizerConfig(surface_correction="sideways"))
     with pytest.raises(ValueError, match="course_W"):
         validate_config(LocalizerConfig(course_W=[0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="outlier_m"):
+        validate_config(LocalizerConfig(outlier_m=-0.001))
     validate_config(LocalizerConfig())
 
 

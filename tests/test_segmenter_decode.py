@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.segmenter.decode import best_window, decode_target_regions, merged_labels
+from lapclip.systems.segmenter.decode import best_window, debiased_labels, decode_target_regions, merged_labels
 
 
 def _tube(n_along=120, length=0.12, r=0.0025, y=0.0, seed=0):
@@ -92,3 +92,21 @@ def test_bad_shapes_and_tiny_vessels():
         decode_target_regions(pts, np.zeros((len(pts), 3)))
     lab, notes = decode_target_regions(pts, _probs(len(pts), np.ones(len(pts), int)))
     assert (lab == 1).all() and "argmax labels kept" in notes[0]  # 10 points: the network's labels stay
+
+
+def test_debiased_labels_divide_the_class_weights_out():
+    """Weights 0.01 / 0.5 / 0.5 (inverse frequencies: background 50x as common): at power 0.5 a point needs
+    p_target / p_background > sqrt(0.5 / 0.01) = 7.07 to stay target, where the argmax needs > 1."""
+    p7 = np.zeros((4, 7))
+    p7[:, 0] = [0.2, 0.1, 0.05, 0.6]
+    p7[:, 1] = [0.8, 0.9, 0.0, 0.4]
+    p7[:, 2] = [0.0, 0.0, 0.95, 0.0]
+    w3 = [0.01, 0.5, 0.5]
+    assert merged_labels(p7).tolist() == [1, 1, 2, 0]
+    assert debiased_labels(p7, w3, 0.5).tolist() == [0, 1, 2, 0]          # 4 < 7.07 < 9 < 19
+    assert debiased_labels(p7, w3, 0.0).tolist() == merged_labels(p7).tolist()
+    # 7 weights (a pre-training's): divided before the merge, the same here with equal background weights
+    w7 = [0.01, 0.5, 0.5, 0.01, 0.01, 0.01, 0.01]
+    assert debiased_labels(p7, w7, 0.5).tolist() == [0, 1, 2, 0]
+    with pytest.raises(ValueError, match="3 or 7"):
+        debiased_labels(p7, [1.0, 1.0], 0.5)

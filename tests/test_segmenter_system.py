@@ -75,6 +75,18 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     torch.save(ck, old)
     with pytest.raises(CheckpointError, match="unknown decode 'crf'"):
         Segmenter(SegmenterConfig(threads=1), weights=old)
+    # "debiased" (the fine-tuning default) needs the training's class weights and divides them out
+    with pytest.raises(CheckpointError, match="needs the training's class weights"):
+        Segmenter(SegmenterConfig(threads=1, decode="debiased"), weights=middle)
+    ft = save_checkpoint(tmp_path / "ft3.pt", net, num_classes=7, merge_mode="probability", decode="debiased",
+                         class_weights=[0.01, 0.5, 0.5])
+    seg = Segmenter(SegmenterConfig(threads=1), weights=ft)
+    s = toy_sample(2, 300)
+    r = seg.segment(s["points"])
+    argmax = Segmenter(SegmenterConfig(threads=1, decode="argmax"), weights=ft).segment(s["points"])
+    assert seg.decode == "debiased" and r.ok and np.array_equal(r.scores, argmax.scores)
+    bias = np.array([0.01, 0.5, 0.5]) ** 0.5
+    assert np.array_equal(r.labels, (r.scores / bias).argmax(1))
 
 
 def test_checkpoint_errors_are_clear(weights, tmp_path):

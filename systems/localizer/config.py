@@ -45,6 +45,20 @@ class LocalizerConfig:
 
     # A target region with fewer segmented points gets no spline (paper: 15).
     min_points: int = 15
+    # Region points farther than outlier_m from the surface spline are left out and the skeleton and
+    # spline made again, up to outlier_refits times (until none is that far), metres; 0 = off. 5 mm = two
+    # radii of the phantom's tubes: a tube's visible points lie within about one radius of its surface
+    # skeleton. Chosen on the validation sets (rodlet seed 51, four fine-tuned networks; our phantoms seed
+    # 51, ptnet_phantom.pt and a fine-tuned one; never a test set): one refit lifted the fine-tuned
+    # networks' success by 3 to 11 points (4 mm: about the same, 7 mm: less), four by up to 8 more;
+    # ptnet_phantom.pt's 100 % (region decoding) unchanged. It helps where the stray points lie beside the
+    # vessel; a long side branch that the first skeleton followed is not undone (the refit then drops
+    # vessel points; outlier_max_fraction bounds that).
+    outlier_m: float = 0.005
+    outlier_refits: int = 4
+    # No refit that would leave out more than this fraction of the region's points in all: then the first
+    # spline itself is off (e.g. it followed a side branch) and is kept.
+    outlier_max_fraction: float = 0.3
     # Spline smoothing per skeleton node, m^2: splprep's bound on the sum of squared residuals is
     # s_total = n_nodes * smoothing_per_point_m2, so the setting is an RMS bound sqrt(.) per node
     # whatever the node count. 1e-7 m^2 = (0.32 mm)^2. The paper's totals map to 5e-4 / 15 = 3.3e-5 m^2

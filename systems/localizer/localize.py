@@ -25,6 +25,7 @@ Every target carries a flag saying which correction was applied and by how much.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -91,6 +92,9 @@ def validate_config(config: LocalizerConfig) -> None:
         raise ValueError(f"localizer.min_points must be >= 4, got {config.min_points}")
     if config.vessel_radius_m < 0 or config.smoothing_per_point_m2 < 0:
         raise ValueError("localizer.vessel_radius_m and smoothing_per_point_m2 must be >= 0")
+    if not config.outlier_m >= 0 or config.outlier_refits < 0:
+        raise ValueError(f"localizer.outlier_m and outlier_refits must be >= 0 (0: off), got "
+                         f"{config.outlier_m}, {config.outlier_refits}")
 
 
 def _view_perp(spline_C: VesselSpline, s: np.ndarray, p_C: np.ndarray) -> np.ndarray:
@@ -215,6 +219,25 @@ def localize_vessel(points_C: np.ndarray, X_WC: RigidTransform, vessel: str,
         return not_found(sk.reason, n, sk)
     try:
         surface = fit_vessel_spline(sk.nodes, config.smoothing_per_point_m2, "C", course_C)
+        dropped, n_start = 0, len(sk.points)
+        for _ in range(config.outlier_refits if config.outlier_m > 0 else 0):
+            # A target region is a tube: points farther than outlier_m from the spline are not on it (a
+            # rodlet, support rod or tissue the segmentation let in, the other vessel where the two
+            # touch); they bend the skeleton towards them. Skeleton and spline again from the rest, until
+            # none is that far (a bent first spline keeps some of them near: hence the repeats).
+            far = surface.distance(sk.points) > config.outlier_m
+            if not far.any() or (~far).sum() < config.min_points or \
+                    dropped + far.sum() > config.outlier_max_fraction * n_start:
+                break  # (so many points off the spline: the spline, not they, is likely off: keep it)
+            sk2 = extract_skeleton(sk.points[~far], config.skeleton, config.min_points)
+            if not sk2.ok:
+                break
+            surface = fit_vessel_spline(sk2.nodes, config.smoothing_per_point_m2, "C", course_C)
+            dropped += int(far.sum())
+            sk = dataclasses.replace(sk2, notes=sk.notes + sk2.notes)
+        if dropped:
+            sk = dataclasses.replace(sk, notes=sk.notes + (
+                f"{dropped} points farther than {config.outlier_m * 1e3:.1f} mm from the spline left out",))
         mode = config.surface_correction
         if mode == "none" or radius <= 0:
             delta, spline_C = 0.0, surface

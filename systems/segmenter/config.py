@@ -4,6 +4,10 @@
 from dataclasses import dataclass
 
 
+# Ways a network's output becomes labels (SegmenterConfig.decode; decode.py).
+DECODINGS = ("region", "middle", "argmax", "debiased")
+
+
 @dataclass
 class SegmenterConfig:
     """How the diagram's Segmenter runs.
@@ -24,8 +28,12 @@ class SegmenterConfig:
     # per vessel from the 7-class probabilities (decode.py: the definition of a target region imposed
     # on the network's evidence); "middle" places that window on the middle of the predicted vessel (the
     # definition applied to the vessel's geometry, decode.py); "argmax" keeps the per-point argmax of the
-    # merged scores; "" = what the checkpoint records (its training chose it; "region" for files without).
+    # merged scores; "debiased" that argmax with the merged probabilities divided by the training's class
+    # weights ** debias_power (decode.debiased_labels: a class-weighted loss tilts the posteriors towards
+    # the rare target classes); "" = what the checkpoint records (its training chose it, train.py
+    # DEFAULT_DECODE; "region" for files without).
     decode: str = ""
+    debias_power: float = 0.5
     # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = 0.060
@@ -113,7 +121,7 @@ class TrainConfig:
     # Stop after this many optimizer steps per epoch (0 = the whole epoch); for smoke tests.
     max_steps_per_epoch: int = 0
     # How the Segmenter decodes the trained network's target regions by default, recorded in the
-    # checkpoint ("region" | "middle" | "argmax"; "" = the stage's default, see DEFAULT_DECODE).
+    # checkpoint (one of DECODINGS; "" = the stage's default, see train.DEFAULT_DECODE).
     decode: str = ""
     # Augmentations; empty default picks the stage's paper set.
     augment: AugmentConfig | None = None

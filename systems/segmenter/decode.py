@@ -60,6 +60,36 @@ def merged_labels(probs7: np.ndarray) -> np.ndarray:
     return merged.argmax(1).astype(np.uint8)
 
 
+def debiased_labels(probs7: np.ndarray, class_weights, power: float = 0.5) -> np.ndarray:
+    """(N,) uint8 labels {0, 1, 2}: the argmax of the merged 3-way probabilities divided by the training's
+    class weights to the ``power`` ("debiased" decoding).
+
+    A network trained with class-weighted cross entropy (weights ~ 1 / frequency: the paper's) learns
+    posteriors tilted towards the up-weighted classes by the weights' ratio; its plain argmax then calls
+    too many points target. The fine-tuned rodlet networks' argmax regions measured 79 mm median
+    (reference 59 mm) on the validation set: high chamfer success (the chamfer runs from the reference to
+    the prediction, so extra length is never penalised) but a target mIoU near 0.70. Dividing by
+    w**power undoes part of that tilt (power 1: all of it, in theory; the networks' probabilities are not
+    calibrated that well). Chosen on the rodlet validation set (36 clouds, seed 51) over four fine-tuned
+    networks (success / target mIoU): power 0 (argmax) 95.8-98.6 % / 0.645-0.703, 0.25 95.8-98.6 % /
+    0.675-0.740, **0.5 95.8-98.6 % / 0.711-0.773**, 1.0 73.6-91.7 % / 0.717-0.756.
+
+    Args:
+        probs7: (N, 7) probabilities (decoder_probabilities). class_weights: the checkpoint's, 3 (the
+            fine-tuning labels) or 7 (a pre-training's classes) values. power: >= 0.
+    """
+    p = np.asarray(probs7, np.float64)
+    w = np.asarray(class_weights, np.float64).ravel()
+    if len(w) == 7:
+        p = p / w ** power
+    merged = np.stack([p[:, [0, 3, 4, 5, 6]].sum(1), p[:, 1], p[:, 2]], 1)
+    if len(w) == 3:
+        merged = merged / w ** power
+    elif len(w) != 7:
+        raise ValueError(f"class_weights must hold 3 or 7 values, got {len(w)}")
+    return merged.argmax(1).astype(np.uint8)
+
+
 def best_window(s: np.ndarray, score: np.ndarray, length: float) -> np.ndarray:
     """(K,) indices of the points inside the window of arc length ``length`` over ``s`` that maximizes the
     summed ``score``. Candidate windows start at a point or end at one (so on a vessel shorter than the

@@ -23,7 +23,7 @@ from pydrake.systems.framework import LeafSystem
 
 from lapclip.systems.types import Cloud, Segmentation, to_three_labels
 
-from .config import SegmenterConfig
+from .config import DECODINGS, SegmenterConfig
 
 log = logging.getLogger(__name__)
 
@@ -103,14 +103,18 @@ class Segmenter:
         if self.num_classes == 3:
             mode = "none"
         self.merge_mode = mode
-        if self.config.decode not in ("", "region", "middle", "argmax"):
-            raise ValueError(f"segmenter decode must be 'region', 'middle', 'argmax' or '' (the checkpoint's), "
+        if self.config.decode not in ("",) + DECODINGS:
+            raise ValueError(f"segmenter decode must be one of {', '.join(DECODINGS)} or '' (the checkpoint's), "
                              f"got {self.config.decode!r}")
         decode = self.config.decode or ckpt.get("decode") or "region"
-        if decode not in ("region", "middle", "argmax"):
+        if decode not in DECODINGS:
             raise CheckpointError(f"{path}: records an unknown decode {decode!r}")
+        self.class_weights = ckpt.get("class_weights")
+        if decode == "debiased" and (self.class_weights is None or len(self.class_weights) not in (3, 7)):
+            raise CheckpointError(f"{path}: decode 'debiased' needs the training's class weights, and this "
+                                  f"checkpoint holds none")
         # Region decoding needs the vessel classes of a 7-class network.
-        self.decode = decode if self.num_classes == 7 else "argmax"
+        self.decode = decode if self.num_classes == 7 or decode == "debiased" else "argmax"
         self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}")
         self.min_points = int(getattr(self.model, "min_points", 64))
 
@@ -125,7 +129,7 @@ class Segmenter:
         """
         import torch
 
-        from .decode import decode_target_regions
+        from .decode import debiased_labels, decode_target_regions
         from .losses import decoder_probabilities, merged_scores
 
         reason = check_points(points_C, self.min_points)
@@ -142,9 +146,17 @@ class Segmenter:
                 scores, labels = merged_scores(logits, self.merge_mode)
                 scores = scores.float().cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
-                if self.decode != "argmax":
+                if self.decode not in ("argmax", "debiased"):
                     probs7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
-            if self.decode != "argmax":
+            if self.decode == "debiased":
+                if self.num_classes == 7:
+                    p7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
+                else:  # a 3-output network: its own probabilities as classes 0, 1, 2
+                    p3 = torch.softmax(logits.float(), -1).cpu().numpy()
+                    p7 = np.zeros((len(p3), 7))
+                    p7[:, :3] = p3
+                labels = debiased_labels(p7, self.class_weights, self.config.debias_power)
+            elif self.decode != "argmax":
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
                                                   tissue_odds=self.config.region_tissue_odds,

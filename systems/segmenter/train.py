@@ -34,7 +34,7 @@ from lapclip.systems.types import NUM_CLASSES, to_three_labels
 from . import losses
 from .augment import augment
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .config import TrainConfig, finetune_augment, pretrain_augment
+from .config import DECODINGS, TrainConfig, finetune_augment, pretrain_augment
 from .evaluate import cloud_miou
 from .networks import finetune_modules, make_network
 
@@ -43,11 +43,13 @@ log = logging.getLogger(__name__)
 
 # How the Segmenter decodes a network by default, by the stage that made it (TrainConfig.decode overrides).
 # A pre-training on 7-label clouds learns where a target region lies on the vessel: "region" decodes the
-# window where that evidence is (our held-out phantoms, decode.py). A fine-tuning learns the target window
-# from 60 three-label clouds while the vessel classes come from pre-training: "middle" places the window on
-# the middle of the predicted vessel, the target's definition. Chosen on the rodlet validation set (36
-# clouds, seed 51) over four fine-tunings, see decode.py; never on a test set.
-DEFAULT_DECODE = {"pretrain": "region", "finetune": "middle"}
+# window where that evidence is (our held-out phantoms, decode.py). A fine-tuning learns the target regions
+# from 60 three-label clouds with the paper's inverse-frequency class weights: "debiased" takes the argmax of
+# its merged probabilities divided by those weights ** 0.5 (decode.debiased_labels). Chosen on the rodlet
+# validation set (36 clouds, seed 51) over four fine-tuned networks, never on a test set (success / target
+# mIoU): debiased 95.8-98.6 % / 0.711-0.773, argmax 95.8-98.6 % / 0.645-0.703, middle 86.1-100 % /
+# 0.78-0.82, region 87.5-91.7 %.
+DEFAULT_DECODE = {"pretrain": "region", "finetune": "debiased"}
 
 
 class TrainError(ValueError):
@@ -240,8 +242,8 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
         raise TrainError(f"--points {cfg.points} < 64 (the networks need at least 64 points)")
     if cfg.stage == "finetune" and not init and not resume:
         log.warning("fine-tuning without --init: training a fresh 7-output network on 3 labels")
-    if cfg.decode not in ("", "region", "middle", "argmax"):
-        raise TrainError(f"decode must be 'region', 'middle' or 'argmax', got {cfg.decode!r}")
+    if cfg.decode not in ("",) + DECODINGS:
+        raise TrainError(f"decode must be one of {', '.join(DECODINGS)}, got {cfg.decode!r}")
     decode = cfg.decode or DEFAULT_DECODE[cfg.stage]
     out = Path(out_dir)
     paths = []
