@@ -71,7 +71,7 @@ def debiased_labels(probs7: np.ndarray, class_weights, power: float = 0.5) -> np
     the prediction, so extra length is never penalised) but a target mIoU near 0.70. Dividing by
     w**power undoes part of that tilt (power 1: all of it, in theory; the networks' probabilities are not
     calibrated that well). Chosen on the rodlet validation set (36 clouds, seed 51) over four fine-tuned
-    networks (success / target mIoU): power 0 (argmax) 95.8-98.6 % / 0.645-0.703, 0.25 95.8-98.6 % /
+    networks (success / target mIoU): power 0 (argmax) 94.4-98.6 % / 0.645-0.703, 0.25 95.8-98.6 % /
     0.675-0.740, **0.5 95.8-98.6 % / 0.711-0.773**, 1.0 73.6-91.7 % / 0.717-0.756.
 
     Args:

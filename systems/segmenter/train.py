@@ -47,8 +47,8 @@ log = logging.getLogger(__name__)
 # from 60 three-label clouds with the paper's inverse-frequency class weights: "debiased" takes the argmax of
 # its merged probabilities divided by those weights ** 0.5 (decode.debiased_labels). Chosen on the rodlet
 # validation set (36 clouds, seed 51) over four fine-tuned networks, never on a test set (success / target
-# mIoU): debiased 95.8-98.6 % / 0.711-0.773, argmax 95.8-98.6 % / 0.645-0.703, middle 86.1-100 % /
-# 0.78-0.82, region 87.5-91.7 %.
+# mIoU): debiased 95.8-98.6 % / 0.711-0.773, argmax 94.4-98.6 % / 0.645-0.703, middle 86.1-98.6 %,
+# region 86.1-91.7 % (README, "Adapt to your phantom").
 DEFAULT_DECODE = {"pretrain": "region", "finetune": "debiased"}
 
 
