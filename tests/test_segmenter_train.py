@@ -114,6 +114,8 @@ def test_average_checkpoints(tmp_path):
     want = (a.state_dict()[k].half().float() + b.state_dict()[k].half().float()) / 2
     assert torch.allclose(m.state_dict()[k], want, atol=2e-3)
     assert ck["merge_mode"] == "probability" and ck["train_info"]["averaged_from"] == ["a.pt", "b.pt"]
+    assert ck["decode"] == "region"                       # the last input's decoding, unless one is given
+    assert read_checkpoint(average_checkpoints([pa, pb], tmp_path / "m.pt", decode="middle"))["decode"] == "middle"
     pr = save_checkpoint(tmp_path / "r.pt", make_network("reference", 7), num_classes=7)
     with pytest.raises(CheckpointError, match="only checkpoints of one network"):
         average_checkpoints([pa, pr], tmp_path / "bad.pt")

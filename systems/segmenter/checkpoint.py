@@ -110,10 +110,11 @@ def with_new_head(path, num_classes: int, out, *, seed: int = 0) -> Path:
                            train_info={"body_from": Path(path).name, "head": f"new, {num_classes} outputs"})
 
 
-def average_checkpoints(paths, out) -> Path:
+def average_checkpoints(paths, out, *, decode: str | None = None) -> Path:
     """Average the weights of several checkpoints of one network (e.g. the last epochs of a run: the
     mean of late-epoch weights is a cheap, steadier model than any single epoch). The metadata comes
-    from the last checkpoint, with ``train_info["averaged_from"]`` listing the inputs.
+    from the last checkpoint, with ``train_info["averaged_from"]`` listing the inputs; ``decode`` (if given)
+    replaces the decoding it records (the choice made on a validation set for the averaged network).
 
     Raises:
         CheckpointError when a file is unreadable or the checkpoints differ in network or classes.
@@ -141,4 +142,4 @@ def average_checkpoints(paths, out) -> Path:
     info["averaged_from"] = [p.name for p in paths]
     return save_checkpoint(out, model, num_classes=last["num_classes"], config=last.get("config"),
                            class_weights=last.get("class_weights"), merge_mode=last.get("merge_mode", "logit"),
-                           train_info=info, decode=last.get("decode", "region"))
+                           train_info=info, decode=decode or last.get("decode", "region"))
