@@ -28,7 +28,9 @@ the target comes from other phantoms. On ground-truth labels the middle of the v
 validation set 58.3 % / 0.651 any-identity against 47.2 % / 0.601 with "region", but on the rodlet test set
 42.4 % / 0.535 against 43.1 % / 0.516; on our own validation set 95.8 % / 0.806 against 100 % / 0.834; the
 rodlet fine-tuned network (README) 87.5 % / 0.795 against 86.1 % / 0.790 on validation. So "region" stays
-the default.
+the default of pre-trained checkpoints. Each checkpoint records its own decoding (train.DEFAULT_DECODE):
+fine-tuned ones "debiased" (:func:`debiased_labels`), ``ptnet_wide.pt`` "middle" (its card: with the
+localizer's refit, 88.9 % any-identity on the rodlet validation set against 63.9 % for region).
 
 When a vessel has fewer than ``min_points`` vessel points or no target evidence, that vessel keeps the
 network's argmax labels (the localizer then reports why no spline). Only a
