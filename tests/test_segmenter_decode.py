@@ -108,5 +108,9 @@ def test_debiased_labels_divide_the_class_weights_out():
     # 7 weights (a pre-training's): divided before the merge, the same here with equal background weights
     w7 = [0.01, 0.5, 0.5, 0.01, 0.01, 0.01, 0.01]
     assert debiased_labels(p7, w7, 0.5).tolist() == [0, 1, 2, 0]
+    merged = np.stack([p7[:, [0, 3, 4, 5, 6]].sum(1), p7[:, 1], p7[:, 2]], 1)   # (N, 3) merged scores
+    assert debiased_labels(merged, w3, 0.5).tolist() == [0, 1, 2, 0]
     with pytest.raises(ValueError, match="3 or 7"):
         debiased_labels(p7, [1.0, 1.0], 0.5)
+    with pytest.raises(ValueError, match="3 or 7"):
+        debiased_labels(merged, w7, 0.5)

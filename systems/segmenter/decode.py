@@ -77,18 +77,19 @@ def debiased_labels(probs7: np.ndarray, class_weights, power: float = 0.5) -> np
     0.675-0.740, **0.5 95.8-98.6 % / 0.711-0.773**, 1.0 73.6-91.7 % / 0.717-0.756.
 
     Args:
-        probs7: (N, 7) probabilities (decoder_probabilities). class_weights: the checkpoint's, 3 (the
-            fine-tuning labels) or 7 (a pre-training's classes) values. power: >= 0.
+        probs7: (N, 7) probabilities (decoder_probabilities), or (N, 3) merged ones. class_weights: the
+            checkpoint's, 3 (the fine-tuning labels) or 7 (a pre-training's classes, with 7 columns) values.
+            power: >= 0.
     """
     p = np.asarray(probs7, np.float64)
     w = np.asarray(class_weights, np.float64).ravel()
+    if len(w) not in (3, 7) or (len(w) == 7 and p.shape[1] != 7):
+        raise ValueError(f"class_weights must hold 3 or 7 (for 7 columns) values, got {len(w)}")
     if len(w) == 7:
         p = p / w ** power
-    merged = np.stack([p[:, [0, 3, 4, 5, 6]].sum(1), p[:, 1], p[:, 2]], 1)
+    merged = p if p.shape[1] == 3 else np.stack([p[:, [0, 3, 4, 5, 6]].sum(1), p[:, 1], p[:, 2]], 1)
     if len(w) == 3:
         merged = merged / w ** power
-    elif len(w) != 7:
-        raise ValueError(f"class_weights must hold 3 or 7 values, got {len(w)}")
     return merged.argmax(1).astype(np.uint8)
 
 

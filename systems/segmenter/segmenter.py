@@ -146,17 +146,13 @@ class Segmenter:
                 scores, labels = merged_scores(logits, self.merge_mode)
                 scores = scores.float().cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
-                if self.decode not in ("argmax", "debiased"):
+                if self.decode == "debiased":  # 3 weights divide the merged scores; 7 the 7 probabilities
+                    p = scores if len(self.class_weights) == 3 else \
+                        decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
+                    labels = debiased_labels(p, self.class_weights, self.config.debias_power)
+                elif self.decode != "argmax":
                     probs7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
-            if self.decode == "debiased":
-                if self.num_classes == 7:
-                    p7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
-                else:  # a 3-output network: its own probabilities as classes 0, 1, 2
-                    p3 = torch.softmax(logits.float(), -1).cpu().numpy()
-                    p7 = np.zeros((len(p3), 7))
-                    p7[:, :3] = p3
-                labels = debiased_labels(p7, self.class_weights, self.config.debias_power)
-            elif self.decode != "argmax":
+            if self.decode not in ("argmax", "debiased"):
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
                                                   tissue_odds=self.config.region_tissue_odds,
