@@ -15,13 +15,15 @@ import sys
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    from lapclip.systems.segmenter.config import DECODINGS
+
     parser.add_argument("--data", required=True, help="folder of sample_*.npz files")
     parser.add_argument("--weights", default=None, help="segmenter checkpoint (default: the shipped weights)")
     parser.add_argument("--json", required=True, help="where to write the metrics JSON")
     parser.add_argument("--oracle", action="store_true", help="use ground-truth labels (OracleSegmenter)")
     parser.add_argument("--merge", default="", choices=["", "logit", "probability", "raw_argmax"],
                         help="inference merge mode (default: as the checkpoint was trained)")
-    parser.add_argument("--decode", default="", choices=["", "region", "middle", "argmax", "debiased"],
+    parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
                         help="labels: one contiguous target region per vessel where the network's evidence is "
                              "(region), the same window on the middle of the predicted vessel (middle), "
                              "per-point argmax, or argmax with the training's class weights divided out to "

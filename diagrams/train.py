@@ -17,6 +17,8 @@ import sys
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    from lapclip.systems.segmenter.config import DECODINGS
+
     parser.add_argument("stage", choices=["pretrain", "finetune"], help="pretrain (7 classes) or finetune (3 labels)")
     parser.add_argument("--data", required=True, help="folder of sample_*.npz files (several: DIR1+DIR2)")
     parser.add_argument("--init", default=None, help="checkpoint to start from (fine-tuning: the pre-trained model)")
@@ -41,7 +43,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-classes", type=float, default=0.0,
                         help="fine-tuning: weight of a term holding the merged classes' split to --init "
                              "(default 0: the paper's loss alone, chosen on a validation set)")
-    parser.add_argument("--decode", default="", choices=["", "region", "middle", "argmax", "debiased"],
+    parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
                         help="how the Segmenter decodes the trained network by default, recorded in the "
                              "checkpoint (default: region after pretrain, debiased after finetune)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
