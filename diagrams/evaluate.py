@@ -28,6 +28,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
                              "(region), the same window on the middle of the predicted vessel (middle), "
                              "per-point argmax, or argmax with the training's class weights divided out to "
                              "the power 0.5 (debiased) (default: what the checkpoint records, else region)")
+    parser.add_argument("--tta", type=int, default=0,
+                        help="test-time views whose probabilities are averaged: the cloud and N - 1 fixed "
+                             "rotations (1: one pass; default 0: what the checkpoint records, else 1)")
     parser.add_argument("--figure", default=None, help="also draw the first clouds (truth vs prediction) to this PNG")
     parser.add_argument("--limit", type=int, default=0, help="evaluate only the first N clouds")
     parser.add_argument("--no-splines", action="store_true", help="skip the localizer's spline metrics")
@@ -46,7 +49,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"lapclip evaluate: error: {args.data}: no such folder", file=sys.stderr)
         return EXIT_USER_ERROR
     try:
-        cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode)
+        cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode, tta=args.tta)
         seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
         res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
                                progress=sys.stderr.isatty(), figure=args.figure)

@@ -89,6 +89,39 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     assert np.array_equal(r.labels, (r.scores / bias).argmax(1))
 
 
+def test_test_time_views_average_the_network_over_fixed_rotations(tmp_path):
+    """tta > 1 averages the network's probabilities over the cloud and tta - 1 rotations of it (one batch);
+    a checkpoint records its views (ptnet_wide.pt: 8) and the config overrides them."""
+    from lapclip.systems.segmenter.augment import test_time_copies
+    from lapclip.systems.segmenter.losses import merged_scores
+
+    torch.manual_seed(0)
+    net = make_network("ptnet", 7)
+    path = save_checkpoint(tmp_path / "tta.pt", net, num_classes=7, merge_mode="probability", decode="argmax",
+                           tta=3)
+    s = toy_sample(3, 300)
+    seg = Segmenter(SegmenterConfig(threads=1), weights=path)
+    assert seg.tta == 3 and seg.model_id.endswith("+tta3")
+    r = seg.segment(s["points"])
+    views = torch.from_numpy(test_time_copies(np.asarray(s["points"], np.float32), 3, 20.0))
+    with torch.inference_mode():
+        want = merged_scores(seg.model(views), "probability")[0].mean(0).numpy()
+        one = merged_scores(seg.model(views[:1]), "probability")[0][0].numpy()
+    assert r.ok and np.allclose(r.scores, want, atol=1e-5) and np.array_equal(r.labels, want.argmax(1))
+    assert not np.allclose(want, one, atol=1e-4)  # the views do change the answer
+    single = Segmenter(SegmenterConfig(threads=1, tta=1), weights=path)
+    assert single.tta == 1 and np.allclose(single.segment(s["points"]).scores, one, atol=1e-5)
+    old = tmp_path / "old.pt"
+    ck = torch.load(path, weights_only=True)
+    del ck["tta"]
+    torch.save(ck, old)
+    assert Segmenter(SegmenterConfig(threads=1), weights=old).tta == 1  # files before the field: one pass
+    with pytest.raises(ValueError, match="tta must be >= 0"):
+        Segmenter(SegmenterConfig(threads=1, tta=-2), weights=path)
+    with pytest.raises(ValueError, match="tta .* must be >= 1"):
+        save_checkpoint(tmp_path / "bad.pt", net, num_classes=7, tta=0)
+
+
 def test_checkpoint_errors_are_clear(weights, tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         Segmenter(weights=tmp_path / "missing.pt")

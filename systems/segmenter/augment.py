@@ -75,15 +75,32 @@ def _about_centroid(points, M):
     return ((points - c) @ np.asarray(M).T + c)
 
 
+def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """R = Rz Ry Rx with each angle U[-max_deg, max_deg] degrees."""
+    R = np.eye(3)
+    for axis in range(3):
+        R = rotation_matrix(axis, np.deg2rad(rng.uniform(-max_deg, max_deg))) @ R
+    return R
+
+
 def random_rotate(points, rng: np.random.Generator, max_deg: float = 90.0):
     """Rotations about x, then y, then z (through the centroid), each angle U[-max_deg, max_deg].
 
     Returns (points, R) where R = Rz Ry Rx is the applied rotation.
     """
-    R = np.eye(3)
-    for axis in range(3):
-        R = rotation_matrix(axis, np.deg2rad(rng.uniform(-max_deg, max_deg))) @ R
+    R = random_rotation(rng, max_deg)
     return _about_centroid(points, R), R
+
+
+def test_time_copies(points, copies: int, max_deg: float, seed: int = 0) -> np.ndarray:
+    """(copies, N, 3) float32: the cloud itself, then copies - 1 fixed rotations of it about its centroid
+    (random_rotation with ``seed``: the same rotations every call, so inference stays deterministic).
+    Test-time augmentation: a network's probabilities averaged over these views (SegmenterConfig.tta)."""
+    if copies < 1:
+        raise ValueError(f"test-time copies must be >= 1, got {copies}")
+    rng = np.random.default_rng(seed)
+    views = [np.eye(3)] + [random_rotation(rng, max_deg) for _ in range(copies - 1)]
+    return np.stack([_about_centroid(points, R) for R in views]).astype(np.float32)
 
 
 def random_shear(points, rng: np.random.Generator, shear: float = 0.3):

@@ -5,7 +5,8 @@ A checkpoint is a ``torch.save`` dict:
 the TrainConfig as a dict), "state_dict": {name: tensor} (fp16 parameters when compact), "class_weights":
 list[float] | None, "merge_mode": str ("logit" | "probability" | "none"), "decode": str (how the Segmenter
 decodes this network's target regions unless told otherwise: "region" | "middle" | "argmax"; absent in
-older files = "region"), "train_info": dict}``.
+older files = "region"), "tta": int (test-time views the Segmenter averages unless told otherwise;
+absent = 1), "train_info": dict}``.
 Training resume state (optimizer, epoch, log) lives in a separate ``last.pt`` written by train.py.
 """
 
@@ -34,15 +35,17 @@ def state_dict_fp16(model: torch.nn.Module) -> dict:
 
 def save_checkpoint(path, model: torch.nn.Module, *, num_classes: int, config: dict | None = None,
                     class_weights=None, merge_mode: str = "logit", train_info: dict | None = None,
-                    compact: bool = True, decode: str = "region") -> Path:
+                    compact: bool = True, decode: str = "region", tta: int = 1) -> Path:
     """Write a checkpoint atomically (temporary file + rename). Returns the path."""
     path = Path(path)
+    if int(tta) < 1:
+        raise ValueError(f"save_checkpoint: tta (test-time views) must be >= 1, got {tta}")
     path.parent.mkdir(parents=True, exist_ok=True)
     sd = state_dict_fp16(model) if compact else {k: v.detach().cpu() for k, v in model.state_dict().items()}
     ckpt = {"format": FORMAT, "arch": model.arch, "num_classes": int(num_classes), "config": dict(config or {}),
             "state_dict": sd,
             "class_weights": None if class_weights is None else [float(w) for w in class_weights],
-            "merge_mode": merge_mode, "decode": decode, "train_info": dict(train_info or {})}
+            "merge_mode": merge_mode, "decode": decode, "tta": int(tta), "train_info": dict(train_info or {})}
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(ckpt, tmp)
     tmp.replace(path)
@@ -110,11 +113,12 @@ def with_new_head(path, num_classes: int, out, *, seed: int = 0) -> Path:
                            train_info={"body_from": Path(path).name, "head": f"new, {num_classes} outputs"})
 
 
-def average_checkpoints(paths, out, *, decode: str | None = None) -> Path:
+def average_checkpoints(paths, out, *, decode: str | None = None, tta: int | None = None) -> Path:
     """Average the weights of several checkpoints of one network (e.g. the last epochs of a run: the
     mean of late-epoch weights is a cheap, steadier model than any single epoch). The metadata comes
     from the last checkpoint, with ``train_info["averaged_from"]`` listing the inputs; ``decode`` (if given)
-    replaces the decoding it records (the choice made on a validation set for the averaged network).
+    replaces the decoding it records (the choice made on a validation set for the averaged network), ``tta``
+    (if given) the test-time views. A single path copies that checkpoint with the new metadata.
 
     Raises:
         CheckpointError when a file is unreadable or the checkpoints differ in network or classes.
@@ -142,4 +146,5 @@ def average_checkpoints(paths, out, *, decode: str | None = None) -> Path:
     info["averaged_from"] = [p.name for p in paths]
     return save_checkpoint(out, model, num_classes=last["num_classes"], config=last.get("config"),
                            class_weights=last.get("class_weights"), merge_mode=last.get("merge_mode", "logit"),
-                           train_info=info, decode=decode or last.get("decode", "region"))
+                           train_info=info, decode=decode or last.get("decode", "region"),
+                           tta=tta or last.get("tta", 1))

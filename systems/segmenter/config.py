@@ -34,6 +34,13 @@ class SegmenterConfig:
     # DEFAULT_DECODE; "region" for files without).
     decode: str = ""
     debias_power: float = 0.5
+    # Test-time augmentation: average the network's probabilities over this many views of the cloud (the
+    # cloud and tta - 1 fixed rotations about its centroid, each axis within +-tta_deg; augment.py
+    # test_time_copies); 1 = one pass, 0 = what the checkpoint records (1 for files without). Costs tta
+    # forward passes (one batch). ptnet_wide.pt records 8: on clouds unlike its training it steadies the
+    # vessel regions (models/weights/ptnet_wide.md); the fine-tuned and default networks record none.
+    tta: int = 0
+    tta_deg: float = 20.0
     # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = 0.060

@@ -23,6 +23,7 @@ from pydrake.systems.framework import LeafSystem
 
 from lapclip.systems.types import Cloud, Segmentation, to_three_labels
 
+from .augment import test_time_copies
 from .config import DECODINGS, SegmenterConfig
 
 log = logging.getLogger(__name__)
@@ -115,7 +116,14 @@ class Segmenter:
                                   f"checkpoint holds none")
         # Region decoding needs the vessel classes of a 7-class network.
         self.decode = decode if self.num_classes == 7 or decode == "debiased" else "argmax"
-        self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}")
+        if self.config.tta < 0 or not self.config.tta_deg >= 0:
+            raise ValueError(f"segmenter tta must be >= 0 (0: the checkpoint's) and tta_deg >= 0, got "
+                             f"{self.config.tta}, {self.config.tta_deg}")
+        self.tta = int(self.config.tta or ckpt.get("tta") or 1)
+        if self.tta < 1:
+            raise CheckpointError(f"{path}: records test-time views {ckpt.get('tta')!r}, not >= 1")
+        self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}") + \
+            ("" if self.tta == 1 else f"+tta{self.tta}")
         self.min_points = int(getattr(self.model, "min_points", 64))
 
     def segment(self, points_C, *, capture_id: int = -1, X_WC=None) -> Segmentation:
@@ -141,17 +149,28 @@ class Segmenter:
         pts = np.ascontiguousarray(points_C, np.float32)
         try:
             with torch.inference_mode():
-                x = torch.from_numpy(pts).to(self.config.device).unsqueeze(0)
-                logits = self.model(x)[0]
+                # One view, or the test-time views in one batch (their probabilities averaged).
+                views = pts[None] if self.tta == 1 else test_time_copies(pts, self.tta, self.config.tta_deg)
+                logits = self.model(torch.from_numpy(views).to(self.config.device)).float()
                 scores, labels = merged_scores(logits, self.merge_mode)
-                scores = scores.float().cpu().numpy()
+                if self.tta > 1:
+                    scores = scores.mean(0)
+                    if self.merge_mode == "raw_argmax":  # the reference's rule on the averaged 7 probabilities
+                        labels = torch.softmax(logits, -1).mean(0).argmax(-1)
+                        labels = torch.where(labels >= 3, torch.zeros_like(labels), labels)
+                    else:
+                        labels = scores.argmax(-1)
+                else:
+                    scores, labels = scores[0], labels[0]
+                scores = scores.cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
+                needs7 = self.decode not in ("argmax", "debiased") or \
+                    (self.decode == "debiased" and len(self.class_weights) == 7)
+                if needs7:
+                    probs7 = decoder_probabilities(logits, self.merge_mode).mean(0).cpu().numpy()
                 if self.decode == "debiased":  # 3 weights divide the merged scores; 7 the 7 probabilities
-                    p = scores if len(self.class_weights) == 3 else \
-                        decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
+                    p = scores if len(self.class_weights) == 3 else probs7
                     labels = debiased_labels(p, self.class_weights, self.config.debias_power)
-                elif self.decode != "argmax":
-                    probs7 = decoder_probabilities(logits.float(), self.merge_mode).cpu().numpy()
             if self.decode not in ("argmax", "debiased"):
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
