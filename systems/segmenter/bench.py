@@ -7,6 +7,7 @@ import time
 import numpy as np
 import torch
 
+from .augment import test_time_copies
 from .networks import make_network
 
 
@@ -38,7 +39,8 @@ def bench_segmenter(threads: int = 2, repeats: int = 7, train_repeats: int = 3, 
                     train_batch: int = 8, train_points: int = 4096, include_train: bool = True) -> dict:
     """Inference p50 (one 4,650-point cloud) and training-step p50 (batch 8 x 4,096 points), both networks.
 
-    Returns {"segmenter_ms_p50", "segmenter_reference_ms_p50", "train_step_ms", "train_step_reference_ms",
+    Returns {"segmenter_ms_p50", "segmenter_tta8_ms_p50" (the ptnet forward of 8 test-time views of the cloud in
+    one batch), "segmenter_reference_ms_p50", "train_step_ms", "train_step_reference_ms",
     "torch_threads"} (train keys None when include_train is False). Weights are freshly initialized
     (speed does not depend on them); the same cloud is used for both networks in the same run.
     """
@@ -52,6 +54,9 @@ def bench_segmenter(threads: int = 2, repeats: int = 7, train_repeats: int = 3, 
             net = make_network(arch, 7).eval()
             with torch.inference_mode():
                 out[key] = _p50(lambda: net(x), repeats)
+                if arch == "ptnet":  # ptnet_wide.pt's 8 test-time views, one batch (SegmenterConfig.tta)
+                    views = torch.from_numpy(test_time_copies(x[0].numpy(), 8, 20.0))
+                    out["segmenter_tta8_ms_p50"] = _p50(lambda: net(views), max(3, repeats // 2))
         for arch, key in (("ptnet", "train_step_ms"), ("reference", "train_step_reference_ms")):
             if not include_train:
                 out[key] = None
