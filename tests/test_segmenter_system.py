@@ -221,14 +221,15 @@ def test_shipped_weights_on_fresh_held_out_phantom_clouds(tmp_path):
 
 
 def test_wide_weights_find_the_vessels_of_a_family_they_never_saw(tmp_path):
-    """ptnet_wide.pt (its card) records middle decoding and, zero-shot on 4 fresh rodlet clouds of the test
-    seed, scores any-identity target mIoU 0.65 (0.765 on all 72; ptnet_phantom.pt: 0.50 on these 4)."""
+    """ptnet_wide.pt (its card) records middle decoding and 8 test-time views and, zero-shot on 4 fresh rodlet
+    clouds of the test seed, scores any-identity target mIoU 0.85 (one view: 0.65; ptnet_phantom.pt: 0.50 on
+    these 4)."""
     from lapclip.diagrams.generate import generate
     from lapclip.systems.segmenter.segmenter import resolve_weights
 
     path = resolve_weights("ptnet_wide.pt")
     seg = Segmenter(SegmenterConfig(threads=1), weights=path)
-    assert seg.decode == "middle"
+    assert seg.decode == "middle" and seg.tta == 8
     generate("phantom", 4, 31, tmp_path / "rod", workers=1, progress=False, family="rodlet")
     res = evaluate_dataset(tmp_path / "rod", segmenter=seg, spline_metrics=False)
-    assert res["n_clouds"] == 4 and res["target_miou_any_identity"] > 0.55
+    assert res["n_clouds"] == 4 and res["target_miou_any_identity"] > 0.70
