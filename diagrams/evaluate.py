@@ -26,8 +26,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
                         help="labels: one contiguous target region per vessel where the network's evidence is "
                              "(region), the same window on the middle of the predicted vessel (middle), "
-                             "per-point argmax, or argmax with the training's class weights divided out to "
-                             "the power 0.5 (debiased) (default: what the checkpoint records, else region)")
+                             "per-point argmax, argmax with the training's class weights divided out to the "
+                             "power 0.5 (debiased), or those regions grown to 60 mm where short (completed) "
+                             "(default: what the checkpoint records, else region)")
     parser.add_argument("--tta", type=int, default=0,
                         help="test-time views whose probabilities are averaged: the cloud and N - 1 fixed "
                              "rotations (1: one pass; default 0: what the checkpoint records, else 1)")

@@ -45,7 +45,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 0: the paper's loss alone, chosen on a validation set)")
     parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
                         help="how the Segmenter decodes the trained network by default, recorded in the "
-                             "checkpoint (default: region after pretrain, debiased after finetune)")
+                             "checkpoint (default: region after pretrain, completed after finetune)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=0, help="data-loader processes (default 0)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])

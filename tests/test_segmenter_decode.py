@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.segmenter.decode import best_window, debiased_labels, decode_target_regions, merged_labels
+from lapclip.systems.segmenter.decode import (best_window, completed_labels, debiased_labels, decode_target_regions,
+                                              merged_labels)
 
 
 def _tube(n_along=120, length=0.12, r=0.0025, y=0.0, seed=0):
@@ -114,3 +115,36 @@ def test_debiased_labels_divide_the_class_weights_out():
         debiased_labels(p7, [1.0, 1.0], 0.5)
     with pytest.raises(ValueError, match="3 or 7"):
         debiased_labels(merged, w7, 0.5)
+
+
+def test_completed_labels_grow_a_short_region_to_the_defined_length_and_keep_a_long_one():
+    """A duct whose debiased region covers 40 mm (p_target / p_background 19 > sqrt(50)) between milder
+    target points (ratio 4: target at power 0.25, whose bar is 50 ** 0.25 = 2.7, not at 0.5) is grown to
+    60 mm inside those; an artery region already 65 mm long, and the background, are left alone."""
+    duct, s_d = _tube(121, 0.12)
+    art, s_a = _tube(121, 0.12, y=0.03, seed=1)
+    P = np.vstack([duct, art])
+    p = np.zeros((len(P), 3))
+    p[:, 0] = 0.9
+    p[:, 1] = p[:, 2] = 0.05
+    strong = np.r_[(s_d >= 0.040) & (s_d <= 0.080), np.zeros(len(art), bool)]
+    mild = np.r_[((s_d >= 0.020) & (s_d < 0.040)) | ((s_d > 0.080) & (s_d <= 0.110)), np.zeros(len(art), bool)]
+    p[strong] = [0.05, 0.95, 0.0]
+    p[mild] = [0.2, 0.8, 0.0]
+    long_art = np.r_[np.zeros(len(duct), bool), (s_a >= 0.030) & (s_a <= 0.095)]
+    p[long_art] = [0.05, 0.0, 0.95]
+    w3 = [0.01, 0.5, 0.5]
+    seed = debiased_labels(p, w3, 0.5)
+    assert np.array_equal(seed == 1, strong)          # the region before: 40 mm
+    out = completed_labels(P, p, w3)
+    s_all = np.r_[s_d, s_a]
+    grown = out == 1
+    assert np.all(grown[strong]) and not np.any(grown & ~(strong | mild))   # inside the candidates only
+    assert 0.058 <= np.ptp(s_all[grown]) <= 0.061                               # the defined 60 mm
+    assert np.array_equal(out == 2, long_art) and np.array_equal(out == 0, ~(grown | long_art))
+    # nothing to grow into: the region stays as it is
+    p_no = p.copy()
+    p_no[mild] = [0.9, 0.05, 0.05]
+    assert np.array_equal(completed_labels(P, p_no, w3), debiased_labels(p_no, w3, 0.5))
+    with pytest.raises(ValueError, match="one row per point"):
+        completed_labels(P[:10], p, w3)

@@ -75,7 +75,7 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     torch.save(ck, old)
     with pytest.raises(CheckpointError, match="unknown decode 'crf'"):
         Segmenter(SegmenterConfig(threads=1), weights=old)
-    # "debiased" (the fine-tuning default) needs the training's class weights and divides them out
+    # "debiased" (the fine-tuning default until the ninth session) needs the training's class weights and divides them out
     with pytest.raises(CheckpointError, match="needs the training's class weights"):
         Segmenter(SegmenterConfig(threads=1, decode="debiased"), weights=middle)
     ft = save_checkpoint(tmp_path / "ft3.pt", net, num_classes=7, merge_mode="probability", decode="debiased",
@@ -87,6 +87,17 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     assert seg.decode == "debiased" and r.ok and np.array_equal(r.scores, argmax.scores)
     bias = np.array([0.01, 0.5, 0.5]) ** 0.5
     assert np.array_equal(r.labels, (r.scores / bias).argmax(1))
+    # "completed" (the fine-tuning default since the ninth session): those regions grown to 60 mm
+    from lapclip.systems.segmenter.decode import completed_labels
+
+    done = save_checkpoint(tmp_path / "ft4.pt", net, num_classes=7, merge_mode="probability", decode="completed",
+                           class_weights=[0.01, 0.5, 0.5])
+    seg = Segmenter(SegmenterConfig(threads=1), weights=done)
+    c = seg.segment(s["points"])
+    assert seg.decode == "completed" and c.ok and np.array_equal(c.scores, r.scores)
+    assert np.array_equal(c.labels, completed_labels(s["points"], r.scores, [0.01, 0.5, 0.5]))
+    with pytest.raises(CheckpointError, match="'completed' needs the training's class weights"):
+        Segmenter(SegmenterConfig(threads=1, decode="completed"), weights=middle)
 
 
 def test_test_time_views_average_the_network_over_fixed_rotations(tmp_path):

@@ -139,7 +139,7 @@ def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path, capsys):
     ft, ck = load_checkpoint(tmp_path / "ft" / "model.pt")
     assert ck["merge_mode"] == "logit" and ck["train_info"]["stage"] == "finetune"
     # Each stage records how its network is decoded by default (a TrainConfig.decode overrides it).
-    assert read_checkpoint(tmp_path / "pre" / "model.pt")["decode"] == "region" and ck["decode"] == "debiased"
+    assert read_checkpoint(tmp_path / "pre" / "model.pt")["decode"] == "region" and ck["decode"] == "completed"
     assert len(ck["class_weights"]) == 3  # weights of the 3 fine-tuning labels
     sp, sf = pre.state_dict(), ft.state_dict()
     for name in sp:

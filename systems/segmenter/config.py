@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 
 # Ways a network's output becomes labels (SegmenterConfig.decode; decode.py).
-DECODINGS = ("region", "middle", "argmax", "debiased")
+DECODINGS = ("region", "middle", "argmax", "debiased", "completed")
 
 
 @dataclass
@@ -30,7 +30,9 @@ class SegmenterConfig:
     # definition applied to the vessel's geometry, decode.py); "argmax" keeps the per-point argmax of the
     # merged scores; "debiased" that argmax with the merged probabilities divided by the training's class
     # weights ** debias_power (decode.debiased_labels: a class-weighted loss tilts the posteriors towards
-    # the rare target classes); "" = what the checkpoint records (its training chose it, train.py
+    # the rare target classes); "completed" those debiased regions grown to target_length_m where shorter,
+    # within the points a milder debiasing (power 0.25) calls target (decode.completed_labels: 3-label
+    # fine-tuned networks, whose regions stop short of an end); "" = what the checkpoint records (its training chose it, train.py
     # DEFAULT_DECODE; "region" for files without).
     decode: str = ""
     debias_power: float = 0.5

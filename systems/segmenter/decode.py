@@ -93,6 +93,52 @@ def debiased_labels(probs7: np.ndarray, class_weights, power: float = 0.5) -> np
     return merged.argmax(1).astype(np.uint8)
 
 
+def completed_labels(points: np.ndarray, probs7: np.ndarray, class_weights, *, power: float = 0.5,
+                     grow_power: float = 0.25, length_m: float = 0.060, gap_m: float = 0.015,
+                     min_points: int = 15) -> np.ndarray:
+    """(N,) uint8 labels {0, 1, 2}: the debiased labels, each vessel's region grown to the target length
+    where it is shorter ("completed" decoding, the fine-tuning default).
+
+    A fine-tuned (3-label) network has no vessel classes left to place a window with, and its debiased
+    regions fall short at an end: on the rodlet validation splits the misses of four fine-tuned networks
+    were mostly regions that stopped 10-25 mm before one end of the 60 mm reference. Here the points that
+    a milder debiasing (``grow_power``) calls that vessel's target, linked (``gap_m``) to the component
+    holding most of the region, are candidates; of them, the window of ``length_m`` along the vessel
+    (:func:`vessel_arc_length`) that holds the most region points and then the most candidates becomes
+    the region (with the region's own points). A region already as long as the definition (1st to 99th
+    percentile of its arc length) is kept as it is. Chosen on the rodlet validation splits (seeds 51 and
+    52, 216 targets) over four fine-tuned networks: success against debiased 0 / +4 / +2 / +2 targets
+    (grow power 0 = plain argmax: 0 / +4 / +1 / +2).
+
+    Args:
+        points: (N, 3) metres. probs7: (N, 7) probabilities or (N, 3) merged ones. class_weights: as
+            :func:`debiased_labels`. power: the region's debiasing; grow_power: the candidates' (<= power).
+    """
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    seed = debiased_labels(probs7, class_weights, power)
+    if len(seed) != len(P):
+        raise ValueError(f"probs7 must have one row per point ({len(P)}), got {len(seed)}")
+    cand = debiased_labels(probs7, class_weights, grow_power)
+    out = seed.copy()
+    from lapclip.systems.localizer.skeleton import gap_components
+
+    for v in (1, 2):
+        region = seed == v
+        idx = np.flatnonzero((cand == v) | region)
+        if region.sum() < min_points:
+            continue
+        comp = gap_components(P[idx], gap_m)[1]
+        member = idx[comp == np.bincount(comp[region[idx]]).argmax()]
+        s = vessel_arc_length(P[member])
+        inside = region[member]
+        lo, hi = np.percentile(s[inside], [1.0, 99.0])
+        if hi - lo >= length_m:
+            continue
+        # most region points first (weight > any candidate count), then most candidates
+        out[member[best_window(s, len(member) * inside + 1.0, length_m)]] = v
+    return out
+
+
 def best_window(s: np.ndarray, score: np.ndarray, length: float) -> np.ndarray:
     """(K,) indices of the points inside the window of arc length ``length`` over ``s`` that maximizes the
     summed ``score``. Candidate windows start at a point or end at one (so on a vessel shorter than the

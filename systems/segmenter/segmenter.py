@@ -111,11 +111,12 @@ class Segmenter:
         if decode not in DECODINGS:
             raise CheckpointError(f"{path}: records an unknown decode {decode!r}")
         self.class_weights = ckpt.get("class_weights")
-        if decode == "debiased" and (self.class_weights is None or len(self.class_weights) not in (3, 7)):
-            raise CheckpointError(f"{path}: decode 'debiased' needs the training's class weights, and this "
+        if decode in ("debiased", "completed") and \
+                (self.class_weights is None or len(self.class_weights) not in (3, 7)):
+            raise CheckpointError(f"{path}: decode {decode!r} needs the training's class weights, and this "
                                   f"checkpoint holds none")
         # Region decoding needs the vessel classes of a 7-class network.
-        self.decode = decode if self.num_classes == 7 or decode == "debiased" else "argmax"
+        self.decode = decode if self.num_classes == 7 or decode in ("debiased", "completed") else "argmax"
         if self.config.tta < 0 or not self.config.tta_deg >= 0:
             raise ValueError(f"segmenter tta must be >= 0 (0: the checkpoint's) and tta_deg >= 0, got "
                              f"{self.config.tta}, {self.config.tta_deg}")
@@ -137,7 +138,7 @@ class Segmenter:
         """
         import torch
 
-        from .decode import debiased_labels, decode_target_regions
+        from .decode import completed_labels, debiased_labels, decode_target_regions
         from .losses import decoder_probabilities, merged_scores
 
         reason = check_points(points_C, self.min_points)
@@ -164,14 +165,17 @@ class Segmenter:
                     scores, labels = scores[0], labels[0]
                 scores = scores.cpu().numpy()
                 labels = labels.cpu().numpy().astype(np.uint8)
-                needs7 = self.decode not in ("argmax", "debiased") or \
-                    (self.decode == "debiased" and len(self.class_weights) == 7)
+                debias = self.decode in ("debiased", "completed")
+                needs7 = self.decode != "argmax" and (not debias or len(self.class_weights) == 7)
                 if needs7:
                     probs7 = decoder_probabilities(logits, self.merge_mode).mean(0).cpu().numpy()
-                if self.decode == "debiased":  # 3 weights divide the merged scores; 7 the 7 probabilities
+                if debias:  # 3 weights divide the merged scores; 7 the 7 probabilities
                     p = scores if len(self.class_weights) == 3 else probs7
-                    labels = debiased_labels(p, self.class_weights, self.config.debias_power)
-            if self.decode not in ("argmax", "debiased"):
+                    labels = debiased_labels(p, self.class_weights, self.config.debias_power) \
+                        if self.decode == "debiased" else \
+                        completed_labels(pts, p, self.class_weights, power=self.config.debias_power,
+                                         length_m=self.config.target_length_m, gap_m=self.config.region_gap_m)
+            if self.decode in ("region", "middle"):
                 labels, notes = decode_target_regions(pts, probs7, length_m=self.config.target_length_m,
                                                   gap_m=self.config.region_gap_m,
                                                   tissue_odds=self.config.region_tissue_odds,

@@ -45,11 +45,13 @@ log = logging.getLogger(__name__)
 # A pre-training on 7-label clouds learns where a target region lies on the vessel: "region" decodes the
 # window where that evidence is (our held-out phantoms, decode.py). A fine-tuning learns the target regions
 # from 60 three-label clouds with the paper's inverse-frequency class weights: "debiased" takes the argmax of
-# its merged probabilities divided by those weights ** 0.5 (decode.debiased_labels). Chosen on the rodlet
+# its merged probabilities divided by those weights ** 0.5 (decode.debiased_labels), and "completed" grows
+# those regions to the defined 60 mm where they stop short (decode.completed_labels). Chosen on the rodlet
 # validation set (36 clouds, seed 51) over four fine-tuned networks, never on a test set (success / target
 # mIoU): debiased 95.8-98.6 % / 0.711-0.773, argmax 94.4-98.6 % / 0.645-0.703, middle 86.1-98.6 %,
-# region 86.1-91.7 % (README, "Adapt to your phantom").
-DEFAULT_DECODE = {"pretrain": "region", "finetune": "debiased"}
+# region 86.1-91.7 % (README, "Adapt to your phantom"); then with a second split (seed 52; 216 targets in
+# all): completed 94.4-98.6 % against debiased 88.9-98.6 %, never fewer targets.
+DEFAULT_DECODE = {"pretrain": "region", "finetune": "completed"}
 
 
 class TrainError(ValueError):
