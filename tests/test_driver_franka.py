@@ -224,6 +224,24 @@ class Bench:
         return (f"franka-sim ended the motion after lost control cycles ({why}): this machine stalled the "
                 f"1 kHz loops ({self.thread.error}); see tests/franka_sim/latency.py")
 
+    @classmethod
+    def start_or_skip(cls, sim, **cfg) -> "Bench":
+        """A Bench, or a skip when its start motion already ended after lost control cycles (the same verdict
+        as ``starved``, on franka-sim's trace: a clean-clone CI run saw a velocity-discontinuity reflex at a
+        0.93 command success rate before the test's own checks began)."""
+        from lapclip.systems.driver.franka_driver import DriverFault
+        try:
+            return cls(**cfg)
+        except DriverFault as e:
+            b = cls.__new__(cls)
+            b.driver = SimpleNamespace(stop=lambda: None)
+            b.thread = SimpleNamespace(join=lambda timeout: None, error=e)
+            b.status = []
+            why = b.starved(getattr(sim, "trace", None))
+            if why:
+                pytest.skip(why)
+            raise
+
 
 def test_a_fault_after_lost_cycles_is_told_apart_from_one_the_driver_caused(tmp_path):
     from lapclip.systems.driver.franka_driver import DriverFault
@@ -245,12 +263,22 @@ def test_a_fault_after_lost_cycles_is_told_apart_from_one_the_driver_caused(tmp_
         events[-1]["violation"] = "joint_motion_generator_velocity_discontinuity"
         trace.write_text(json.dumps(events))
         assert bool(b.starved(trace)) == starved
+    # a start motion that ends after lost cycles skips; one that ends without them fails
+    def failing(**cfg):
+        raise DriverFault("the robot ended the motion to the start pose (mode move)")
+    for kinds, starved in ((["rx", "ex", "rx"], True), (["rx", "rx", "rx"], False)):
+        events = [dict(rx, kind=k) for k in kinds]
+        events[-1]["violation"] = "joint_motion_generator_velocity_discontinuity"
+        trace.write_text(json.dumps(events))
+        sub = type("FailingBench", (Bench,), {"__init__": lambda self, **cfg: failing(**cfg)})
+        with pytest.raises(pytest.skip.Exception if starved else DriverFault):
+            sub.start_or_skip(SimpleNamespace(trace=trace))
 
 
 @pytest.mark.slow
 def test_driver_holds_follows_and_drops_what_it_must(franka_sim):  # noqa: F811
     import os
-    bench = Bench(start_at=tuple(Q_HOME))
+    bench = Bench.start_or_skip(franka_sim, start_at=tuple(Q_HOME))
     try:
         # franka-rs's Robot() moved the driver's Python thread to SCHED_FIFO 99 (above franka-rs's own 1 kHz
         # thread) where the OS allows it; the driver put it back.
