@@ -17,8 +17,8 @@ import time
 import traceback
 from pathlib import Path
 
-KEYS = ("segmenter_ms_p50", "segmenter_tta8_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50", "perception_ms_p50",
-        "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "sim_realtime_factor",
+KEYS = ("segmenter_ms_p50", "segmenter_tta8_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50",
+        "perception_ms_p50", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "sim_realtime_factor",
         "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms", "reachability_planned_of_ik")
 
 

@@ -32,8 +32,8 @@ class SegmenterConfig:
     # weights ** debias_power (decode.debiased_labels: a class-weighted loss tilts the posteriors towards
     # the rare target classes); "completed" those debiased regions grown to target_length_m where shorter,
     # within the points a milder debiasing (power 0.25) calls target (decode.completed_labels: 3-label
-    # fine-tuned networks, whose regions stop short of an end); "" = what the checkpoint records (its training chose it, train.py
-    # DEFAULT_DECODE; "region" for files without).
+    # fine-tuned networks, whose regions stop short of an end); "" = what the checkpoint records (its
+    # training chose it, train.py DEFAULT_DECODE; "region" for files without).
     decode: str = ""
     debias_power: float = 0.5
     # Test-time augmentation: average the network's probabilities over this many views of the cloud (the

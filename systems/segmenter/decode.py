@@ -107,8 +107,9 @@ def completed_labels(points: np.ndarray, probs7: np.ndarray, class_weights, *, p
     (:func:`vessel_arc_length`) that holds the most region points and then the most candidates becomes
     the region (with the region's own points). A region already as long as the definition (1st to 99th
     percentile of its arc length) is kept as it is. Chosen on the rodlet validation splits (seeds 51 and
-    52, 216 targets) over four fine-tuned networks: success against debiased 0 / +4 / +2 / +2 targets
-    (grow power 0 = plain argmax: 0 / +4 / +1 / +2).
+    52, 216 targets) over four fine-tuned networks (`lapclip evaluate`): success debiased -> completed
+    98.6 -> 98.6, 96.3 -> 98.1, 94.9 -> 97.2, 88.9 -> 94.4 % (0 / +4 / +5 / +12 targets); on cached
+    probabilities grow power 0.25 was never below debiased, grow power 0 (plain argmax) once one target.
 
     Args:
         points: (N, 3) metres. probs7: (N, 7) probabilities or (N, 3) merged ones. class_weights: as
