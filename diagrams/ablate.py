@@ -135,7 +135,7 @@ def _train_config(st: AblateSettings, variant: Variant, seed: int, num_classes: 
     return TrainConfig(stage="finetune", epochs=st.epochs, points=st.points, seed=seed, merge_mode=variant.merge,
                        finetune_up_stages=-1 if variant.pretrain == "none" else variant.up_stages,
                        threads=st.threads, max_steps_per_epoch=st.max_steps, augment=aug,
-                       num_classes=num_classes)
+                       num_classes=num_classes, tta=1)  # one pass: the tables' protocol and cost
 
 
 def pretrained(st: AblateSettings, variant: Variant) -> tuple[Path | None, int]:

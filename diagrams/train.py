@@ -46,6 +46,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
                         help="how the Segmenter decodes the trained network by default, recorded in the "
                              "checkpoint (default: region after pretrain, completed after finetune)")
+    parser.add_argument("--tta", type=int, default=0,
+                        help="test-time views the Segmenter averages by default, recorded in the checkpoint "
+                             "(default 0: 1 after pretrain, 8 after finetune)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=0, help="data-loader processes (default 0)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -66,6 +69,7 @@ def config_from_args(args: argparse.Namespace):
                        lr=args.lr, hold_out=args.hold_out, seed=args.seed, merge_mode=args.merge,
                        finetune_up_stages=args.up_stages, keep_classes=getattr(args, "keep_classes", 0.0),
                        class_weight_power=args.weight_power, decode=getattr(args, "decode", ""),
+                       tta=getattr(args, "tta", 0),
                        workers=args.workers, threads=args.threads, max_steps_per_epoch=args.max_steps)
 
 

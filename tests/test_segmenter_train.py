@@ -140,6 +140,8 @@ def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path, capsys):
     assert ck["merge_mode"] == "logit" and ck["train_info"]["stage"] == "finetune"
     # Each stage records how its network is decoded by default (a TrainConfig.decode overrides it).
     assert read_checkpoint(tmp_path / "pre" / "model.pt")["decode"] == "region" and ck["decode"] == "completed"
+    # ... and how many test-time views the Segmenter averages (fine-tuned networks: 8, chosen on validation).
+    assert read_checkpoint(tmp_path / "pre" / "model.pt")["tta"] == 1 and ck["tta"] == 8
     assert len(ck["class_weights"]) == 3  # weights of the 3 fine-tuning labels
     sp, sf = pre.state_dict(), ft.state_dict()
     for name in sp:

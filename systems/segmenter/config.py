@@ -129,6 +129,9 @@ class TrainConfig:
     threads: int = 1
     # Stop after this many optimizer steps per epoch (0 = the whole epoch); for smoke tests.
     max_steps_per_epoch: int = 0
+    # Test-time views the Segmenter averages by default, recorded in the checkpoint (SegmenterConfig.tta;
+    # 0 = the stage's default, see train.DEFAULT_TTA).
+    tta: int = 0
     # How the Segmenter decodes the trained network's target regions by default, recorded in the
     # checkpoint (one of DECODINGS; "" = the stage's default, see train.DEFAULT_DECODE).
     decode: str = ""

@@ -52,6 +52,11 @@ log = logging.getLogger(__name__)
 # region 86.1-91.7 % (README, "Adapt to your phantom"); then with a second split (seed 52; 216 targets in
 # all): completed 94.4-98.6 % against debiased 88.9-98.6 %, never fewer targets.
 DEFAULT_DECODE = {"pretrain": "region", "finetune": "completed"}
+# Test-time views recorded by stage (TrainConfig.tta overrides). A fine-tuned network's probabilities averaged
+# over the cloud and 7 fixed rotations of it (augment.test_time_copies) place the completed regions better:
+# chosen on three rodlet validation splits (seeds 51, 52, 53: 396 clouds of 66 phantoms, 792 targets), README
+# fine-tuning seeds 0 / 1, one view -> 8 views: success 96.6 -> 98.7 % / 96.0 -> 98.0 %, target mIoU +0.05-0.07.
+DEFAULT_TTA = {"pretrain": 1, "finetune": 8}
 
 
 class TrainError(ValueError):
@@ -247,6 +252,9 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     if cfg.decode not in ("",) + DECODINGS:
         raise TrainError(f"decode must be one of {', '.join(DECODINGS)}, got {cfg.decode!r}")
     decode = cfg.decode or DEFAULT_DECODE[cfg.stage]
+    if cfg.tta < 0:
+        raise TrainError(f"tta (test-time views) must be >= 1, or 0 for the stage's default; got {cfg.tta}")
+    tta = cfg.tta or DEFAULT_TTA[cfg.stage]
     out = Path(out_dir)
     paths = []
     for part in str(data_dir).split("+"):  # several folders: DIR1+DIR2
@@ -389,7 +397,7 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
             save_checkpoint(out / "model.pt", model, num_classes=cfg.num_classes, config={"train": dataclasses.asdict(cfg)},
                             class_weights=weights.cpu().tolist(),
                             merge_mode=cfg.merge_mode if cfg.stage == "finetune" else "probability",
-                            train_info=tinfo, decode=decode)
+                            train_info=tinfo, decode=decode, tta=tta)
             state = {"arch": model.arch, "model": model.state_dict(), "optimizer": opt.state_dict(),
                      "scheduler": sched.state_dict(), "epoch": epoch, "log": rows, "wall_s": row["wall_s"]}
             torch.save(state, out / ".last.pt.tmp")
