@@ -1,5 +1,6 @@
 """Training: overfit one batch, checkpoints (round trip, mismatch), resume, frozen layers, DDP smoke run."""
 
+import dataclasses
 import json
 import os
 import socket
@@ -17,7 +18,7 @@ from lapclip.systems.segmenter.checkpoint import (CheckpointError, average_check
                                                     save_checkpoint)
 from lapclip.systems.segmenter.config import TrainConfig
 from lapclip.systems.segmenter.networks import make_network
-from lapclip.systems.segmenter.train import CloudDataset, split_indices, train
+from lapclip.systems.segmenter.train import CloudDataset, TrainError, split_indices, train
 
 
 def toy_sample(seed: int, n: int = 400, kind: str = "phantom") -> dict:
@@ -142,6 +143,10 @@ def test_pretrain_resume_then_finetune_keeps_frozen_layers(tmp_path, capsys):
     assert read_checkpoint(tmp_path / "pre" / "model.pt")["decode"] == "region" and ck["decode"] == "completed"
     # ... and how many test-time views the Segmenter averages (fine-tuned networks: 8, chosen on validation).
     assert read_checkpoint(tmp_path / "pre" / "model.pt")["tta"] == 1 and ck["tta"] == 8
+    with pytest.raises(TrainError, match="tta"):  # refused before anything is written
+        train(dataclasses.replace(ft_cfg, tta=-1), data, tmp_path / "bad", init=tmp_path / "pre" / "model.pt",
+              progress=False)
+    assert not (tmp_path / "bad").exists()
     assert len(ck["class_weights"]) == 3  # weights of the 3 fine-tuning labels
     sp, sf = pre.state_dict(), ft.state_dict()
     for name in sp:
