@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from .augment import test_time_copies
+from .config import SegmenterConfig
 from .networks import make_network
 
 
@@ -55,7 +56,7 @@ def bench_segmenter(threads: int = 2, repeats: int = 7, train_repeats: int = 3, 
             with torch.inference_mode():
                 out[key] = _p50(lambda: net(x), repeats)
                 if arch == "ptnet":  # ptnet_wide.pt's 8 test-time views, one batch (SegmenterConfig.tta)
-                    views = torch.from_numpy(test_time_copies(x[0].numpy(), 8, 20.0))
+                    views = torch.from_numpy(test_time_copies(x[0].numpy(), 8, SegmenterConfig.tta_deg))
                     out["segmenter_tta8_ms_p50"] = _p50(lambda: net(views), max(3, repeats // 2))
         for arch, key in (("ptnet", "train_step_ms"), ("reference", "train_step_reference_ms")):
             if not include_train:
