@@ -33,15 +33,19 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from lapclip.diagrams.scenario import X_WP, X_WR, DumpScenario, Scenario
+from lapclip.diagrams.station import MakeStation
 from lapclip.models.robot import MakePandaPlant
-from lapclip.systems.types import VESSELS
-
-from .scenario import DumpScenario, Scenario, X_WP, X_WR
-from .station import MakeStation
 
 # Clip scoring lives in lapclip.systems.clips (re-exported here for existing callers).
-from lapclip.systems.clips.evaluate import (CLIP_SIZE_M, JAW_HALF_LENGTH_M, MAX_ANGLE_ERROR_DEG,  # noqa: E402,F401
-                                            MAX_LATERAL_ERROR_M, evaluate_clip)
+from lapclip.systems.clips.evaluate import (  # noqa: E402,F401
+    CLIP_SIZE_M,
+    JAW_HALF_LENGTH_M,
+    MAX_ANGLE_ERROR_DEG,
+    MAX_LATERAL_ERROR_M,
+    evaluate_clip,
+)
+from lapclip.systems.types import VESSELS
 
 
 @dataclass
@@ -63,7 +67,7 @@ class ProcedureDiagram:
 
 def _make_scene_query(parts, scenario):
     """Minimum distance (m) from the clip applier's shaft to the phantom, for plan verification."""
-    from .clearance import ShaftClearance
+    from lapclip.systems.clips.clearance import ShaftClearance
 
     return ShaftClearance(parts.phantom, X_WP(scenario))
 
@@ -104,7 +108,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     if scenario.segmenter.use_ground_truth and hardware:
         raise ValueError("segmenter.use_ground_truth needs the simulated station (ground truth)")
     if scenario.segmenter.use_ground_truth:
-        from .ground_truth import GeometricOracle
+        from lapclip.systems.segmenter.ground_truth import GeometricOracle
 
         oracle = GeometricOracle(parts.phantom, X_WP(scenario))
     segmenter = builder.AddNamedSystem("segmenter", SegmenterSystem(scenario.segmenter, segmenter=oracle))
@@ -443,7 +447,8 @@ def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
         })
     return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),
             "closed_count": int(sum(c["status"] == "closed" for c in clips)),
-            "ground_truth": built.evaluator is not None, "clip_count": len(clips), "wall_s": float(wall_s), "sim_s": float(sim_s),
+            "ground_truth": built.evaluator is not None, "clip_count": len(clips), "wall_s": float(wall_s),
+            "sim_s": float(sim_s),
             "phantom_seed": None if scenario.phantom.directory else int(scenario.phantom.seed),
             "status": status}
 

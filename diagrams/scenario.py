@@ -19,11 +19,16 @@ import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from lapclip.diagrams.stage_configs import (
+    ControllerConfig,
+    LocalizerConfig,
+    LoggingConfig,
+    OperatorConfig,
+    PlannerConfig,
+    SegmenterConfig,
+)
 from lapclip.models.robot import Q_HOME
 from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
-
-from ._stage_configs import (ControllerConfig, LocalizerConfig, LoggingConfig, OperatorConfig,
-                             PlannerConfig, SegmenterConfig)
 
 SCENARIOS_FILE = Path(__file__).resolve().parent.parent / "models" / "scenarios.yaml"
 

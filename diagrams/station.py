@@ -28,25 +28,37 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.geometry import (CollisionFilterDeclaration, GeometrySet, MakeRenderEngineVtk,
-                              RenderEngineVtkParams, Role)
-from pydrake.geometry import ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, RenderCameraCore
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (
+    ClippingRange,
+    CollisionFilterDeclaration,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    GeometrySet,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    Role,
+)
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
-from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import InverseDynamicsController
-from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource, Demultiplexer, StateInterpolatorWithDiscreteDerivative
-from pydrake.systems.sensors import CameraInfo, ImageDepth32F, RgbdSensor
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import (
+    ConstantValueSource,
+    ConstantVectorSource,
+    Demultiplexer,
+    StateInterpolatorWithDiscreteDerivative,
+)
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
-from lapclip.models.robot import AddPandaWithTool, ConfigurePackageMap, MakePandaPlant, TABLE_URL, TROCAR_URL
+from lapclip.diagrams.scenario import X_WP, X_WR, Scenario
+from lapclip.models.robot import TABLE_URL, TROCAR_URL, AddPandaWithTool, ConfigurePackageMap, MakePandaPlant
 from lapclip.systems.pointcloud.camera import camera_pose, render_intrinsics
-from lapclip.systems.pointcloud.noise import apply_depth_noise
-
-from .scenario import Scenario, X_WP, X_WR
+from lapclip.systems.pointcloud.depth_cloud import NoisyDepthToCloud
 
 RENDERER = "vtk"
 
@@ -74,43 +86,6 @@ def CameraInfoFromConfig(camera) -> CameraInfo:
 def CameraPose(scenario: Scenario) -> RigidTransform:
     """X_WC of the bench camera (the scenario's calibrated rpy_deg, else its look-at)."""
     return camera_pose(scenario.camera)
-
-
-class NoisyDepthToCloud(LeafSystem):
-    """Back-projects a depth image into a PointCloud in the camera frame, with Zivid-like noise.
-
-    .. pydrake_system::
-
-        name: NoisyDepthToCloud
-        input_ports:
-        - depth_image
-        output_ports:
-        - point_cloud
-
-    The noise is seeded by (seed, the context's time in ms), so a capture is reproducible.
-    """
-
-    def __init__(self, camera_info: CameraInfo, noise_config, seed: int = 0):
-        super().__init__()
-        self._K = np.array([[camera_info.focal_x(), 0, camera_info.center_x()],
-                            [0, camera_info.focal_y(), camera_info.center_y()], [0, 0, 1.0]])
-        self._noise = noise_config
-        self._seed = int(seed)
-        self._depth_port = self.DeclareAbstractInputPort(
-            "depth_image", AbstractValue.Make(ImageDepth32F(camera_info.width(), camera_info.height())))
-        self.DeclareAbstractOutputPort("point_cloud", lambda: AbstractValue.Make(PointCloud(0)),
-                                       self._calc_cloud)
-
-    def _calc_cloud(self, context, output):
-        from lapclip.systems.pointcloud.camera import depth_to_points
-
-        depth = np.array(self._depth_port.Eval(context).data, copy=True)[..., 0]
-        rng = np.random.default_rng([self._seed, int(round(context.get_time() * 1000))])
-        noisy = apply_depth_noise(depth, self._K, self._noise, rng)
-        points, _ = depth_to_points(noisy, self._K)
-        cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
-        cloud.mutable_xyzs()[:] = points.T
-        output.set_value(cloud)
 
 
 def _add_camera(builder, scene_graph, scenario: Scenario, X_WC: RigidTransform):
@@ -156,8 +131,15 @@ MAX_PLACED_CLIPS = 6
 
 def _add_clip_bodies(scene_graph, source_id) -> list:
     """Registers MAX_PLACED_CLIPS clip bodies (boxes, class background, grey) on their own frames."""
-    from pydrake.geometry import (Box, GeometryFrame, GeometryInstance, IllustrationProperties,
-                                  PerceptionProperties, RenderLabel, Rgba)
+    from pydrake.geometry import (
+        Box,
+        GeometryFrame,
+        GeometryInstance,
+        IllustrationProperties,
+        PerceptionProperties,
+        RenderLabel,
+        Rgba,
+    )
 
     from lapclip.systems.clips.evaluate import CLIP_SIZE_M
     from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
@@ -191,7 +173,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
         lcm: the DrakeLcm of the hardware variant (default: scenario.hardware.lcm_url).
     """
     if hardware:
-        from .hardware import MakeHardwareStation
+        from lapclip.diagrams.hardware import MakeHardwareStation
 
         diagram = MakeHardwareStation(scenario, lcm=lcm)
         return (diagram, None) if return_parts else diagram

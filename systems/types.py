@@ -136,7 +136,7 @@ class ClipTarget(_Immutable):
     found: bool = False
     flags: tuple[str, ...] = ()
 
-    def replace(self, **changes) -> "ClipTarget":
+    def replace(self, **changes) -> ClipTarget:
         return dataclasses.replace(self, **changes)
 
 
@@ -220,7 +220,7 @@ class Plan(_Immutable):
     verification: dict = field(default_factory=dict)
 
 
-def swap_localization(loc: "Localization") -> "Localization":
+def swap_localization(loc: Localization) -> Localization:
     """The localization with the duct and artery identities exchanged (splines, targets, status).
 
     On identical tubes the identity is the phantom's convention; the operator, who has positively

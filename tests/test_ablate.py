@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from lapclip.diagrams.ablate import TABLES, interval, runs_of
 from lapclip.diagrams.cli import main
+from lapclip.diagrams.experiments.ablate import TABLES, interval, runs_of
 
 
 @pytest.fixture(scope="module")
@@ -14,7 +14,7 @@ def tiny(tmp_path_factory):
     from test_segmenter_train import make_dataset
 
     from lapclip.systems.segmenter.config import TrainConfig
-    from lapclip.systems.segmenter.train import train
+    from lapclip.systems.segmenter.training.trainer import train
 
     root = tmp_path_factory.mktemp("ablate")
     syn = make_dataset(root / "syn", 4, n=256, kind="synthetic")

@@ -2,8 +2,8 @@
 
 import json
 
-from lapclip.diagrams.bench import KEYS
 from lapclip.diagrams.cli import main
+from lapclip.diagrams.experiments.bench import KEYS
 
 
 def test_bench_writes_all_keys(tmp_path):

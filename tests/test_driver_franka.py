@@ -12,8 +12,15 @@ from pydrake.lcm import DrakeLcm
 
 from lapclip.diagrams.cli import main
 from lapclip.models.robot import Q_HOME, PandaLimits
-from lapclip.systems.driver.franka_driver import (REFLEX, CommandFilter, DriverConfig, FrankaDriver, joint_range,
-                                                   run_in_thread, status_message)
+from lapclip.systems.hardware.franka_driver import (
+    REFLEX,
+    CommandFilter,
+    DriverConfig,
+    FrankaDriver,
+    joint_range,
+    run_in_thread,
+    status_message,
+)
 
 
 def command(q, utime=None, mode=1, n=7):
@@ -59,7 +66,8 @@ def test_joint_ranges_of_the_two_models_differ_where_the_robots_do():
     assert np.allclose(lo_p, PandaLimits().q_min + 0.01) and np.allclose(hi_p, PandaLimits().q_max - 0.01)
     assert lo_f[5] > 0.5 > lo_p[5]            # the FR3's joint 6 cannot go below 0.54 rad
     assert CommandFilter("fr3").accept(command(np.r_[Q_HOME[:5], 0.2, Q_HOME[6]]), int(time.time() * 1e6))[0] is None
-    assert CommandFilter("panda").accept(command(np.r_[Q_HOME[:5], 0.2, Q_HOME[6]]), int(time.time() * 1e6))[0] is not None
+    low_joint6 = command(np.r_[Q_HOME[:5], 0.2, Q_HOME[6]])
+    assert CommandFilter("panda").accept(low_joint6, int(time.time() * 1e6))[0] is not None
     with pytest.raises(ValueError):
         joint_range("ur5")
 
@@ -103,7 +111,7 @@ def _bursty_ramp(player, v, burst=14, n_bursts=80, stall=None, lengths=None):
 
 
 def test_player_turns_a_bursty_stream_into_a_ramp():
-    from lapclip.systems.driver.franka_driver import CommandPlayer
+    from lapclip.systems.hardware.franka_driver import CommandPlayer
     player = CommandPlayer(period_s=1e-3, delay_s=0.02)
     first = player.push(np.zeros(7), 0.0)
     assert first.shape == (1, 7) and not first.any()           # the first command: itself, held
@@ -128,7 +136,7 @@ def test_player_turns_a_bursty_stream_into_a_ramp():
 
 
 def test_player_holds_through_a_stall_and_resumes_without_a_jump():
-    from lapclip.systems.driver.franka_driver import CommandPlayer
+    from lapclip.systems.hardware.franka_driver import CommandPlayer
     player = CommandPlayer(period_s=1e-3, delay_s=0.02)
     pushes, t_end, newest = _bursty_ramp(player, v=0.05, stall=(40, 0.3))
     q = _played(pushes, 1e-3, t_end)[:, 0]
@@ -141,7 +149,7 @@ def test_player_holds_through_a_stall_and_resumes_without_a_jump():
 
 
 def test_player_refuses_bad_settings():
-    from lapclip.systems.driver.franka_driver import CommandPlayer
+    from lapclip.systems.hardware.franka_driver import CommandPlayer
     for bad in ({"period_s": 0}, {"delay_s": -1}, {"min_rate": 1.2}, {"max_rate": 0.5}):
         with pytest.raises(ValueError):
             CommandPlayer(**bad)
@@ -229,7 +237,7 @@ class Bench:
         """A Bench, or a skip when its start motion already ended after lost control cycles (the same verdict
         as ``starved``, on franka-sim's trace: a clean-clone CI run saw a velocity-discontinuity reflex at a
         0.93 command success rate before the test's own checks began)."""
-        from lapclip.systems.driver.franka_driver import DriverFault
+        from lapclip.systems.hardware.franka_driver import DriverFault
         try:
             return cls(**cfg)
         except DriverFault as e:
@@ -244,7 +252,7 @@ class Bench:
 
 
 def test_a_fault_after_lost_cycles_is_told_apart_from_one_the_driver_caused(tmp_path):
-    from lapclip.systems.driver.franka_driver import DriverFault
+    from lapclip.systems.hardware.franka_driver import DriverFault
     b = Bench.__new__(Bench)                  # no robot: only the verdict on what a run recorded
     b.driver = SimpleNamespace(stop=lambda: None)
     for error, rate, starved in ((DriverFault("reflex"), 0.91, True), (DriverFault("reflex"), 1.0, False),
@@ -382,7 +390,9 @@ def _run_cmd(tmp_path, out, capture):
 # priority in the guest prevents. So they run on request and say so (pytest -rs).
 E2E = pytest.mark.skipif(
     not __import__("os").environ.get("LAPCLIP_FRANKA_E2E"),
-    reason="lapclip run against franka-sim (a minute each, timing-sensitive: this VM's CPUs stall 5-12 ms now and then, see tests/franka_sim/latency.py; 32 of 36 passed): "
+    reason="lapclip run against franka-sim (a minute each, timing-sensitive: this VM's CPUs stall 5-12 ms "
+           "now and then, "
+           "see tests/franka_sim/latency.py; 32 of 36 passed): "
            "set LAPCLIP_FRANKA_E2E=1 to run them")
 
 
@@ -461,6 +471,7 @@ def test_ctrl_c_leaves_the_arm_holding_and_the_report_interrupted(franka_sim, ca
     import os
     import signal
     import subprocess
+
     import franka
     out = tmp_path / "run"
     env = dict(os.environ, FRANKA_REALTIME="ignore")

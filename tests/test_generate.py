@@ -6,9 +6,15 @@ import json
 import numpy as np
 import pytest
 
-from lapclip.diagrams.generate import (PHANTOMS_PER_DATASET, SampleGenerator, add_generate_arguments,
-                                       bench_camera_pose, generate, parse_shard, phantom_camera,
-                                       run_generate)
+from lapclip.diagrams.cli.generate import add_generate_arguments, run_generate
+from lapclip.diagrams.experiments.generate import (
+    PHANTOMS_PER_DATASET,
+    SampleGenerator,
+    bench_camera_pose,
+    generate,
+    parse_shard,
+    phantom_camera,
+)
 from lapclip.systems.pointcloud.camera import look_at_pose, project_onto_polyline
 from lapclip.systems.pointcloud.samples import Dataset, load_sample, sample_name
 from lapclip.systems.types import NUM_CLASSES, TARGET_ARTERY, TARGET_DUCT
@@ -107,7 +113,7 @@ def test_phantom_kind_fixed_camera_and_5mm_vessels():
 
 
 def test_phantoms_sets_how_many_distinct_phantoms_a_dataset_cycles_through():
-    from lapclip.diagrams.generate import dataset_identity
+    from lapclip.diagrams.experiments.generate import dataset_identity
     gen = SampleGenerator("phantom", phantoms=2)
     assert [gen.phantoms, gen.make(7, 4)["phantom_seed"]] == [2, 7000]      # 4 % 2
     # a dataset of another phantom count is another dataset (never mixed into one folder) ...

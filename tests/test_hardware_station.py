@@ -9,10 +9,10 @@ from drake import lcmt_panda_command, lcmt_panda_status
 from pydrake.lcm import DrakeLcm
 from pydrake.systems.analysis import Simulator
 
-from lapclip.diagrams.hardware import CommandGuard
 from lapclip.diagrams.scenario import LoadScenario
 from lapclip.diagrams.station import MakeStation, StationPortNames
 from lapclip.models.robot import Q_HOME, PandaLimits
+from lapclip.systems.hardware.panda_lcm import CommandGuard
 
 CONTRACT = ["panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",
             "panda.torque_external", "camera.point_cloud", "camera.X_WC"]
@@ -146,8 +146,8 @@ def test_lapclip_run_waits_for_status_then_runs_the_hardware_diagram(tmp_path):
 
     from pydrake.lcm import DrakeLcm
 
+    from lapclip.diagrams.cli.run import wait_for_status
     from lapclip.diagrams.procedure import RunProcedure
-    from lapclip.diagrams.run import wait_for_status
 
     scenario = LoadScenario(scenario_name="Hardware",
                             data="{hardware: {lcm_url: 'memq://'}, simulation_duration: 0.3}")
@@ -168,7 +168,7 @@ def test_lapclip_run_waits_for_status_then_runs_the_hardware_diagram(tmp_path):
 def test_zivid_camera_without_the_sdk_says_what_is_missing(monkeypatch):
     import sys
 
-    from lapclip.diagrams.hardware import ZividCamera
+    from lapclip.systems.hardware.cameras import ZividCamera
     monkeypatch.setitem(sys.modules, "zivid", None)
     with pytest.raises(RuntimeError, match="pip install zivid"):
         ZividCamera()
@@ -201,7 +201,7 @@ class _FakeZivid:
 
 
 def test_zivid_camera_captures_on_request_in_metres():
-    from lapclip.diagrams.hardware import ZividCamera
+    from lapclip.systems.hardware.cameras import ZividCamera
     cam = ZividCamera(zivid_module=_FakeZivid)
     ctx = cam.CreateDefaultContext()
     cloud = cam.get_output_port().Eval(ctx)

@@ -6,8 +6,12 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from lapclip.diagrams.import_real import (RealImportError, add_import_real_arguments, import_real,
-                                          match_segment, run_import_real)
+from lapclip.diagrams.cli.import_real import add_import_real_arguments, run_import_real
+from lapclip.diagrams.experiments.import_real import (
+    RealImportError,
+    import_real,
+    match_segment,
+)
 from lapclip.systems.pointcloud.samples import Dataset
 
 CENTRE = np.array([-0.198, -0.093, 1.355])  # the reference crop centre, camera frame, m
@@ -131,8 +135,8 @@ def test_stray_label_files_and_an_existing_dataset_are_refused(dirs, capsys):
 
 
 def test_evaluate_refuses_a_folder_that_mixes_datasets(tmp_path):
+    from lapclip.diagrams.experiments.evaluate import evaluate_dataset
     from lapclip.systems.pointcloud.samples import make_sample, write_sample
-    from lapclip.systems.segmenter.evaluate import evaluate_dataset
 
     pts = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     write_sample(tmp_path / "sample_000000.npz", make_sample(pts, np.zeros(100, np.uint8), np.eye(4), [0] * 6,

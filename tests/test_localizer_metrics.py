@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 
 from lapclip.systems.localizer import synthetic as syn
-from lapclip.systems.localizer.metrics import (centreline_region, chamfer_centreline, chamfer_nearest_sample,
-                                               chamfer_to_curve, localize_and_score, spline_found_rate, success)
+from lapclip.systems.localizer.metrics import (
+    centreline_region,
+    chamfer_centreline,
+    chamfer_nearest_sample,
+    chamfer_to_curve,
+    localize_and_score,
+    spline_found_rate,
+    success,
+)
 from lapclip.systems.localizer.spline import fit_vessel_spline
 
 

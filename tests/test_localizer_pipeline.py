@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from lapclip.diagrams.experiments.bench_localizer import bench_localizer
 from lapclip.systems.localizer import synthetic as syn
-from lapclip.systems.localizer.bench import bench_localizer
 from lapclip.systems.localizer.config import LocalizerConfig
 from lapclip.systems.localizer.localize import localize_vessel, validate_config
 

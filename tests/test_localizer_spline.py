@@ -4,8 +4,8 @@ import warnings
 
 import numpy as np
 import pytest
-from scipy.interpolate import BSpline, splprep
 from pydrake.math import RigidTransform, RollPitchYaw
+from scipy.interpolate import BSpline, splprep
 
 from lapclip.systems.localizer import skeleton as sk
 from lapclip.systems.localizer import synthetic as syn

@@ -66,7 +66,8 @@ def test_same_capture_is_not_recomputed_and_new_one_is(system, monkeypatch):
 
     calls = []
     real = module.localize_segmentation
-    monkeypatch.setattr(module, "localize_segmentation", lambda seg, cfg: calls.append(seg.capture_id) or real(seg, cfg))
+    monkeypatch.setattr(module, "localize_segmentation",
+                        lambda seg, cfg: calls.append(seg.capture_id) or real(seg, cfg))
     s, ctx = system
     s.GetInputPort("segmentation").FixValue(ctx, segmentation(1))
     s.ExecuteForcedEvents(ctx)

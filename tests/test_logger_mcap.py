@@ -19,8 +19,14 @@ from pydrake.common.eigen_geometry import Quaternion
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from lapclip.systems.logger.fixtures import fake_localize, fake_segment, make_cloud, make_plan
-from lapclip.systems.logger.mcap_log import (McapLog, decode_point_cloud, iter_log, LogReadResult,
-                                             point_cloud_message, seconds_to_ns)
+from lapclip.systems.logger.mcap_log import (
+    LogReadResult,
+    McapLog,
+    decode_point_cloud,
+    iter_log,
+    point_cloud_message,
+    seconds_to_ns,
+)
 
 
 @pytest.fixture

@@ -280,7 +280,8 @@ class _Slow(ScriptedOperator):
         return answer() if self.asked[key] > self.delay else None
 
     def review_target(self, target, localization):
-        return self._later(("t", target.vessel, target.index), lambda: super(_Slow, self).review_target(target, localization))
+        return self._later(("t", target.vessel, target.index),
+                           lambda: super(_Slow, self).review_target(target, localization))
 
     def review_plan(self, plan):
         return self._later(("p", plan.plan_id), lambda: super(_Slow, self).review_plan(plan))

@@ -114,7 +114,8 @@ def _operate(url: str, screenshot: Path, log: list) -> None:
         _wait(lambda: "jaws are at" in _status(driver), "the close question", driver=driver)
         _click(driver, "Close clip")
         log.append("close")
-        _wait(lambda: "previewed" in _status(driver) and "retract" in _status(driver), "the retraction plan", driver=driver)
+        _wait(lambda: "previewed" in _status(driver) and "retract" in _status(driver), "the retraction plan",
+              driver=driver)
         _click(driver, "Approve plan")
         log.append("approve retraction")
     except BaseException as e:
@@ -143,7 +144,8 @@ def test_operator_clicks_one_clip_through_the_meshcat_page(tmp_path):
     assert report["status"] == "completed", (report["status"], report["clips"][0]["note"], log, SEEN)
     clip = report["clips"][0]
     assert clip["status"] == "closed" and clip["lateral_error_mm"] is not None
-    assert meshcat.HasPath("/drake/perception/capture_0/cloud") and meshcat.HasPath("/drake/perception/capture_0/targets")
+    assert meshcat.HasPath("/drake/perception/capture_0/cloud")
+    assert meshcat.HasPath("/drake/perception/capture_0/targets")
     # From the gate's events in the log: the adjustment came first, and no plan was approved (so nothing
     # moved) before the approve click, which answered the plan's review question.
     from lapclip.systems.logger.mcap_log import iter_log

@@ -7,9 +7,11 @@ import torch
 
 from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
 from lapclip.models.phantom.phantom import centreline_arclength
-from lapclip.models.phantom.rodlet import GENERATOR_VERSION as RODLET_VERSION, build_rodlet_phantom
-from lapclip.systems.segmenter import losses
-from lapclip.systems.segmenter.evaluate import better_assignment, cloud_miou, swap_identity
+from lapclip.models.phantom.rodlet import GENERATOR_VERSION as RODLET_VERSION
+from lapclip.models.phantom.rodlet import build_rodlet_phantom
+from lapclip.systems.segmenter import merging
+from lapclip.systems.segmenter.metrics import better_assignment, cloud_miou, swap_identity
+from lapclip.systems.segmenter.training import losses
 
 SEEDS = range(24)
 
@@ -75,7 +77,11 @@ def test_wide_phantom_family_varies_the_anatomy_but_keeps_the_bench_tubes_and_th
 
 
 def test_wide_scene_poses_turn_the_course_in_any_direction_and_views_vary():
-    from lapclip.diagrams.generate import bench_like_camera_pose, synthetic_camera_pose, synthetic_scene_pose
+    from lapclip.diagrams.experiments.generate import (
+        bench_like_camera_pose,
+        synthetic_camera_pose,
+        synthetic_scene_pose,
+    )
     yaws = []
     for i in range(40):
         X = synthetic_scene_pose(np.random.default_rng(i))
@@ -109,7 +115,7 @@ def test_rodlet_family_is_its_own_recipe_deterministic_and_arranged_the_other_wa
 
 
 def test_generate_rodlet_family_and_refuse_mixing(tmp_path):
-    from lapclip.diagrams.generate import generate
+    from lapclip.diagrams.experiments.generate import generate
     from lapclip.systems.pointcloud.samples import SampleError, load_sample
     m = generate("phantom", 1, 5, tmp_path / "rod", family="rodlet", progress=False)
     assert m["family"] == "rodlet" and m["samples_written"] == 1
@@ -154,11 +160,12 @@ def test_keep_classes_loss_is_zero_at_the_teacher_and_pulls_a_drifted_split_back
 def test_finetune_with_merged_loss_then_region_decoding(tmp_path):
     """Fine-tune a pre-trained toy network with the merged 3-label loss and decode its regions: with the
     keep-classes term the vessel classes survive (decoding finds both targets), and the run records it."""
+    from test_segmenter_train import make_dataset, toy_sample
+
+    from lapclip.systems.segmenter.checkpoint import load_checkpoint
     from lapclip.systems.segmenter.config import TrainConfig
     from lapclip.systems.segmenter.decode import decode_target_regions
-    from lapclip.systems.segmenter.checkpoint import load_checkpoint
-    from lapclip.systems.segmenter.train import train
-    from test_segmenter_train import make_dataset, toy_sample
+    from lapclip.systems.segmenter.training.trainer import train
 
     torch.set_num_threads(1)
     pre_data = make_dataset(tmp_path / "pre", 4, n=300, kind="synthetic")
@@ -181,7 +188,7 @@ def test_finetune_with_merged_loss_then_region_decoding(tmp_path):
         with torch.no_grad():
             logits = model.eval()(x)
         drift = float(losses.keep_classes_loss(logits, t7))     # split of the merged classes vs the teacher
-        p7 = losses.decoder_probabilities(logits, ck["merge_mode"])[0].numpy()
+        p7 = merging.decoder_probabilities(logits, ck["merge_mode"])[0].numpy()
         labels, _ = decode_target_regions(s["points"], p7, length_m=0.06, gap_m=0.015, min_points=5)
         runs[keep] = (drift, labels)
     assert runs[1.0][0] < 0.5 * runs[0.0][0]                    # the term keeps the split of the classes
@@ -196,11 +203,11 @@ def test_finetune_with_merged_loss_then_region_decoding(tmp_path):
 def test_decoder_probabilities_follow_the_merge_mode():
     logits = torch.tensor([[3.0, 0.0, -4.0, -2.0, -2.0, -2.0, -2.0]])
     plain = torch.softmax(logits, -1)
-    torch.testing.assert_close(losses.decoder_probabilities(logits, "probability"), plain)
-    p = losses.decoder_probabilities(logits, "logit")
+    torch.testing.assert_close(merging.decoder_probabilities(logits, "probability"), plain)
+    p = merging.decoder_probabilities(logits, "logit")
     assert float(p.sum()) == pytest.approx(1.0)
     assert int(p.argmax()) == 1 and int(plain.argmax()) == 0        # merged: the target wins
-    merged3 = torch.softmax(losses.merge_logits(logits, "logit"), -1)
+    merged3 = torch.softmax(merging.merge_logits(logits, "logit"), -1)
     assert float(p[0, 1]) == pytest.approx(float(merged3[0, 1]))
 
 
@@ -221,8 +228,8 @@ def test_any_identity_picks_the_better_assignment_per_cloud():
 
 def test_evaluate_reports_any_identity_figures_beside_the_plain_ones(tmp_path):
     """A segmenter that returns the truth with the identities swapped: plain success 0, any-identity 1."""
-    from lapclip.diagrams.generate import generate
-    from lapclip.systems.segmenter.evaluate import evaluate_dataset
+    from lapclip.diagrams.experiments.evaluate import evaluate_dataset
+    from lapclip.diagrams.experiments.generate import generate
     from lapclip.systems.types import Segmentation, to_three_labels
 
     generate("phantom", 2, 3, tmp_path / "d", scene="test", progress=False)

@@ -9,8 +9,15 @@ import pytest
 from lapclip.models.phantom.builder import build_phantom, clip_mesh
 from lapclip.models.phantom.config import PhantomBuilderConfig
 from lapclip.models.phantom.mesh import TriMesh, check_mesh, write_obj
-from lapclip.models.phantom.phantom import (MESH_KEYS, Phantom, PhantomError, Vessel, centreline_arclength,
-                                            load_phantom, write_phantom)
+from lapclip.models.phantom.phantom import (
+    MESH_KEYS,
+    Phantom,
+    PhantomError,
+    Vessel,
+    centreline_arclength,
+    load_phantom,
+    write_phantom,
+)
 
 SEEDS = range(8)
 

@@ -3,8 +3,21 @@
 import numpy as np
 import pytest
 
-from lapclip.models.phantom.mesh import (DisplacementField, MeshError, TriMesh, box, check_mesh, icosphere,
-                                         obj_text, points_inside, ray_hits, read_mesh, read_obj, torus, tube)
+from lapclip.models.phantom.mesh import (
+    DisplacementField,
+    MeshError,
+    TriMesh,
+    box,
+    check_mesh,
+    icosphere,
+    obj_text,
+    points_inside,
+    ray_hits,
+    read_mesh,
+    read_obj,
+    torus,
+    tube,
+)
 
 
 def _brute_hits(o, d, mesh, t_max=np.inf):

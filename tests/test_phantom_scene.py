@@ -2,8 +2,16 @@
 
 import numpy as np
 import pytest
-from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera,
-                              MakeRenderEngineVtk, RenderCameraCore, RenderEngineVtkParams, SceneGraph)
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    SceneGraph,
+)
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
@@ -12,8 +20,7 @@ from lapclip.models.phantom.builder import build_phantom
 from lapclip.models.phantom.config import PhantomBuilderConfig
 from lapclip.models.phantom.phantom import project_to_centreline
 from lapclip.models.phantom.scene import AddPhantomGeometry, clip_mesh
-from lapclip.systems.types import (ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER,
-                                   render_labels_to_classes)
+from lapclip.systems.types import ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER, render_labels_to_classes
 
 X_WP = RigidTransform([0.55, 0.0, 0.0])  # bench layout
 EYE_W = np.array([1.50, 0.25, 0.95])

@@ -15,8 +15,7 @@ from lapclip.systems.pointcloud.camera import (
 )
 from lapclip.systems.pointcloud.config import CameraConfig
 from lapclip.systems.pointcloud.testscene import add_test_scene, make_test_scene
-from lapclip.systems.types import (ARTERY_OTHER, DUCT_OTHER, FAT, GALLBLADDER, TARGET_ARTERY,
-                                   TARGET_DUCT)
+from lapclip.systems.types import ARTERY_OTHER, DUCT_OTHER, FAT, GALLBLADDER, TARGET_ARTERY, TARGET_DUCT
 
 
 def test_depth_to_points_plane():

@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.pointcloud.samples import (Dataset, SampleError, load_sample, make_sample,
-                                                sample_bytes, sample_index, sample_name, write_sample)
+from lapclip.systems.pointcloud.samples import (
+    Dataset,
+    SampleError,
+    load_sample,
+    make_sample,
+    sample_bytes,
+    sample_index,
+    sample_name,
+    write_sample,
+)
 
 
 def _sample(kind="phantom", seed=4):

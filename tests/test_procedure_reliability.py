@@ -10,8 +10,12 @@ import time
 
 import pytest
 
-from lapclip.diagrams.exitcodes import (EXIT_COMPLETED_WITH_FAILURES, EXIT_NOT_COMPLETED, EXIT_OK,
-                                        procedure_exit_code)
+from lapclip.diagrams.cli.exitcodes import (
+    EXIT_COMPLETED_WITH_FAILURES,
+    EXIT_NOT_COMPLETED,
+    EXIT_OK,
+    procedure_exit_code,
+)
 from lapclip.diagrams.scenario import LoadScenario, ScenarioError, ScenarioNames
 from lapclip.systems.operator.operators import Decision, ScriptedOperator
 
@@ -114,7 +118,7 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
 
 
 def test_out_refuses_an_earlier_run_unless_overwrite(tmp_path):
-    from lapclip.diagrams.simulate import OutDirError, prepare_out_dir, writable_dir
+    from lapclip.diagrams.cli.simulate import OutDirError, prepare_out_dir, writable_dir
 
     (tmp_path / "report.json").write_text("{}")
     writable_dir(tmp_path)                                   # a single-file output (bench JSON) may share it

@@ -2,7 +2,7 @@
 
 import math
 
-from lapclip.systems.rcm.bench import bench_rcm
+from lapclip.diagrams.experiments.bench_rcm import bench_rcm
 
 
 def test_bench_rcm_keys_and_values():

@@ -9,10 +9,19 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource
 
-from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
-from lapclip.systems.rcm.bench import bench_trocar, clip_pose_through_trocar
-from lapclip.systems.rcm.controller import (DONE, EXECUTING, FAULT, HOLD, IDLE, ControllerMemory,
-                                            RcmController, RcmTracker, plan_reference)
+from lapclip.diagrams.experiments.bench_rcm import bench_trocar, clip_pose_through_trocar
+from lapclip.models.robot import Q_HOME, MakePandaPlant, PandaLimits
+from lapclip.systems.rcm.controller import (
+    DONE,
+    EXECUTING,
+    FAULT,
+    HOLD,
+    IDLE,
+    ControllerMemory,
+    RcmController,
+    RcmTracker,
+    plan_reference,
+)
 from lapclip.systems.rcm.kinematics import RcmKinematics
 from lapclip.systems.rcm.planner import ClipPlanner
 

@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 
-from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
-from lapclip.systems.rcm.bench import TYPICAL_POINTS_W, bench_trocar, clip_pose_through_trocar, typical_targets
+from lapclip.diagrams.experiments.bench_rcm import (
+    TYPICAL_POINTS_W,
+    bench_trocar,
+    clip_pose_through_trocar,
+    typical_targets,
+)
+from lapclip.models.robot import Q_HOME, MakePandaPlant, PandaLimits
 from lapclip.systems.rcm.config import PlannerConfig
 from lapclip.systems.rcm.planner import ClipPlanner, plan_clip, plan_retract
 
@@ -228,7 +233,7 @@ def test_reach_cli_hook(tmp_path, capsys):
     import argparse
     import json
 
-    from lapclip.systems.rcm.bench import add_reach_arguments, run_reach
+    from lapclip.diagrams.experiments.bench_rcm import add_reach_arguments, run_reach
 
     parser = argparse.ArgumentParser()
     add_reach_arguments(parser)

@@ -3,10 +3,20 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.rcm.kinematics import rotation_error
 from lapclip.systems.rcm.controller import _exp_so3
-from lapclip.systems.rcm.ptsd import (PtsdLimits, pose_to_ptsd, ptsd_jacobian, ptsd_rates_to_twist,
-                                      ptsd_to_pose, rot_x, rot_y, rot_z, shaft_axis, twist_to_ptsd_rates)
+from lapclip.systems.rcm.kinematics import rotation_error
+from lapclip.systems.rcm.ptsd import (
+    PtsdLimits,
+    pose_to_ptsd,
+    ptsd_jacobian,
+    ptsd_rates_to_twist,
+    ptsd_to_pose,
+    rot_x,
+    rot_y,
+    rot_z,
+    shaft_axis,
+    twist_to_ptsd_rates,
+)
 
 
 def _random_ptsd(rng, pan=1.2, tilt=1.2):

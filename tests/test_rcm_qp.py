@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
-from lapclip.models.robot import MakePandaPlant, PandaLimits, Q_HOME
-from lapclip.systems.rcm.bench import bench_trocar
+from lapclip.diagrams.experiments.bench_rcm import bench_trocar
+from lapclip.models.robot import Q_HOME, MakePandaPlant, PandaLimits
 from lapclip.systems.rcm.kinematics import RcmKinematics
 from lapclip.systems.rcm.qp import RcmQp, lateral_basis, rcm_point_error
 

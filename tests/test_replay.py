@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from lapclip.diagrams.replay import (add_replay_arguments, load_captures, replay_captures, run_replay)
+from lapclip.diagrams.cli.replay import add_replay_arguments, run_replay
+from lapclip.diagrams.experiments.replay import load_captures, replay_captures
 from lapclip.systems.logger.fixtures import fake_labels, fake_localize, fake_segment, make_cloud
 from lapclip.systems.logger.mcap_log import McapLog
 
@@ -112,10 +113,10 @@ def test_user_mistakes_exit_one(tmp_path, capsys):
 
 
 def test_replay_with_the_real_localizer_and_the_logged_scenario_config(tmp_path, capsys):
-    bench = pytest.importorskip("lapclip.systems.localizer.bench")
+    bench = pytest.importorskip("lapclip.diagrams.experiments.bench_localizer")
     from scipy.spatial import cKDTree
 
-    from lapclip.diagrams.replay import default_localize_fn, localizer_config_from_scenario
+    from lapclip.diagrams.experiments.replay import default_localize_fn, localizer_config_from_scenario
     from lapclip.systems.localizer.config import LocalizerConfig
     from lapclip.systems.types import Cloud, Segmentation
 

@@ -69,7 +69,7 @@ def test_home_pose_passes_through_the_sim_trocar(panda):
     plant, context = panda
     plant.SetPositions(context, Q_HOME)
     X_WT = plant.CalcRelativeTransform(context, plant.world_frame(), plant.GetFrameByName("clip_tip"))
-    from lapclip.diagrams.scenario import LoadScenario, X_WR
+    from lapclip.diagrams.scenario import X_WR, LoadScenario
 
     X = X_WR(LoadScenario(scenario_name="Sim"))
     z_R = X.rotation().matrix()[:, 2]

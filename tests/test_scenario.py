@@ -6,8 +6,7 @@ import sys
 import pytest
 
 from lapclip.diagrams.cli import main
-from lapclip.diagrams.scenario import (DumpScenario, LoadScenario, Scenario, ScenarioError,
-                                       ScenarioNames, X_WR)
+from lapclip.diagrams.scenario import X_WR, DumpScenario, LoadScenario, Scenario, ScenarioError, ScenarioNames
 
 
 def test_defaults_scenario_equals_dataclass_defaults():

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.segmenter import augment as A
+from lapclip.systems.segmenter import tta
 from lapclip.systems.segmenter.config import finetune_augment, pretrain_augment
+from lapclip.systems.segmenter.training import augment as A
 
 
 def _cloud(n=2000, seed=0):
@@ -49,7 +50,7 @@ def test_rotation_preserves_distances_and_angle_range():
 
 def test_test_time_copies_are_the_cloud_and_fixed_rigid_rotations_of_it():
     p, _ = _cloud(400)
-    v = A.test_time_copies(p, 5, 20.0)
+    v = tta.test_time_copies(p, 5, 20.0)
     assert v.shape == (5, 400, 3) and v.dtype == np.float32
     assert np.allclose(v[0], p, atol=1e-6)  # the first view is the cloud itself
     d0 = np.linalg.norm(p[0] - p[1:], axis=1)
@@ -59,10 +60,10 @@ def test_test_time_copies_are_the_cloud_and_fixed_rigid_rotations_of_it():
         # within the range: each axis within 20 deg, so the whole rotation within 20 * sqrt(3) deg
         R, *_ = np.linalg.lstsq(p - p.mean(0), q - q.mean(0), rcond=None)
         assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) <= 20.0 * np.sqrt(3) + 0.1
-    assert np.array_equal(v, A.test_time_copies(p, 5, 20.0))  # deterministic: inference repeats itself
-    assert not np.array_equal(v[1:], A.test_time_copies(p, 5, 20.0, seed=1)[1:])
+    assert np.array_equal(v, tta.test_time_copies(p, 5, 20.0))  # deterministic: inference repeats itself
+    assert not np.array_equal(v[1:], tta.test_time_copies(p, 5, 20.0, seed=1)[1:])
     with pytest.raises(ValueError, match="copies must be >= 1"):
-        A.test_time_copies(p, 0, 20.0)
+        tta.test_time_copies(p, 0, 20.0)
 
 
 def test_shear_and_stretch_matrices_within_bounds():

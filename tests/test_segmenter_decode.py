@@ -3,8 +3,13 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.segmenter.decode import (best_window, completed_labels, debiased_labels, decode_target_regions,
-                                              merged_labels)
+from lapclip.systems.segmenter.decode import (
+    best_window,
+    completed_labels,
+    debiased_labels,
+    decode_target_regions,
+    merged_labels,
+)
 
 
 def _tube(n_along=120, length=0.12, r=0.0025, y=0.0, seed=0):

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from lapclip.systems.segmenter import losses
+from lapclip.systems.segmenter import merging
+from lapclip.systems.segmenter.training import losses
 
 
 def test_class_weights_inverse_frequency_normalized():
@@ -19,13 +20,13 @@ def test_class_weights_inverse_frequency_normalized():
 
 def test_logit_and_probability_merging_by_hand():
     logits = torch.tensor([[1.0, 2.0, 3.0, 0.5, -1.0, 0.0, 2.0]])
-    lm = losses.merge_logits(logits, "logit")
+    lm = merging.merge_logits(logits, "logit")
     assert torch.allclose(lm, torch.tensor([[1.0 + 0.5 - 1.0 + 0.0 + 2.0, 2.0, 3.0]]))
-    pm = losses.merge_logits(logits, "probability")
+    pm = merging.merge_logits(logits, "probability")
     lse = math.log(math.exp(1.0) + math.exp(0.5) + math.exp(-1.0) + math.exp(0.0) + math.exp(2.0))
     assert torch.allclose(pm, torch.tensor([[lse, 2.0, 3.0]]))
     with pytest.raises(ValueError):
-        losses.merge_logits(torch.zeros(1, 3))
+        merging.merge_logits(torch.zeros(1, 3))
 
 
 def test_weighted_ce_by_hand():
@@ -49,14 +50,14 @@ def test_finetune_loss_uses_merged_logits():
 def test_merged_scores_modes():
     # Raw argmax picks class 3 (-> background 0); merged logit sums make background smaller here.
     logits = torch.tensor([[0.0, 1.0, 0.0, 2.0, -3.0, -3.0, -3.0]])
-    p, lab = losses.merged_scores(logits, "logit")
+    p, lab = merging.merged_scores(logits, "logit")
     assert torch.allclose(p.sum(-1), torch.ones(1))
     assert int(lab) == 1  # merged bg logit = 0 + 2 - 9 = -7 < 1
-    p_raw, lab_raw = losses.merged_scores(logits, "raw_argmax")
+    p_raw, lab_raw = merging.merged_scores(logits, "raw_argmax")
     assert int(lab_raw) == 0
     p7 = torch.softmax(logits, -1)[0]
     assert torch.allclose(p_raw[0], torch.stack([p7[[0, 3, 4, 5, 6]].sum(), p7[1], p7[2]]))
-    p3, lab3 = losses.merged_scores(torch.tensor([[0.0, 0.0, 5.0]]), "none")
+    p3, lab3 = merging.merged_scores(torch.tensor([[0.0, 0.0, 5.0]]), "none")
     assert int(lab3) == 2
 
 

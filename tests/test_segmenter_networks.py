@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from lapclip.systems.segmenter.networks import count_parameters, finetune_modules, make_network
-from lapclip.systems.segmenter.train import set_trainable
+from lapclip.systems.segmenter.training.trainer import set_trainable
 
 
 def _cloud(B=1, N=500, seed=0):

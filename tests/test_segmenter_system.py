@@ -7,14 +7,15 @@ import numpy as np
 import pytest
 import torch
 from pydrake.math import RigidTransform
+from test_segmenter_train import make_dataset, toy_sample
 
+from lapclip.diagrams.experiments.evaluate import evaluate_dataset
 from lapclip.systems.segmenter.checkpoint import CheckpointError, save_checkpoint
 from lapclip.systems.segmenter.config import SegmenterConfig
-from lapclip.systems.segmenter.evaluate import cloud_iou, cloud_miou, dataset_miou, evaluate_dataset
+from lapclip.systems.segmenter.metrics import cloud_iou, cloud_miou, dataset_miou
 from lapclip.systems.segmenter.networks import make_network
 from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter, SegmenterSystem
 from lapclip.systems.types import Cloud, Segmentation
-from test_segmenter_train import make_dataset, toy_sample
 
 # The shipped weights measured 0.81 target mIoU on the first 4 clouds of the held-out seed-31 phantom set
 # (0.83 on all 72, with region decoding; an untrained network scores ~0.03). The floor sits below the
@@ -75,7 +76,7 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     torch.save(ck, old)
     with pytest.raises(CheckpointError, match="unknown decode 'crf'"):
         Segmenter(SegmenterConfig(threads=1), weights=old)
-    # "debiased" (the fine-tuning default until the ninth session) needs the training's class weights and divides them out
+    # "debiased" (an earlier fine-tuning default) needs the training's class weights and divides them out
     with pytest.raises(CheckpointError, match="needs the training's class weights"):
         Segmenter(SegmenterConfig(threads=1, decode="debiased"), weights=middle)
     ft = save_checkpoint(tmp_path / "ft3.pt", net, num_classes=7, merge_mode="probability", decode="debiased",
@@ -103,8 +104,8 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
 def test_test_time_views_average_the_network_over_fixed_rotations(tmp_path):
     """tta > 1 averages the network's probabilities over the cloud and tta - 1 rotations of it (one batch);
     a checkpoint records its views (ptnet_wide.pt: 8) and the config overrides them."""
-    from lapclip.systems.segmenter.augment import test_time_copies
-    from lapclip.systems.segmenter.losses import merged_scores
+    from lapclip.systems.segmenter.merging import merged_scores
+    from lapclip.systems.segmenter.tta import test_time_copies
 
     torch.manual_seed(0)
     net = make_network("ptnet", 7)
@@ -189,7 +190,7 @@ def test_evaluate_oracle_and_cli(tmp_path, weights):
     res = evaluate_dataset(data, segmenter=OracleSegmenter(), spline_metrics=False, figure=tmp_path / "f.png")
     assert res["n_clouds"] == 2 and res["miou"] == 1.0 and res["target_miou"] == 1.0
     assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    from lapclip.diagrams.evaluate import add_evaluate_arguments, run_evaluate
+    from lapclip.diagrams.cli.evaluate import add_evaluate_arguments, run_evaluate
 
     p = argparse.ArgumentParser()
     add_evaluate_arguments(p)
@@ -219,7 +220,7 @@ def test_configs_load_from_yaml():
 @pytest.mark.slow
 def test_shipped_weights_on_fresh_held_out_phantom_clouds(tmp_path):
     """The shipped checkpoint on phantom clouds of the held-out test seed (31), generated here."""
-    from lapclip.diagrams.generate import generate
+    from lapclip.diagrams.experiments.generate import generate
     from lapclip.systems.segmenter.segmenter import resolve_weights
 
     path = resolve_weights(SegmenterConfig().weights)
@@ -235,7 +236,7 @@ def test_wide_weights_find_the_vessels_of_a_family_they_never_saw(tmp_path):
     """ptnet_wide.pt (its card) records middle decoding and 8 test-time views and, zero-shot on 4 fresh rodlet
     clouds of the test seed, scores any-identity target mIoU 0.85 (one view: 0.65; ptnet_phantom.pt: 0.50 on
     these 4)."""
-    from lapclip.diagrams.generate import generate
+    from lapclip.diagrams.experiments.generate import generate
     from lapclip.systems.segmenter.segmenter import resolve_weights
 
     path = resolve_weights("ptnet_wide.pt")

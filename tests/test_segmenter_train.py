@@ -13,12 +13,17 @@ import pytest
 import torch
 
 from lapclip.systems.pointcloud.samples import make_sample, write_sample
-from lapclip.systems.segmenter import losses
-from lapclip.systems.segmenter.checkpoint import (CheckpointError, average_checkpoints, load_checkpoint, read_checkpoint,
-                                                    save_checkpoint)
+from lapclip.systems.segmenter.checkpoint import (
+    CheckpointError,
+    average_checkpoints,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from lapclip.systems.segmenter.config import TrainConfig
 from lapclip.systems.segmenter.networks import make_network
-from lapclip.systems.segmenter.train import CloudDataset, TrainError, split_indices, train
+from lapclip.systems.segmenter.training import losses
+from lapclip.systems.segmenter.training.trainer import CloudDataset, TrainError, split_indices, train
 
 
 def toy_sample(seed: int, n: int = 400, kind: str = "phantom") -> dict:
@@ -159,7 +164,7 @@ def test_training_class_weights_from_train_split_only(tmp_path):
     data = make_dataset(tmp_path / "d", 4)
     paths = sorted(data.glob("*.npz"))
     ds = CloudDataset(paths[:2], 3, 128)
-    from lapclip.systems.segmenter.train import training_class_counts
+    from lapclip.systems.segmenter.training.trainer import training_class_counts
 
     c = training_class_counts(ds, 3)
     ref = sum(np.bincount(np.load(p)["labels"].clip(0, 2) * (np.load(p)["labels"] < 3), minlength=3)
@@ -178,7 +183,7 @@ def test_ddp_two_cpu_processes(tmp_path):
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-           "--master-port", str(_free_port()), "-m", "lapclip.diagrams.train", "pretrain", "--data", str(data),
+           "--master-port", str(_free_port()), "-m", "lapclip.diagrams.cli", "train", "pretrain", "--data", str(data),
            "--out", str(out), "--epochs", "1", "--batch", "2", "--points", "128", "--max-steps", "2",
            "--no-progress", "--device", "cpu"]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)

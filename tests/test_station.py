@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lapclip.diagrams.scenario import LoadScenario, X_WP
+from lapclip.diagrams.scenario import X_WP, LoadScenario
 from lapclip.diagrams.station import HoldStill, MakeStation, StationPortNames
 from lapclip.systems.types import CLASS_RENDER_LABEL_OFFSET, render_labels_to_classes
 

@@ -9,11 +9,18 @@ from pydrake.math import RigidTransform
 
 from lapclip.systems.logger.fixtures import fake_localize, fake_segment, make_cloud, make_plan
 from lapclip.systems.types import NUM_CLASSES
-from lapclip.systems.viz.common import (CLASS_COLORS_HEX, CLASS_COLORS_RGB, UNKNOWN_COLOR_RGB, class_colors,
-                                        sample_curve)
-from lapclip.systems.viz.meshcat_draw import (draw_clip, draw_cloud, draw_localization, draw_plan,
-                                              draw_segmentation, draw_splines, draw_targets, show_during,
-                                              static_html_commands)
+from lapclip.systems.viz.common import CLASS_COLORS_HEX, CLASS_COLORS_RGB, UNKNOWN_COLOR_RGB, class_colors, sample_curve
+from lapclip.systems.viz.meshcat_draw import (
+    draw_clip,
+    draw_cloud,
+    draw_localization,
+    draw_plan,
+    draw_segmentation,
+    draw_splines,
+    draw_targets,
+    show_during,
+    static_html_commands,
+)
 
 
 @pytest.fixture(scope="module")

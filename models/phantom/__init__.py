@@ -8,14 +8,30 @@
 - ``python -m lapclip.models.phantom --seed S --kind phantom --out DIR`` writes a phantom directory.
 """
 
-from lapclip.models.phantom.builder import (GENERATOR_VERSION, add_bench_items, build_phantom, clip_mesh,
-                                            placed_clip_pose)
+from lapclip.models.phantom.builder import (
+                                            GENERATOR_VERSION,
+                                            add_bench_items,
+                                            build_phantom,
+                                            clip_mesh,
+                                            placed_clip_pose,
+)
 from lapclip.models.phantom.config import PhantomBuilderConfig
 from lapclip.models.phantom.mesh import MeshError, TriMesh
-from lapclip.models.phantom.phantom import (MESH_KEY_CLASS, MESH_KEYS, TARGET_HALF_LENGTH, Phantom,
-                                            PhantomError, PlacedClip, Vessel, arclength_middle,
-                                            centreline_arclength, load_phantom, point_at_arclength,
-                                            project_to_centreline, write_phantom)
+from lapclip.models.phantom.phantom import (
+                                            MESH_KEY_CLASS,
+                                            MESH_KEYS,
+                                            TARGET_HALF_LENGTH,
+                                            Phantom,
+                                            PhantomError,
+                                            PlacedClip,
+                                            Vessel,
+                                            arclength_middle,
+                                            centreline_arclength,
+                                            load_phantom,
+                                            point_at_arclength,
+                                            project_to_centreline,
+                                            write_phantom,
+)
 
 __all__ = ["GENERATOR_VERSION", "MESH_KEYS", "MESH_KEY_CLASS", "TARGET_HALF_LENGTH", "MeshError", "Phantom",
            "PhantomBuilderConfig", "PhantomError", "PlacedClip", "TriMesh", "Vessel", "add_bench_items",

@@ -28,7 +28,6 @@ the next sub-seed ``np.random.default_rng([seed, attempt])`` and raises PhantomE
 from __future__ import annotations
 
 import dataclasses
-
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,11 +36,32 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from lapclip.models.phantom.config import PhantomBuilderConfig
-from lapclip.models.phantom.mesh import (DECIMALS, DisplacementField, TriMesh, box, check_meshes, icosphere,
-                                         merge, points_inside, ray_hits, torus, tube)
-from lapclip.models.phantom.phantom import (Phantom, PhantomError, PlacedClip, TARGET_HALF_LENGTH, Vessel,
-                                            centreline_arclength, load_phantom, min_curvature_radius,
-                                            point_at_arclength, resample_polyline, write_phantom)
+from lapclip.models.phantom.mesh import (
+    DECIMALS,
+    DisplacementField,
+    TriMesh,
+    box,
+    check_meshes,
+    icosphere,
+    merge,
+    points_inside,
+    ray_hits,
+    torus,
+    tube,
+)
+from lapclip.models.phantom.phantom import (
+    TARGET_HALF_LENGTH,
+    Phantom,
+    PhantomError,
+    PlacedClip,
+    Vessel,
+    centreline_arclength,
+    load_phantom,
+    min_curvature_radius,
+    point_at_arclength,
+    resample_polyline,
+    write_phantom,
+)
 
 log = logging.getLogger(__name__)
 

@@ -67,12 +67,12 @@ class TriMesh:
             self._normals = n / np.maximum(length, 1e-300)
         return self._normals
 
-    def transformed(self, R: np.ndarray, p: np.ndarray, name: str | None = None) -> "TriMesh":
+    def transformed(self, R: np.ndarray, p: np.ndarray, name: str | None = None) -> TriMesh:
         """The mesh with vertices ``R @ v + p`` (R a rotation, so the winding stays outward)."""
         return TriMesh(self.vertices @ np.asarray(R).T + np.asarray(p), self.faces.copy(),
                        name or self.name)
 
-    def rounded(self) -> "TriMesh":
+    def rounded(self) -> TriMesh:
         return TriMesh(np.round(self.vertices, DECIMALS), self.faces, self.name)
 
     @property

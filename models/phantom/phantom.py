@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from lapclip.models.phantom.mesh import DECIMALS, MeshError, TriMesh, check_mesh, read_mesh, write_obj
-from lapclip.systems.types import (ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER, VESSELS)
+from lapclip.systems.types import ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER, VESSELS
 
 FORMAT = "lapclip-phantom/1"
 JSON_NAME = "phantom.json"
@@ -129,22 +129,22 @@ class Phantom:
 
     # -- vessel helpers ----------------------------------------------------------------------
 
-    def _vessel(self, vessel: "str | Vessel") -> Vessel:
+    def _vessel(self, vessel: str | Vessel) -> Vessel:
         return vessel if isinstance(vessel, Vessel) else self.vessels[vessel]
 
-    def target_arclength(self, vessel: "str | Vessel") -> float:
+    def target_arclength(self, vessel: str | Vessel) -> float:
         """Arc length (m, from the neck) of the vessel's target centre along its centreline."""
         v = self._vessel(vessel)
         s, _ = project_to_centreline(v, self.target_centres[v.name][None])
         return float(s[0])
 
-    def target_region(self, vessel: "str | Vessel", half_length: float = TARGET_HALF_LENGTH) -> np.ndarray:
+    def target_region(self, vessel: str | Vessel, half_length: float = TARGET_HALF_LENGTH) -> np.ndarray:
         """(K, 3) centreline points within ``half_length`` (m) of the target centre, along the vessel."""
         v = self._vessel(vessel)
         s = centreline_arclength(v)
         return v.centreline[np.abs(s - self.target_arclength(v)) <= half_length + 1e-12]
 
-    def in_target_region(self, vessel: "str | Vessel", points_P: np.ndarray,
+    def in_target_region(self, vessel: str | Vessel, points_P: np.ndarray,
                          half_length: float = TARGET_HALF_LENGTH) -> np.ndarray:
         """(N,) bool: points (N, 3) in P whose nearest centreline position is within ``half_length``
         of the target centre, measured along the vessel (not a 3D ball). Meant for points already known
@@ -158,13 +158,13 @@ class Phantom:
         return [(key, m) for key in MESH_KEYS for m in self.meshes.get(key, [])]
 
 
-def centreline_arclength(vessel: "Vessel | np.ndarray") -> np.ndarray:
+def centreline_arclength(vessel: Vessel | np.ndarray) -> np.ndarray:
     """(M,) cumulative arc length (m) at each centreline point, 0 at the neck end."""
     c = vessel.centreline if isinstance(vessel, Vessel) else np.asarray(vessel, float)
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
 
 
-def point_at_arclength(vessel: "Vessel | np.ndarray", s: float | np.ndarray) -> np.ndarray:
+def point_at_arclength(vessel: Vessel | np.ndarray, s: float | np.ndarray) -> np.ndarray:
     """Centreline point(s) (3,) / (K, 3) at arc length(s) s (m), linearly interpolated."""
     c = vessel.centreline if isinstance(vessel, Vessel) else np.asarray(vessel, float)
     sc = centreline_arclength(c)
@@ -191,13 +191,13 @@ def min_curvature_radius(c: np.ndarray) -> float:
     return float(np.min(radius)) if len(radius) else np.inf
 
 
-def arclength_middle(vessel: "Vessel | np.ndarray") -> np.ndarray:
+def arclength_middle(vessel: Vessel | np.ndarray) -> np.ndarray:
     """(3,) the point halfway along the centreline by arc length."""
     s = centreline_arclength(vessel)
     return point_at_arclength(vessel, 0.5 * s[-1])
 
 
-def project_to_centreline(vessel: "Vessel | np.ndarray", points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_to_centreline(vessel: Vessel | np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest centreline position of each point.
 
     Args:

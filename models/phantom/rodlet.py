@@ -31,8 +31,15 @@ from __future__ import annotations
 import numpy as np
 
 from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_meshes, icosphere, points_inside, ray_hits, tube
-from lapclip.models.phantom.phantom import (Phantom, PhantomError, Vessel, centreline_arclength,
-                                            min_curvature_radius, point_at_arclength, resample_polyline)
+from lapclip.models.phantom.phantom import (
+    Phantom,
+    PhantomError,
+    Vessel,
+    centreline_arclength,
+    min_curvature_radius,
+    point_at_arclength,
+    resample_polyline,
+)
 
 GENERATOR_VERSION = "lapclip-rodlet-family/1"
 VESSEL_RADIUS = 0.0025

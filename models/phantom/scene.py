@@ -19,9 +19,21 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common import MemoryFile
-from pydrake.geometry import (Box, Capsule, Ellipsoid, GeometryInstance, IllustrationProperties, InMemoryMesh,
-                              Mesh, PerceptionProperties, ProximityProperties, RenderLabel, Rgba, SceneGraph,
-                              Sphere)
+from pydrake.geometry import (
+    Box,
+    Capsule,
+    Ellipsoid,
+    GeometryInstance,
+    IllustrationProperties,
+    InMemoryMesh,
+    Mesh,
+    PerceptionProperties,
+    ProximityProperties,
+    RenderLabel,
+    Rgba,
+    SceneGraph,
+    Sphere,
+)
 from pydrake.math import RigidTransform, RotationMatrix
 
 from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported for the lead)

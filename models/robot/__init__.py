@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .build_urdf import A_MAX, J_MAX, Q_MAX, Q_MIN, TAU_MAX, V_MAX
+from lapclip.models.robot.build_urdf import A_MAX, J_MAX, Q_MAX, Q_MIN, TAU_MAX, V_MAX
 
 MODELS_DIR = Path(__file__).resolve().parent.parent
 PANDA_URL = "package://lapclip/robot/panda.urdf"

@@ -38,12 +38,12 @@ TAU_MAX = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 # inertia about the centre of mass (kg m^2: ixx, ixy, ixz, iyy, iyz, izz).
 INERTIAL = [
     (4.970684, (3.875e-03, 2.081e-03, -0.1750), (0.70337, -1.39e-04, 6.772e-03, 0.70661, 1.9169e-02, 9.117e-03)),
-    (0.646926, (-3.141e-03, -2.872e-02, 3.495e-03), (7.962e-03, -3.925e-03, 1.0254e-02, 2.811e-02, 7.04e-04, 2.5995e-02)),
-    (3.228604, (2.7518e-02, 3.9252e-02, -6.6502e-02), (3.7242e-02, -4.761e-03, -1.1396e-02, 3.6155e-02, -1.2805e-02, 1.083e-02)),
-    (3.587895, (-5.317e-02, 1.04419e-01, 2.7454e-02), (2.5853e-02, 7.796e-03, -1.332e-03, 1.9552e-02, 8.641e-03, 2.8323e-02)),
-    (1.225946, (-1.1953e-02, 4.1065e-02, -3.8437e-02), (3.5549e-02, -2.117e-03, -4.037e-03, 2.9474e-02, 2.29e-04, 8.627e-03)),
-    (1.666555, (6.0149e-02, -1.4117e-02, -1.0517e-02), (1.964e-03, 1.09e-04, -1.158e-03, 4.354e-03, 3.41e-04, 5.433e-03)),
-    (7.35522e-01, (1.0517e-02, -4.252e-03, 6.1597e-02), (1.2516e-02, -4.28e-04, -1.196e-03, 1.0027e-02, -7.41e-04, 4.815e-03)),
+    (0.646926, (-3.141e-03, -2.872e-02, 3.495e-03), (7.962e-03, -3.925e-03, 1.0254e-02, 2.811e-02, 7.04e-04, 2.5995e-02)),  # noqa: E501 (a table row)
+    (3.228604, (2.7518e-02, 3.9252e-02, -6.6502e-02), (3.7242e-02, -4.761e-03, -1.1396e-02, 3.6155e-02, -1.2805e-02, 1.083e-02)),  # noqa: E501 (a table row)
+    (3.587895, (-5.317e-02, 1.04419e-01, 2.7454e-02), (2.5853e-02, 7.796e-03, -1.332e-03, 1.9552e-02, 8.641e-03, 2.8323e-02)),  # noqa: E501 (a table row)
+    (1.225946, (-1.1953e-02, 4.1065e-02, -3.8437e-02), (3.5549e-02, -2.117e-03, -4.037e-03, 2.9474e-02, 2.29e-04, 8.627e-03)),  # noqa: E501 (a table row)
+    (1.666555, (6.0149e-02, -1.4117e-02, -1.0517e-02), (1.964e-03, 1.09e-04, -1.158e-03, 4.354e-03, 3.41e-04, 5.433e-03)),  # noqa: E501 (a table row)
+    (7.35522e-01, (1.0517e-02, -4.252e-03, 6.1597e-02), (1.2516e-02, -4.28e-04, -1.196e-03, 1.0027e-02, -7.41e-04, 4.815e-03)),  # noqa: E501 (a table row)
 ]
 # Base link (not identified; fixed to the world, so it does not affect the dynamics).
 BASE_INERTIAL = (2.9, (-0.025, 0.0, 0.06), (0.02, 0.0, 0.0, 0.025, 0.0, 0.02))
@@ -112,7 +112,8 @@ def make_urdf() -> str:
                   f'    <dynamics damping="0.0" friction="0.0"/>\n  </joint>\n')
             s += (f'  <transmission name="panda_tran{j + 1}">\n'
                   f'    <type>transmission_interface/SimpleTransmission</type>\n'
-                  f'    <joint name="panda_joint{j + 1}"><hardwareInterface>PositionJointInterface</hardwareInterface></joint>\n'
+                  f'    <joint name="panda_joint{j + 1}">'
+                  '<hardwareInterface>PositionJointInterface</hardwareInterface></joint>\n'
                   f'    <actuator name="panda_motor{j + 1}"><mechanicalReduction>1</mechanicalReduction></actuator>\n'
                   f'  </transmission>\n')
         else:

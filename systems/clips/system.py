@@ -24,7 +24,7 @@ from pydrake.geometry import FramePoseVector
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from .evaluate import diagnose, evaluate_clip
+from lapclip.systems.clips.evaluate import diagnose, evaluate_clip
 
 # Where unplaced clip bodies wait (W), m: far below the table and out of every crop box.
 PARKED = RigidTransform([0.0, 0.0, -5.0])

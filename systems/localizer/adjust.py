@@ -6,7 +6,7 @@ new pose follows the same rules as the originals (:mod:`targets`). Arc lengths i
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -133,7 +133,7 @@ class VesselSpline:
         return self.closest(points)[2]
 
     # -- frames and direction ------------------------------------------------------------------
-    def transformed(self, X_AB: RigidTransform, frame: str = "") -> "VesselSpline":
+    def transformed(self, X_AB: RigidTransform, frame: str = "") -> VesselSpline:
         """This curve (expressed in B) expressed in A: B-splines are affine invariant, so the
         coefficients are transformed; arc lengths are unchanged."""
         R = X_AB.rotation().matrix()
@@ -142,7 +142,7 @@ class VesselSpline:
         return VesselSpline(BSpline(self.bspline.t, c, self.bspline.k), frame or "?", self.residual_m,
                             self.n_nodes)
 
-    def reversed(self) -> "VesselSpline":
+    def reversed(self) -> VesselSpline:
         """The same curve traversed the other way."""
         t = self.bspline.t
         b = BSpline(t[0] + t[-1] - t[::-1], np.asarray(self.bspline.c)[::-1].copy(), self.bspline.k)

@@ -8,7 +8,7 @@ optionally, when it is not below ``min_height`` (the liver behind). The kept poi
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

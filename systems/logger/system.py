@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
@@ -13,7 +13,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.logger.config import LoggingConfig
-from lapclip.systems.logger.mcap_log import CAMERA_FRAME, WORLD_FRAME, McapLog, TOPIC_COMMAND, _jsonable
+from lapclip.systems.logger.mcap_log import CAMERA_FRAME, TOPIC_COMMAND, WORLD_FRAME, McapLog, _jsonable
 
 log = logging.getLogger(__name__)
 

@@ -23,13 +23,11 @@ import copy
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.common.value import Value
-from pydrake.common.value import AbstractValue
+from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
+from lapclip.systems.operator.operators import Decision
 from lapclip.systems.types import ClipTarget, Localization, Plan, swap_localization
-
-from .operators import Decision
 
 # Closing waits until every joint moves slower than this (rad/s), at least SETTLE_MIN_S after the motion
 # ended and at most SETTLE_TIMEOUT_S.

@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from lapclip.systems.operator.config import OperatorConfig
+from lapclip.systems.operator.operators import Decision, ScriptedOperator
 from lapclip.systems.types import ClipTarget, Plan
-
-from .config import OperatorConfig
-from .operators import Decision, ScriptedOperator
 
 BUTTONS = {
     "approve_target": "Approve target",

@@ -20,9 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lapclip.systems.operator.config import OperatorConfig
 from lapclip.systems.types import TARGETS_PER_VESSEL, VESSELS, ClipTarget, Localization, Plan
-
-from .config import OperatorConfig
 
 ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort", "swap")
 
@@ -204,7 +203,7 @@ def MakeOperator(config: OperatorConfig, *, meshcat=None, p_WR=None):
     if config.kind == "meshcat":
         if meshcat is None:
             raise ValueError("operator kind 'meshcat' needs a Meshcat (lapclip simulate --operator meshcat)")
-        from .meshcat_ui import MeshcatOperator
+        from lapclip.systems.operator.meshcat_ui import MeshcatOperator
 
         return MeshcatOperator(meshcat, config, p_WR=p_WR)
     raise ValueError(f"unknown operator kind '{config.kind}' (scripted, terminal or meshcat)")

@@ -8,6 +8,6 @@
 - ``source``: PointCloudSource (live camera) and FileCloudSource (PLY/PCD/sample replay) LeafSystems.
 - ``testscene``: a primitive stand-in scene for tests; ``figure``: docs/figures/clouds.png.
 
-Datasets are made by ``lapclip generate`` (lapclip.diagrams.generate) and ``lapclip import-real``
-(lapclip.diagrams.import_real).
+Datasets are made by ``lapclip generate`` (lapclip.diagrams.experiments.generate) and ``lapclip import-real``
+(lapclip.diagrams.experiments.import_real).
 """

@@ -11,8 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.geometry import Box, Cylinder, Ellipsoid, GeometryInstance, PerceptionProperties, \
-    RenderLabel, Rgba, Sphere
+from pydrake.geometry import Box, Cylinder, Ellipsoid, GeometryInstance, PerceptionProperties, RenderLabel, Rgba, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 
 from lapclip.systems.types import (

@@ -17,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix

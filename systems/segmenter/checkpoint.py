@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from .networks import NETWORKS, make_network
+from lapclip.systems.segmenter.networks import NETWORKS, make_network
 
 FORMAT = "lapclip-segmenter/1"
 

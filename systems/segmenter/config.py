@@ -3,7 +3,6 @@
 
 from dataclasses import dataclass
 
-
 # Ways a network's output becomes labels (SegmenterConfig.decode; decode.py).
 DECODINGS = ("region", "middle", "argmax", "debiased", "completed")
 

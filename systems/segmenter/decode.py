@@ -162,7 +162,7 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
     localizer's order_along_curve and bin_nodes). A few milliseconds for a whole vessel, where the
     localizer's Laplacian contraction costs ~10 ms; the window only needs the arc length to ~1 mm.
     """
-    from lapclip.systems.localizer.skeleton import polyline_arclength, bin_nodes, extend_ends, order_along_curve
+    from lapclip.systems.localizer.skeleton import bin_nodes, extend_ends, order_along_curve, polyline_arclength
 
     key = np.floor(P / spacing).astype(np.int64)
     _, inv = np.unique(key, axis=0, return_inverse=True)

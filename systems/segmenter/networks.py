@@ -34,8 +34,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from . import ops
-
+from lapclip.systems.segmenter import ops
 
 # --------------------------------------------------------------------------------------------------
 # Reference network

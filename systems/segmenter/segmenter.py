@@ -17,14 +17,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from lapclip.systems.segmenter.config import DECODINGS, SegmenterConfig
+from lapclip.systems.segmenter.tta import test_time_copies
 from lapclip.systems.types import Cloud, Segmentation, to_three_labels
-
-from .augment import test_time_copies
-from .config import DECODINGS, SegmenterConfig
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +88,7 @@ class Segmenter:
     def __init__(self, config: SegmenterConfig | None = None, *, weights: str | Path | None = None):
         import torch
 
-        from .checkpoint import CheckpointError, load_checkpoint
+        from lapclip.systems.segmenter.checkpoint import CheckpointError, load_checkpoint
 
         self.config = config or SegmenterConfig()
         path = resolve_weights(weights if weights is not None else self.config.weights)
@@ -138,8 +136,8 @@ class Segmenter:
         """
         import torch
 
-        from .decode import completed_labels, debiased_labels, decode_target_regions
-        from .losses import decoder_probabilities, merged_scores
+        from lapclip.systems.segmenter.decode import completed_labels, debiased_labels, decode_target_regions
+        from lapclip.systems.segmenter.merging import decoder_probabilities, merged_scores
 
         reason = check_points(points_C, self.min_points)
         if reason:

@@ -37,7 +37,7 @@ assert CLASS_COLORS_RGB.shape == (NUM_CLASSES, 3)
 UNKNOWN_COLOR_RGB = np.array([1.0, 0.0, 1.0])
 # Label written for points whose class is not known (e.g. a real cloud without ground truth).
 UNKNOWN_LABEL = 255
-CLASS_COLORS_HEX = tuple("#%02x%02x%02x" % tuple(int(round(255 * c)) for c in rgb) for rgb in CLASS_COLORS_RGB)
+CLASS_COLORS_HEX = tuple("#{:02x}{:02x}{:02x}".format(*(int(round(255 * c)) for c in rgb)) for rgb in CLASS_COLORS_RGB)
 
 
 def class_colors(labels: np.ndarray) -> np.ndarray:

@@ -39,7 +39,7 @@ class MeshcatPerception(LeafSystem):
         self._shown = None  # path of the capture drawing currently visible
 
     def _publish(self, context):
-        from . import meshcat_draw as draw
+        from lapclip.systems.viz import meshcat_draw as draw
 
         seg = self._seg.Eval(context)
         loc = self._loc.Eval(context)

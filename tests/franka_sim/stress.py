@@ -7,16 +7,23 @@ a tool to compare the driver's feeds. Needs root (SCHED_FIFO) and the franka-sim
 Prints (and writes WORKDIR/result.json) whether the motion ended in a fault and the driver's figures;
 franka-sim's trace of a broken limit lands in WORKDIR/trace.json (trace_view.py prints it).
 """
-import os, sys, time, json, subprocess
+import json
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
+
 import numpy as np
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests"))
-from franka_sim_server import FrankaSim
 from drake import lcmt_panda_command, lcmt_panda_status
+from franka_sim_server import FrankaSim
 from pydrake.lcm import DrakeLcm
+
 from lapclip.models.robot import Q_HOME
-from lapclip.systems.driver.franka_driver import DriverConfig, FrankaDriver, run_in_thread, REFLEX
+from lapclip.systems.hardware.franka_driver import REFLEX, DriverConfig, FrankaDriver, run_in_thread
 
 feed, secs, work = sys.argv[1], float(sys.argv[2]), Path(sys.argv[3])
 hog_ms = float(sys.argv[4]) if len(sys.argv) > 4 else 1.5
@@ -43,7 +50,8 @@ try:
                                     realtime_priority=40, start_at=tuple(Q_HOME)), lcm, pump=False)
     th = run_in_thread(drv, timeout_s=60)
     if hog_ms > 0:
-        hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(c), str(hog_ms), str(p)]) for c, p in ((0, 0.041), (1, 0.053))]
+        hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(c), str(hog_ms), str(p)])
+                for c, p in ((0, 0.041), (1, 0.053))]
     q0 = np.asarray(Q_HOME, float)
     t0 = time.monotonic(); k = 0; fault = ""
     while time.monotonic() - t0 < secs:

@@ -1,0 +1,100 @@
+"""``lapclip driver franka --robot-ip IP [--lcm-url URL] [--model panda|fr3]``: the robot-side program.
+
+drake-franka-driver's LCM contract (PANDA_COMMAND in, PANDA_STATUS out, position mode) over franka-rs;
+the logic is systems/driver/franka_driver.py. Runs until Ctrl-C / SIGTERM (the arm then holds the last
+accepted command), ``--duration-s``, or a robot fault (exit 2, the reason in one line). ``--stats-json``
+writes what the loop measured (loop rate, gaps, tracking, command counts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_OK, EXIT_USER_ERROR
+
+
+def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
+    from lapclip.systems.hardware.franka_driver import DriverConfig
+
+    d = DriverConfig()
+    parser.add_argument("robot", choices=["franka"], help="the robot kind (franka: Panda or FR3 through franka-rs)")
+    parser.add_argument("--robot-ip", required=True, help="the control box's address (franka-sim: 127.0.0.1)")
+    parser.add_argument("--lcm-url", default=d.lcm_url, help=f"LCM URL (default {d.lcm_url})")
+    parser.add_argument("--model", choices=["panda", "fr3"], default=d.model,
+                        help="which joint range commands are checked against (default panda)")
+    parser.add_argument("--expire-sec", type=float, default=d.expire_sec,
+                        help="drop commands whose utime is further than this from the wall clock (default 0.1)")
+    parser.add_argument("--fraction", type=float, default=d.fraction,
+                        help="fraction of the robot's velocity/acceleration/jerk limits for shaping "
+                             f"(default {d.fraction})")
+    parser.add_argument("--status-hz", type=float, default=d.status_hz, help="PANDA_STATUS rate (default 1000)")
+    parser.add_argument("--backend", choices=["robot", "impedance"], default=d.backend,
+                        help="who tracks the shaped target: the robot's joint controller (default) or franka-rs's "
+                             "impedance law")
+    parser.add_argument("--feed", choices=["playback", "direct"], default=d.feed,
+                        help="how commands reach franka-rs: replayed as a 1 kHz ramp a fixed delay behind the newest "
+                             "(playback, default) or each one a new target (direct)")
+    parser.add_argument("--playback-delay-s", type=float, default=d.playback_delay_s,
+                        help=f"with --feed playback: how far playback runs behind the newest command (default "
+                             f"{d.playback_delay_s})")
+    parser.add_argument("--realtime", choices=["enforce", "ignore"], default=None,
+                        help="libfranka's real-time check (default: FRANKA_REALTIME, else enforce; franka-sim: ignore)")
+    parser.add_argument("--rt-priority", type=int, default=None,
+                        help="SCHED_FIFO priority of the 1 kHz thread (default: franka-rs's)")
+    parser.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until "
+                        "Ctrl-C / SIGTERM)")
+    parser.add_argument("--stats-json", type=Path, default=None, help="write the loop's measured figures here")
+
+
+def run_driver(args) -> int:
+    from pydrake.lcm import DrakeLcm, DrakeLcmParams
+
+    from lapclip.systems.hardware.franka_driver import (
+        DriverConfig,
+        DriverError,
+        DriverFault,
+        FrankaDriver,
+        import_franka,
+    )
+
+    if not 0 < args.fraction <= 1:
+        print(f"lapclip driver: error: --fraction must be in (0, 1], got {args.fraction}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    if not args.status_hz > 0 or not args.expire_sec > 0 or not 0 <= args.playback_delay_s < args.expire_sec:
+        print("lapclip driver: error: --status-hz and --expire-sec must be > 0, --playback-delay-s in "
+              "[0, --expire-sec)", file=sys.stderr)
+        return EXIT_USER_ERROR
+    try:
+        import_franka()
+    except DriverError as e:
+        print(f"lapclip driver: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, model=args.model, expire_sec=args.expire_sec,
+                       fraction=args.fraction, status_hz=args.status_hz, backend=args.backend,
+                       feed=args.feed, playback_delay_s=args.playback_delay_s, realtime=args.realtime or "",
+                       realtime_priority=args.rt_priority)
+    driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
+    previous = signal.signal(signal.SIGTERM, lambda *_: driver.stop())
+    signal.signal(signal.SIGINT, lambda *_: driver.stop())
+    print(f"lapclip driver: {args.model} at {args.robot_ip}, LCM {cfg.lcm_url}, status at {cfg.status_hz:g} Hz; "
+          "Ctrl-C to stop (the arm holds)", file=sys.stderr, flush=True)
+    code = EXIT_OK
+    try:
+        driver.run(args.duration_s)
+    except DriverError as e:
+        print(f"lapclip driver: error: {e}", file=sys.stderr)
+        code = EXIT_USER_ERROR
+    except DriverFault as e:
+        print(f"lapclip driver: fault: {e}", file=sys.stderr)
+        code = EXIT_NOT_COMPLETED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    stats = driver.stats.as_dict()
+    print("lapclip driver: " + json.dumps(stats), file=sys.stderr)
+    if args.stats_json:
+        args.stats_json.write_text(json.dumps(stats, indent=1))
+    return code

@@ -1,0 +1,31 @@
+"""``lapclip reach``: which typical clip targets plan through the trocar (diagrams/experiments/bench_rcm.py)."""
+
+from __future__ import annotations
+
+from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.experiments.bench_rcm import reachability_report
+
+
+def add_reach_arguments(parser) -> None:
+    """Arguments of ``lapclip reach``: plans the typical clip targets of the Sim bench from Q_HOME."""
+    parser.add_argument("--json", metavar="OUT", default=None, help="also write the table as JSON")
+
+
+def run_reach(args) -> int:
+    """``lapclip reach``: prints which typical targets are reachable through the trocar; exit 0 when
+    at least one per jaw orientation is, else 1."""
+    import json
+    import sys
+
+    rows = reachability_report()
+    for r in rows:
+        mark = "ok  " if r["ok"] else "FAIL"
+        print(f"{mark} {r['name']:<36} {r['plan_ms']:6.1f} ms  {r['duration_s']:5.2f} s  {r['reason']}")
+    if args.json:
+        try:
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
+        except OSError as exc:
+            print(f"error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
+            return EXIT_USER_ERROR
+    return 0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in ("x", "y")) else 3

@@ -1,0 +1,31 @@
+"""``lapclip repair-log LOG.mcap [--out FIXED.mcap]``: an interrupted run's log made complete and indexed.
+
+A run killed by SIGKILL (or a power cut) leaves an MCAP file without its summary: Foxglove and the
+indexed readers refuse it, streaming readers read it. This rewrites every complete message into a
+complete file (in place by default, atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+
+
+def add_repair_log_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", help="the MCAP log to repair")
+    parser.add_argument("--out", default=None, help="write the repaired log here (default: replace LOG)")
+
+
+def run_repair_log(args: argparse.Namespace) -> int:
+    from lapclip.systems.logger.mcap_log import repair_log
+
+    try:
+        info = repair_log(args.log, args.out)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"lapclip repair-log: error: {e}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    note = f" (the original ended early: {info['error']})" if info["truncated"] else " (it was complete)"
+    print(f"{info['messages']} messages on {info['channels']} channels -> {args.out or args.log}{note}")
+    return 0

@@ -1,0 +1,143 @@
+"""``lapclip run --scenario Hardware [--operator terminal|meshcat|scripted] [--out DIR]``: the real arm.
+
+The same diagram as ``simulate`` with the hardware station (drake-franka-driver's LCM contract,
+diagrams/hardware.py), run in wall-clock time (Drake's ``SimulatorConfig``, target_realtime_rate 1) on
+the scenario's LCM (Drake's ``DrakeLcmParams``: ``hardware.lcm_url``). Before anything else it waits
+for a fresh PANDA_STATUS (``--wait-status-s``, default 5 s; none: exit 1, nothing was sent). The first
+command equals the measured position (the hardware station's CommandGuard); every command is checked
+against the Panda's limits before it leaves. The run ends when the operator is done or aborts, on
+Ctrl-C or SIGTERM, or at ``simulation_duration``; the driver then holds the last command (position
+mode), so the arm holds. Writes report.json and log.mcap as ``simulate`` does; same exit codes.
+
+The operator defaults to the terminal: on the real arm every target and every plan is approved by a
+person. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
+
+``--with-driver franka --robot-ip IP`` runs the robot-side driver (``lapclip driver franka``) in this
+process, on the same DrakeLcm (use ``hardware.lcm_url: memq://`` and no LCM traffic leaves the
+process): the one-PC set-up, and how the tests run the whole diagram against franka-sim.
+``--driver-start-home`` (robot simulators only) first moves the arm to ``robot.q_home``, the
+instrument in the trocar; on the real bench a person guides it there. The driver's measured figures
+(loop rate, command counts, tracking) are written to OUT/driver.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from lapclip.diagrams.cli.exitcodes import procedure_exit_code
+
+
+class NoRobotStatus(RuntimeError):
+    """No PANDA_STATUS arrived in time (the driver is not running, or another LCM URL/channel)."""
+
+
+def wait_for_status(lcm, channel: str, timeout_s: float, before_handle=None) -> float:
+    """Blocks until one message arrives on ``channel`` of ``lcm``; returns the wait in seconds.
+    ``before_handle``: called before each handling (an in-process driver's ``flush``).
+
+    Raises:
+        NoRobotStatus: none within timeout_s.
+    """
+    got = []
+    # (pydrake's DrakeLcm cannot unsubscribe; the handler only records the first arrival.)
+    lcm.Subscribe(channel, lambda data: got.append(time.monotonic()) if not got else None)
+    t0 = time.monotonic()
+    while not got and time.monotonic() - t0 < timeout_s:
+        if before_handle is not None:
+            before_handle()
+        lcm.HandleSubscriptions(10 if before_handle is not None else 50)
+    if not got:
+        raise NoRobotStatus(f"no {channel} within {timeout_s:g} s on {lcm.get_lcm_url()}: is the robot-side "
+                            "driver running (lapclip driver franka / drake-franka-driver)?")
+    return got[0] - t0
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    from lapclip.diagrams.cli.simulate import add_common_scenario_arguments
+
+    add_common_scenario_arguments(parser, default="Hardware")
+    parser.add_argument("--operator", choices=("terminal", "meshcat", "scripted"), default="terminal",
+                        help="who approves every target and plan (default terminal; scripted: robot simulators only)")
+    parser.add_argument("--out", default="out/run", help="output directory (default out/run); must be empty "
+                        "unless --overwrite")
+    parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
+    parser.add_argument("--wait-status-s", type=float, default=5.0,
+                        help="how long to wait for the first PANDA_STATUS (default 5 s)")
+    parser.add_argument("--with-driver", choices=["franka"], default=None,
+                        help="run the robot-side driver in this process (one PC; memq:// LCM)")
+    parser.add_argument("--robot-ip", default=None, help="with --with-driver: the control box's address")
+    parser.add_argument("--driver-model", choices=["panda", "fr3"], default="panda",
+                        help="with --with-driver: the joint range it checks (franka-sim: fr3)")
+    parser.add_argument("--driver-rt-priority", type=int, default=None,
+                        help="with --with-driver: SCHED_FIFO priority of its 1 kHz thread (default: franka-rs's)")
+    parser.add_argument("--driver-start-home", action="store_true",
+                        help="with --with-driver, robot simulators only: move to robot.q_home first")
+
+
+def run_run(args) -> int:
+    from pydrake.lcm import DrakeLcm, DrakeLcmParams
+    from pydrake.systems.analysis import SimulatorConfig
+
+    from lapclip.diagrams.cli.simulate import prepare_out_dir, scenario_from_args
+    from lapclip.diagrams.procedure import RunProcedure
+
+    scenario = scenario_from_args(args)
+    if scenario.station != "hardware":
+        raise ValueError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
+                         "`lapclip simulate`, or a scenario with station: hardware")
+    scenario.operator.kind = args.operator
+    if args.with_driver and not args.robot_ip:
+        raise ValueError("--with-driver needs --robot-ip")
+    if (args.robot_ip or args.driver_start_home) and not args.with_driver:
+        raise ValueError("--robot-ip / --driver-start-home only go with --with-driver (else start `lapclip driver`)")
+    out = prepare_out_dir(args.out, overwrite=args.overwrite)
+    lcm = DrakeLcm(DrakeLcmParams(lcm_url=scenario.hardware.lcm_url))
+    driver = thread = None
+    if args.with_driver:
+        driver, thread = _start_driver(args, scenario, lcm)
+    try:
+        waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s,
+                                 before_handle=None if driver is None else driver.flush)
+        print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
+              flush=True)
+        config = SimulatorConfig(target_realtime_rate=1.0)
+        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm,
+                              realtime_rate=config.target_realtime_rate)
+    finally:
+        fault = _stop_driver(driver, thread, out)
+    if fault:
+        print(f"lapclip run: the driver faulted: {fault}", flush=True)
+        return procedure_exit_code("fault", report["closed_count"], report["clip_count"])
+    # No ground truth on the real bench: a clip counts as done when it was closed (the operator judges it).
+    return procedure_exit_code(report["status"], report["closed_count"], report["clip_count"])
+
+
+def _start_driver(args, scenario, lcm):
+    from lapclip.systems.hardware.franka_driver import DriverConfig, FrankaDriver, run_in_thread
+
+    hw = scenario.hardware
+    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=hw.lcm_url, model=args.driver_model,
+                       status_channel=hw.status_channel, command_channel=hw.command_channel,
+                       start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None,
+                       realtime_priority=args.driver_rt_priority)
+    driver = FrankaDriver(cfg, lcm, pump=False)   # the diagram's LcmInterfaceSystem pumps this DrakeLcm
+    thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10)
+    print(f"driver: connected to {args.robot_ip} ({args.driver_model})", flush=True)
+    return driver, thread
+
+
+def _stop_driver(driver, thread, out) -> str:
+    """Stops the in-process driver (the arm holds its last target); writes OUT/driver.json. Returns the
+    driver's fault ('' when none)."""
+    if driver is None:
+        return ""
+    import json
+
+    driver.stop()
+    thread.join(15)
+    fault = "" if thread.error is None else str(thread.error)
+    stats = {**driver.stats.as_dict(), "fault": fault}
+    (out / "driver.json").write_text(json.dumps(stats, indent=1))
+    print("driver: " + json.dumps(stats), flush=True)
+    return fault

@@ -1,0 +1,239 @@
+"""Speed figures of the RCM stage and the reachability check of typical clip targets.
+
+``bench_rcm()`` measures, on the Sim bench layout (trocar frame from :func:`bench_trocar`):
+- qp_solve_ms_p50: one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
+  sequence of problems of a real plan execution;
+- controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
+- plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification).
+All are wall-clock medians; on a shared machine the ``*_cpu_ms_p50`` figures (this thread's CPU time)
+show the cost without the other processes' share.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+
+@functools.lru_cache(maxsize=4)
+def _bench_trocar(q_home: tuple, depth_m: float) -> RigidTransform:
+    from lapclip.models.robot import MakePandaPlant
+
+    plant, _, _ = MakePandaPlant()
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, np.array(q_home))
+    X_WT = plant.GetFrameByName("clip_tip").CalcPoseInWorld(ctx)
+    z = X_WT.rotation().matrix()[:, 2]
+    x = np.array([1.0, 0.0, 0.0]) - z * z[0]
+    x /= np.linalg.norm(x)
+    R = np.column_stack((x, np.cross(z, x), z))
+    return RigidTransform(RotationMatrix(R), X_WT.translation() - depth_m * z)
+
+
+def bench_trocar(q_home=None, depth_m: float = 0.05) -> RigidTransform:
+    """The Sim bench trocar frame R, derived from the home pose (models.robot.Q_HOME: the shaft passes
+    through the trocar with the tip ``depth_m`` inside): R_z along the shaft into the body, R_x the
+    world x axis made perpendicular to it. This follows the lead's bench layout (scenario ``trocar``)
+    without a copy of its numbers: for p_WR = (0.60, 0, 0.24), RotX(pi) or p_WR = (0.64, 0, 0.24),
+    RollPitchYaw(180, 12.7, 0) deg it gives that frame."""
+    if q_home is None:
+        from lapclip.models.robot import Q_HOME
+        q_home = Q_HOME
+    return _bench_trocar(tuple(float(v) for v in q_home), float(depth_m))
+
+# Six typical clip points in W (3 on the duct at y > 0, 3 on the artery at y < 0), metres.
+TYPICAL_POINTS_W = np.array([
+    [0.56, 0.03, 0.05], [0.60, 0.03, 0.04], [0.64, 0.03, 0.03],
+    [0.56, -0.03, 0.05], [0.60, -0.03, 0.04], [0.64, -0.03, 0.03],
+])
+
+
+def clip_pose_through_trocar(p_WT: np.ndarray, jaw_normal_W: np.ndarray, X_WR: RigidTransform) -> RigidTransform:
+    """Clip pose X_WT at p_WT (3,) with T_z along the line from the trocar through p_WT and T_y (the jaw
+    normal, i.e. the vessel direction) as close as possible to jaw_normal_W (3,)."""
+    p = np.asarray(p_WT, float)
+    z = p - X_WR.translation()
+    z /= np.linalg.norm(z)
+    y = np.asarray(jaw_normal_W, float) - z * (z @ jaw_normal_W)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return RigidTransform(RotationMatrix(np.column_stack((x, y, z))), p)
+
+
+def typical_targets(X_WR: RigidTransform | None = None):
+    """[(name, X_WT)] for the six typical points, each with the jaw normal along W x (vessel along x,
+    the phantom's course) and along W y. X_WR defaults to bench_trocar()."""
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    out = []
+    for i, p in enumerate(TYPICAL_POINTS_W):
+        for axis_name, axis in (("x", (1.0, 0.0, 0.0)), ("y", (0.0, 1.0, 0.0))):
+            out.append((f"p{i} {np.round(p, 3).tolist()} normal {axis_name}",
+                        clip_pose_through_trocar(p, np.array(axis), X_WR)))
+    return out
+
+
+def reachability_report(planner=None, q_start=None, X_WR: RigidTransform | None = None) -> list[dict]:
+    """Plans each typical target from q_start (default Q_HOME); returns [{name, ok, reason, plan_ms}]."""
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    from lapclip.models.robot import Q_HOME, MakePandaPlant
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    if planner is None:
+        plant, _, _ = MakePandaPlant()
+        planner = ClipPlanner(plant, X_WR)
+    q_start = Q_HOME if q_start is None else q_start
+    rows = []
+    for name, X in typical_targets(X_WR):
+        t0 = time.perf_counter()
+        plan = planner.plan_clip(q_start, X)
+        rows.append({"name": name, "ok": plan.ok, "reason": plan.reason,
+                     "plan_ms": (time.perf_counter() - t0) * 1e3,
+                     "duration_s": plan.duration_s})
+    return rows
+
+
+def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
+    """{qp_solve_ms_p50, controller_step_ms_p50, plan_ms_p50, ...} on the Sim bench (see module doc).
+
+    Args:
+        repeats: plans per reachable typical target.
+        steps: controller steps timed (at 1 kHz: seconds of plan execution x 1000).
+    """
+    from lapclip.models.robot import Q_HOME, MakePandaPlant
+    from lapclip.systems.rcm.controller import ControllerMemory, RcmTracker
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    X_WR = bench_trocar()
+    plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(plant, X_WR)
+    plan_ms, plan_cpu_ms, plans = [], [], []
+    for _, X in typical_targets():
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            plan = planner.plan_clip(Q_HOME, X)
+            dt, dc = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
+            if not plan.ok:
+                break
+            plan_ms.append(dt)
+            plan_cpu_ms.append(dc)
+        else:
+            plans.append(plan)
+    out = {"qp_solve_ms_p50": None, "controller_step_ms_p50": None, "plan_ms_p50": None,
+           "plan_ms_p90": None, "plans_ok": len(plans), "plans_tried": len(typical_targets())}
+    if plan_ms:
+        out["plan_ms_p50"] = float(np.percentile(plan_ms, 50))
+        out["plan_ms_p90"] = float(np.percentile(plan_ms, 90))
+        out["plan_cpu_ms_p50"] = float(np.percentile(plan_cpu_ms, 50))
+    if not plans:
+        return out
+    # Controller: step through the first plan with an ideal position follower, timing each step and
+    # recording each QP's inputs.
+    cplant, _, _ = MakePandaPlant()
+    tracker = RcmTracker(cplant, X_WR.translation())
+    plan = plans[0]
+    m = ControllerMemory()
+    x = np.concatenate((Q_HOME, np.zeros(7)))
+    period = tracker.config.period_s
+    qp_inputs = []
+    orig_solve = tracker.qp.solve
+
+    def recording_solve(*args, **kwargs):
+        qp_inputs.append((args, kwargs))
+        return orig_solve(*args, **kwargs)
+
+    tracker.qp.solve = recording_solve
+    step_ms, step_cpu_ms = [], []
+    for k in range(min(steps, int(plan.duration_s / period))):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        tracker.step(m, k * period, x, plan)
+        step_ms.append((time.perf_counter() - t0) * 1e3)
+        step_cpu_ms.append((time.thread_time() - c0) * 1e3)
+        x = np.concatenate((m.q_cmd, np.zeros(7)))
+    tracker.qp.solve = orig_solve
+    out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
+    out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))
+    out["controller_step_cpu_ms_p50"] = float(np.percentile(step_cpu_ms[10:], 50))
+    qp_ms, osqp_iter = [], []
+    for args, kwargs in qp_inputs:
+        t0 = time.perf_counter()
+        orig_solve(*args, **kwargs)
+        qp_ms.append((time.perf_counter() - t0) * 1e3)
+        osqp_iter.append(tracker.qp.last_iter)
+    out["qp_solve_ms_p50"] = float(np.percentile(qp_ms[10:], 50))
+    out["qp_osqp_iterations_p50"] = float(np.percentile(osqp_iter, 50))
+    out["controller_final_mode"] = m.mode
+    return out
+
+
+def _ik_clip_pose(plant, X_WR: RigidTransform, p_WT: np.ndarray, tangent_W: np.ndarray, seeds) -> bool:
+    """Independent check: does Drake's InverseKinematics find joint angles (within limits) that put the
+    tip at p_WT, the shaft through the trocar (point-to-line distance <= 0.2 mm) and the vessel within
+    10 deg of the jaw normal T_y (either sign: the jaws are symmetric)?"""
+    from pydrake.multibody.inverse_kinematics import InverseKinematics
+    from pydrake.solvers import Solve
+
+    W = plant.world_frame()
+    T = plant.GetFrameByName("clip_tip")
+    S = plant.GetFrameByName("clip_shaft")
+    p_WT = np.asarray(p_WT, float)
+    t = np.asarray(tangent_W, float) / np.linalg.norm(tangent_W)
+    for sign in (1.0, -1.0):
+        for q0 in seeds:
+            ik = InverseKinematics(plant)
+            ik.AddPositionConstraint(T, np.zeros(3), W, p_WT - 2e-4, p_WT + 2e-4)
+            ik.AddPointToLineDistanceConstraint(W, X_WR.translation(), S, np.zeros(3), np.array([0.0, 0.0, 1.0]),
+                                                0.0, 2e-4)
+            ik.AddAngleBetweenVectorsConstraint(T, np.array([0.0, 1.0, 0.0]), W, sign * t, 0.0, np.radians(10.0))
+            prog = ik.get_mutable_prog()
+            prog.SetInitialGuess(ik.q(), q0)
+            if Solve(prog).is_success():
+                return True
+    return False
+
+
+def sweep_targets(X_WR: RigidTransform | None = None):
+    """Targets over the phantom workspace x vessel directions: 3 x 3 x 2 points about the bench phantom's
+    target regions (P at W (0.55, 0, 0): x 0.57-0.63, y -0.02..0.02, z 0.025/0.04 m) x 4 in-plane vessel
+    directions (0, 45, 90, 135 deg from W's x, descending 13 deg as the phantoms' vessels do).
+    Yields (name, p_WT, tangent_W)."""
+    for x in (0.57, 0.60, 0.63):
+        for y in (-0.02, 0.0, 0.02):
+            for z in (0.025, 0.04):
+                for a in (0, 45, 90, 135):
+                    r = np.radians(a)
+                    t = np.array([np.cos(r), np.sin(r), -np.tan(np.radians(13.0))])
+                    yield f"({x:.2f},{y:+.2f},{z:.3f}) {a:3d}deg", np.array([x, y, z]), t / np.linalg.norm(t)
+
+
+def reachability_sweep(X_WR: RigidTransform | None = None, ik_seeds: int = 3) -> dict:
+    """The planner against an independent IK (``lapclip bench``: reachability). For every sweep target the
+    clip pose is X_WT with T_z along the line from the trocar and T_y the vessel direction made
+    perpendicular to it (the localizer's clip_rotation); the planner plans it from Q_HOME. Returns
+    {"targets", "ik_reachable", "planned", "planned_of_ik_reachable" (goal >= 0.99), "failures": [...]}."""
+    from lapclip.models.robot import Q_HOME, MakePandaPlant
+    from lapclip.systems.localizer.targets import clip_rotation
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(plant, X_WR)
+    rng = np.random.default_rng(0)
+    seeds = [np.asarray(Q_HOME, float)] + [np.asarray(Q_HOME, float) + rng.normal(0, 0.3, 7)
+                                           for _ in range(ik_seeds - 1)]
+    n = n_ik = n_plan = n_plan_ik = 0
+    failures = []
+    for name, p, t in sweep_targets(X_WR):
+        R, _ = clip_rotation(t, p - X_WR.translation())
+        plan = planner.plan_clip(Q_HOME, RigidTransform(RotationMatrix(R), p))
+        reachable = plan.ok or _ik_clip_pose(plant, X_WR, p, t, seeds)
+        n += 1
+        n_ik += reachable
+        n_plan += plan.ok
+        n_plan_ik += plan.ok and reachable
+        if reachable and not plan.ok:
+            failures.append({"target": name, "reason": plan.reason})
+    return {"targets": n, "ik_reachable": n_ik, "planned": n_plan,
+            "planned_of_ik_reachable": (n_plan_ik / n_ik) if n_ik else None, "failures": failures}

@@ -1,0 +1,530 @@
+"""``lapclip generate``: synthetic and phantom point-cloud datasets (issue 7).
+
+Each sample is rendered by Drake (RgbdSensor, headless VTK), labelled from the render labels (target
+classes by arc length along the centreline), degraded by the Zivid-like noise model and preprocessed
+exactly as the live PointCloudSource does (crop, outlier removal, table removal, 3 mm voxels), then
+written in the sample format of :mod:`lapclip.systems.pointcloud.samples`.
+
+Determinism: sample ``i`` of a dataset with seed ``S`` draws everything (phantom seed, camera pose,
+noise) from ``numpy.random.default_rng(SeedSequence([S, i]))``, so it does not depend on shards,
+workers or order, and the same seed gives byte-identical files. Runs are resumable (existing samples
+are skipped; files appear atomically) and shardable (``--shard i/n`` takes indices i, i+n, ...).
+
+Kinds:
+
+* ``synthetic`` (generator version 3: the wide recipe, issue 12; version 4 adds support rods and a
+  junction tube): a new procedural phantom of the
+  wide recipe per sample (``lapclip.models.phantom.builder.synthetic_wide_config``: either vessel on
+  either side, parallel or diverging, gaps from 0.5 mm, tilted courses, diameters U[2, 6] mm, varied
+  gallbladder/liver sizes, grasper, RCM ring, placed clips, support rods and a common-bile-duct-like
+  junction tube as occluders), the whole phantom turned
+  about the table normal by U[-180, 180] deg (vessel courses in any direction) and tilted by up to
+  U[-10, 10] deg about x and y. Half the views use the paper's synthetic camera (incline U[30, 70] deg,
+  distance U[0.30, 0.40] m, any azimuth, look-at jitter U[-5, 5] mm, rendered at a quarter of the Zivid
+  resolution: 480 x 300, whose 0.4-0.6 mm pixels match the bench camera's sampling), the other half a
+  bench-like view (incline U[25, 55] deg, distance U[0.9, 1.6] m, any azimuth, half resolution 960 x 600),
+  all with the Zivid-like noise. Version 2's narrow synthetic set (the phantom recipe with 2-4 mm
+  vessels, close views only) is ``--recipe narrow``.
+* ``phantom``: 12 distinct procedural phantoms (``--phantoms N``: N) (``--family procedural``, the default;
+  ``--family rodlet``
+  builds them with the independent rodlet recipe of lapclip.models.phantom.rodlet, the transfer test
+  family that no training set uses; ``--family wide`` with the procedural builder and the wide recipe's
+  anatomy, ``builder.phantom_wide_config``) of kind "phantom" (5 mm vessels, RCM ring, grasper,
+  0-5 placed clips; phantom seed ``S * 1000 + i % N``) or the user phantom of ``--phantom DIR``, with
+  a small pose jitter of the phantom on the table (+-5 mm, +-3 deg yaw), seen by the fixed bench camera
+  with +-5 mm / +-0.5 deg jitter, rendered at half the Zivid resolution (960 x 600: ~1 mm pixels at
+  1.3 m, still 3x finer than the voxels).
+
+If a sample shows no target point of a vessel (occluded), the camera pose is drawn again (up to 4
+times, from the same per-sample generator).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from lapclip.systems.pointcloud.camera import CloudRenderer, camera_pose, depth_to_points, label_targets, look_at_pose
+from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
+from lapclip.systems.pointcloud.noise import apply_depth_noise
+from lapclip.systems.pointcloud.preprocess import preprocess
+from lapclip.systems.pointcloud.samples import (
+    GENERATOR_VERSION,
+    SampleError,
+    class_counts,
+    load_sample,
+    make_sample,
+    sample_name,
+    write_manifest,
+    write_sample,
+)
+from lapclip.systems.types import (
+    BACKGROUND,
+    CLASS_NAMES,
+    CLASS_RENDER_LABEL_OFFSET,
+    NUM_CLASSES,
+    VESSEL_TARGET_LABEL,
+    VESSELS,
+)
+
+log = logging.getLogger(__name__)
+
+# Bench layout: the phantom frame P in W, m.
+X_WP_BENCH = RigidTransform([0.55, 0.0, 0.0])
+# Half length of a target region along the vessel, m.
+TARGET_HALF_LENGTH = 0.030
+# Allowance on "within radius of the centreline" for tessellation and depth noise, m.
+TARGET_TOLERANCE = 0.0015
+# Distinct phantoms of a phantom-kind dataset.
+PHANTOMS_PER_DATASET = 12
+CAMERA_RETRIES = 4
+SCENES = ("procedural", "test")
+# Phantom families (kind phantom): the procedural builder, the same builder with the wide recipe's
+# anatomy at the bench (builder.phantom_wide_config), and the independent rodlet recipe.
+FAMILIES = ("procedural", "wide", "rodlet")
+# Synthetic recipes: the wide one (version 3 default) and version 2's narrow one.
+RECIPES = ("wide", "narrow")
+
+
+def synthetic_camera() -> CameraConfig:
+    """Zivid intrinsics at quarter resolution, a near depth range for the 0.3-0.4 m views."""
+    return CameraConfig(render_scale=0.25, depth_min=0.1, depth_max=1.0)
+
+
+def phantom_camera() -> CameraConfig:
+    """The bench camera (CameraConfig defaults) at half resolution."""
+    return CameraConfig(render_scale=0.5)
+
+
+def sample_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator every random choice of sample ``index`` of dataset ``seed`` is drawn from."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
+
+
+def _orbit_pose(rng: np.random.Generator, p_Wcentre: np.ndarray, incline_deg, distance_m,
+                jitter_m: float) -> RigidTransform:
+    """X_WC on the sphere about ``p_Wcentre``: incline above the table, distance and azimuth
+    U[-180, 180] deg drawn in that order, looking at the centre jittered by U[-jitter, jitter] per axis."""
+    inc = np.radians(rng.uniform(*incline_deg))
+    dist = rng.uniform(*distance_m)
+    az = np.radians(rng.uniform(-180.0, 180.0))
+    look = np.asarray(p_Wcentre, float) + rng.uniform(-jitter_m, jitter_m, 3)
+    p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
+    return look_at_pose(p, look)
+
+
+def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
+    """The paper's synthetic view: incline U[30, 70] deg, distance U[0.30, 0.40] m, any azimuth,
+    look-at jitter U[-5, 5] mm per axis."""
+    return _orbit_pose(rng, p_Wcentre, (30.0, 70.0), (0.30, 0.40), 0.005)
+
+
+def bench_like_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
+    """A view like the bench camera's from any side: incline U[25, 55] deg, distance U[0.9, 1.6] m,
+    azimuth U[-180, 180] deg, look-at jitter U[-10, 10] mm per axis."""
+    return _orbit_pose(rng, p_Wcentre, (25.0, 55.0), (0.9, 1.6), 0.01)
+
+
+def synthetic_scene_pose(rng: np.random.Generator) -> RigidTransform:
+    """X_WP of a wide synthetic scene: P turned about the table normal by U[-180, 180] deg, tilted by
+    U[-10, 10] deg about its x and y axes, shifted by U[-20, 20] mm in the table plane."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    tilt = np.radians(rng.uniform(-10.0, 10.0, 2))
+    R = RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(tilt[0]) \
+        @ RotationMatrix.MakeYRotation(tilt[1])
+    return RigidTransform(R, X_WP_BENCH.translation() + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0])
+
+
+def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_jitter: float = 0.005,
+                      angle_jitter_deg: float = 0.5) -> RigidTransform:
+    """The fixed bench camera's X_WC with U[-5, 5] mm position and U[-0.5, 0.5] deg rotation jitter."""
+    X = camera_pose(camera)
+    dR = RotationMatrix(RollPitchYaw(np.radians(rng.uniform(-angle_jitter_deg, angle_jitter_deg, 3))))
+    return RigidTransform(X.rotation() @ dR, X.translation() + rng.uniform(-position_jitter,
+                                                                           position_jitter, 3))
+
+
+def check_family_recipe(kind: str, family: str, recipe: str) -> None:
+    """ValueError (one line) for an unknown family/recipe or a family given for synthetic data."""
+    if family not in FAMILIES:
+        raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    if recipe not in RECIPES:
+        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
+    if family != "procedural" and kind != "phantom":
+        raise ValueError("--family is for --kind phantom only (synthetic scenes have their own recipe)")
+
+
+def _add_table(scene_graph):
+    """The table top (z = 0 of W) as a background box."""
+    from pydrake.geometry import Box, GeometryInstance, PerceptionProperties, RenderLabel
+    src = scene_graph.RegisterSource("lapclip_generate_table")
+    gi = GeometryInstance(RigidTransform([0.55, 0.0, -0.01]), Box(1.2, 1.0, 0.02), "table")
+    props = PerceptionProperties()
+    props.AddProperty("label", "id", RenderLabel(CLASS_RENDER_LABEL_OFFSET + BACKGROUND))
+    gi.set_perception_properties(props)
+    scene_graph.RegisterAnchoredGeometry(src, gi)
+
+
+class SampleGenerator:
+    """Makes samples of one kind in one process (keeps the renderers and a phantom cache).
+
+    Args:
+        kind: "synthetic" or "phantom".
+        phantom_dir: a user phantom directory (phantom kind only) instead of procedural phantoms.
+        scene: "procedural" (lapclip.models.phantom) or "test" (the primitive stand-in scene of
+            lapclip.systems.pointcloud.testscene, for tests).
+        preprocess_config: PreprocessConfig (default: the reference values).
+    """
+
+    def __init__(self, kind: str, phantom_dir: Path | None = None, scene: str = "procedural",
+                 preprocess_config: PreprocessConfig | None = None, family: str = "procedural",
+                 recipe: str = "wide", phantoms: int = PHANTOMS_PER_DATASET):
+        check_family_recipe(kind, family, recipe)
+        if phantoms < 1:
+            raise ValueError(f"--phantoms must be >= 1, got {phantoms}")
+        self.phantoms = int(phantoms)
+        if kind not in ("synthetic", "phantom"):
+            raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
+        if scene not in SCENES:
+            raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
+        if phantom_dir is not None and kind != "phantom":
+            raise ValueError("--phantom DIR is for --kind phantom only")
+        self.kind = kind
+        self.scene = scene
+        self.family = family
+        self.recipe = recipe
+        self.wide = kind == "synthetic" and recipe == "wide" and scene == "procedural"
+        self._far_renderer = None
+        self.phantom_dir = None if phantom_dir is None else Path(phantom_dir)
+        self.camera = synthetic_camera() if kind == "synthetic" else phantom_camera()
+        self.preprocess_config = preprocess_config or PreprocessConfig()
+        self.renderer = CloudRenderer(self.camera)
+        self._user_phantom = None
+        self._scene_key = None
+        self._scene_renderer = None
+        if self.phantom_dir is not None:
+            from lapclip.models.phantom.phantom import load_phantom
+            self._user_phantom = load_phantom(self.phantom_dir)
+
+    # -- scene ---------------------------------------------------------------------------------
+
+    def _phantom(self, phantom_seed: int):
+        if self._user_phantom is not None:
+            return self._user_phantom
+        if self.scene == "test":
+            from lapclip.systems.pointcloud.testscene import make_test_scene
+            return make_test_scene(phantom_seed, radius=0.0025 if self.kind == "phantom" else None)
+        if self.family == "rodlet":
+            from lapclip.models.phantom.rodlet import build_rodlet_phantom
+            return build_rodlet_phantom(phantom_seed)
+        from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
+        if self.family == "wide":
+            return build_phantom(phantom_seed, self.kind, config=phantom_wide_config())
+        return build_phantom(phantom_seed, self.kind, config=synthetic_wide_config() if self.wide else None)
+
+    def _set_scene(self, phantom, X_WP: RigidTransform, key, renderer=None):
+        renderer = renderer or self.renderer
+        if key == self._scene_key and renderer is self._scene_renderer:
+            return
+        if self.scene == "test" and self._user_phantom is None:
+            from lapclip.systems.pointcloud.testscene import add_test_scene
+
+            def add(sg):
+                _add_table(sg)
+                add_test_scene(sg, phantom, X_WP, table=False)
+        else:
+            from lapclip.models.phantom.scene import AddPhantomGeometry
+
+            def add(sg):
+                _add_table(sg)
+                AddPhantomGeometry(sg, phantom, X_WP, proximity=False)
+        renderer.set_scene(add)
+        self._scene_key = key
+        self._scene_renderer = renderer
+
+    # -- one sample ----------------------------------------------------------------------------
+
+    def make(self, seed: int, index: int) -> dict:
+        """The sample ``index`` of the dataset with seed ``seed`` (a dict in the sample format)."""
+        rng = sample_rng(seed, index)
+        sample_seed = int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+        if self._user_phantom is not None:
+            phantom_seed = -1 if self._user_phantom.seed is None else int(self._user_phantom.seed)
+        elif self.kind == "synthetic":
+            phantom_seed = int(rng.integers(0, 2**31 - 1))
+        else:
+            phantom_seed = int(seed) * 1000 + int(index) % self.phantoms
+        phantom = self._phantom(phantom_seed)
+        if self.kind == "phantom":
+            yaw = np.radians(rng.uniform(-3.0, 3.0))
+            X_WP = RigidTransform(RotationMatrix.MakeZRotation(yaw),
+                                  X_WP_BENCH.translation() + np.r_[rng.uniform(-0.005, 0.005, 2), 0.0])
+        elif self.wide:
+            X_WP = synthetic_scene_pose(rng)
+        else:
+            X_WP = X_WP_BENCH
+        # Wide synthetic: the view kind (close, paper ranges | far, bench-like) is drawn per sample.
+        far = self.wide and rng.uniform() < 0.5
+        renderer = self.renderer
+        if far:
+            if self._far_renderer is None:
+                self._far_renderer = CloudRenderer(phantom_camera())
+            renderer = self._far_renderer
+        self._set_scene(phantom, X_WP, (phantom_seed, tuple(np.round(X_WP.GetAsMatrix4().ravel(), 12))),
+                        renderer)
+        centres_W = {v: X_WP @ np.asarray(phantom.target_centres[v], float) for v in VESSELS}
+        p_Wcentre = 0.5 * (centres_W[VESSELS[0]] + centres_W[VESSELS[1]])
+        best = None
+        for attempt in range(CAMERA_RETRIES):
+            if far:
+                X_WC = bench_like_camera_pose(rng, p_Wcentre)
+            elif self.kind == "synthetic":
+                X_WC = synthetic_camera_pose(rng, p_Wcentre)
+            else:
+                X_WC = bench_camera_pose(rng, self.camera)
+            sample = self._capture(rng, phantom, X_WP, X_WC, seed=sample_seed,
+                                   phantom_seed=phantom_seed, renderer=renderer)
+            counts = class_counts(sample["labels"])
+            n_targets = sum(counts[VESSEL_TARGET_LABEL[v]] > 0 for v in VESSELS)
+            if best is None or n_targets > best[0]:
+                best = (n_targets, sample)
+            if n_targets == len(VESSELS):
+                break
+        return best[1]
+
+    def _capture(self, rng, phantom, X_WP, X_WC, seed, phantom_seed, renderer=None) -> dict:
+        renderer = renderer or self.renderer
+        depth, classes = renderer.render(X_WC)
+        depth = apply_depth_noise(depth, renderer.K, self.camera.noise, rng)
+        points_C, valid = depth_to_points(depth, renderer.K)
+        labels = classes[valid]
+        X_CP = X_WC.inverse() @ X_WP
+        R, p = X_CP.rotation().matrix(), X_CP.translation()
+        lines = {v: phantom.vessels[v].centreline @ R.T + p for v in VESSELS}
+        centres = {v: R @ np.asarray(phantom.target_centres[v], float) + p for v in VESSELS}
+        radii = {v: float(phantom.vessels[v].radius) for v in VESSELS}
+        labels = label_targets(points_C, labels, lines, centres, TARGET_HALF_LENGTH, radii,
+                               TARGET_TOLERANCE)
+        pts, lab = preprocess(points_C, labels, X_WC, self.preprocess_config)
+        return make_sample(pts, lab, X_WC, renderer.intrinsics, self.kind, seed, phantom_seed,
+                           lines, centres, radii)
+
+
+# -- the dataset run ---------------------------------------------------------------------------
+
+_WORKER: SampleGenerator | None = None
+
+
+def _init_worker(kind, phantom_dir, scene, single_thread, family="procedural", recipe="wide",
+                 phantoms=PHANTOMS_PER_DATASET):
+    global _WORKER
+    if single_thread:
+        os.environ["OMP_NUM_THREADS"] = "1"
+    _WORKER = SampleGenerator(kind, phantom_dir, scene, family=family, recipe=recipe, phantoms=phantoms)
+
+
+def _make_one(job):
+    seed, index, path = job
+    d = _WORKER.make(seed, index)
+    write_sample(path, d)
+    return index, class_counts(d["labels"]), len(d["points"]), int(d["phantom_seed"])
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'i/n' -> (i, n) with 0 <= i < n."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like i/n (e.g. 0/4), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard i/n needs 0 <= i < n, got {text!r}")
+    return i, n
+
+
+def dataset_identity(kind: str, seed: int, phantom_dir, scene: str, family: str, recipe: str,
+                     phantoms: int = PHANTOMS_PER_DATASET) -> dict:
+    """The fields that say which dataset a folder holds; a folder never mixes two identities. (The
+    count is not one of them: sample i depends on (seed, i) only, so a dataset may grow.)"""
+    return {"generator_version": GENERATOR_VERSION, "kind": kind, "seed": int(seed),
+            "phantom_dir": None if phantom_dir is None else str(Path(phantom_dir).resolve()),
+            "scene": scene, "family": family if kind == "phantom" else None,
+            "recipe": recipe if kind == "synthetic" else None,
+            # (only where it differs from the default, so that older folders keep their identity)
+            **({"phantoms": int(phantoms)} if kind == "phantom" and phantom_dir is None
+               and phantoms != PHANTOMS_PER_DATASET else {})}
+
+
+def check_same_dataset(out: Path, identity: dict) -> None:
+    """Refuse to add samples to a folder that holds another dataset (kind, seed, version, family ...).
+
+    Raises:
+        SampleError: the folder holds samples but no manifest (origin unknown), or a manifest whose
+            identity differs (the message names the first differing field).
+    """
+    manifests = sorted(out.glob("manifest*.json"))
+    if not manifests:
+        if any(out.glob("sample_*.npz")):
+            raise SampleError(f"{out}: holds samples but no manifest.json (not made by lapclip generate); "
+                              "choose an empty folder")
+        return
+    import json
+    for m in manifests:
+        try:
+            have = json.loads(m.read_text())
+        except (OSError, ValueError) as e:
+            raise SampleError(f"{m}: unreadable manifest ({e}); choose an empty folder") from None
+        for key, want in identity.items():
+            got = have.get(key, "(missing)")
+            if key == "phantom_dir" and got not in (None, "(missing)"):
+                got = str(Path(got).resolve())
+            if key in ("family", "recipe") and got == "(missing)":
+                continue
+            if got != want:
+                raise SampleError(f"{out}: holds another dataset ({key} {got!r}, this run {want!r}); "
+                                  "choose an empty folder or the same settings")
+
+
+def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int, int] = (0, 1),
+             workers: int = 1, phantom_dir: Path | str | None = None, progress: bool = True,
+             scene: str = "procedural", family: str = "procedural", recipe: str = "wide",
+             phantoms: int = PHANTOMS_PER_DATASET) -> dict:
+    """Generate samples ``0 .. count-1`` (this shard's share) into ``out``; returns the manifest.
+
+    Args:
+        kind: "synthetic" or "phantom". count: dataset size (all shards). seed: dataset seed.
+        out: output folder (created). shard: (i, n): this run makes the indices i, i+n, i+2n, ...
+        workers: processes (1: in this process). phantom_dir: user phantom (phantom kind).
+        progress: show a tqdm bar. scene: "procedural" or "test" (see SampleGenerator).
+        family: phantom kind's builder ("procedural" | "rodlet"). recipe: synthetic ("wide" | "narrow").
+        phantoms: phantom kind: how many distinct phantoms the samples cycle through (default 12).
+    Raises:
+        SampleError: ``out`` holds another dataset (never mixed) or is not writable.
+    """
+    check_family_recipe(kind, family, recipe)
+    if count < 0:
+        raise ValueError(f"--count must be >= 0, got {count}")
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    if phantoms < 1:
+        raise ValueError(f"--phantoms must be >= 1, got {phantoms}")
+    if kind not in ("synthetic", "phantom"):
+        raise ValueError(f"kind must be 'synthetic' or 'phantom', got {kind!r}")
+    if phantom_dir is not None:
+        if kind != "phantom":
+            raise ValueError("--phantom DIR is for --kind phantom only")
+        from lapclip.models.phantom.phantom import load_phantom
+        load_phantom(Path(phantom_dir))  # fail here, with the loader's one-line error, not in a worker
+    i_shard, n_shard = shard
+    out = Path(out)
+    identity = dataset_identity(kind, seed, phantom_dir, scene, family, recipe, phantoms)
+    if out.is_dir():
+        check_same_dataset(out, identity)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise SampleError(f"{out}: output folder is not writable ({e.strerror or e})") from None
+    name = "manifest.json" if n_shard == 1 else f"manifest_shard_{i_shard}of{n_shard}.json"
+    if not (out / name).exists():  # the identity first, so that an interrupted run can be resumed
+        write_manifest(out / name, {"format": "lapclip-samples/1", **identity, "count": int(count),
+                                    "complete": False})
+    indices = list(range(i_shard, count, n_shard))
+    todo, skipped = [], []
+    for i in indices:
+        (skipped if (out / sample_name(i)).exists() else todo).append(i)
+    counts = np.zeros(NUM_CLASSES, np.int64)
+    n_points, phantom_seeds = [], set()
+    for i in skipped:
+        d = load_sample(out / sample_name(i))
+        counts += class_counts(d["labels"])
+        n_points.append(len(d["points"]))
+        phantom_seeds.add(d["phantom_seed"])
+    jobs = [(seed, i, out / sample_name(i)) for i in todo]
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(indices), initial=len(skipped), desc=f"generate {kind}", unit="cloud")
+
+    def account(result):
+        _, c, n, ps = result
+        counts[:] += c
+        n_points.append(n)
+        phantom_seeds.add(ps)
+        if bar is not None:
+            bar.update(1)
+
+    if workers == 1 or len(jobs) <= 1:
+        _init_worker(kind, phantom_dir, scene, False, family, recipe, phantoms)
+        for job in jobs:
+            account(_make_one(job))
+    else:
+        with _pool(workers, kind, phantom_dir, scene, family, recipe, phantoms) as pool:
+            for result in pool.imap_unordered(_make_one, jobs):
+                account(result)
+    if bar is not None:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    total = counts.sum()
+    manifest = {
+        "format": "lapclip-samples/1",
+        **identity,
+        "count": int(count),
+        "complete": True,
+        "shard": [int(i_shard), int(n_shard)],
+        "samples": len(indices),
+        "samples_written": len(todo),
+        "samples_skipped": len(skipped),
+        "phantom_seeds": sorted(int(s) for s in phantom_seeds),
+        "points_per_sample": {"min": int(min(n_points, default=0)), "max": int(max(n_points, default=0)),
+                              "mean": float(np.mean(n_points)) if n_points else 0.0},
+        "class_counts": {CLASS_NAMES[c]: int(counts[c]) for c in range(NUM_CLASSES)},
+        "class_frequencies": {CLASS_NAMES[c]: (float(counts[c] / total) if total else 0.0)
+                              for c in range(NUM_CLASSES)},
+        "elapsed_s": round(elapsed, 3),
+        "clouds_per_s": round(len(todo) / elapsed, 3) if todo and elapsed > 0 else None,
+        "workers": int(workers),
+    }
+    write_manifest(out / name, manifest)
+    return manifest
+
+
+def _pool(workers: int, kind: str, phantom_dir, scene: str, family: str = "procedural",
+          recipe: str = "wide", phantoms: int = PHANTOMS_PER_DATASET):
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["lapclip.systems.pointcloud.camera",
+                                "lapclip.systems.pointcloud.preprocess",
+                                "lapclip.models.phantom.scene"])
+    return ctx.Pool(workers, initializer=_init_worker,
+                    initargs=(kind, phantom_dir, scene, True, family, recipe, phantoms))
+
+
+def bench_generate(n: int = 40, workers: int = 2, seed: int = 0, scene: str = "procedural") -> float:
+    """Steady-state synthetic clouds per second with ``workers`` processes (``lapclip bench``:
+    generate_clouds_per_s): each worker first makes one untimed sample (process start-up, VTK
+    start-up), then ``n`` samples are timed, written to a temporary folder."""
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        warm = [(seed, n + i, Path(tmp) / sample_name(n + i)) for i in range(workers)]
+        jobs = [(seed, i, Path(tmp) / sample_name(i)) for i in range(n)]
+        if workers == 1:
+            _init_worker("synthetic", None, scene, False)
+            _make_one(warm[0])
+            t0 = time.perf_counter()
+            for job in jobs:
+                _make_one(job)
+            return n / (time.perf_counter() - t0)
+        with _pool(workers, "synthetic", None, scene) as pool:
+            pool.map(_make_one, warm, chunksize=1)
+            t0 = time.perf_counter()
+            for _ in pool.imap_unordered(_make_one, jobs):
+                pass
+            return n / (time.perf_counter() - t0)
