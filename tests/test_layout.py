@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import ast
 import re
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -141,17 +140,20 @@ def test_no_python_file_over_500_lines():
 
 # The product speaks of itself: its history is `git log`. (This file spells the patterns in pieces.)
 NARRATION = re.compile("|".join([
-    r"\b(first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|\d+(st|nd|rd|th))"
-    r" (" + "sess" + "ion|round)",
-    r"\b" + "sess" + r"ions? \d+",
+    r"\b" + "sess" + r"ions?\b",
     r"\bthe " + "lead" + r"\b",
-    r"\b" + "iss" + r"ue \d+",
-    r"\bround \d+ of work",
+    r"\b" + "iss" + r"ues? #?\d+",
+    r"\b(first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|\d+(st|nd|rd|th))"
+    r" (" + "rou" + r"nd|sprint)s?\b",
+    r"\b" + "rou" + r"nds? \d+ of work",
 ]), re.IGNORECASE)
 # Notes that live outside the repository, cited without a path into it (docs/... is inside).
 EXTERNAL_DOCS = re.compile(r"(?<![\w/.-])(" + "|".join([
     "kirurc-" + "digest", "panda-" + "limits", "rcm-" + "math", "stack-" + "notes", "hardware-" + "notes",
-    "architecture" + r"\.md", r"shared/(seed|design|reference)"]) + r")")
+    r"shared/(seed|design|reference)"]) + r")")
+SHARED = re.compile(r"shared/(seed|design|reference|style)/")
+# Code cites the architecture page by its path; Markdown pages beside it link to it relatively.
+BARE_ARCHITECTURE = re.compile(r"(?<![\w/.-])architecture\.md")
 
 
 @pytest.mark.parametrize("rule", ["narration", "external"])
@@ -163,6 +165,21 @@ def test_files_speak_of_the_product_and_cite_the_repository(rule):
         for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
             if rule == "narration" and NARRATION.search(line):
                 bad.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:100]}")
-            if rule == "external" and EXTERNAL_DOCS.search(line):
+            # Markdown pages under docs/ link to their neighbours relatively (panda-limits.md is docs/reference's).
+            in_docs = path.suffix == ".md" and ROOT / "docs" in path.parents
+            if rule == "external" and ((not in_docs and (EXTERNAL_DOCS.search(line) or BARE_ARCHITECTURE.search(line)))
+                                       or SHARED.search(line)):
                 bad.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:100]}")
     assert not bad, f"{len(bad)} lines:\n" + "\n".join(bad[:40])
+
+
+def test_the_text_rules_catch_what_they_are_for():
+    for text in ("chosen in the ninth " + "round", "as the " + "lead" + " wired it", "see " + "iss" + "ue 12",
+                 "a long " + "sess" + "ion"):
+        assert NARRATION.search(text), text
+    for text in ("a clip round the vessel", "the leading edge", "the issue is the noise", "3 rounds of IK"):
+        assert not NARRATION.search(text), text
+    assert EXTERNAL_DOCS.search("(" + "panda-" + "limits.md)")
+    assert not EXTERNAL_DOCS.search("(docs/reference/" + "panda-" + "limits.md)")
+    assert BARE_ARCHITECTURE.search(" " + "architecture" + ".md") and not BARE_ARCHITECTURE.search("docs/arch" +
+                                                                                                   "itecture.md")

@@ -1,4 +1,4 @@
-"""Issue 12: the wide synthetic recipe varies what real phantoms vary in; the rodlet family is its own
+"""Transfer: the wide synthetic recipe varies what real phantoms vary in; the rodlet family is its own
 recipe; fine-tuning keeps the vessel classes for region decoding; identity-free metrics; operator swap."""
 
 import numpy as np

@@ -341,11 +341,11 @@ def test_add_bench_items_to_a_user_phantom(phantoms):
 
 
 def test_cli_writes_a_phantom_directory(tmp_path, capsys):
-    from lapclip.models.phantom.cli import main
-    assert main(["--seed", "5", "--kind", "synthetic", "--out", str(tmp_path / "p"), "--clips", "2"]) == 0
+    from lapclip.diagrams.cli import main
+    assert main(["phantom", "--seed", "5", "--kind", "synthetic", "--out", str(tmp_path / "p"), "--clips", "2"]) == 0
     q = load_phantom(tmp_path / "p")
     assert q.seed == 5 and q.kind == "synthetic" and len(q.clips) == 2
     assert "phantom.json" in capsys.readouterr().out
-    assert main(["--seed", "-1", "--out", str(tmp_path / "bad")]) == 1
+    assert main(["phantom", "--seed", "-1", "--out", str(tmp_path / "bad")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "seed" in err[0]

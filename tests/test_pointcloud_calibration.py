@@ -105,7 +105,10 @@ def test_cli(tmp_path, capsys):
     assert doc["n_pairs"] == 12 and np.allclose(doc["X_WC"], X_TRUE.GetAsMatrix4(), atol=1e-3)
     p_W[3] += [0.01, 0, 0]  # one pair 10 mm off
     f = _write(tmp_path / "off.csv", p_C, p_W)
-    assert main(["calibrate", str(f)]) == 1
-    assert "RMS residual" in capsys.readouterr().err
+    refused = tmp_path / "refused.json"
+    assert main(["calibrate", str(f), "--json", str(refused)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "RMS residual" in err[0]
+    assert not refused.exists()  # a refused calibration writes nothing
     assert main(["calibrate", str(tmp_path / "none.csv")]) == 1
     assert "no such file" in capsys.readouterr().err

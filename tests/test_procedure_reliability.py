@@ -1,4 +1,4 @@
-"""Runs that never lie (issue 13): every scenario builds and runs, true statuses and notes in the report,
+"""Runs that never lie: every scenario builds and runs, true statuses and notes in the report,
 exit codes, SIGTERM, --out, scenario errors that name the field, a phantom out of view."""
 
 import json

@@ -233,7 +233,7 @@ def test_reach_cli_hook(tmp_path, capsys):
     import argparse
     import json
 
-    from lapclip.diagrams.experiments.bench_rcm import add_reach_arguments, run_reach
+    from lapclip.diagrams.cli.reach import add_reach_arguments, run_reach
 
     parser = argparse.ArgumentParser()
     add_reach_arguments(parser)

@@ -120,7 +120,8 @@ def test_rates_twist_round_trip_and_note_formulas():
         xd = rng.normal(size=4)
         V = ptsd_rates_to_twist(x, xd)
         np.testing.assert_allclose(twist_to_ptsd_rates(x, V), xd, atol=1e-8)
-        # rcm-math.md: v = depth (du/dp pdot + du/dt tdot) + u ddot; omega = (tdot, pdot c_t, pdot s_t) + sdot u
+        # docs/reference/rcm-math.md: v = depth (du/dp pdot + du/dt tdot) + u ddot; omega = (tdot, pdot c_t, pdot
+        # s_t) + sdot u
         p, t, d = x[0], x[1], x[3]
         du_dp = np.array([np.cos(p), np.sin(t) * np.sin(p), -np.cos(t) * np.sin(p)])
         du_dt = np.array([0.0, -np.cos(t) * np.cos(p), -np.sin(t) * np.cos(p)])

@@ -88,7 +88,7 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
     assert seg.decode == "debiased" and r.ok and np.array_equal(r.scores, argmax.scores)
     bias = np.array([0.01, 0.5, 0.5]) ** 0.5
     assert np.array_equal(r.labels, (r.scores / bias).argmax(1))
-    # "completed" (the fine-tuning default since the ninth session): those regions grown to 60 mm
+    # "completed" (the fine-tuning default): those regions grown to 60 mm
     from lapclip.systems.segmenter.decode import completed_labels
 
     done = save_checkpoint(tmp_path / "ft4.pt", net, num_classes=7, merge_mode="probability", decode="completed",

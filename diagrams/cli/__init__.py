@@ -16,6 +16,9 @@ import importlib
 import os
 import sys
 
+from lapclip.diagrams.cli.errors import UserError, report
+from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_USER_ERROR
+
 # numpy's OpenBLAS threads spin after each call and steal the cores from torch's threads: with them,
 # perception (preprocess + segment + localize) measured 208-217 ms, single-threaded 164-171 ms on the
 # 2-core machine. Set before numpy loads; an explicit setting in the environment wins.
@@ -31,6 +34,8 @@ COMMANDS = {
                "the robot-side driver: drake-franka-driver's LCM contract over franka-rs (optional extra)"),
     "scenario": ("lapclip.diagrams.cli", "scenario", "list scenarios or print one fully resolved"),
     "diagram": ("lapclip.diagrams.cli.simulate", "diagram", "draw the diagram (or the station) as SVG"),
+    "phantom": ("lapclip.diagrams.cli.phantom", "phantom",
+                "write one procedural phantom directory (phantom.json + meshes) for --phantom DIR"),
     "generate": ("lapclip.diagrams.cli.generate", "generate", "generate synthetic or phantom point-cloud datasets"),
     "import-real": ("lapclip.diagrams.cli.import_real", "import_real",
                     "import real recordings (PLY/PCD + per-target segments) as samples"),
@@ -47,15 +52,11 @@ COMMANDS = {
 }
 
 
-class CliError(Exception):
-    """A user mistake caught by the CLI itself."""
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's exit code for a usage mistake (1, not argparse's 2), in one line."""
 
     def error(self, message):
-        self.exit(1, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
@@ -92,9 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     if command is not None and command not in COMMANDS:
-        print(f"lapclip: error: unknown command '{command}' (choose from {', '.join(COMMANDS)})",
-              file=sys.stderr)
-        return 1
+        return report(None, UserError(f"unknown command '{command}' (choose from {', '.join(COMMANDS)})"))
     args = None
     try:
         parser = _parser(command)
@@ -106,13 +105,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(getattr(importlib.import_module(module), f"run_{suffix}")(args) or 0)
     except KeyboardInterrupt:
         print("lapclip: interrupted", file=sys.stderr)
-        return 2
+        return EXIT_NOT_COMPLETED
     except SystemExit:
         raise
     except Exception as e:  # One clear line for the user; the traceback on request.
         if os.environ.get("LAPCLIP_DEBUG"):
             raise
-        text = str(e).strip().splitlines()
-        where = f"lapclip {args.command}" if args is not None else "lapclip"
-        print(f"{where}: error: {text[0] if text else type(e).__name__}", file=sys.stderr)
-        return 1
+        return report(args.command if args is not None else None, e)

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from lapclip.diagrams.cli.errors import user_errors
 from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
 from lapclip.diagrams.experiments.ablate import AblateError, AblateSettings, collect, run_one, runs_of, summary_figure
 
@@ -36,45 +37,42 @@ def add_ablate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="summary: where to write it (default OUT/summary.png)")
 
 
+@user_errors("ablate", ValueError, OSError)  # AblateError is a ValueError
 def run_ablate(args: argparse.Namespace) -> int:
     from lapclip.diagrams.experiments.generate import parse_shard
 
-    try:
-        if args.table == "summary":
-            if not args.collect:
-                raise AblateError("summary only draws what is on disk: add --collect")
-            path = args.figure or args.out / "summary.png"
-            print(f"{', '.join(summary_figure(args.out, path))} -> {path}")
-            return 0
-        runs = runs_of(args.table, args.seeds)
-        if args.collect:
-            result = collect(args.out, args.table)
-            print((args.out / args.table / "table.md").read_text(), end="")
-            return 0 if result["rows"] else EXIT_USER_ERROR
-        i, n = parse_shard(args.shard)
-        init = args.init
-        if init is None:
-            from lapclip.systems.segmenter.segmenter import resolve_weights
-            init = resolve_weights("ptnet_synthetic.pt")
-        for d, what in ((args.ft_data, "--ft-data"), (args.test_data, "--test-data")):
-            if d is None:
-                raise AblateError(f"{what} DIR is required")
-            if not Path(d).is_dir():
-                raise AblateError(f"{what} {d}: no such folder")
-        if args.pretrain_init is not None and not Path(args.pretrain_init).is_file():
-            raise AblateError(f"--pretrain-init {args.pretrain_init}: no such file")
-        st = AblateSettings(args.table, args.out, args.ft_data, args.test_data, Path(init), args.synthetic,
-                            args.pretrain_init, args.seeds, args.epochs, args.pretrain_epochs, args.points,
-                            args.threads, args.max_steps, args.device, args.pretrain_points)
-        mine = runs[i::n]
-        for k, (variant, seed) in enumerate(mine):
-            print(f"[{k + 1}/{len(mine)}] {args.table}: {variant.name}, seed {seed}", file=sys.stderr, flush=True)
-            r = run_one(st, variant, seed)
-            print(f"    success {r['success_rate']}, target mIoU {r['target_miou']}", file=sys.stderr, flush=True)
-        if n == 1:
-            collect(args.out, args.table)
-            print((args.out / args.table / "table.md").read_text(), end="")
-    except (AblateError, ValueError, FileNotFoundError) as e:
-        print(f"lapclip ablate: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    if args.table == "summary":
+        if not args.collect:
+            raise AblateError("summary only draws what is on disk: add --collect")
+        path = args.figure or args.out / "summary.png"
+        print(f"{', '.join(summary_figure(args.out, path))} -> {path}")
+        return 0
+    runs = runs_of(args.table, args.seeds)
+    if args.collect:
+        result = collect(args.out, args.table)
+        print((args.out / args.table / "table.md").read_text(), end="")
+        return 0 if result["rows"] else EXIT_USER_ERROR
+    i, n = parse_shard(args.shard)
+    init = args.init
+    if init is None:
+        from lapclip.systems.segmenter.segmenter import resolve_weights
+        init = resolve_weights("ptnet_synthetic.pt")
+    for d, what in ((args.ft_data, "--ft-data"), (args.test_data, "--test-data")):
+        if d is None:
+            raise AblateError(f"{what} DIR is required")
+        if not Path(d).is_dir():
+            raise AblateError(f"{what} {d}: no such folder")
+    if args.pretrain_init is not None and not Path(args.pretrain_init).is_file():
+        raise AblateError(f"--pretrain-init {args.pretrain_init}: no such file")
+    st = AblateSettings(args.table, args.out, args.ft_data, args.test_data, Path(init), args.synthetic,
+                        args.pretrain_init, args.seeds, args.epochs, args.pretrain_epochs, args.points,
+                        args.threads, args.max_steps, args.device, args.pretrain_points)
+    mine = runs[i::n]
+    for k, (variant, seed) in enumerate(mine):
+        print(f"[{k + 1}/{len(mine)}] {args.table}: {variant.name}, seed {seed}", file=sys.stderr, flush=True)
+        r = run_one(st, variant, seed)
+        print(f"    success {r['success_rate']}, target mIoU {r['target_miou']}", file=sys.stderr, flush=True)
+    if n == 1:
+        collect(args.out, args.table)
+        print((args.out / args.table / "table.md").read_text(), end="")
     return 0

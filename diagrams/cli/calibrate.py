@@ -6,8 +6,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
+
+from lapclip.diagrams.cli.errors import UserError, user_errors
 
 
 def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,6 +18,7 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="exit 1 when the RMS residual exceeds this (default 1 mm: the clip budget)")
 
 
+@user_errors("calibrate", ValueError, OSError)
 def run_calibrate(args) -> int:
     from lapclip.systems.pointcloud.calibration import fit_camera_pose, read_pairs
 
@@ -25,14 +27,13 @@ def run_calibrate(args) -> int:
           f"(pair {int(cal.residuals_m.argmax()) + 1})")
     print("# scenario snippet:")
     print(cal.camera_config_yaml(), end="")
+    if cal.rms_mm > args.max_rms_mm:  # refused: nothing is written
+        raise UserError(f"RMS residual {cal.rms_mm:.3f} mm > {args.max_rms_mm} mm; check the pairs (the largest "
+                        "residual is listed above); nothing written")
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".tmp")
         tmp.write_text(json.dumps({**cal.to_json(), "scenario_yaml": cal.camera_config_yaml()}, indent=1))
         os.replace(tmp, out)
-    if cal.rms_mm > args.max_rms_mm:
-        print(f"lapclip calibrate: error: RMS residual {cal.rms_mm:.3f} mm > {args.max_rms_mm} mm; "
-              "check the pairs (the largest residual is listed above)", file=sys.stderr)
-        return 1
     return 0

@@ -1,6 +1,6 @@
 """``lapclip evaluate --data DIR [--weights FILE] --json OUT``: perception metrics on a dataset.
 
-Keys (architecture.md): n_clouds, miou, target_miou, spline_found_rate, chamfer_mm, success_rate,
+Keys (docs/architecture.md): n_clouds, miou, target_miou, spline_found_rate, chamfer_mm, success_rate,
 per_target; plus pooled_miou / pooled_target_miou (the reference's pooled convention), iou_rule,
 segmenter_ms_mean and model_id. See lapclip.diagrams.experiments.evaluate for the rules.
 """
@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import UserError, user_errors
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,25 +38,20 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
 
 
+@user_errors("evaluate", OSError, ValueError)  # CheckpointError is a ValueError
 def run_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from lapclip.diagrams.experiments.evaluate import evaluate_dataset, write_json
-    from lapclip.systems.segmenter.checkpoint import CheckpointError
     from lapclip.systems.segmenter.config import SegmenterConfig
     from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter
 
     if not Path(args.data).is_dir():
-        print(f"lapclip evaluate: error: {args.data}: no such folder", file=sys.stderr)
-        return EXIT_USER_ERROR
-    try:
-        cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode, tta=args.tta)
-        seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
-        res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
-                               progress=sys.stderr.isatty(), figure=args.figure)
-    except (CheckpointError, FileNotFoundError, ValueError) as e:
-        print(f"lapclip evaluate: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        raise UserError(f"{args.data}: no such folder")
+    cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode, tta=args.tta)
+    seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
+    res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
+                           progress=sys.stderr.isatty(), figure=args.figure)
     write_json(args.json, res)
     short = {k: res[k] for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm",
                                  "success_rate", "target_miou_any_identity", "success_rate_any_identity")}

@@ -15,7 +15,7 @@ EXIT_COMPLETED_WITH_FAILURES = 3
 
 
 def procedure_exit_code(status: str, success_count: int, clip_count: int) -> int:
-    """The exit code of a procedure report (architecture.md report: status, success_count, clip_count)."""
+    """The exit code of a procedure report (docs/architecture.md report: status, success_count, clip_count)."""
     if status != "completed":
         return EXIT_NOT_COMPLETED
     if clip_count == 0 or success_count < clip_count:

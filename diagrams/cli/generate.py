@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import user_errors
 from lapclip.diagrams.experiments.generate import FAMILIES, PHANTOMS_PER_DATASET, RECIPES, SCENES, generate, parse_shard
 
 
@@ -34,17 +33,14 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", choices=SCENES, default="procedural", help=argparse.SUPPRESS)
 
 
+@user_errors("generate", ValueError, OSError)
 def run_generate(args: argparse.Namespace) -> int:
     """Run ``lapclip generate``; one-line error and exit status 2 on bad input."""
-    try:
-        shard = parse_shard(args.shard)
-        m = generate(args.kind, args.count, args.seed, args.out, shard=shard, workers=args.workers,
-                     phantom_dir=args.phantom, progress=not args.no_progress,
-                     scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe,
-                     phantoms=args.phantoms)
-    except (ValueError, OSError) as e:  # SampleError, PhantomError are ValueErrors
-        print(f"lapclip generate: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    shard = parse_shard(args.shard)
+    m = generate(args.kind, args.count, args.seed, args.out, shard=shard, workers=args.workers,
+                 phantom_dir=args.phantom, progress=not args.no_progress,
+                 scene=getattr(args, "scene", "procedural"), family=args.family, recipe=args.recipe,
+                 phantoms=args.phantoms)
     rate = m["clouds_per_s"]
     print(f"{m['samples_written']} written, {m['samples_skipped']} already there, "
           f"{m['points_per_sample']['mean']:.0f} points per cloud"

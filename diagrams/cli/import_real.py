@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 from pydrake.math import RigidTransform
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import user_errors
 from lapclip.diagrams.experiments.import_real import (
     REFERENCE_CROP_CENTRE,
     REFERENCE_CROP_SIZE,
@@ -37,22 +36,19 @@ def add_import_real_arguments(parser: argparse.ArgumentParser) -> None:
                         help="text file with the 4x4 camera pose in the robot base frame")
 
 
+@user_errors("import-real", ValueError, OSError)
 def run_import_real(args: argparse.Namespace) -> int:
     """Run ``lapclip import-real``; one-line error and exit status 2 on bad input."""
-    try:
-        c = np.asarray(args.crop_centre, float)
-        config = PreprocessConfig(crop_frame="C", crop_min=list(c - args.crop_size / 2),
-                                  crop_max=list(c + args.crop_size / 2), plane_max_tilt_deg=90.0,
-                                  plane_height_min=0.0, plane_height_max=0.0)
-        X_WC = None
-        if args.X_WC is not None:
-            try:
-                X_WC = RigidTransform(np.loadtxt(args.X_WC).reshape(4, 4))
-            except (OSError, ValueError) as e:
-                raise RealImportError(f"{args.X_WC}: not a 4x4 pose matrix ({e})") from None
-        m = import_real(args.clouds, args.labels, args.out, args.units, args.tolerance, config, X_WC)
-    except (ValueError, OSError) as e:
-        print(f"lapclip import-real: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    c = np.asarray(args.crop_centre, float)
+    config = PreprocessConfig(crop_frame="C", crop_min=list(c - args.crop_size / 2),
+                              crop_max=list(c + args.crop_size / 2), plane_max_tilt_deg=90.0,
+                              plane_height_min=0.0, plane_height_max=0.0)
+    X_WC = None
+    if args.X_WC is not None:
+        try:
+            X_WC = RigidTransform(np.loadtxt(args.X_WC).reshape(4, 4))
+        except (OSError, ValueError) as e:
+            raise RealImportError(f"{args.X_WC}: not a 4x4 pose matrix ({e})") from None
+    m = import_real(args.clouds, args.labels, args.out, args.units, args.tolerance, config, X_WC)
     print(f"{m['count']} recordings imported -> {args.out}")
     return 0

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import UserError, user_errors
+from lapclip.diagrams.cli.exitcodes import EXIT_COMPLETED_WITH_FAILURES, EXIT_OK
 from lapclip.diagrams.experiments.bench_rcm import reachability_report
 
 
@@ -11,11 +12,11 @@ def add_reach_arguments(parser) -> None:
     parser.add_argument("--json", metavar="OUT", default=None, help="also write the table as JSON")
 
 
+@user_errors("reach")
 def run_reach(args) -> int:
     """``lapclip reach``: prints which typical targets are reachable through the trocar; exit 0 when
-    at least one per jaw orientation is, else 1."""
+    at least one per jaw orientation is, else 3 (a check beyond its thresholds)."""
     import json
-    import sys
 
     rows = reachability_report()
     for r in rows:
@@ -26,6 +27,6 @@ def run_reach(args) -> int:
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=1)
         except OSError as exc:
-            print(f"error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
-            return EXIT_USER_ERROR
-    return 0 if all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in ("x", "y")) else 3
+            raise UserError(f"cannot write {args.json}: {exc.strerror}") from None
+    reached = all(any(r["ok"] for r in rows if r["name"].endswith(a)) for a in ("x", "y"))
+    return EXIT_OK if reached else EXIT_COMPLETED_WITH_FAILURES

@@ -8,9 +8,8 @@ complete file (in place by default, atomically).
 from __future__ import annotations
 
 import argparse
-import sys
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import user_errors
 
 
 def add_repair_log_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,14 +17,11 @@ def add_repair_log_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="write the repaired log here (default: replace LOG)")
 
 
+@user_errors("repair-log", FileNotFoundError, ValueError)
 def run_repair_log(args: argparse.Namespace) -> int:
     from lapclip.systems.logger.mcap_log import repair_log
 
-    try:
-        info = repair_log(args.log, args.out)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"lapclip repair-log: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    info = repair_log(args.log, args.out)
     note = f" (the original ended early: {info['error']})" if info["truncated"] else " (it was complete)"
     print(f"{info['messages']} messages on {info['channels']} channels -> {args.out or args.log}{note}")
     return 0

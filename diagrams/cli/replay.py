@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import UserError, user_errors
 from lapclip.diagrams.experiments.replay import (
     ReplayError,
     default_localize_fn,
@@ -38,21 +37,17 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, metavar="OUT", help="also write the per-capture results as JSON")
 
 
+@user_errors("replay", ReplayError)
 def run_replay(args: argparse.Namespace, *, segment_fn: Callable | None = None,
                localize_fn: Callable | None = None) -> int:
     """The command: 0 agreement within the thresholds, 3 exceeded, 1 user mistake (diagrams/cli/exitcodes.py).
     ``segment_fn`` /
     ``localize_fn`` replace the real stages (tests)."""
-    try:
-        captures, read = load_captures(args.log)
-    except ReplayError as e:
-        print(f"lapclip replay: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+    captures, read = load_captures(args.log)
     if read.truncated:
         print(f"note: the log ends early (interrupted run); replaying the {len(captures)} complete captures")
     if not captures:
-        print(f"lapclip replay: error: {args.log} holds no clouds on {TOPIC_POINTS}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        raise UserError(f"{args.log} holds no clouds on {TOPIC_POINTS}")
     if args.limit is not None:
         captures = captures[:max(0, args.limit)]
     if segment_fn is None:

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 
-from lapclip.diagrams.cli.exitcodes import EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import UserError, user_errors
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,20 +71,16 @@ def config_from_args(args: argparse.Namespace):
                        workers=args.workers, threads=args.threads, max_steps_per_epoch=args.max_steps)
 
 
+@user_errors("train", ValueError)  # TrainError is a ValueError
 def run_train(args: argparse.Namespace) -> int:
-    from lapclip.systems.segmenter.training.trainer import TrainError, train
+    from lapclip.systems.segmenter.training.trainer import train
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     for name, v in (("--epochs", args.epochs), ("--batch", args.batch)):
         if v is not None and v < 1:
-            print(f"lapclip train: error: {name} must be >= 1", file=sys.stderr)
-            return EXIT_USER_ERROR
-    try:
-        summary = train(config_from_args(args), args.data, args.out, init=args.init, resume=args.resume,
-                        progress=not args.no_progress, device=args.device)
-    except TrainError as e:
-        print(f"lapclip train: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+            raise UserError(f"{name} must be >= 1")
+    summary = train(config_from_args(args), args.data, args.out, init=args.init, resume=args.resume,
+                    progress=not args.no_progress, device=args.device)
     if summary["log"]:
         print(f"done: {args.out}/model.pt  last epoch {summary['log']}")
     return 0

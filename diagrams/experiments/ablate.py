@@ -1,4 +1,4 @@
-"""``lapclip ablate TABLE``: the seed paper's ablation tables, re-run on our data (issue 16).
+"""``lapclip ablate TABLE``: the seed paper's ablation tables, re-run on our data.
 
 Every run is the 60-cloud fine-tuning workflow ("Adapt to your phantom"): fine-tune on ``--ft-data``
 (3-label clouds), evaluate on ``--test-data`` (the held-out phantom family), over ``--seeds N``

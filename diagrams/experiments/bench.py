@@ -1,4 +1,4 @@
-"""`lapclip bench`: every speed figure of architecture.md, measured in one run on the same inputs.
+"""`lapclip bench`: every speed figure of docs/architecture.md, measured in one run on the same inputs.
 
 Each stage provides its own ``bench_<stage>()`` beside its code; this module calls them, adds the
 whole-pipeline figures (perception on one Zivid-like capture of the Sim bench, and the real-time factor

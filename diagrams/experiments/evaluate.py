@@ -101,7 +101,7 @@ def _same_dataset(data_dir, first: tuple | None, sample: dict, path) -> tuple:
 
 def evaluate_dataset(data_dir, *, weights=None, segmenter=None, limit: int = 0, spline_metrics: bool = True,
                      progress: bool = False, figure=None, figure_clouds: int = 5) -> dict:
-    """Segment every sample of a folder and compute the architecture.md evaluate JSON.
+    """Segment every sample of a folder and compute the docs/architecture.md evaluate JSON.
 
     Args:
         data_dir: folder of sample_*.npz files.

@@ -42,7 +42,7 @@ from lapclip.systems.pointcloud.samples import (
 from lapclip.systems.types import CLASS_NAMES, NUM_CLASSES, TARGET_ARTERY, TARGET_DUCT
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
-# The reference's crop box of the real recordings (kirurc-digest 4.1), camera frame, m.
+# The reference's crop box of the real recordings (docs/reference/seed-code.md "Preprocessing"), camera frame, m.
 REFERENCE_CROP_CENTRE = (-0.198, -0.093, 1.355)
 REFERENCE_CROP_SIZE = 0.6
 SEGMENTS = ((TARGET_DUCT, "_target1"), (TARGET_ARTERY, "_target2"))

@@ -1,6 +1,6 @@
 """The seed paper's regression baseline: a network that regresses the six clip targets directly.
 
-Ablation "regression" (issue 16): instead of segmenting the target regions and fitting splines, the
+Ablation "regression": instead of segmenting the target regions and fitting splines, the
 network outputs the three clip targets of each vessel (6 points, camera frame C) and is trained with
 the symmetric chamfer loss between its three points and the true three of each vessel (the order of
 the three does not matter). The paper reports that this fails: 1 % of the targets within 1 mm.

@@ -2,10 +2,10 @@
 
 - ``build_phantom(seed, kind, out_dir=None)``: a random phantom (lapclip.models.phantom.builder).
 - ``load_phantom(dir)`` / ``write_phantom(phantom, dir)``: the phantom directory format
-  (architecture.md "User phantoms"; lapclip.models.phantom.phantom; README.md here).
+  (docs/architecture.md "User phantoms"; lapclip.models.phantom.phantom; README.md here).
 - ``add_bench_items(phantom, ...)``: RCM ring, grasper and placed clips for a user phantom.
 - ``lapclip.models.phantom.scene.AddPhantomGeometry``: register a phantom with a SceneGraph.
-- ``python -m lapclip.models.phantom --seed S --kind phantom --out DIR`` writes a phantom directory.
+- ``lapclip phantom --seed S --kind phantom --out DIR`` writes a phantom directory.
 """
 
 from lapclip.models.phantom.builder import (

@@ -2,7 +2,7 @@
 
 Lengths in metres, angles in degrees only where the reference draws them in degrees (the neck pose
 ranges, kept in the reference's own units so they can be compared line by line with
-kirurc-digest.md section 8); they are converted to radians on use.
+docs/reference/seed-code.md "Synthetic scene randomization"); they are converted to radians on use.
 """
 
 
@@ -33,7 +33,7 @@ class PhantomBuilderConfig:
     # hidden), and even rules on the ground-truth geometry told duct from artery in only about 90 % of
     # the held-out clouds: the network confused them (target artery -> target duct 42 % of points).
     duct_side: float = 1.0
-    # Gallbladder neck position in P (architecture.md: about (0, 0, 0.05)), m.
+    # Gallbladder neck position in P (docs/architecture.md: about (0, 0, 0.05)), m.
     neck_p_P: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.05])
     # Reference neck-pose ranges, degrees: z ~ U[0, 90]; x ~ U[-10, 10] + (z / 90) U[-70, 70];
     # y ~ U[-60, 60].

@@ -36,7 +36,7 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 
-from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported for the lead)
+from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported: the scene is where users look for it)
 from lapclip.models.phantom.mesh import TriMesh, obj_text
 from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom, centreline_arclength
 from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET

@@ -34,7 +34,7 @@ Q_HOME = np.array([-0.50565, 0.61187, 0.36214, -1.27421, 1.31734, 1.43095, 1.511
 
 @dataclass(frozen=True)
 class PandaLimits:
-    """Joint limits of the Panda (panda-limits.md), SI units, arrays of shape (7,)."""
+    """Joint limits of the Panda (docs/reference/panda-limits.md), SI units, arrays of shape (7,)."""
 
     q_min: np.ndarray = field(default_factory=lambda: np.array(Q_MIN))
     q_max: np.ndarray = field(default_factory=lambda: np.array(Q_MAX))

@@ -1,6 +1,6 @@
 """Writes models/robot/panda.urdf from the published Panda kinematics, limits and identified inertias.
 
-The numbers are those of ../shared/reference/panda-limits.md: the modified (Craig) DH table, the joint
+The numbers are those of docs/reference/panda-limits.md: the modified (Craig) DH table, the joint
 limits of the Franka Control Interface documentation, and the dynamic parameters identified by Gaz et al.
 (RA-L 2019). Run ``python -m lapclip.models.robot.build_urdf`` after changing a number; a test checks
 that the committed URDF matches this script.
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-# (a, d, alpha) per joint, modified DH (panda-limits.md); the 8th row is the flange.
+# (a, d, alpha) per joint, modified DH (docs/reference/panda-limits.md); the 8th row is the flange.
 DH = [
     (0.0, 0.333, 0.0),
     (0.0, 0.0, -math.pi / 2),

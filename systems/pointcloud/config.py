@@ -1,7 +1,7 @@
 """Configuration dataclasses of the point-cloud stage (camera, noise, preprocessing).
 
 All fields are plain (float, int, str, bool, list[float], nested dataclasses) so that
-``pydrake.common.yaml.yaml_load_typed`` can load them; the lead nests ``CameraConfig`` as
+``pydrake.common.yaml.yaml_load_typed`` can load them; the Scenario nests ``CameraConfig`` as
 ``Scenario.camera`` and ``PreprocessConfig`` as ``Scenario.preprocess``. SI units throughout.
 """
 
@@ -81,7 +81,7 @@ class CameraConfig:
 
 @dataclass
 class PreprocessConfig:
-    """The paper's preprocessing (kirurc-digest section 4.1), in metres."""
+    """The paper's preprocessing (docs/reference/seed-code.md "Preprocessing"), in metres."""
 
     # Frame of the crop box: "W" (world) or "C" (camera).
     crop_frame: str = "W"

@@ -1,4 +1,4 @@
-"""The paper's point-cloud preprocessing, in metres (kirurc-digest section 4.1).
+"""The paper's point-cloud preprocessing, in metres (docs/reference/seed-code.md "Preprocessing").
 
 Reference order: crop to the workspace -> statistical outlier removal (50 neighbours, 2.0 std) ->
 RANSAC table-plane removal (0.01 m, ransac_n 10, 1000 iterations) -> 3 mm voxel grid (mean position,

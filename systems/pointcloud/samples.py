@@ -7,7 +7,7 @@ holding:
 key                         dtype / shape  meaning
 ==========================  =============  ===================================================
 points                      float32 (N,3)  preprocessed points, m, camera frame C
-labels                      uint8 (N,)     7-class ids (architecture.md "Classes"); phantom
+labels                      uint8 (N,)     7-class ids (docs/architecture.md "Classes"); phantom
                                            samples keep all 7, real samples have 0/1/2 only
 X_WC                        float64 (4,4)  camera pose in the world W (homogeneous matrix)
 intrinsics                  float64 (6,)   [width, height, fx, fy, cx, cy] of the capture

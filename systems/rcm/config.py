@@ -1,4 +1,4 @@
-"""Configs of the RCM stage (nested by the lead as Scenario.planner and Scenario.controller).
+"""Configs of the RCM stage (nested in the Scenario as Scenario.planner and Scenario.controller).
 
 Plain dataclasses loadable by ``pydrake.common.yaml.yaml_load_typed``. SI units: m, rad, s.
 """

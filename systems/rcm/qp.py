@@ -1,6 +1,6 @@
 """RCM-constrained differential IK as a small QP in joint velocities, solved with the osqp package.
 
-Frames (rcm-math.md): W world, S a frame on the shaft (S_z along the shaft), T the tool tip, C the
+Frames (docs/reference/rcm-math.md): W world, S a frame on the shaft (S_z along the shaft), T the tool tip, C the
 trocar point (fixed in W), P the point on the shaft closest to C.
 
 The QP (variables v, the 7 joint velocities, rad/s) for one control period dt:

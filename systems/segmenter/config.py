@@ -11,7 +11,7 @@ DECODINGS = ("region", "middle", "argmax", "debiased", "completed")
 class SegmenterConfig:
     """How the diagram's Segmenter runs.
 
-    Nested by the lead as ``Scenario.segmenter``.
+    Nested in the Scenario as ``Scenario.segmenter``.
     """
 
     # Checkpoint file; a relative path is resolved against the package folder models/weights.
@@ -42,7 +42,7 @@ class SegmenterConfig:
     # vessel regions (models/weights/ptnet_wide.md); the fine-tuned and default networks record none.
     tta: int = 0
     tta_deg: float = 20.0
-    # Length of a target region along its vessel, m (architecture.md: 30 mm either side of the middle),
+    # Length of a target region along its vessel, m (docs/architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = 0.060
     region_gap_m: float = 0.015

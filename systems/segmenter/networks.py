@@ -4,17 +4,18 @@ Both networks map positions (B, N, 3) float32 (metres, camera frame C; padded fi
 to logits (B, N, num_classes). Each normalizes its input itself, so callers always pass metric points.
 
 - ``ReferencePointTransformer`` ("reference"): the seed paper's network as the reference code builds it
-  (kirurc-digest section 1): widths 32-64-128-256, k = 16, 3 down / 3 up stages (ratio 0.25), PyG-style
-  PointTransformerConv with mean aggregation over 16 neighbours + self loop, no residuals, BatchNorm in
+  (docs/reference/seed-code.md "The network"): widths 32-64-128-256, k = 16, 3 down / 3 up stages (ratio 0.25),
+  PyG-style PointTransformerConv with mean aggregation over 16 neighbours + self loop, no residuals, BatchNorm in
   the input MLP / TransitionDown / TransitionUp, a constant-1 input feature and per-cloud L-infinity
-  scaling. 1,239,815 parameters for 7 classes. Deliberate fixes (digest section 10, items 6 and 7):
-  farthest-point sampling has a deterministic start (the reference used a random start), and its BatchNorm
-  layers normalize with the statistics of the clouds at hand in eval mode too (running statistics are
+  scaling. 1,239,815 parameters for 7 classes. Deliberate fixes (docs/reference/seed-code.md "Headline bugs" item 6,
+  "The network"): farthest-point sampling has a deterministic start (the reference used a random start), and
+  its BatchNorm layers normalize with the statistics of the clouds at hand in eval mode too (running statistics are
   kept, not used; eval mode still updates nothing and is deterministic). The constant-1 input makes the
   features nearly constant over a cloud: measured after 3 epochs, the running variances are 1e-11 to 1e-6,
   far below eps = 1e-5, so the signal lives in the last digits, and the lag of the running means wipes it
   out (eval-mode accuracy 7 %, every point one class; with the cloud's own statistics 94 %). The paper's
-  robot experiments ran the network in train mode for the same reason (digest section 0, item 6).
+  robot experiments ran the network in train mode for the same reason (docs/reference/seed-code.md "Headline bugs"
+  item 6).
 - ``PointTransformerNet`` ("ptnet", our default): residual PT-v1-style blocks with LayerNorm (works on a
   single cloud at inference, no batch statistics), metric input (centred on the centroid, divided by a
   fixed 0.1 m), geometric input features (the normalized xyz), relative-xyz features in TransitionDown,

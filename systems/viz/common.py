@@ -1,6 +1,6 @@
 """Class palette and curve sampling shared by the Meshcat drawing, the MCAP logger and figures.
 
-The palette (RGB in [0, 1], one row per class id of architecture.md "Classes"):
+The palette (RGB in [0, 1], one row per class id of docs/architecture.md "Classes"):
 
 ==  ==============  =================  =========
 id  class           colour             hex

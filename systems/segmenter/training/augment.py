@@ -5,7 +5,7 @@ Each function takes ``points`` (N, 3) float (metres, camera frame C) and, where 
 Geometric transforms act about the cloud's centroid (the reference applied them after centring).
 
 Unit conversion. The reference augmented per-cloud L-infinity-normalized coordinates; 1 normalized unit is
-about 0.18 m for the real phantom crop (360 x 250 mm, kirurc-digest 3.5). In metres:
+about 0.18 m for the real phantom crop (360 x 250 mm, docs/reference/seed-code.md "Augmentations"). In metres:
 - VariableJitter d_max 0.04 units -> 7 mm (pre-training), 0.01 units -> 1.8 mm (fine-tuning);
 - PointWOLF sigma 0.5 units -> 0.09 m, t_max 0.25 units -> 0.045 m.
 Rotations, shear and stretch are dimensionless.
@@ -29,7 +29,7 @@ import numpy as np
 from lapclip.systems.segmenter.config import AugmentConfig
 from lapclip.systems.segmenter.tta import about_centroid, random_rotation, rotation_matrix
 
-METRES_PER_NORMALIZED_UNIT = 0.18  # real phantom crop (digest 3.5)
+METRES_PER_NORMALIZED_UNIT = 0.18  # real phantom crop (docs/reference/seed-code.md "Augmentations")
 
 
 def random_patches(points, labels, rng: np.random.Generator, max_patches: int = 30, max_points: int = 200,

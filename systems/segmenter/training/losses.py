@@ -1,6 +1,6 @@
 """The fine-tuning losses, on the merged 3-way scores of ``segmenter/merging.py``.
 
-A 7-output network (architecture.md classes) is fine-tuned on 3-label data (0 background, 1 target duct,
+A 7-output network (docs/architecture.md classes) is fine-tuned on 3-label data (0 background, 1 target duct,
 2 target artery) by merging the background-like classes {0, 3, 4, 5, 6} into one logit:
 
 - ``"logit"`` (LogitMerging, the paper's default): merged = sum of the merged classes' raw logits.

@@ -1,21 +1,20 @@
-"""Command line for the phantom builder: ``python -m lapclip.models.phantom --seed S --kind K --out DIR``.
+"""``lapclip phantom --seed S --kind phantom|synthetic --out DIR``: one procedural phantom directory.
 
-The lead wires ``add_build_phantom_arguments`` / ``run_build_phantom`` into ``lapclip`` as a subcommand.
+The directory (phantom.json + OBJ meshes, docs/architecture.md "User phantoms") is what ``lapclip simulate
+--phantom DIR`` and ``lapclip generate --phantom DIR`` read; the builder is lapclip.models.phantom.builder.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
+from lapclip.diagrams.cli.errors import user_errors
 from lapclip.models.phantom.builder import KINDS, build_phantom
-from lapclip.models.phantom.mesh import MeshError
-from lapclip.models.phantom.phantom import PhantomError
 
 
-def add_build_phantom_arguments(parser: argparse.ArgumentParser) -> None:
+def add_phantom_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the build-phantom options to a parser (or a subcommand's parser)."""
     parser.add_argument("--seed", type=int, default=0, help="random seed (non-negative integer)")
     parser.add_argument("--kind", choices=KINDS, default="phantom",
@@ -25,24 +24,14 @@ def add_build_phantom_arguments(parser: argparse.ArgumentParser) -> None:
                         help="number of already placed clips (0-6; default: random 0-5)")
 
 
-def run_build_phantom(args: argparse.Namespace) -> int:
+@user_errors("phantom", ValueError)  # PhantomError, MeshError are ValueErrors
+def run_phantom(args: argparse.Namespace) -> int:
     """Build one phantom into args.out; print a one-line summary. Returns the exit status."""
     t0 = time.perf_counter()
-    try:
-        phantom = build_phantom(args.seed, args.kind, args.out, n_clips=args.clips)
-    except (PhantomError, MeshError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    phantom = build_phantom(args.seed, args.kind, args.out, n_clips=args.clips)
     lengths = ", ".join(f"{n} {v.length * 1e3:.0f} mm (d {2e3 * v.radius:.1f} mm)"
                         for n, v in phantom.vessels.items())
     n_meshes = sum(len(m) for m in phantom.meshes.values())
     print(f"wrote {args.out / 'phantom.json'}: {phantom.kind} seed {phantom.seed}, {n_meshes} meshes, "
           f"{lengths}, {len(phantom.clips)} clips, {time.perf_counter() - t0:.2f} s")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m lapclip.models.phantom",
-                                     description="Write a procedural phantom directory (phantom.json + OBJ).")
-    add_build_phantom_arguments(parser)
-    return run_build_phantom(parser.parse_args(argv))

@@ -1,5 +1,0 @@
-import sys
-
-from lapclip.models.phantom.cli import main
-
-sys.exit(main())
