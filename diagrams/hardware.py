@@ -5,9 +5,13 @@
 ``panda.velocity_estimated``, ``panda.state_estimated``, ``panda.torque_external``,
 ``camera.point_cloud``, ``camera.X_WC``; plus ``panda.status`` (a str: why commands are held).
 
+- The LCM side follows ``scenario.hardware.contract`` (``LcmContract``, systems/hardware/contract.py, the
+  contract the robot-side driver keeps too: channels, control mode, status timeout, command period) on the
+  bus ``scenario.lcm_buses[scenario.hardware.lcm_bus]`` (Drake's DrakeLcmParams).
 - PANDA_STATUS is decoded by ``PandaStatusDecoder`` and the controller's command leaves through
   ``CommandGuard`` (both in systems/hardware/panda_lcm.py: staleness, wall-clock stamps, the Panda's
-  limits checked before a command leaves, hold without a fresh status).
+  limits checked before a command leaves, hold without a fresh status), one command per
+  ``contract.command_period_s``.
 - The camera: ``hardware.camera: zivid`` captures with a Zivid camera on request (``ZividCamera``, the
   optional ``zivid`` package; systems/hardware/cameras.py); ``folder`` (the default): ``NewestCloudFile``
   serves the newest PLY/PCD file in
@@ -32,25 +36,32 @@ from lapclip.systems.hardware.panda_lcm import CommandGuard, PandaStatusDecoder
 
 
 def MakeHardwareStation(scenario, *, lcm=None):
-    """The hardware station Diagram (module docstring). ``lcm``: a DrakeLcm (default from the scenario)."""
+    """The hardware station Diagram (module docstring). ``lcm``: a DrakeLcm (default: one on the scenario's
+    ``lcm_buses[hardware.lcm_bus]``)."""
     from drake import lcmt_panda_command, lcmt_panda_status
 
     from lapclip.systems.pointcloud.camera import camera_pose
 
     hw = scenario.hardware
+    try:
+        hw.validate()
+    except ValueError as e:
+        raise ValueError(f"hardware.{e}") from None
+    contract = hw.contract
     builder = DiagramBuilder()
-    lcm = lcm or DrakeLcm(hw.lcm_url)
+    lcm = lcm or DrakeLcm(scenario.lcm_buses[hw.lcm_bus])
     builder.AddNamedSystem("lcm", LcmInterfaceSystem(lcm))
     sub = builder.AddNamedSystem("panda.status_subscriber", LcmSubscriberSystem.Make(
-        hw.status_channel, lcmt_panda_status, lcm))
-    decoder = builder.AddNamedSystem("panda.status_decoder", PandaStatusDecoder(hw.status_timeout_s,
-                                                                                 scenario.time_step))
+        contract.status_channel, lcmt_panda_status, lcm))
+    decoder = builder.AddNamedSystem("panda.status_decoder", PandaStatusDecoder(
+        contract.status_timeout_s, contract.command_period_s))
     builder.Connect(sub.get_output_port(), decoder.GetInputPort("lcmt_panda_status"))
-    guard = builder.AddNamedSystem("panda.command_guard", CommandGuard(scenario.time_step))
+    guard = builder.AddNamedSystem("panda.command_guard", CommandGuard(
+        contract.command_period_s, control_mode=contract.control_mode_bit))
     builder.Connect(decoder.GetOutputPort("panda.position_measured"), guard.GetInputPort("panda.position_measured"))
     builder.Connect(decoder.GetOutputPort("fresh"), guard.GetInputPort("fresh"))
     pub = builder.AddNamedSystem("panda.command_publisher", LcmPublisherSystem.Make(
-        hw.command_channel, lcmt_panda_command, lcm, publish_period=scenario.time_step))
+        contract.command_channel, lcmt_panda_command, lcm, publish_period=contract.command_period_s))
     builder.Connect(guard.GetOutputPort("lcmt_panda_command"), pub.get_input_port())
     builder.ExportInput(guard.GetInputPort("panda.position"), "panda.position")
     for name in ("panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",
@@ -58,10 +69,8 @@ def MakeHardwareStation(scenario, *, lcm=None):
         builder.ExportOutput(decoder.GetOutputPort(name), name)
     if hw.camera == "zivid":
         camera = builder.AddNamedSystem("camera.zivid", ZividCamera(hw.zivid_settings, hw.zivid_serial))
-    elif hw.camera == "folder":
+    else:  # "folder" (HardwareConfig.validate allows no other)
         camera = builder.AddNamedSystem("camera.files", NewestCloudFile(hw.cloud_dir))
-    else:
-        raise ValueError(f"hardware.camera must be 'folder' or 'zivid', got {hw.camera!r}")
     builder.ExportOutput(camera.get_output_port(), "camera.point_cloud")
     err = scenario.camera.calibration_error
     if any(err.position_m) or any(err.rpy_deg):

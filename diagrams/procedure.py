@@ -14,7 +14,7 @@
 diagram's: clip by clip the gate asks for a capture (so placed clips and the moved tool appear in later
 clouds, as in the paper, which took clouds before each clip), the operator approves a target and then a
 verified plan, the controller executes it, the operator closes the clip, the ClipEvaluator scores it
-against the phantom's true centreline (architecture.md "Metrics": lateral error along T's x axis
+against the phantom's true centreline (docs/architecture.md "Metrics": lateral error along T's x axis
 < 0.75 mm and the vessel within 20 deg of T's y axis) and the station shows a clip body there from then
 on; when the procedure is done the gate's termination event ends the simulation. It writes
 ``report.json`` (true status), ``log.mcap`` and ``replay.html`` and prints a per-clip table.
@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from lapclip.diagrams.scenario import X_WP, X_WR, DumpScenario, Scenario
@@ -45,7 +46,7 @@ from lapclip.systems.clips.evaluate import (  # noqa: E402,F401
     MAX_LATERAL_ERROR_M,
     evaluate_clip,
 )
-from lapclip.systems.types import VESSELS
+from lapclip.systems.types import VESSELS, ClipRecord, PlacedClip
 
 
 @dataclass
@@ -84,7 +85,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         phantom: a Phantom to use instead of the scenario's.
         log_path: write the MCAP log here (None: no logger).
         operator: an operator object (default: the one the scenario names).
-        on_clip: callback(placed clip dict) when the simulation scores a closed clip (progress output).
+        on_clip: callback(types.PlacedClip) when the simulation scores a closed clip (progress output).
         lcm: the hardware station's DrakeLcm (default: from scenario.hardware).
     """
     from lapclip.systems.localizer.adjust import move_target
@@ -120,7 +121,10 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
 
     controller_plant, _, _ = MakePandaPlant()
     p_WR = X_WR(scenario).translation()
-    planner = ClipPlanner(controller_plant, X_WR(scenario), scenario.planner)
+    # The planner runs in the gate's worker thread (systems/operator/planning.py): it gets a plant of its
+    # own, so no plant is used by two threads.
+    planner_plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(planner_plant, X_WR(scenario), scenario.planner)
     # Clearance is checked against the phantom model in simulation; on hardware there is no model of
     # the patient's tissue, so plans are verified without it (the operator reviews every motion).
     scene_query = None if hardware else _make_scene_query(parts, scenario)
@@ -131,9 +135,11 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
 
     if operator is None:
         operator = MakeOperator(scenario.operator, meshcat=meshcat, p_WR=p_WR)
+    # In simulation each plan enters the diagram at the update after its request (deterministic runs); on
+    # the real arm the gate polls, and the diagram runs on while the planner works.
     gate = builder.AddNamedSystem("operator_gate", OperatorGate(
         operator, planner, clips=operator.order, adjust_fn=adjust,
-        scene_query=scene_query))
+        scene_query=scene_query, wait_for_plans=not hardware))
     builder.Connect(localizer.GetOutputPort("localization"), gate.GetInputPort("localization"))
     builder.Connect(station.GetOutputPort("panda.state_estimated"), gate.GetInputPort("panda.state_estimated"))
     builder.Connect(gate.GetOutputPort("capture_request"), source.GetInputPort("capture_request"))
@@ -248,12 +254,12 @@ def _print_table(report: dict, stream=sys.stdout) -> None:
         lat = "-" if c["lateral_error_mm"] is None else f"{c['lateral_error_mm']:.3f}"
         ang = "-" if c["angle_error_deg"] is None else f"{c['angle_error_deg']:.1f}"
         rcm = "-" if c["rcm_max_error_mm"] is None else f"{c['rcm_max_error_mm']:.3f}"
-        truth = report.get("ground_truth", True)
+        truth = report["ground_truth"]
         result = ("ok" if c["success"] else "FAIL") if truth else ("closed" if c["status"] == "closed" else "FAIL")
         print(f"{c['vessel']:<14} {c['index']:>4} {result:>8} {lat:>10} {ang:>9} "
-              f"{rcm:>10} {c['reacquisitions']:>6}  {c.get('note', '')}", file=stream)
+              f"{rcm:>10} {c['reacquisitions']:>6}  {c['note']}", file=stream)
     counted = (f"clips succeeded: {report['success_count']} / {report['clip_count']}"
-               if report.get("ground_truth", True) else
+               if report["ground_truth"] else
                f"clips closed: {report['closed_count']} / {report['clip_count']} (no ground truth on this station)")
     print(f"{counted}   sim {report['sim_s']:.1f} s in {report['wall_s']:.1f} s wall", file=stream)
 
@@ -323,7 +329,7 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         before_start: callback(built, simulator) after Initialize, before time advances (hardware: wait
             for the robot's status).
     Returns:
-        the report dict (architecture.md keys, plus per-clip diagnostics).
+        the report dict (docs/architecture.md keys, plus per-clip diagnostics).
     """
     from pydrake.systems.analysis import SimulatorStatus
 
@@ -333,6 +339,7 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     log_path = out / "log.mcap" if out is not None else None
     record_html = out is not None and not hardware
     interactive = operator is None and scenario.operator.kind == "meshcat"
+    realtime_rate = realtime_rate or scenario.simulator_config.target_realtime_rate or None  # 0: as fast as it can
     if interactive and realtime_rate is None:
         realtime_rate = 1.0  # the operator clicks in wall-clock time; sim time must not run away
     if meshcat is None and (record_html or interactive):
@@ -341,15 +348,15 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         meshcat = StartMeshcat()
     wall_start = time.perf_counter()
 
-    def on_clip(c):
+    def on_clip(c: PlacedClip):
         if not quiet:
-            print(f"[{c['t']:7.2f} s] clip on {c['vessel']} {c['index']}: lateral "
-                  f"{c['lateral_error_m'] * 1e3:.3f} mm, {'ok' if c['success'] else 'FAIL ' + c['reason']}",
-                  flush=True)
+            print(f"[{c.t_s:7.2f} s] clip on {c.vessel} {c.index}: lateral "
+                  f"{c.lateral_error_m * 1e3:.3f} mm, {'ok' if c.success else 'FAIL ' + c.reason}", flush=True)
 
     built = MakeClipPositioningDiagram(scenario, meshcat=meshcat, phantom=phantom, log_path=log_path,
                                        operator=operator, on_clip=on_clip, hardware=hardware, lcm=lcm)
     simulator = Simulator(built.diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
     if realtime_rate is not None:
         simulator.set_target_realtime_rate(realtime_rate)
         if hardware:
@@ -408,24 +415,26 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
 
 
 def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
+    """report.json (docs/architecture.md, "Outputs") from the gate's ClipRecords, the evaluator's
+    PlacedClips (matched by vessel and index) and its per-plan RCM maxima (matched by the record's plan ids)."""
     gate_context = built.gate.GetMyContextFromRoot(root)
-    placed, rcm_max = [], {}
+    placed: tuple[PlacedClip, ...] = ()
+    rcm_max: dict[str, float] = {}
     if built.evaluator is not None:
         ev_context = built.evaluator.GetMyContextFromRoot(root)
         placed = built.evaluator.GetOutputPort("placed_clips").Eval(ev_context)
         rcm_max = built.evaluator.GetOutputPort("rcm_max").Eval(ev_context)
-    evaluations = {(c["vessel"], c["index"]): c for c in placed}
     clips = []
+    record: ClipRecord
     for record in built.gate.records(gate_context):
-        ev = evaluations.get((record.vessel, record.index))
+        ev = next((c for c in placed if (c.vessel, c.index) == (record.vessel, record.index)), None)
         # Over every motion of this clip: its approach/insert plan and its retraction.
-        tag = f"-{record.vessel}-{record.index}-"
-        rcm_values = [v for pid, v in rcm_max.items() if tag in pid]
+        rcm_values = [rcm_max[pid] for pid in record.plan_ids if pid in rcm_max]
         rcm = max(rcm_values) if rcm_values else None
         if record.reason:
             note = record.reason
         elif ev is not None:
-            note = ev["reason"] or "clip placed"
+            note = ev.reason or "clip placed"
         elif record.status == "closed":
             note = "clip closed (no ground truth on this station)"
         elif record.status == "pending":
@@ -434,14 +443,14 @@ def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
             note = record.status
         clips.append({
             "vessel": record.vessel, "index": int(record.index),
-            "success": bool(ev and ev["success"]),
-            "lateral_error_mm": _num(ev["lateral_error_m"], 1e3) if ev else None,
-            "angle_error_deg": _num(ev["angle_error_deg"]) if ev else None,
+            "success": bool(ev is not None and ev.success),
+            "lateral_error_mm": _num(ev.lateral_error_m, 1e3) if ev else None,
+            "angle_error_deg": _num(math.degrees(ev.angle_error_rad)) if ev else None,
             "rcm_max_error_mm": _num(rcm, 1e3),
             "reacquisitions": int(record.reacquisitions),
-            "target_error_mm": _num(ev.get("target_error_m"), 1e3) if ev else None,
-            "tip_error_mm": _num(ev.get("tip_error_m"), 1e3) if ev else None,
-            "tracking_error_mm": _num(ev.get("tracking_error_m"), 1e3) if ev else None,
+            "target_error_mm": _num(ev.target_error_m, 1e3) if ev else None,
+            "tip_error_mm": _num(ev.tip_error_m, 1e3) if ev else None,
+            "tracking_error_mm": _num(ev.tracking_error_m, 1e3) if ev else None,
             "status": record.status,
             "note": note,
         })

@@ -1,7 +1,7 @@
 """The station: the simulated bench (or, with hardware=True, the real arm's interface).
 
 ``MakeStation(scenario, meshcat=None, *, hardware=False)`` returns a Diagram whose ports are the
-contract of architecture.md, identical for both variants (plus the sim-only ports below), so everything
+contract of docs/architecture.md, identical for both variants (plus the sim-only ports below), so everything
 downstream is wired once:
 
 - input ``panda.position`` (7, rad): joint position command.
@@ -14,13 +14,15 @@ downstream is wired once:
   image: see ``lapclip.systems.types.render_labels_to_classes``), ``camera.depth_image``,
   ``query_object`` (SceneGraph), ``body_poses`` (MultibodyPlant).
 
-The simulated variant: a discrete MultibodyPlant (scenario.time_step, 1 ms) with the Panda (identified
-inertias), the clip applier welded to the flange, the table, the trocar marker and the phantom (anchored
+The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Drake's MultibodyPlantConfig:
+1 ms, lagged contact approximation) with the Panda (identified inertias), the clip applier welded to the
+flange, the table, the trocar marker at the scenario's ``X_WR`` and the phantom (anchored
 SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
 bench's Zivid One+ M class intrinsics; and a joint-impedance stand-in for the robot's controller
 (InverseDynamicsController on a plant of only the robot and tool, fed by a StateInterpolator).
 Contact is switched off (all collision pairs filtered): the clip applier meets soft tissue, which this
-rigid model cannot represent; clearance is checked geometrically by the planner instead.
+rigid model cannot represent; clearance is checked geometrically by the planner instead. With a Meshcat,
+the scene is drawn as ``scenario.visualization`` (Drake's VisualizationConfig) says.
 """
 
 from __future__ import annotations
@@ -43,8 +45,8 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
-from pydrake.systems.analysis import Simulator
+from pydrake.multibody.plant import AddMultibodyPlant
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import (
@@ -170,7 +172,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
         hardware: False for the simulated bench; True for the real arm's LCM interface.
         phantom: an already built/loaded Phantom to use instead of the scenario's.
         return_parts: also return StationParts (plant, scene graph, camera info, ...); None on hardware.
-        lcm: the DrakeLcm of the hardware variant (default: scenario.hardware.lcm_url).
+        lcm: the DrakeLcm of the hardware variant (default: the scenario's lcm_buses[hardware.lcm_bus]).
     """
     if hardware:
         from lapclip.diagrams.hardware import MakeHardwareStation
@@ -180,8 +182,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     from lapclip.models.phantom.scene import AddPhantomGeometry
 
     builder = DiagramBuilder()
-    plant, scene_graph = AddMultibodyPlant(
-        MultibodyPlantConfig(time_step=scenario.time_step, discrete_contact_approximation="lagged"), builder)
+    plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
     parser = Parser(plant)
     ConfigurePackageMap(parser)
     panda, tool = AddPandaWithTool(plant, parser)
@@ -203,7 +204,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     # The robot's joint controller stand-in: q command -> (q, v) desired -> inverse dynamics.
     controller_plant, _, _ = MakePandaPlant()
     interpolator = builder.AddNamedSystem("panda.interpolator", StateInterpolatorWithDiscreteDerivative(
-        7, scenario.time_step, suppress_initial_transient=True))
+        7, scenario.plant_config.time_step, suppress_initial_transient=True))
     n = 7
     robot = scenario.robot
     controller = builder.AddNamedSystem("panda.controller", InverseDynamicsController(
@@ -243,15 +244,24 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
 
     if meshcat is not None:
-        from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
-
-        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat,
-                                       MeshcatVisualizerParams(role=Role.kIllustration, prefix="station"))
+        _add_visualization(builder, plant, scene_graph, scenario, meshcat)
     diagram = builder.Build()
     diagram.set_name("station")
     if return_parts:
         return diagram, StationParts(plant, scene_graph, panda, tool, info, X_WC, phantom, clip_source_id)
     return diagram
+
+
+def _add_visualization(builder, plant, scene_graph, scenario: Scenario, meshcat) -> None:
+    """Draws the station in ``meshcat`` as ``scenario.visualization`` says (ApplyVisualizationConfig), on the
+    one LCM bus it names (memq://: in-process; memq://null: no LCM visualization messages at all)."""
+    from pydrake.systems.lcm import ApplyLcmBusConfig
+    from pydrake.visualization import ApplyVisualizationConfig
+
+    config = scenario.visualization
+    buses = ApplyLcmBusConfig({config.lcm_bus: scenario.lcm_buses[config.lcm_bus]}, builder)
+    ApplyVisualizationConfig(config, builder, lcm_buses=buses, plant=plant, scene_graph=scene_graph,
+                             meshcat=meshcat)
 
 
 def StationPortNames(diagram) -> tuple[list[str], list[str]]:
@@ -262,8 +272,10 @@ def StationPortNames(diagram) -> tuple[list[str], list[str]]:
 
 
 def HoldStill(station, scenario: Scenario, duration_s: float):
-    """Simulates the station alone with the command fixed at q_home; returns (simulator, context)."""
+    """Simulates the station alone (``scenario.simulator_config``) with the command fixed at q_home; returns
+    (simulator, context)."""
     simulator = Simulator(station)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
     context = simulator.get_mutable_context()
     station.GetInputPort("panda.position").FixValue(context, np.asarray(scenario.robot.q_home, float))
     simulator.Initialize()

@@ -4,7 +4,7 @@ Every stage of lapclip passes one of these dataclasses to the next. They are pla
 Drake math types) so each stage can be unit-tested by building a value by hand, fixing it on an input
 port, and reading the output.
 
-Conventions (architecture.md): SI units (metres, radians, seconds); monogram frame names (``X_WC`` is
+Conventions (docs/architecture.md): SI units (metres, radians, seconds); monogram frame names (``X_WC`` is
 the pose of the camera frame C in the world W). Shapes stay fixed when something is missing: arrays
 are NaN-filled and a ``reason`` string says why.
 
@@ -12,6 +12,11 @@ Values on ports are immutable by convention: a stage makes a new value instead o
 received. Drake copies abstract state and port values (deepcopy for Python objects) on every update;
 the value classes below therefore share themselves on deepcopy (``_Immutable``), which keeps a 1 kHz
 loop from copying plans and clouds thousands of times a second.
+
+The way forward carries perception and plans (``Cloud``, ``Segmentation``, ``Localization``, ``Plan``); the
+way back carries what the controller, the gate and the simulation report (``ControllerStatus``,
+``GateEvent``, ``PlacedClip``, ``ClipRecord``), frozen dataclasses read by attribute, each with a
+``to_dict`` or ``dataclasses.asdict`` view where a log writes it.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.math import RigidTransform
 
-# Class ids (architecture.md "Classes").
+# Class ids (docs/architecture.md "Classes").
 BACKGROUND = 0
 TARGET_DUCT = 1
 TARGET_ARTERY = 2
@@ -122,7 +127,7 @@ class ClipTarget(_Immutable):
         fraction: arc-length fraction of the spline (0.35, 0.5, 0.65 by default).
         p_W: (3,) target point on the vessel centreline, world frame (NaN when not found).
         tangent_W: (3,) unit vessel tangent at the target, pointing from the gallbladder neck onwards.
-        X_WT: desired pose of the clip applier tip frame T (architecture.md) at the target.
+        X_WT: desired pose of the clip applier tip frame T (docs/architecture.md) at the target.
         found: False when there is no spline for the vessel.
         flags: human-readable warnings (e.g. "shaft within 25 deg of the vessel").
     """
@@ -218,6 +223,175 @@ class Plan(_Immutable):
     ok: bool = False
     reason: str = "not verified"
     verification: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The way back: what the controller, the gate and the clip evaluator report (frozen: made new, never edited).
+
+_NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class ControllerStatus(_Immutable):
+    """The RcmController's ``status`` output: what it executes and why it holds.
+
+    Attributes:
+        mode: "idle", "executing", "done", "hold" or "fault".
+        phase: the phase of the plan being executed ("approach", "align", "insert", "retract"), else the mode.
+        plan_id: the plan being (or last) executed or refused; "" when none.
+        progress: fraction of the plan's duration elapsed, 0..1.
+        done: mode is "done" (the plan ``done_plan_id`` finished).
+        done_plan_id: id of the last plan that finished; "" when none.
+        holding: mode is "hold" or "fault": the arm holds its last command.
+        refused_plan_id: id of the last plan refused (not verified, wrong start, ...); "" when none.
+        rcm_error_m: distance of the trocar point from the shaft axis in the commanded configuration at the
+            last step, m (NaN before the first tracking step).
+        rcm_error_measured_m: the same for the measured configuration, m.
+        max_rcm_error_m: largest measured RCM error since the current plan started, m.
+        tracking_error_m: tip position error (reference minus commanded) at the last step, m.
+        tracking_error_rad: tip orientation error at the last step, rad.
+        solver: the last QP status ("not run" before the first).
+        reason: why the controller holds or refused; "" when all is well.
+    """
+
+    mode: str = "idle"
+    phase: str = "idle"
+    plan_id: str = ""
+    progress: float = 0.0
+    done: bool = False
+    done_plan_id: str = ""
+    holding: bool = False
+    refused_plan_id: str = ""
+    rcm_error_m: float = _NAN
+    rcm_error_measured_m: float = _NAN
+    max_rcm_error_m: float = _NAN
+    tracking_error_m: float = _NAN
+    tracking_error_rad: float = _NAN
+    solver: str = "not run"
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        """The fields as a dict, in declaration order (the /status/rcm_controller log message)."""
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class GateEvent(_Immutable):
+    """One decision or happening at the operator gate (its append-only ``events`` output, /operator/events).
+
+    Fields that do not belong to an event's type are None; ``to_dict`` leaves them out.
+
+    Attributes:
+        t: simulation time of the event, s.
+        type: what happened: "next_clip", "capture", "review_target", "swap_identity", "plan", "review_plan",
+            "approve", "approval_mismatch", "executed", "close", "close_declined", "plan_retract",
+            "review_retract", "clip_failed", "fault", "done".
+        vessel, index: the clip being worked on (None before the first clip).
+        action: the operator's answer (an operators.Decision action: "approve", "adjust", ...).
+        plan_id: the plan the event is about.
+        approved_id: the plan id the operator's approval named (review events).
+        shift_m: the operator's move of the target along its spline, m (target reviews).
+        note: the operator's free text.
+        found: the reviewed target had a spline.
+        plan_ok: the reviewed plan passed verification.
+        ok: a new plan passed verification ("plan", "plan_retract").
+        reason: why (a refusal, a failure, the end of the procedure).
+        duration_s: a new plan's duration, s.
+        outcome: how the procedure ended ("completed", "aborted", "fault"; "done" events).
+        capture_request: the capture counter requested ("capture" events).
+        swapped: the duct/artery identity is now swapped ("swap_identity" events).
+    """
+
+    t: float
+    type: str
+    vessel: str | None = None
+    index: int | None = None
+    action: str | None = None
+    plan_id: str | None = None
+    approved_id: str | None = None
+    shift_m: float | None = None
+    note: str | None = None
+    found: bool | None = None
+    plan_ok: bool | None = None
+    ok: bool | None = None
+    reason: str | None = None
+    duration_s: float | None = None
+    outcome: str | None = None
+    capture_request: int | None = None
+    swapped: bool | None = None
+
+    def to_dict(self) -> dict:
+        """The fields that belong to this event (not None), in declaration order (the logged message)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
+
+
+@dataclass(frozen=True)
+class PlacedClip(_Immutable):
+    """A closed clip as simulation scores it against the true centreline (docs/architecture.md, "Metrics").
+
+    Attributes:
+        vessel, index: which clip.
+        t_s: simulation time of the closing, s.
+        X_WT: the measured tip pose at closing (where the clip body is placed).
+        plan_id: the executed plan that brought the jaws there.
+        success: lateral error < 0.75 mm, angle < 20 deg and the vessel within the jaws.
+        lateral_error_m: distance along T's x axis from the jaw centre to the vessel's crossing of the jaw
+            plane, m.
+        angle_error_rad: angle between the vessel's tangent there and T's y axis, rad (NaN: no crossing).
+        along_shaft_m: the crossing's offset along T's z axis, m (NaN: no crossing).
+        reason: why it failed ("" on success).
+        target_error_m: distance of the localized target from the true centreline, m (NaN: unknown).
+        tip_error_m: distance of the tip from the localized target, m (NaN: unknown).
+        tracking_error_m: distance of the tip from the pose the executed plan reached, m (NaN: unknown).
+    """
+
+    vessel: str
+    index: int
+    t_s: float
+    X_WT: RigidTransform
+    plan_id: str = ""
+    success: bool = False
+    lateral_error_m: float = _NAN
+    angle_error_rad: float = _NAN
+    along_shaft_m: float = _NAN
+    reason: str = ""
+    target_error_m: float = _NAN
+    tip_error_m: float = _NAN
+    tracking_error_m: float = _NAN
+
+
+@dataclass(frozen=True)
+class ClipRecord(_Immutable):
+    """What happened to one clip at the gate (the report's row before ground-truth scoring).
+
+    Attributes:
+        vessel, index: which clip.
+        status: "pending", "closed", "skipped", "failed" or "aborted".
+        reacquisitions: captures requested again for this clip.
+        target: the clip target it was closed at (None until closed).
+        plan_id: the executed clip plan (approach, align, insert) at closing; "" until closed.
+        plan_ids: every plan approved for this clip, in order (clip plans and retractions); the controller's
+            figures (RCM error) are matched to the clip by these ids.
+        t_close_s: simulation time of the closing, s (NaN until closed).
+        q_close: (7,) measured joint positions at closing, rad (None until closed).
+        X_WT_planned: the clip pose the executed plan reached (the planner's X_WT_target); None until closed.
+        reason: why it was skipped, failed or aborted ("" otherwise).
+    """
+
+    vessel: str
+    index: int
+    status: str = "pending"
+    reacquisitions: int = 0
+    target: ClipTarget | None = None
+    plan_id: str = ""
+    plan_ids: tuple[str, ...] = ()
+    t_close_s: float = _NAN
+    q_close: np.ndarray | None = None
+    X_WT_planned: RigidTransform | None = None
+    reason: str = ""
+
+    def replace(self, **changes) -> ClipRecord:
+        return dataclasses.replace(self, **changes)
 
 
 def swap_localization(loc: Localization) -> Localization:

@@ -1,4 +1,4 @@
-"""`lapclip bench` writes every key of architecture.md (a smoke run of the cheap stages)."""
+"""`lapclip bench` writes every key of docs/architecture.md (a smoke run of the cheap stages)."""
 
 import json
 

@@ -15,7 +15,7 @@ from lapclip.diagrams.experiments.generate import (
     parse_shard,
     phantom_camera,
 )
-from lapclip.systems.pointcloud.camera import look_at_pose, project_onto_polyline
+from lapclip.systems.geometry import look_at_pose, project_onto_polyline
 from lapclip.systems.pointcloud.samples import Dataset, load_sample, sample_name
 from lapclip.systems.types import NUM_CLASSES, TARGET_ARTERY, TARGET_DUCT
 

@@ -39,7 +39,7 @@ class FakeDriver:
 
 
 def make(tmp_path=None):
-    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}}")
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_bus: default}}")
     lcm = DrakeLcm("memq://")
     station = MakeStation(scenario, hardware=True, lcm=lcm)
     return scenario, lcm, station
@@ -83,12 +83,30 @@ def test_stale_status_holds_the_last_command():
     station.GetInputPort("panda.position").FixValue(ctx, Q_HOME + 0.05)
     driver.publish_status()
     sim.AdvanceTo(0.01)
-    time.sleep(scenario.hardware.status_timeout_s + 0.05)  # no new status: stale
+    time.sleep(scenario.hardware.contract.status_timeout_s + 0.05)  # no new status: stale
     sim.AdvanceTo(0.02)
     assert "stale" in station.GetOutputPort("panda.status").Eval(ctx)
     lcm.HandleSubscriptions(0)
     held = [c.joint_position[0] for c in driver.commands[-5:] if c.num_joint_position == 7]
     assert len(set(held)) == 1
+
+
+def test_the_station_keeps_the_scenarios_contract_on_its_bus():
+    """Channels from hardware.contract; without a DrakeLcm given, one on lcm_buses[hardware.lcm_bus]."""
+    scenario = LoadScenario(scenario_name="Hardware", data=(
+        "{hardware: {lcm_bus: default, contract: {status_channel: LAB_STATUS, command_channel: LAB_COMMAND}}}"))
+    station = MakeStation(scenario, hardware=True)
+    assert station.GetSubsystemByName("lcm").get_lcm_url() == "memq://"
+    lcm = DrakeLcm("memq://")
+    station = MakeStation(scenario, hardware=True, lcm=lcm)
+    commands = []
+    lcm.Subscribe("LAB_COMMAND", lambda data: commands.append(lcmt_panda_command.decode(data)))
+    sim = Simulator(station)
+    station.GetInputPort("panda.position").FixValue(sim.get_mutable_context(), Q_HOME)
+    sim.AdvanceTo(0.01)
+    lcm.HandleSubscriptions(0)
+    assert len(commands) >= 10   # one per contract.command_period_s (1 ms) on the contract's channel
+    assert "no PANDA_STATUS" in station.GetOutputPort("panda.status").Eval(sim.get_context())
 
 
 def test_no_status_means_no_position_command():
@@ -118,20 +136,20 @@ def test_guard_clamps_position_velocity_and_acceleration():
 def test_the_same_builder_makes_the_hardware_procedure():
     from lapclip.diagrams.procedure import MakeClipPositioningDiagram
 
-    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}}")
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_bus: default}}")
     built = MakeClipPositioningDiagram(scenario, hardware=True)
     names = {built.diagram.GetSubsystemByName(n).get_name() for n in
              ("station", "point_cloud_source", "segmenter", "spline_localizer", "operator_gate", "rcm_controller")}
     assert len(names) == 6
     with pytest.raises(ValueError, match="use_ground_truth needs the simulated station"):
         MakeClipPositioningDiagram(LoadScenario(scenario_name="Hardware", data=(
-            "{hardware: {lcm_url: 'memq://'}, segmenter: {use_ground_truth: true}}")), hardware=True)
+            "{hardware: {lcm_bus: default}, segmenter: {use_ground_truth: true}}")), hardware=True)
 
 
 def test_lapclip_run_refuses_without_robot_status_and_sim_scenarios(tmp_path, capsys):
     from lapclip.diagrams.cli import main
 
-    rc = main(["run", "--set", "{hardware: {lcm_url: 'memq://'}}", "--wait-status-s", "0.2",
+    rc = main(["run", "--set", "{hardware: {lcm_bus: default}}", "--wait-status-s", "0.2",
                "--out", str(tmp_path / "r")])
     err = capsys.readouterr().err
     assert rc == 1 and "no PANDA_STATUS within 0.2 s" in err and err.count("\n") == 1
@@ -150,7 +168,7 @@ def test_lapclip_run_waits_for_status_then_runs_the_hardware_diagram(tmp_path):
     from lapclip.diagrams.procedure import RunProcedure
 
     scenario = LoadScenario(scenario_name="Hardware",
-                            data="{hardware: {lcm_url: 'memq://'}, simulation_duration: 0.3}")
+                            data="{hardware: {lcm_bus: default}, simulation_duration: 0.3}")
     import threading
 
     lcm = DrakeLcm("memq://")
@@ -172,7 +190,7 @@ def test_zivid_camera_without_the_sdk_says_what_is_missing(monkeypatch):
     monkeypatch.setitem(sys.modules, "zivid", None)
     with pytest.raises(RuntimeError, match="pip install zivid"):
         ZividCamera()
-    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://', camera: zivid}}")
+    scenario = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_bus: default, camera: zivid}}")
     with pytest.raises(RuntimeError, match="Zivid SDK"):
         MakeStation(scenario, hardware=True, lcm=DrakeLcm("memq://"))
 

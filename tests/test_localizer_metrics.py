@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from lapclip.systems.geometry import look_at_pose
 from lapclip.systems.localizer import synthetic as syn
 from lapclip.systems.localizer.metrics import (
     centreline_region,
@@ -63,7 +64,7 @@ def test_centreline_region_is_60mm_around_the_centre():
 
 def make_sample(seed=0, with_artery=True):
     """A sample dict as the generator writes it: duct (label 1), artery (2), background, in C."""
-    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
     X_CW = X_WC.inverse()
     parts, labels, sample = [], [], {"X_WC": X_WC.GetAsMatrix4(), "kind": "phantom", "seed": seed}
     vessels = {"cystic_duct": (1, -0.02), "cystic_artery": (2, 0.02)}

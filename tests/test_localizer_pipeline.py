@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from lapclip.diagrams.experiments.bench_localizer import bench_localizer
+from lapclip.systems.geometry import look_at_pose
 from lapclip.systems.localizer import synthetic as syn
 from lapclip.systems.localizer.config import LocalizerConfig
 from lapclip.systems.localizer.localize import localize_vessel, validate_config
@@ -18,7 +19,7 @@ CURVES = {
 def region(name, seed=0, camera=syn.BENCH_CAMERA_W, look_at=syn.BENCH_LOOK_AT_W, noise=1e-4):
     curve, u = CURVES[name]
     pts_W, centre_W = syn.tube_surface(curve, u, radius=0.0025, p_W_camera=camera, noise_m=noise, seed=seed)
-    X_WC = syn.look_at_X_WC(camera, look_at)
+    X_WC = look_at_pose(camera, look_at)
     return X_WC.inverse().multiply(pts_W.T).T, X_WC, centre_W
 
 
@@ -94,7 +95,7 @@ def test_point_order_does_not_matter():
     (np.random.default_rng(1).normal([0.1, 0.0, 1.3], 0.003, (10, 3)), "10 points < 15"),
 ])
 def test_bad_regions_give_a_reason_and_nan_targets(bad, why):
-    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
     r = localize_vessel(bad, X_WC, "cystic_artery")
     assert not r.status.found and why in r.status.reason and r.status.reason.startswith("cystic_artery")
     assert len(r.targets) == 3 and all(not t.found and np.isnan(t.p_W).all() for t in r.targets)
@@ -102,7 +103,7 @@ def test_bad_regions_give_a_reason_and_nan_targets(bad, why):
 
 
 def test_collinear_and_partly_bad_points_still_fit():
-    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
     line = np.linspace([0.0, 0.0, 1.2], [0.05, 0.0, 1.2], 30)
     r = localize_vessel(line, X_WC, "cystic_duct", LocalizerConfig(surface_correction="none"))
     assert r.status.found and r.spline_C.length == pytest.approx(0.05, abs=0.004)
@@ -168,7 +169,7 @@ def test_tube_fit_removes_the_bias_of_an_unevenly_visible_arc():
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     across = np.cross(t, v)
     keep = np.sum((pts_W - foot) * across, axis=1) > -0.0008  # drop one flank
-    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
     pts_C = X_WC.inverse().multiply(pts_W[keep].T).T
     err = {}
     for mode in ("view", "tube"):

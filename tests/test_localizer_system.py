@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
+from lapclip.systems.geometry import look_at_pose
 from lapclip.systems.localizer import synthetic as syn
 from lapclip.systems.localizer.config import LocalizerConfig
 from lapclip.systems.localizer.system import SplineLocalizer
 from lapclip.systems.types import Localization, Segmentation
 
-X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
 
 
 def segmentation(capture_id=0, artery=True):

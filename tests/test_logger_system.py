@@ -150,3 +150,32 @@ def test_placed_clips_accept_transforms_objects_and_dicts():
     X = RigidTransform([0.6, 0.01, 0.04])
     for clip in (X, SimpleNamespace(X_WT=X), {"X_WT": X.GetAsMatrix4()}, {"X_WT": X}):
         np.testing.assert_allclose(_clip_pose(clip).GetAsMatrix4(), X.GetAsMatrix4())
+
+
+def test_gate_events_and_controller_status_log_as_their_fields(tmp_path):
+    """Typed values on the way back are logged as the dicts they replace: an event's own fields only (no
+    nulls for the fields of other event types), the controller status with every key in order."""
+    from lapclip.systems.types import ControllerStatus, GateEvent, PlacedClip
+
+    path = tmp_path / "log.mcap"
+    logger = McapLogger(path)
+    context = logger.CreateDefaultContext()
+    events = (GateEvent(t=0.5, type="capture", vessel="cystic_duct", index=0, capture_request=1),
+              GateEvent(t=0.7, type="done", reason="all clips done", outcome="completed"))
+    status = ControllerStatus(mode="executing", phase="insert", plan_id="clip-cystic_duct-0-1", progress=0.5,
+                              rcm_error_m=1e-4)
+    logger.GetInputPort("operator_events").FixValue(context, events)
+    logger.GetInputPort("rcm_controller_status").FixValue(context, status)
+    logger.GetInputPort("placed_clips").FixValue(
+        context, (PlacedClip(vessel="cystic_duct", index=0, t_s=0.6, X_WT=RigidTransform([0.6, 0, 0.04])),))
+    logger.ForcedPublish(context)
+    logger.close()
+    logged = [m.value for m in iter_log(path, topics=["/operator/events"])]
+    assert logged == [{"t": 0.5, "type": "capture", "vessel": "cystic_duct", "index": 0, "capture_request": 1},
+                      {"t": 0.7, "type": "done", "reason": "all clips done", "outcome": "completed"}]
+    (st,) = [m.value for m in iter_log(path, topics=["/status/rcm_controller"])]
+    assert list(st) == ["stage", "mode", "phase", "plan_id", "progress", "done", "done_plan_id", "holding",
+                        "refused_plan_id", "rcm_error_m", "rcm_error_measured_m", "max_rcm_error_m",
+                        "tracking_error_m", "tracking_error_rad", "solver", "reason"]
+    assert st["phase"] == "insert" and st["rcm_error_m"] == 1e-4 and st["max_rcm_error_m"] is None
+    assert Counter(m.topic for m in iter_log(path))["/perception/scene"] == 1      # the placed clip's cube

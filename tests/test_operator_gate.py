@@ -8,7 +8,7 @@ from pydrake.systems.analysis import Simulator
 from lapclip.systems.operator.config import ClipAdjustment, OperatorConfig
 from lapclip.systems.operator.gate import OperatorGate
 from lapclip.systems.operator.operators import Decision, ScriptedOperator, TerminalOperator, parse_order
-from lapclip.systems.types import ClipTarget, Localization, Plan
+from lapclip.systems.types import ClipTarget, ControllerStatus, Localization, Plan
 
 
 def make_plan(plan_id, vessel="cystic_duct", index=0, ok=True, reason=""):
@@ -50,7 +50,7 @@ class Harness:
         self.sim = Simulator(self.gate)
         self.ctx = self.sim.get_mutable_context()
         self.gate.GetInputPort("panda.state_estimated").FixValue(self.ctx, np.zeros(14))
-        self.set(localization(-1), {})
+        self.set(localization(-1), ControllerStatus())
 
     def set(self, loc=None, ctrl=None):
         if loc is not None:
@@ -75,15 +75,15 @@ def test_plan_reaches_the_controller_only_after_approval_and_only_until_done():
     plan = h.out("plan")
     assert plan is not None and plan.plan_id.startswith("clip-cystic_duct-0")
     events = h.out("events")
-    approve = [e for e in events if e["type"] == "approve"]
-    assert approve and approve[0]["plan_id"] == plan.plan_id
+    approve = [e for e in events if e.type == "approve"]
+    assert approve and approve[0].plan_id == plan.plan_id
     # The controller finishes: the plan is withdrawn, the clip is closed, a retraction is planned.
-    h.set(ctrl={"done_plan_id": plan.plan_id})
+    h.set(ctrl=ControllerStatus(done_plan_id=plan.plan_id))
     h.step(35)  # the clip closes once the arm is at rest (here at once) and 0.3 s have passed
     retract = h.out("plan")
     assert retract is not None and retract.plan_id.startswith("retract")
-    assert any(e["type"] == "close" for e in h.out("events"))
-    h.set(ctrl={"done_plan_id": retract.plan_id})
+    assert any(e.type == "close" for e in h.out("events"))
+    h.set(ctrl=ControllerStatus(done_plan_id=retract.plan_id))
     h.step(5)
     assert h.gate.is_done(h.ctx) and h.out("plan") is None
     record = h.gate.records(h.ctx)[0]
@@ -111,7 +111,7 @@ def test_an_approval_must_name_the_plan_it_approves():
     for _ in range(10):
         h.step()
         assert h.out("plan") is None
-    assert any(e["type"] == "approval_mismatch" for e in h.out("events"))
+    assert any(e.type == "approval_mismatch" for e in h.out("events"))
 
 
 def test_missing_spline_triggers_reacquisition_then_gives_up():
@@ -163,7 +163,7 @@ def test_controller_hold_fails_the_clip_and_stops():
     h.set(localization(0))
     h.step(3)
     plan = h.out("plan")
-    h.set(ctrl={"holding": True, "plan_id": plan.plan_id, "reason": "RCM error 0.9 mm"})
+    h.set(ctrl=ControllerStatus(mode="fault", holding=True, plan_id=plan.plan_id, reason="RCM error 0.9 mm"))
     h.step(2)
     assert h.out("plan") is None and h.gate.is_done(h.ctx)
     assert "RCM error" in h.gate.records(h.ctx)[0].reason
@@ -179,7 +179,7 @@ def test_a_stage_exception_holds_and_reports():
     h.set(localization(0))
     h.step(3)
     assert h.gate.is_done(h.ctx) and h.out("plan") is None
-    assert any(e["type"] == "fault" and "planner crashed" in e["reason"] for e in h.out("events"))
+    assert any(e.type == "fault" and "planner crashed" in e.reason for e in h.out("events"))
 
 
 def test_operator_order_and_terminal_prompts():
@@ -209,7 +209,7 @@ def test_a_failed_retraction_holds_instead_of_moving_on():
     h.set(localization(0))
     h.step(3)
     plan = h.out("plan")
-    h.set(ctrl={"done_plan_id": plan.plan_id})
+    h.set(ctrl=ControllerStatus(done_plan_id=plan.plan_id))
     h.step(35)
     assert h.gate.is_done(h.ctx) and h.out("plan") is None
     assert "retraction failed" in h.out("status")
@@ -222,12 +222,12 @@ def test_the_clip_closes_only_when_the_arm_is_at_rest():
     h.step(3)
     plan = h.out("plan")
     h.gate.GetInputPort("panda.state_estimated").FixValue(h.ctx, np.r_[np.zeros(7), np.full(7, 0.01)])
-    h.set(ctrl={"done_plan_id": plan.plan_id})
+    h.set(ctrl=ControllerStatus(done_plan_id=plan.plan_id))
     h.step(50)  # still moving after 0.5 s: no clip yet
-    assert not any(e["type"] == "close" for e in h.out("events"))
+    assert not any(e.type == "close" for e in h.out("events"))
     h.gate.GetInputPort("panda.state_estimated").FixValue(h.ctx, np.zeros(14))
     h.step(2)
-    assert any(e["type"] == "close" for e in h.out("events"))  # at rest, and 0.3 s after the motion
+    assert any(e.type == "close" for e in h.out("events"))  # at rest, and 0.3 s after the motion
 
 
 def test_operator_swap_exchanges_duct_and_artery_for_the_rest_of_the_run():
@@ -249,8 +249,8 @@ def test_operator_swap_exchanges_duct_and_artery_for_the_rest_of_the_run():
     h.set(loc(0))
     h.step(4)
     events = h.out("events")
-    assert [e["action"] for e in events if e["type"] == "review_target"][:2] == ["swap", "approve"]
-    assert any(e["type"] == "swap_identity" and e["swapped"] for e in events)
+    assert [e.action for e in events if e.type == "review_target"][:2] == ["swap", "approve"]
+    assert any(e.type == "swap_identity" and e.swapped for e in events)
     kind, vessel, index, p = planner.calls[0]
     assert (kind, vessel, index) == ("clip", "cystic_duct", 0)
     assert p[1] == pytest.approx(-0.02)                     # perception's "artery" spline
@@ -303,10 +303,10 @@ def test_an_operator_that_has_not_answered_yet_holds_the_gate():
     h.step(4)
     plan = h.out("plan")
     assert plan is not None
-    h.set(ctrl={"done_plan_id": plan.plan_id})
+    h.set(ctrl=ControllerStatus(done_plan_id=plan.plan_id))
     for _ in range(400):
         h.step()
         if op.asked.get(("c", "cystic_duct", 0), 0) > op.delay:
             break
     assert op.asked[("c", "cystic_duct", 0)] > op.delay
-    assert any(e["type"] == "close" for e in h.out("events"))
+    assert any(e.type == "close" for e in h.out("events"))

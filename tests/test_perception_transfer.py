@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
-from lapclip.models.phantom.phantom import centreline_arclength
 from lapclip.models.phantom.rodlet import GENERATOR_VERSION as RODLET_VERSION
 from lapclip.models.phantom.rodlet import build_rodlet_phantom
+from lapclip.systems.geometry import arc_lengths
 from lapclip.systems.segmenter import merging
 from lapclip.systems.segmenter.metrics import better_assignment, cloud_miou, swap_identity
 from lapclip.systems.segmenter.training import losses
@@ -33,7 +33,7 @@ def test_wide_recipe_puts_either_vessel_on_either_side_with_varied_spacing_and_r
     walls, ends = [], []
     for p in wide:
         (cd, rd), (ca, ra) = ((p.vessels[v].centreline, p.vessels[v].radius) for v in ("cystic_duct", "cystic_artery"))
-        sd, sa = centreline_arclength(cd), centreline_arclength(ca)
+        sd, sa = arc_lengths(cd), arc_lengths(ca)
         walls.append(np.min(np.linalg.norm(cd[sd > 0.012][:, None] - ca[sa > 0.012][None], axis=-1)) - rd - ra)
         ends.append(np.linalg.norm(cd[-1] - ca[-1]))
     assert min(walls) < 0.002 and max(ends) > 0.040             # near-touching ... widely spread
@@ -109,7 +109,7 @@ def test_rodlet_family_is_its_own_recipe_deterministic_and_arranged_the_other_wa
         assert _end_offset(p) > 0                                # artery towards +y (ours: -y)
         for v in p.vessels.values():
             assert v.radius == pytest.approx(0.0025)
-            assert 0.080 <= centreline_arclength(v.centreline)[-1] <= 0.135
+            assert 0.080 <= arc_lengths(v.centreline)[-1] <= 0.135
     with pytest.raises(ValueError):
         build_rodlet_phantom(-1)
 

@@ -6,18 +6,20 @@ import time
 import numpy as np
 import pytest
 
-from lapclip.models.phantom.builder import build_phantom, clip_mesh
+from lapclip.models.phantom.builder import build_phantom
 from lapclip.models.phantom.config import PhantomBuilderConfig
-from lapclip.models.phantom.mesh import TriMesh, check_mesh, write_obj
+from lapclip.models.phantom.mesh import TriMesh, check_mesh
+from lapclip.models.phantom.mesh_io import write_obj
+from lapclip.models.phantom.parts import clip_mesh
 from lapclip.models.phantom.phantom import (
     MESH_KEYS,
     Phantom,
     PhantomError,
     Vessel,
-    centreline_arclength,
     load_phantom,
     write_phantom,
 )
+from lapclip.systems.geometry import arc_lengths, point_at_arc_length, project_onto_polyline
 
 SEEDS = range(8)
 
@@ -99,9 +101,9 @@ def test_target_regions_are_60mm_of_vessel(phantoms):
     for p in phantoms.values():
         for name, v in p.vessels.items():
             region = p.target_region(name)
-            s_region = centreline_arclength(region)[-1]
+            s_region = arc_lengths(region)[-1]
             assert 0.056 <= s_region <= 0.0601
-            s = centreline_arclength(v)
+            s = arc_lengths(v.centreline)
             np.testing.assert_allclose(p.target_arclength(name), 0.5 * s[-1], atol=1e-5)
 
 
@@ -255,7 +257,7 @@ def test_loader_reads_ply_and_defaults_target_centres(tmp_path, phantoms):
     # A user-given target centre moves the target region.
     v = q.vessels["cystic_duct"]
     q2 = Phantom(q.meshes, q.vessels, {"cystic_duct": v.centreline[5]})
-    assert q2.target_arclength("cystic_duct") == pytest.approx(centreline_arclength(v)[5])
+    assert q2.target_arclength("cystic_duct") == pytest.approx(arc_lengths(v.centreline)[5])
 
 
 def test_in_target_region_uses_arc_length_not_distance():
@@ -267,7 +269,7 @@ def test_in_target_region_uses_arc_length_not_distance():
     c = np.concatenate([leg1, bend[1:-1], leg2])
     v = Vessel("cystic_duct", c, 0.001)
     p = Phantom({}, {"cystic_duct": v})
-    s = centreline_arclength(v)
+    s = arc_lengths(v.centreline)
     mid = p.target_centres["cystic_duct"]
     assert abs(p.target_arclength("cystic_duct") - 0.5 * s[-1]) < 1e-9
     # Points on leg 1 at x = 0.01 and on leg 2 right next to it: far apart along the vessel.
@@ -310,7 +312,6 @@ def test_build_is_fast():
 
 def test_add_bench_items_to_a_user_phantom(phantoms):
     from lapclip.models.phantom.builder import add_bench_items
-    from lapclip.models.phantom.phantom import point_at_arclength, project_to_centreline
     p = phantoms[("synthetic", 3)]
     bare = Phantom({k: v for k, v in p.meshes.items() if k != "other"}, p.vessels, dict(p.target_centres))
     q = add_bench_items(bare, seed=1, n_clips=4)
@@ -332,9 +333,9 @@ def test_add_bench_items_to_a_user_phantom(phantoms):
     assert [c.vessel for c in q.clips] == ["cystic_duct"] * 3 + ["cystic_artery"]
     for c in q.clips:
         v = q.vessels[c.vessel]
-        expected = point_at_arclength(v, c.fraction * v.length)
+        expected = point_at_arc_length(v.centreline, c.fraction * v.length)
         np.testing.assert_allclose(c.X_PClip[:3, 3], expected, atol=1e-5)
-        _, dist = project_to_centreline(v, c.X_PClip[:3, 3][None])
+        _, dist = project_onto_polyline(c.X_PClip[:3, 3][None], v.centreline)
         assert dist[0] < 1e-5
     # Items already there are not added twice.
     assert [m.name for m in add_bench_items(q).meshes["other"]] == names

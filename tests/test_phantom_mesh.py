@@ -10,14 +10,12 @@ from lapclip.models.phantom.mesh import (
     box,
     check_mesh,
     icosphere,
-    obj_text,
     points_inside,
     ray_hits,
-    read_mesh,
-    read_obj,
     torus,
     tube,
 )
+from lapclip.models.phantom.mesh_io import obj_text, read_mesh, read_obj
 
 
 def _brute_hits(o, d, mesh, t_max=np.inf):

@@ -18,8 +18,8 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from lapclip.models.phantom.builder import build_phantom
 from lapclip.models.phantom.config import PhantomBuilderConfig
-from lapclip.models.phantom.phantom import project_to_centreline
 from lapclip.models.phantom.scene import AddPhantomGeometry, clip_mesh
+from lapclip.systems.geometry import project_onto_polyline
 from lapclip.systems.types import ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER, render_labels_to_classes
 
 X_WP = RigidTransform([0.55, 0.0, 0.0])  # bench layout
@@ -85,7 +85,7 @@ def test_depth_of_vessel_pixels_lies_on_the_vessel(phantom, rendered):
         assert np.all(np.isfinite(z))
         p_C = np.stack([(u - (W / 2 - 0.5)) * z / F, (v - (H / 2 - 0.5)) * z / F, z], axis=1)
         p_P = (X_PC.rotation().matrix() @ p_C.T).T + X_PC.translation()
-        _, dist = project_to_centreline(phantom.vessels[name], p_P)
+        _, dist = project_onto_polyline(p_P, phantom.vessels[name].centreline)
         r = phantom.vessels[name].radius
         # Surface points: at the radius (tessellation and pixel-centre sampling: < 0.3 mm off).
         assert np.median(np.abs(dist - r)) < 3e-4

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from lapclip.diagrams.cli import main
+from lapclip.systems.geometry import look_at_pose
 from lapclip.systems.pointcloud.calibration import CalibrationError, fit_camera_pose, read_pairs
-from lapclip.systems.pointcloud.camera import camera_pose, look_at_pose
+from lapclip.systems.pointcloud.camera import camera_pose
 from lapclip.systems.pointcloud.config import CameraConfig
 
 X_TRUE = look_at_pose([1.50, 0.25, 0.95], [0.60, 0.0, 0.04])

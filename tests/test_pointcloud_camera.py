@@ -1,16 +1,15 @@
-"""Rendering helpers: back-projection, look-at poses, centreline projection, target labelling."""
+"""Rendering helpers: back-projection, look-at poses, target labelling (the polyline maths: test_geometry.py)."""
 
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 
+from lapclip.systems.geometry import look_at_pose, project_onto_polyline
 from lapclip.systems.pointcloud.camera import (
     CloudRenderer,
     depth_to_points,
     intrinsics_matrix,
     label_targets,
-    look_at_pose,
-    project_onto_polyline,
     render_intrinsics,
 )
 from lapclip.systems.pointcloud.config import CameraConfig
@@ -48,12 +47,6 @@ def test_look_at_pose_axes():
     assert abs(R[2, 0]) < 1e-12          # image x is horizontal
     assert R[2, 1] < 0                   # image y points down in the world
     assert np.isclose(np.linalg.det(R), 1.0)
-
-
-def test_project_onto_polyline():
-    line = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0]])
-    s, d = project_onto_polyline(np.array([[0.05, 0.01, 0], [0.12, 0.05, 0], [-0.01, 0, 0]]), line)
-    assert np.allclose(s, [0.05, 0.15, 0.0]) and np.allclose(d, [0.01, 0.02, 0.01])
 
 
 def _u_shape(r=0.01, leg=0.1):
@@ -183,7 +176,7 @@ def test_calibration_error_is_refused_on_the_real_bench_and_checked_for_shape():
 
     with pytest.raises(ScenarioError, match="calibration_error.position_m"):
         LoadScenario(scenario_name="Sim", data="{camera: {calibration_error: {position_m: [0.001]}}}")
-    s = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_url: 'memq://'}, camera: {calibration_error: "
+    s = LoadScenario(scenario_name="Hardware", data="{hardware: {lcm_bus: default}, camera: {calibration_error: "
                                                     "{position_m: [0.001, 0, 0]}}}")
     with pytest.raises(ValueError, match="simulation setting"):
         MakeStation(s, hardware=True)

@@ -53,7 +53,7 @@ def test_one_clip_end_to_end(one_clip_run):
     assert CLIP_KEYS <= set(clip)
     assert clip["success"], clip
     assert clip["lateral_error_mm"] < 0.75 and clip["angle_error_deg"] < 20
-    assert clip["tracking_error_mm"] < 0.3  # issue 5: tip within 0.3 mm of the planned target at closing
+    assert clip["tracking_error_mm"] < 0.3  # tip within 0.3 mm of the planned target at closing
     assert json.loads((out / "report.json").read_text()) == json.loads(json.dumps(report))
     html = (out / "replay.html").read_text()
     assert "<html" in html.lower() and len(html) > 10000

@@ -86,13 +86,13 @@ def test_adjusted_target_is_planned_without_a_crash():
     for _ in range(200):
         sim.AdvanceTo(sim.get_context().get_time() + 0.05)
         events = built.gate.GetOutputPort("events").Eval(ctx)
-        if any(e["type"] == "plan" for e in events):
+        if any(e.type == "plan" for e in events):
             break
-    reviews = [e for e in events if e["type"] == "review_target" and e["action"] != "reacquire"]
-    assert reviews[0]["action"] == "adjust" and reviews[0]["shift_m"] == pytest.approx(-0.002)
-    assert reviews[1]["action"] == "approve"
-    assert any(e["type"] == "plan" for e in events)
-    assert not any(e["type"] == "fault" for e in events)
+    reviews = [e for e in events if e.type == "review_target" and e.action != "reacquire"]
+    assert reviews[0].action == "adjust" and reviews[0].shift_m == pytest.approx(-0.002)
+    assert reviews[1].action == "approve"
+    assert any(e.type == "plan" for e in events)
+    assert not any(e.type == "fault" for e in events)
 
 
 def test_sigterm_is_handled_like_ctrl_c(tmp_path):

@@ -24,6 +24,7 @@ from lapclip.systems.rcm.controller import (
 )
 from lapclip.systems.rcm.kinematics import RcmKinematics
 from lapclip.systems.rcm.planner import ClipPlanner
+from lapclip.systems.types import ControllerStatus
 
 LIM = PandaLimits()
 DT = 1e-3
@@ -104,7 +105,7 @@ def test_refuses_unverified_or_misplaced_plans(tracker, plan):
     tracker.step(m, 0.0, _x(Q_HOME), bad)
     assert m.mode == HOLD and "not verified" in m.reason
     st = m.status()
-    assert st["holding"] and st["plan_id"] == "bad" and st["refused_plan_id"] == "bad"
+    assert st.holding and st.plan_id == "bad" and st.refused_plan_id == "bad"
     np.testing.assert_array_equal(m.q_cmd, Q_HOME)
     far = dataclasses.replace(plan, plan_id="far")
     m2 = ControllerMemory()
@@ -133,7 +134,7 @@ def test_executes_with_bounded_steps_and_holds_when_withdrawn(tracker, plan):
     assert 0.0 < m.progress < 1.0
     assert max_step <= DT * (1 + 1e-9)
     assert m.rcm_error_m < 1e-5 and m.tracking_error_m < 1e-4
-    assert m.max_rcm_error_m < 1e-4 and not m.status()["holding"]
+    assert m.max_rcm_error_m < 1e-4 and not m.status().holding
     assert np.max(np.abs(m.q_cmd - Q_HOME)) > 0.01    # it moved
     # Withdrawn (plan None): hold the last command, forever.
     q_hold = m.q_cmd.copy()
@@ -152,7 +153,7 @@ def test_completes_plan_and_reports_done_once(tracker, plan, plant, target):
     _run(tracker, m, plan, n)
     assert m.mode == DONE and m.done_plan_id == plan.plan_id
     st = m.status()
-    assert st["done"] and st["done_plan_id"] == plan.plan_id and st["progress"] == 1.0
+    assert st.done and st.done_plan_id == plan.plan_id and st.progress == 1.0
     kin = RcmKinematics(plant, X_WR.translation())
     _, p, rcm = kin.tip_and_rcm(m.q_cmd)
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
@@ -237,7 +238,7 @@ def test_leaf_system_ports_latch_and_status(plant):
     np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), Q_HOME)
     sim.AdvanceTo(0.01)        # plan port unconnected = None: idle, holding
     st = ctrl.GetOutputPort("status").Eval(ctx)
-    assert st["mode"] == IDLE and not st["done"]
+    assert isinstance(st, ControllerStatus) and st.mode == IDLE and not st.done
     np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), Q_HOME)
     assert "pydrake_system" in RcmController.__doc__
 
@@ -261,7 +262,7 @@ def test_simulated_approach_align_insert(plan, plant, target):
     sim.set_monitor(monitor)
     sim.AdvanceTo(plan.duration_s + 0.3)
     status = ctrl.GetOutputPort("status").Eval(ctrl.GetMyContextFromRoot(sim.get_context()))
-    assert status["done"] and status["done_plan_id"] == plan.plan_id, status
+    assert status.done and status.done_plan_id == plan.plan_id, status
     q = arm.get_output_port().Eval(arm_ctx)[:7]
     _, p, _ = kin.tip_and_rcm(q)
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
@@ -312,8 +313,8 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
     sim.set_monitor(monitor)
     sim.AdvanceTo(plan.duration_s + 0.5)
     status = ctrl.GetOutputPort("status").Eval(ctrl.GetMyContextFromRoot(root))
-    assert status["done_plan_id"] == plan.plan_id, status
-    assert 0.0 < status["max_rcm_error_m"] <= 0.5e-3      # the controller's own measured figure
+    assert status.done_plan_id == plan.plan_id, status
+    assert 0.0 < status.max_rcm_error_m <= 0.5e-3      # the controller's own measured figure
     _, p, _ = kin.tip_and_rcm(arm.GetPositions(arm_ctx))
     assert np.linalg.norm(p - target.translation()) <= 0.3e-3
     assert worst["rcm"] <= 0.5e-3

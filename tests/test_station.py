@@ -1,4 +1,4 @@
-"""The simulated station: port names (the contract of architecture.md), holding still, the camera."""
+"""The simulated station: port names (the contract of docs/architecture.md), holding still, the camera."""
 
 import numpy as np
 import pytest
@@ -83,6 +83,7 @@ def test_placed_clips_become_bodies_the_camera_sees(station):
     from pydrake.math import RigidTransform
 
     from lapclip.systems.pointcloud.camera import camera_pose
+    from lapclip.systems.types import PlacedClip
 
     scenario, diagram, _, _, context = station
     ctx = context.Clone()
@@ -90,7 +91,8 @@ def test_placed_clips_become_bodies_the_camera_sees(station):
     # A clip hovering 2 cm in front of the camera's look-at point, facing the camera.
     X_WC = camera_pose(scenario.camera)
     p = X_WC.translation() + 0.6 * (np.asarray(scenario.camera.look_at) - X_WC.translation())
-    diagram.GetInputPort("clips.placed").FixValue(ctx, [{"X_WT": RigidTransform(X_WC.rotation(), p)}])
+    diagram.GetInputPort("clips.placed").FixValue(
+        ctx, (PlacedClip(vessel="cystic_duct", index=0, t_s=0.0, X_WT=RigidTransform(X_WC.rotation(), p)),))
     depth1 = np.array(diagram.GetOutputPort("camera.depth_image").Eval(ctx).data, copy=True)
     far = 1e3  # no return (inf) counts as far away
     changed = np.abs(np.nan_to_num(depth1, posinf=far) - np.nan_to_num(depth0, posinf=far)) > 0.05

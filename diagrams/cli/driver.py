@@ -1,9 +1,11 @@
 """``lapclip driver franka --robot-ip IP [--lcm-url URL] [--model panda|fr3]``: the robot-side program.
 
-drake-franka-driver's LCM contract (PANDA_COMMAND in, PANDA_STATUS out, position mode) over franka-rs;
-the logic is systems/driver/franka_driver.py. Runs until Ctrl-C / SIGTERM (the arm then holds the last
-accepted command), ``--duration-s``, or a robot fault (exit 2, the reason in one line). ``--stats-json``
-writes what the loop measured (loop rate, gaps, tracking, command counts).
+drake-franka-driver's LCM contract (PANDA_COMMAND in, PANDA_STATUS out, position mode: the ``LcmContract``
+of systems/hardware/contract.py, which the diagram's hardware station keeps too) over franka-rs; the loop is
+systems/hardware/franka_driver.py, the per-message logic systems/hardware/franka_commands.py. Runs until
+Ctrl-C / SIGTERM (the arm then holds the last accepted command), ``--duration-s``, or a robot fault (exit 2,
+the reason in one line). ``--stats-json`` writes what the loop measured (loop rate, gaps, tracking, command
+counts).
 """
 
 from __future__ import annotations
@@ -14,20 +16,33 @@ import signal
 import sys
 from pathlib import Path
 
-from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_OK, EXIT_USER_ERROR
+from lapclip.diagrams.cli.errors import UserError, report, user_errors
+from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_OK
+from lapclip.systems.hardware.contract import ROBOT_MODELS
+
+# DriverConfig's fields (as its validate() names them) and the flags that set them.
+FLAGS = {"fraction": "--fraction", "status_hz": "--status-hz", "playback_delay_s": "--playback-delay-s",
+         "contract.command_expiry_s": "--expire-sec", "contract.status_channel": "--status-channel",
+         "contract.command_channel": "--command-channel", "contract.model": "--model"}
 
 
 def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     from lapclip.systems.hardware.franka_driver import DriverConfig
 
     d = DriverConfig()
+    c = d.contract
     parser.add_argument("robot", choices=["franka"], help="the robot kind (franka: Panda or FR3 through franka-rs)")
     parser.add_argument("--robot-ip", required=True, help="the control box's address (franka-sim: 127.0.0.1)")
     parser.add_argument("--lcm-url", default=d.lcm_url, help=f"LCM URL (default {d.lcm_url})")
-    parser.add_argument("--model", choices=["panda", "fr3"], default=d.model,
-                        help="which joint range commands are checked against (default panda)")
-    parser.add_argument("--expire-sec", type=float, default=d.expire_sec,
-                        help="drop commands whose utime is further than this from the wall clock (default 0.1)")
+    parser.add_argument("--model", choices=list(ROBOT_MODELS), default=c.model,
+                        help=f"which joint range commands are checked against (default {c.model})")
+    parser.add_argument("--expire-sec", type=float, default=c.command_expiry_s,
+                        help="drop commands whose utime is further than this from the wall clock "
+                             f"(default {c.command_expiry_s:g})")
+    parser.add_argument("--status-channel", default=c.status_channel,
+                        help=f"the channel PANDA_STATUS goes out on (default {c.status_channel})")
+    parser.add_argument("--command-channel", default=c.command_channel,
+                        help=f"the channel commands come in on (default {c.command_channel})")
     parser.add_argument("--fraction", type=float, default=d.fraction,
                         help="fraction of the robot's velocity/acceleration/jerk limits for shaping "
                              f"(default {d.fraction})")
@@ -50,9 +65,11 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stats-json", type=Path, default=None, help="write the loop's measured figures here")
 
 
+@user_errors("driver")
 def run_driver(args) -> int:
     from pydrake.lcm import DrakeLcm, DrakeLcmParams
 
+    from lapclip.systems.hardware.contract import LcmContract
     from lapclip.systems.hardware.franka_driver import (
         DriverConfig,
         DriverError,
@@ -61,22 +78,21 @@ def run_driver(args) -> int:
         import_franka,
     )
 
-    if not 0 < args.fraction <= 1:
-        print(f"lapclip driver: error: --fraction must be in (0, 1], got {args.fraction}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    if not args.status_hz > 0 or not args.expire_sec > 0 or not 0 <= args.playback_delay_s < args.expire_sec:
-        print("lapclip driver: error: --status-hz and --expire-sec must be > 0, --playback-delay-s in "
-              "[0, --expire-sec)", file=sys.stderr)
-        return EXIT_USER_ERROR
+    contract = LcmContract(status_channel=args.status_channel, command_channel=args.command_channel,
+                           model=args.model, command_expiry_s=args.expire_sec)
+    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, contract=contract, fraction=args.fraction,
+                       status_hz=args.status_hz, backend=args.backend, feed=args.feed,
+                       playback_delay_s=args.playback_delay_s, realtime=args.realtime or "",
+                       realtime_priority=args.rt_priority)
+    try:
+        cfg.validate()
+    except ValueError as e:   # the config's field named first: say which flag sets it
+        field, _, rest = str(e).partition(" ")
+        raise UserError(f"{FLAGS.get(field, field)} {rest}") from None
     try:
         import_franka()
-    except DriverError as e:
-        print(f"lapclip driver: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, model=args.model, expire_sec=args.expire_sec,
-                       fraction=args.fraction, status_hz=args.status_hz, backend=args.backend,
-                       feed=args.feed, playback_delay_s=args.playback_delay_s, realtime=args.realtime or "",
-                       realtime_priority=args.rt_priority)
+    except DriverError as e:  # the optional extra is missing
+        raise UserError(str(e)) from None
     driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
     previous = signal.signal(signal.SIGTERM, lambda *_: driver.stop())
     signal.signal(signal.SIGINT, lambda *_: driver.stop())
@@ -86,8 +102,7 @@ def run_driver(args) -> int:
     try:
         driver.run(args.duration_s)
     except DriverError as e:
-        print(f"lapclip driver: error: {e}", file=sys.stderr)
-        code = EXIT_USER_ERROR
+        code = report("driver", e)
     except DriverFault as e:
         print(f"lapclip driver: fault: {e}", file=sys.stderr)
         code = EXIT_NOT_COMPLETED

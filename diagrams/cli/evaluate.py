@@ -20,7 +20,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="folder of sample_*.npz files")
     parser.add_argument("--weights", default=None, help="segmenter checkpoint (default: the shipped weights)")
     parser.add_argument("--json", required=True, help="where to write the metrics JSON")
-    parser.add_argument("--oracle", action="store_true", help="use ground-truth labels (OracleSegmenter)")
+    parser.add_argument("--oracle", action="store_true",
+                        help="use ground-truth labels (OracleSegmenter): the localizer alone, also scored against "
+                             "the true centrelines (chamfer_centreline_mm_median, ...)")
     parser.add_argument("--merge", default="", choices=["", "logit", "probability", "raw_argmax"],
                         help="inference merge mode (default: as the checkpoint was trained)")
     parser.add_argument("--decode", default="", choices=("",) + DECODINGS,
@@ -52,8 +54,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
     res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,
                            progress=sys.stderr.isatty(), figure=args.figure)
+    if args.oracle:  # the fit compares with itself; the true centreline is the meaningful reference
+        from lapclip.diagrams.experiments.bench_localizer import evaluate_ground_truth
+
+        gt = evaluate_ground_truth(args.data, limit=args.limit or None)
+        res.update({k: v for k, v in gt.items() if "centreline" in k})
     write_json(args.json, res)
     short = {k: res[k] for k in ("n_clouds", "miou", "target_miou", "spline_found_rate", "chamfer_mm",
-                                 "success_rate", "target_miou_any_identity", "success_rate_any_identity")}
+                                 "success_rate", "target_miou_any_identity", "success_rate_any_identity")
+             if k in res} | {k: v for k, v in res.items() if "centreline" in k}
     print(json.dumps(short))
     return 0

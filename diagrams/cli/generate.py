@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from lapclip.diagrams.cli.errors import user_errors
-from lapclip.diagrams.experiments.generate import FAMILIES, PHANTOMS_PER_DATASET, RECIPES, SCENES, generate, parse_shard
+from lapclip.diagrams.experiments.generate import PHANTOMS_PER_DATASET, SCENES, generate, parse_shard
+from lapclip.diagrams.experiments.views import FAMILIES, RECIPES
 
 
 def add_generate_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,8 +1,9 @@
 """``lapclip run --scenario Hardware [--operator terminal|meshcat|scripted] [--out DIR]``: the real arm.
 
 The same diagram as ``simulate`` with the hardware station (drake-franka-driver's LCM contract,
-diagrams/hardware.py), run in wall-clock time (Drake's ``SimulatorConfig``, target_realtime_rate 1) on
-the scenario's LCM (Drake's ``DrakeLcmParams``: ``hardware.lcm_url``). Before anything else it waits
+diagrams/hardware.py), run in wall-clock time (the scenario's ``simulator_config``, Drake's SimulatorConfig:
+target_realtime_rate 1, which a hardware scenario must say) on the scenario's LCM bus
+(``lcm_buses[hardware.lcm_bus]``, Drake's DrakeLcmParams). Before anything else it waits
 for a fresh PANDA_STATUS (``--wait-status-s``, default 5 s; none: exit 1, nothing was sent). The first
 command equals the measured position (the hardware station's CommandGuard); every command is checked
 against the Panda's limits before it leaves. The run ends when the operator is done or aborts, on
@@ -13,11 +14,13 @@ The operator defaults to the terminal: on the real arm every target and every pl
 person. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
 
 ``--with-driver franka --robot-ip IP`` runs the robot-side driver (``lapclip driver franka``) in this
-process, on the same DrakeLcm (use ``hardware.lcm_url: memq://`` and no LCM traffic leaves the
+process, on the same DrakeLcm (use ``hardware: {lcm_bus: default}``, memq://, and no LCM traffic leaves the
 process): the one-PC set-up, and how the tests run the whole diagram against franka-sim.
 ``--driver-start-home`` (robot simulators only) first moves the arm to ``robot.q_home``, the
-instrument in the trocar; on the real bench a person guides it there. The driver's measured figures
-(loop rate, command counts, tracking) are written to OUT/driver.json.
+instrument in the trocar; on the real bench a person guides it there. The in-process driver keeps the
+scenario's ``hardware.contract`` (``LcmContract``: channels, model, command expiry and period; ``--driver-model``
+overrides its model). The driver's measured figures (loop rate, command counts, tracking) are written to
+OUT/driver.json.
 """
 
 from __future__ import annotations
@@ -67,8 +70,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--with-driver", choices=["franka"], default=None,
                         help="run the robot-side driver in this process (one PC; memq:// LCM)")
     parser.add_argument("--robot-ip", default=None, help="with --with-driver: the control box's address")
-    parser.add_argument("--driver-model", choices=["panda", "fr3"], default="panda",
-                        help="with --with-driver: the joint range it checks (franka-sim: fr3)")
+    parser.add_argument("--driver-model", choices=["panda", "fr3"], default=None,
+                        help="with --with-driver: the joint range it checks (default: the scenario's "
+                             "hardware.contract.model; franka-sim: fr3)")
     parser.add_argument("--driver-rt-priority", type=int, default=None,
                         help="with --with-driver: SCHED_FIFO priority of its 1 kHz thread (default: franka-rs's)")
     parser.add_argument("--driver-start-home", action="store_true",
@@ -76,8 +80,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_run(args) -> int:
-    from pydrake.lcm import DrakeLcm, DrakeLcmParams
-    from pydrake.systems.analysis import SimulatorConfig
+    from pydrake.lcm import DrakeLcm
 
     from lapclip.diagrams.cli.simulate import prepare_out_dir, scenario_from_args
     from lapclip.diagrams.procedure import RunProcedure
@@ -92,18 +95,17 @@ def run_run(args) -> int:
     if (args.robot_ip or args.driver_start_home) and not args.with_driver:
         raise ValueError("--robot-ip / --driver-start-home only go with --with-driver (else start `lapclip driver`)")
     out = prepare_out_dir(args.out, overwrite=args.overwrite)
-    lcm = DrakeLcm(DrakeLcmParams(lcm_url=scenario.hardware.lcm_url))
+    lcm = DrakeLcm(scenario.lcm_buses[scenario.hardware.lcm_bus])
+    status_channel = scenario.hardware.contract.status_channel
     driver = thread = None
     if args.with_driver:
         driver, thread = _start_driver(args, scenario, lcm)
     try:
-        waited = wait_for_status(lcm, scenario.hardware.status_channel, args.wait_status_s,
+        waited = wait_for_status(lcm, status_channel, args.wait_status_s,
                                  before_handle=None if driver is None else driver.flush)
-        print(f"robot status on {scenario.hardware.status_channel} after {waited:.2f} s; running at wall-clock rate",
-              flush=True)
-        config = SimulatorConfig(target_realtime_rate=1.0)
-        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm,
-                              realtime_rate=config.target_realtime_rate)
+        print(f"robot status on {status_channel} after {waited:.2f} s; running at wall-clock rate", flush=True)
+        # At the scenario's simulator_config (LoadScenario holds a hardware scenario to target_realtime_rate 1).
+        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm)
     finally:
         fault = _stop_driver(driver, thread, out)
     if fault:
@@ -114,16 +116,19 @@ def run_run(args) -> int:
 
 
 def _start_driver(args, scenario, lcm):
+    """The robot-side driver in this process, on ``lcm`` and the scenario's own LcmContract."""
+    import dataclasses
+
     from lapclip.systems.hardware.franka_driver import DriverConfig, FrankaDriver, run_in_thread
 
     hw = scenario.hardware
-    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=hw.lcm_url, model=args.driver_model,
-                       status_channel=hw.status_channel, command_channel=hw.command_channel,
+    contract = hw.contract if args.driver_model is None else dataclasses.replace(hw.contract, model=args.driver_model)
+    cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=lcm.get_lcm_url(), contract=contract,
                        start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None,
                        realtime_priority=args.driver_rt_priority)
     driver = FrankaDriver(cfg, lcm, pump=False)   # the diagram's LcmInterfaceSystem pumps this DrakeLcm
     thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10)
-    print(f"driver: connected to {args.robot_ip} ({args.driver_model})", flush=True)
+    print(f"driver: connected to {args.robot_ip} ({contract.model})", flush=True)
     return driver, thread
 
 

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lapclip.diagrams.experiments.figures import save_figure
+
 METRICS = ("miou", "target_miou", "spline_found_rate", "chamfer_mm", "success_rate",
            "target_miou_any_identity", "success_rate_any_identity", "target_success_rate", "target_error_mm")
 
@@ -303,8 +305,7 @@ def collect(out: Path, table: str) -> dict:
         ax.set_ylabel("targets within 1 mm" if table == "regression" else "success rate")
         ax.legend(fontsize=7, loc="upper right")
         fig.tight_layout()
-        fig.savefig(d / "table.png", dpi=90)
-        plt.close(fig)
+        save_figure(fig, d / "table.png")
     except ImportError:  # pragma: no cover
         pass
     return result
@@ -340,7 +341,5 @@ def summary_figure(out: Path, path: Path) -> list[str]:
     axes[0][0].set_ylabel("success (regression: targets within 1 mm)", fontsize=8)
     axes[0][0].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
     return tables

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lapclip.systems.geometry import TARGET_HALF_LENGTH_M, look_at_pose
 from lapclip.systems.localizer import synthetic as syn
 from lapclip.systems.localizer.config import LocalizerConfig
 from lapclip.systems.localizer.localize import localize_vessel
@@ -24,7 +25,7 @@ from lapclip.systems.localizer.metrics import localize_and_score, spline_found_r
 
 def realistic_regions(n: int = 8, seed: int = 0) -> tuple[list[np.ndarray], object]:
     """``n`` realistic target regions (points in C) and the bench camera pose X_WC."""
-    X_WC = syn.look_at_X_WC(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
+    X_WC = look_at_pose(syn.BENCH_CAMERA_W, syn.BENCH_LOOK_AT_W)
     X_CW = X_WC.inverse()
     rng = np.random.default_rng(seed)
     regions = []
@@ -32,7 +33,7 @@ def realistic_regions(n: int = 8, seed: int = 0) -> tuple[list[np.ndarray], obje
         bend = rng.uniform(0.05, 0.15)  # radius of curvature, m
         y0 = rng.choice([-0.02, 0.02])
         arc = syn.circle_arc([0.60, y0 - bend, 0.0], bend, z=0.04 + rng.uniform(-0.01, 0.01))
-        half = 0.030 / bend
+        half = TARGET_HALF_LENGTH_M / bend  # a target region's angle either side, rad
         pts_W, _ = syn.tube_surface(arc, (np.pi / 2 - half, np.pi / 2 + half), radius=0.0025,
                                     p_W_camera=syn.BENCH_CAMERA_W, voxel=0.003, noise_m=0.0001, seed=seed + i)
         regions.append(X_CW.multiply(pts_W.T).T)

@@ -11,38 +11,19 @@ show the cost without the other processes' share.
 
 from __future__ import annotations
 
-import functools
 import time
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 
-@functools.lru_cache(maxsize=4)
-def _bench_trocar(q_home: tuple, depth_m: float) -> RigidTransform:
-    from lapclip.models.robot import MakePandaPlant
+def bench_trocar() -> RigidTransform:
+    """The Sim bench trocar frame R: the default Scenario's trocar (``X_WR`` of diagrams/scenario.py, the one
+    home of the trocar pose; models.robot.Q_HOME passes the shaft through it with the tip 5 cm inside)."""
+    from lapclip.diagrams.scenario import X_WR
 
-    plant, _, _ = MakePandaPlant()
-    ctx = plant.CreateDefaultContext()
-    plant.SetPositions(ctx, np.array(q_home))
-    X_WT = plant.GetFrameByName("clip_tip").CalcPoseInWorld(ctx)
-    z = X_WT.rotation().matrix()[:, 2]
-    x = np.array([1.0, 0.0, 0.0]) - z * z[0]
-    x /= np.linalg.norm(x)
-    R = np.column_stack((x, np.cross(z, x), z))
-    return RigidTransform(RotationMatrix(R), X_WT.translation() - depth_m * z)
+    return X_WR()
 
-
-def bench_trocar(q_home=None, depth_m: float = 0.05) -> RigidTransform:
-    """The Sim bench trocar frame R, derived from the home pose (models.robot.Q_HOME: the shaft passes
-    through the trocar with the tip ``depth_m`` inside): R_z along the shaft into the body, R_x the
-    world x axis made perpendicular to it. This follows the lead's bench layout (scenario ``trocar``)
-    without a copy of its numbers: for p_WR = (0.60, 0, 0.24), RotX(pi) or p_WR = (0.64, 0, 0.24),
-    RollPitchYaw(180, 12.7, 0) deg it gives that frame."""
-    if q_home is None:
-        from lapclip.models.robot import Q_HOME
-        q_home = Q_HOME
-    return _bench_trocar(tuple(float(v) for v in q_home), float(depth_m))
 
 # Six typical clip points in W (3 on the duct at y > 0, 3 on the artery at y < 0), metres.
 TYPICAL_POINTS_W = np.array([

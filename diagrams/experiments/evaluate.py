@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lapclip.diagrams.experiments.figures import plot_cloud, save_figure
 from lapclip.systems.segmenter.metrics import (
     better_assignment,
     cloud_miou,
@@ -52,25 +53,15 @@ def draw_predictions(clouds: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]
         lo, hi = focus.min(0) - 0.02, focus.max(0) + 0.02
         box = np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1)
         p = pts[box]
-        order = np.argsort(-p[:, 2])
         tm = cloud_miou(pred, ref)[1]
         for i, (lab, title) in enumerate(((ref[box], f"{name}\nground truth"),
                                           (pred[box], f"prediction (target IoU {tm:.2f})"))):
-            ax = axes[i, j]
-            ax.scatter(p[order, 0], -p[order, 1], s=3, c=colours[lab[order]], linewidths=0)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_title(title, fontsize=7)
+            plot_cloud(axes[i, j], p, colours[lab], title, 3, 7)
     names = ("background", "target duct", "target artery")
     fig.legend(handles=[Patch(color=colours[c], label=names[c]) for c in range(3)], loc="lower center",
                ncol=3, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def check_one_dataset(data_dir) -> None:

@@ -1,4 +1,4 @@
-"""``lapclip generate``: synthetic and phantom point-cloud datasets (issue 7).
+"""``lapclip generate``: synthetic and phantom point-cloud datasets.
 
 Each sample is rendered by Drake (RgbdSensor, headless VTK), labelled from the render labels (target
 classes by arc length along the centreline), degraded by the Zivid-like noise model and preprocessed
@@ -12,7 +12,7 @@ are skipped; files appear atomically) and shardable (``--shard i/n`` takes indic
 
 Kinds:
 
-* ``synthetic`` (generator version 3: the wide recipe, issue 12; version 4 adds support rods and a
+* ``synthetic`` (generator version 3: the wide recipe; version 4 adds support rods and a
   junction tube): a new procedural phantom of the
   wide recipe per sample (``lapclip.models.phantom.builder.synthetic_wide_config``: either vessel on
   either side, parallel or diverging, gaps from 0.5 mm, tilted courses, diameters U[2, 6] mm, varied
@@ -37,6 +37,9 @@ Kinds:
 
 If a sample shows no target point of a vessel (occluded), the camera pose is drawn again (up to 4
 times, from the same per-sample generator).
+
+This module holds the sample generator and the dataset run (resume, shards, workers, manifest); the
+cameras, the random camera and scene poses, the families and recipes are in views.py.
 """
 
 from __future__ import annotations
@@ -48,10 +51,23 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform, RotationMatrix
 
-from lapclip.systems.pointcloud.camera import CloudRenderer, camera_pose, depth_to_points, label_targets, look_at_pose
-from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
+from lapclip.diagrams.experiments.views import (
+    X_WP_BENCH,
+    add_table,
+    bench_camera_pose,
+    bench_like_camera_pose,
+    check_family_recipe,
+    phantom_camera,
+    sample_rng,
+    synthetic_camera,
+    synthetic_camera_pose,
+    synthetic_scene_pose,
+)
+from lapclip.systems.geometry import TARGET_HALF_LENGTH_M
+from lapclip.systems.pointcloud.camera import CloudRenderer, depth_to_points, label_targets
+from lapclip.systems.pointcloud.config import PreprocessConfig
 from lapclip.systems.pointcloud.noise import apply_depth_noise
 from lapclip.systems.pointcloud.preprocess import preprocess
 from lapclip.systems.pointcloud.samples import (
@@ -65,9 +81,7 @@ from lapclip.systems.pointcloud.samples import (
     write_sample,
 )
 from lapclip.systems.types import (
-    BACKGROUND,
     CLASS_NAMES,
-    CLASS_RENDER_LABEL_OFFSET,
     NUM_CLASSES,
     VESSEL_TARGET_LABEL,
     VESSELS,
@@ -75,100 +89,12 @@ from lapclip.systems.types import (
 
 log = logging.getLogger(__name__)
 
-# Bench layout: the phantom frame P in W, m.
-X_WP_BENCH = RigidTransform([0.55, 0.0, 0.0])
-# Half length of a target region along the vessel, m.
-TARGET_HALF_LENGTH = 0.030
 # Allowance on "within radius of the centreline" for tessellation and depth noise, m.
 TARGET_TOLERANCE = 0.0015
 # Distinct phantoms of a phantom-kind dataset.
 PHANTOMS_PER_DATASET = 12
 CAMERA_RETRIES = 4
 SCENES = ("procedural", "test")
-# Phantom families (kind phantom): the procedural builder, the same builder with the wide recipe's
-# anatomy at the bench (builder.phantom_wide_config), and the independent rodlet recipe.
-FAMILIES = ("procedural", "wide", "rodlet")
-# Synthetic recipes: the wide one (version 3 default) and version 2's narrow one.
-RECIPES = ("wide", "narrow")
-
-
-def synthetic_camera() -> CameraConfig:
-    """Zivid intrinsics at quarter resolution, a near depth range for the 0.3-0.4 m views."""
-    return CameraConfig(render_scale=0.25, depth_min=0.1, depth_max=1.0)
-
-
-def phantom_camera() -> CameraConfig:
-    """The bench camera (CameraConfig defaults) at half resolution."""
-    return CameraConfig(render_scale=0.5)
-
-
-def sample_rng(seed: int, index: int) -> np.random.Generator:
-    """The generator every random choice of sample ``index`` of dataset ``seed`` is drawn from."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
-
-
-def _orbit_pose(rng: np.random.Generator, p_Wcentre: np.ndarray, incline_deg, distance_m,
-                jitter_m: float) -> RigidTransform:
-    """X_WC on the sphere about ``p_Wcentre``: incline above the table, distance and azimuth
-    U[-180, 180] deg drawn in that order, looking at the centre jittered by U[-jitter, jitter] per axis."""
-    inc = np.radians(rng.uniform(*incline_deg))
-    dist = rng.uniform(*distance_m)
-    az = np.radians(rng.uniform(-180.0, 180.0))
-    look = np.asarray(p_Wcentre, float) + rng.uniform(-jitter_m, jitter_m, 3)
-    p = look + dist * np.array([np.cos(inc) * np.cos(az), np.cos(inc) * np.sin(az), np.sin(inc)])
-    return look_at_pose(p, look)
-
-
-def synthetic_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
-    """The paper's synthetic view: incline U[30, 70] deg, distance U[0.30, 0.40] m, any azimuth,
-    look-at jitter U[-5, 5] mm per axis."""
-    return _orbit_pose(rng, p_Wcentre, (30.0, 70.0), (0.30, 0.40), 0.005)
-
-
-def bench_like_camera_pose(rng: np.random.Generator, p_Wcentre: np.ndarray) -> RigidTransform:
-    """A view like the bench camera's from any side: incline U[25, 55] deg, distance U[0.9, 1.6] m,
-    azimuth U[-180, 180] deg, look-at jitter U[-10, 10] mm per axis."""
-    return _orbit_pose(rng, p_Wcentre, (25.0, 55.0), (0.9, 1.6), 0.01)
-
-
-def synthetic_scene_pose(rng: np.random.Generator) -> RigidTransform:
-    """X_WP of a wide synthetic scene: P turned about the table normal by U[-180, 180] deg, tilted by
-    U[-10, 10] deg about its x and y axes, shifted by U[-20, 20] mm in the table plane."""
-    yaw = rng.uniform(-np.pi, np.pi)
-    tilt = np.radians(rng.uniform(-10.0, 10.0, 2))
-    R = RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(tilt[0]) \
-        @ RotationMatrix.MakeYRotation(tilt[1])
-    return RigidTransform(R, X_WP_BENCH.translation() + np.r_[rng.uniform(-0.02, 0.02, 2), 0.0])
-
-
-def bench_camera_pose(rng: np.random.Generator, camera: CameraConfig, position_jitter: float = 0.005,
-                      angle_jitter_deg: float = 0.5) -> RigidTransform:
-    """The fixed bench camera's X_WC with U[-5, 5] mm position and U[-0.5, 0.5] deg rotation jitter."""
-    X = camera_pose(camera)
-    dR = RotationMatrix(RollPitchYaw(np.radians(rng.uniform(-angle_jitter_deg, angle_jitter_deg, 3))))
-    return RigidTransform(X.rotation() @ dR, X.translation() + rng.uniform(-position_jitter,
-                                                                           position_jitter, 3))
-
-
-def check_family_recipe(kind: str, family: str, recipe: str) -> None:
-    """ValueError (one line) for an unknown family/recipe or a family given for synthetic data."""
-    if family not in FAMILIES:
-        raise ValueError(f"--family must be one of {', '.join(FAMILIES)}, got {family!r}")
-    if recipe not in RECIPES:
-        raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {recipe!r}")
-    if family != "procedural" and kind != "phantom":
-        raise ValueError("--family is for --kind phantom only (synthetic scenes have their own recipe)")
-
-
-def _add_table(scene_graph):
-    """The table top (z = 0 of W) as a background box."""
-    from pydrake.geometry import Box, GeometryInstance, PerceptionProperties, RenderLabel
-    src = scene_graph.RegisterSource("lapclip_generate_table")
-    gi = GeometryInstance(RigidTransform([0.55, 0.0, -0.01]), Box(1.2, 1.0, 0.02), "table")
-    props = PerceptionProperties()
-    props.AddProperty("label", "id", RenderLabel(CLASS_RENDER_LABEL_OFFSET + BACKGROUND))
-    gi.set_perception_properties(props)
-    scene_graph.RegisterAnchoredGeometry(src, gi)
 
 
 class SampleGenerator:
@@ -236,13 +162,13 @@ class SampleGenerator:
             from lapclip.systems.pointcloud.testscene import add_test_scene
 
             def add(sg):
-                _add_table(sg)
+                add_table(sg)
                 add_test_scene(sg, phantom, X_WP, table=False)
         else:
             from lapclip.models.phantom.scene import AddPhantomGeometry
 
             def add(sg):
-                _add_table(sg)
+                add_table(sg)
                 AddPhantomGeometry(sg, phantom, X_WP, proximity=False)
         renderer.set_scene(add)
         self._scene_key = key
@@ -309,7 +235,7 @@ class SampleGenerator:
         lines = {v: phantom.vessels[v].centreline @ R.T + p for v in VESSELS}
         centres = {v: R @ np.asarray(phantom.target_centres[v], float) + p for v in VESSELS}
         radii = {v: float(phantom.vessels[v].radius) for v in VESSELS}
-        labels = label_targets(points_C, labels, lines, centres, TARGET_HALF_LENGTH, radii,
+        labels = label_targets(points_C, labels, lines, centres, TARGET_HALF_LENGTH_M, radii,
                                TARGET_TOLERANCE)
         pts, lab = preprocess(points_C, labels, X_WC, self.preprocess_config)
         return make_sample(pts, lab, X_WC, renderer.intrinsics, self.kind, seed, phantom_seed,

@@ -1,4 +1,4 @@
-"""The Phantom data model and its directory format (architecture.md "User phantoms").
+"""The Phantom data model and its directory format (docs/architecture.md "User phantoms").
 
 A phantom directory holds ``phantom.json`` and the mesh files it names (OBJ or PLY, metres, frame P)::
 
@@ -28,7 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lapclip.models.phantom.mesh import DECIMALS, MeshError, TriMesh, check_mesh, read_mesh, write_obj
+from lapclip.models.phantom.mesh import DECIMALS, MeshError, TriMesh, check_mesh
+from lapclip.models.phantom.mesh_io import read_mesh, write_obj
+from lapclip.systems.geometry import (
+    TARGET_HALF_LENGTH_M,
+    TARGET_LENGTH_M,
+    arc_length_middle,
+    arc_lengths,
+    project_onto_polyline,
+)
 from lapclip.systems.types import ARTERY_OTHER, BACKGROUND, DUCT_OTHER, FAT, GALLBLADDER, VESSELS
 
 FORMAT = "lapclip-phantom/1"
@@ -38,10 +46,8 @@ JSON_NAME = "phantom.json"
 MESH_KEYS = ("liver", "gallbladder", "fat", "cystic_duct", "cystic_artery", "other")
 MESH_KEY_CLASS = {"liver": BACKGROUND, "gallbladder": GALLBLADDER, "fat": FAT,
                   "cystic_duct": DUCT_OTHER, "cystic_artery": ARTERY_OTHER, "other": BACKGROUND}
-# Half the length of a target region along the vessel (architecture.md "Classes"), m.
-TARGET_HALF_LENGTH = 0.030
-# A centreline must be at least this long to hold a target region, m.
-MIN_CENTRELINE_LENGTH = 2 * TARGET_HALF_LENGTH
+# A centreline must be at least this long to hold a target region (docs/architecture.md "Classes"), m.
+MIN_CENTRELINE_LENGTH = TARGET_LENGTH_M
 # Accepted vessel radius range, m.
 RADIUS_RANGE = (0.0002, 0.01)
 # How far (m) a centreline may leave its vessel mesh's bounding box before the loader rejects it.
@@ -72,7 +78,7 @@ class Vessel:
 
     @property
     def length(self) -> float:
-        return float(centreline_arclength(self)[-1])
+        return float(arc_lengths(self.centreline)[-1])
 
 
 @dataclass
@@ -124,7 +130,7 @@ class Phantom:
     def __post_init__(self):
         for name in self.vessels:
             if name not in self.target_centres or self.target_centres[name] is None:
-                self.target_centres[name] = arclength_middle(self.vessels[name])
+                self.target_centres[name] = arc_length_middle(self.vessels[name].centreline)
             self.target_centres[name] = np.asarray(self.target_centres[name], float).reshape(3)
 
     # -- vessel helpers ----------------------------------------------------------------------
@@ -135,96 +141,27 @@ class Phantom:
     def target_arclength(self, vessel: str | Vessel) -> float:
         """Arc length (m, from the neck) of the vessel's target centre along its centreline."""
         v = self._vessel(vessel)
-        s, _ = project_to_centreline(v, self.target_centres[v.name][None])
+        s, _ = project_onto_polyline(self.target_centres[v.name][None], v.centreline)
         return float(s[0])
 
-    def target_region(self, vessel: str | Vessel, half_length: float = TARGET_HALF_LENGTH) -> np.ndarray:
+    def target_region(self, vessel: str | Vessel, half_length: float = TARGET_HALF_LENGTH_M) -> np.ndarray:
         """(K, 3) centreline points within ``half_length`` (m) of the target centre, along the vessel."""
         v = self._vessel(vessel)
-        s = centreline_arclength(v)
+        s = arc_lengths(v.centreline)
         return v.centreline[np.abs(s - self.target_arclength(v)) <= half_length + 1e-12]
 
     def in_target_region(self, vessel: str | Vessel, points_P: np.ndarray,
-                         half_length: float = TARGET_HALF_LENGTH) -> np.ndarray:
+                         half_length: float = TARGET_HALF_LENGTH_M) -> np.ndarray:
         """(N,) bool: points (N, 3) in P whose nearest centreline position is within ``half_length``
         of the target centre, measured along the vessel (not a 3D ball). Meant for points already known
         to lie on the vessel (render class 5/6)."""
         v = self._vessel(vessel)
-        s, _ = project_to_centreline(v, points_P)
+        s, _ = project_onto_polyline(points_P, v.centreline)
         return np.abs(s - self.target_arclength(v)) <= half_length
 
     def meshes_flat(self) -> list[tuple[str, TriMesh]]:
         """(mesh key, mesh) pairs in a fixed order."""
         return [(key, m) for key in MESH_KEYS for m in self.meshes.get(key, [])]
-
-
-def centreline_arclength(vessel: Vessel | np.ndarray) -> np.ndarray:
-    """(M,) cumulative arc length (m) at each centreline point, 0 at the neck end."""
-    c = vessel.centreline if isinstance(vessel, Vessel) else np.asarray(vessel, float)
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
-
-
-def point_at_arclength(vessel: Vessel | np.ndarray, s: float | np.ndarray) -> np.ndarray:
-    """Centreline point(s) (3,) / (K, 3) at arc length(s) s (m), linearly interpolated."""
-    c = vessel.centreline if isinstance(vessel, Vessel) else np.asarray(vessel, float)
-    sc = centreline_arclength(c)
-    s_arr = np.atleast_1d(np.asarray(s, float))
-    out = np.stack([np.interp(s_arr, sc, c[:, k]) for k in range(3)], axis=1)
-    return out[0] if np.ndim(s) == 0 else out
-
-
-def resample_polyline(dense: np.ndarray, spacing: float, min_points: int = 20) -> np.ndarray:
-    """A densely sampled curve (K, 3) resampled at equal arc-length steps of about ``spacing`` m."""
-    s = centreline_arclength(dense)
-    n = max(int(np.ceil(s[-1] / spacing)) + 1, min_points)
-    return point_at_arclength(dense, np.linspace(0.0, s[-1], n))
-
-
-def min_curvature_radius(c: np.ndarray) -> float:
-    """Smallest discrete curvature radius of a polyline (M, 3), m (inf for a straight one)."""
-    d = np.diff(c, axis=0)
-    ds = np.linalg.norm(d, axis=1)
-    t = d / ds[:, None]
-    ang = np.arccos(np.clip(np.einsum("ij,ij->i", t[:-1], t[1:]), -1.0, 1.0))
-    with np.errstate(divide="ignore"):
-        radius = 0.5 * (ds[:-1] + ds[1:]) / ang
-    return float(np.min(radius)) if len(radius) else np.inf
-
-
-def arclength_middle(vessel: Vessel | np.ndarray) -> np.ndarray:
-    """(3,) the point halfway along the centreline by arc length."""
-    s = centreline_arclength(vessel)
-    return point_at_arclength(vessel, 0.5 * s[-1])
-
-
-def project_to_centreline(vessel: Vessel | np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest centreline position of each point.
-
-    Args:
-        vessel: Vessel or (M, 3) centreline.
-        points: (N, 3) points in the centreline's frame.
-    Returns:
-        s: (N,) arc length (m) of the nearest point on the polyline; dist: (N,) distance to it (m).
-    """
-    c = vessel.centreline if isinstance(vessel, Vessel) else np.asarray(vessel, float)
-    p = np.asarray(points, float).reshape(-1, 3)
-    sc = centreline_arclength(c)
-    a = c[:-1]
-    d = c[1:] - a
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
-    best_s = np.zeros(len(p))
-    best_d2 = np.full(len(p), np.inf)
-    chunk = max(1, 2_000_000 // max(len(a), 1))
-    for i in range(0, len(p), chunk):
-        pp = p[i:i + chunk, None, :]
-        t = np.clip(np.einsum("nmk,mk->nm", pp - a[None], d) / dd[None], 0.0, 1.0)
-        q = a[None] + t[..., None] * d[None]
-        d2 = np.sum((pp - q) ** 2, axis=-1)
-        j = np.argmin(d2, axis=1)
-        rows = np.arange(len(j))
-        best_d2[i:i + chunk] = d2[rows, j]
-        best_s[i:i + chunk] = sc[j] + t[rows, j] * np.sqrt(dd[j])
-    return best_s, np.sqrt(best_d2)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,7 +220,7 @@ def _fail(path: Path, msg: str):
 
 
 def load_phantom(directory: Path) -> Phantom:
-    """Read and validate a phantom directory (architecture.md "User phantoms").
+    """Read and validate a phantom directory (docs/architecture.md "User phantoms").
 
     Checks: phantom.json exists and parses, format tag, known mesh keys, every mesh file exists, reads
     and is non-empty and non-degenerate, each vessel has a mesh, a centreline of >= 2 points and >= 60 mm,
@@ -376,7 +313,7 @@ def load_phantom(directory: Path) -> Phantom:
         p = np.asarray(val, float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             _fail(jpath, f"target_centres.{name} must be [x, y, z]")
-        _, dist = project_to_centreline(vessels[name], p[None])
+        _, dist = project_onto_polyline(p[None], vessels[name].centreline)
         if dist[0] > vessels[name].radius + CENTRELINE_TOLERANCE:
             _fail(jpath, f"target_centres.{name} is {dist[0] * 1e3:.1f} mm from its centreline")
         centres[name] = p

@@ -2,7 +2,7 @@
 
 Why a second family: a user's phantom is never one our generator made, so perception is judged on
 phantoms of a recipe that shares nothing with :mod:`lapclip.models.phantom.builder` but the frame and
-the format (architecture.md). What differs, structurally:
+the format (docs/architecture.md). What differs, structurally:
 
 =====================  ==========================================  ==========================================
 part                   procedural builder (training)               rodlet family (test only)
@@ -30,14 +30,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_meshes, icosphere, points_inside, ray_hits, tube
-from lapclip.models.phantom.phantom import (
-    Phantom,
-    PhantomError,
-    Vessel,
-    centreline_arclength,
+from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_meshes, hidden_from, icosphere, points_inside, tube
+from lapclip.models.phantom.phantom import Phantom, PhantomError, Vessel
+from lapclip.systems.geometry import (
+    TARGET_HALF_LENGTH_M,
+    arc_length_middle,
+    arc_lengths,
     min_curvature_radius,
-    point_at_arclength,
     resample_polyline,
 )
 
@@ -72,7 +71,7 @@ def _catmull_rom(points: np.ndarray, n_per: int = 60, alpha: float = 0.5) -> np.
         b2 = (t3 - t) / (t3 - t1) * a2 + (t - t1) / (t3 - t1) * a3
         out.append((t2 - t) / (t2 - t1) * b1 + (t - t1) / (t2 - t1) * b2)
     out.append(p[-1][None])
-    return resample_polyline(np.vstack(out), SPACING)
+    return resample_polyline(np.vstack(out), spacing=SPACING, min_points=20)
 
 
 class _Lens:
@@ -170,19 +169,10 @@ def _pad(rng, centre, size, yaw, name) -> TriMesh:
 
 
 def _target_origins(line: np.ndarray, r: float) -> np.ndarray:
-    s = centreline_arclength(line)
+    s = arc_lengths(line)
     mid = 0.5 * s[-1]
-    c = line[np.abs(s - mid) <= 0.030]
+    c = line[np.abs(s - mid) <= TARGET_HALF_LENGTH_M]
     return c + [0.0, 0.0, r + 2e-4]
-
-
-def _hidden(origins, meshes) -> bool:
-    for m in meshes:
-        if ray_hits(origins, np.array([0.0, 0.0, 1.0]), m).any():
-            return True
-        if ray_hits(origins, None, m, towards=BENCH_CAMERA_P).any():
-            return True
-    return False
 
 
 def _attempt(seed: int, attempt: int) -> Phantom:
@@ -233,7 +223,7 @@ def _attempt(seed: int, attempt: int) -> Phantom:
             sup.append(q)
         pts.append(p3)
         line = _catmull_rom(np.array(pts))
-        L = centreline_arclength(line)[-1]
+        L = arc_lengths(line)[-1]
         if not 0.080 <= L <= 0.135:
             raise _Retry(f"{name} length {L * 1e3:.0f} mm")
         if min_curvature_radius(line) < 3 * r:
@@ -245,7 +235,7 @@ def _attempt(seed: int, attempt: int) -> Phantom:
     if not points_inside(starts["cystic_artery"][None], gb)[0]:
         raise _Retry("artery does not start inside the gallbladder")
     cd, ca = vessels["cystic_duct"].centreline, vessels["cystic_artery"].centreline
-    sd, sa = centreline_arclength(cd), centreline_arclength(ca)
+    sd, sa = arc_lengths(cd), arc_lengths(ca)
     gap = np.min(np.linalg.norm(cd[sd > 0.015][:, None] - ca[sa > 0.015][None], axis=-1))
     if gap < 2 * r + 0.002:
         raise _Retry(f"vessels {gap * 1e3:.1f} mm apart")
@@ -255,7 +245,7 @@ def _attempt(seed: int, attempt: int) -> Phantom:
                        rng.uniform(0.09, 0.125), rng.uniform(0.07, 0.10), rng.uniform(0.022, 0.036),
                        rng.uniform(2.4, 4.0), np.radians(rng.uniform(-25, 25)))
     for name, v in vessels.items():
-        s = centreline_arclength(v.centreline)
+        s = arc_lengths(v.centreline)
         c = v.centreline[s > 0.012]
         if np.any(c[:, 2] - r - 0.001 < liver_geom.top(c[:, :2])):
             raise _Retry(f"{name} runs into the liver")
@@ -282,23 +272,21 @@ def _attempt(seed: int, attempt: int) -> Phantom:
             size = np.array([rng.uniform(0.008, 0.016), rng.uniform(0.006, 0.012), rng.uniform(0.003, 0.006)])
             z = float(liver_geom.top(xy[None])[0]) + 0.5 * size[2]
             pad = _pad(rng, np.r_[xy, max(z, 0.5 * size[2])], size, rng.uniform(0, np.pi), f"fat_{i}")
-            if not any(_hidden(_target_origins(v.centreline, r), [pad]) for v in vessels.values()):
+            if not any(hidden_from(_target_origins(v.centreline, r), [pad], BENCH_CAMERA_P)
+                       for v in vessels.values()):
                 fat.append(pad)
                 break
 
     occluders = [gb, liver, cbd] + fat
     for name, v in vessels.items():
-        if _hidden(_target_origins(v.centreline, r), occluders):
+        if hidden_from(_target_origins(v.centreline, r), occluders, BENCH_CAMERA_P):
             raise _Retry(f"{name} target region hidden")
 
     meshes = {"liver": [liver], "gallbladder": [gb], "fat": fat,
               "cystic_duct": [tube(cd, r, 16, "duct")], "cystic_artery": [tube(ca, r, 16, "artery")],
               "other": [cbd] + rods}
     meshes = check_meshes(meshes, _Retry)
-    targets = {}
-    for name, v in vessels.items():
-        s = centreline_arclength(v.centreline)
-        targets[name] = np.round(point_at_arclength(v.centreline, 0.5 * s[-1]), DECIMALS)
+    targets = {name: np.round(arc_length_middle(v.centreline), DECIMALS) for name, v in vessels.items()}
     return Phantom(meshes=meshes, vessels=vessels, target_centres=targets, seed=int(seed), kind="phantom",
                    generator_version=GENERATOR_VERSION, info={"attempts": attempt + 1, "family": "rodlet"})
 

@@ -36,9 +36,11 @@ from pydrake.geometry import (
 )
 from pydrake.math import RigidTransform, RotationMatrix
 
-from lapclip.models.phantom.builder import clip_mesh  # noqa: F401  (re-exported: the scene is where users look for it)
-from lapclip.models.phantom.mesh import TriMesh, obj_text
-from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom, centreline_arclength
+from lapclip.models.phantom.mesh import TriMesh
+from lapclip.models.phantom.mesh_io import obj_text
+from lapclip.models.phantom.parts import clip_mesh  # noqa: F401  (re-exported: the scene is where users look for it)
+from lapclip.models.phantom.phantom import MESH_KEY_CLASS, MESH_KEYS, Phantom
+from lapclip.systems.geometry import arc_lengths
 from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
 
 # Display colours (RGBA) per mesh key.
@@ -131,7 +133,7 @@ def _clear_of_vessels(ellipsoid: tuple, phantom: Phantom) -> tuple:
     semi = np.array([shape.a(), shape.b(), shape.c()])
     scale = 1.0
     for v in phantom.vessels.values():
-        s = centreline_arclength(v)
+        s = arc_lengths(v.centreline)
         pts = v.centreline[s > VESSEL_START_SKIP]
         if len(pts) == 0:
             continue

@@ -23,8 +23,8 @@ TROCAR_URL = "package://lapclip/scene/trocar.sdf"
 NUM_JOINTS = 7
 JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
 
-# A comfortable start pose for the Sim bench: the shaft passes through the trocar (scenario Sim, p_WR
-# = (0.64, 0, 0.24), R_WR = RollPitchYaw(180, 12.7, 0) deg: z tilted 12.7 deg towards -x) with the tip
+# A comfortable start pose for the Sim bench: the shaft passes through the default trocar (the pose's one
+# home is TrocarConfig / X_WR in diagrams/scenario.py; its z is tilted towards -x) with the tip
 # 5 cm inside and the jaw normal (T y) along the vessels' general course (+x of W, made perpendicular
 # to the shaft), every joint at least 1.15 rad from its limits. From here the clip spins of typical
 # phantoms are small; all 36 targets of phantom seeds 0-5 plan successfully. Found with Drake's

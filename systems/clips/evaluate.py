@@ -1,4 +1,4 @@
-"""Scoring a closed clip against the vessel's true centreline (architecture.md "Metrics")."""
+"""Scoring a closed clip against the vessel's true centreline (docs/architecture.md "Metrics")."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import math
 import numpy as np
 from pydrake.math import RigidTransform
 
-# Clip evaluation thresholds (architecture.md "Metrics").
+from lapclip.systems.geometry import subdivide_polyline
+
+# Clip evaluation thresholds (docs/architecture.md "Metrics").
 MAX_LATERAL_ERROR_M = 0.75e-3
 MAX_ANGLE_ERROR_DEG = 20.0
 JAW_HALF_LENGTH_M = 0.0115
@@ -26,7 +28,8 @@ def evaluate_clip(X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
     Args:
         X_WT: the tip frame at closing. centreline_W: (M, 3) true centreline in W.
     Returns:
-        dict(lateral_error_m, angle_error_deg, along_shaft_m, success, reason).
+        dict(lateral_error_m, angle_error_rad, angle_error_deg (the same angle, for people), along_shaft_m,
+        success, reason).
     """
     R = X_WT.rotation().matrix()
     p = X_WT.translation()
@@ -35,8 +38,9 @@ def evaluate_clip(X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
     crossings = np.flatnonzero(np.sign(d[:-1]) * np.sign(d[1:]) <= 0)
     if len(crossings) == 0:
         i = int(np.argmin(np.linalg.norm(c - p, axis=1)))
-        return dict(lateral_error_m=float(np.linalg.norm(c[i] - p)), angle_error_deg=float("nan"),
-                    along_shaft_m=float("nan"), success=False, reason="vessel does not cross the jaw plane")
+        return dict(lateral_error_m=float(np.linalg.norm(c[i] - p)), angle_error_rad=float("nan"),
+                    angle_error_deg=float("nan"), along_shaft_m=float("nan"), success=False,
+                    reason="vessel does not cross the jaw plane")
     best = None
     for i in crossings:
         a, b = c[i], c[i + 1]
@@ -48,29 +52,21 @@ def evaluate_clip(X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
     _, x, tangent = best
     lateral = abs(float((x - p) @ R[:, 0]))
     along = float((x - p) @ R[:, 2])
-    angle = math.degrees(math.acos(min(1.0, abs(float(tangent @ R[:, 1])))))
+    angle_rad = math.acos(min(1.0, abs(float(tangent @ R[:, 1]))))
+    angle = math.degrees(angle_rad)
     inside = abs(along) <= JAW_HALF_LENGTH_M
     success = lateral < MAX_LATERAL_ERROR_M and angle < MAX_ANGLE_ERROR_DEG and inside
     reason = "" if success else (
         "vessel outside the jaws" if not inside else
         f"lateral error {lateral * 1e3:.2f} mm" if lateral >= MAX_LATERAL_ERROR_M else f"angle {angle:.1f} deg")
-    return dict(lateral_error_m=lateral, angle_error_deg=angle, along_shaft_m=along, success=bool(success),
-                reason=reason)
-
-
-def densify(polyline: np.ndarray, step: float = 1e-4) -> np.ndarray:
-    """The polyline resampled every ``step`` m (for point-to-curve distances)."""
-    out = [polyline[:1]]
-    for a, b in zip(polyline[:-1], polyline[1:]):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
-        out.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
-    return np.vstack(out)
+    return dict(lateral_error_m=lateral, angle_error_rad=angle_rad, angle_error_deg=angle, along_shaft_m=along,
+                success=bool(success), reason=reason)
 
 
 def diagnose(target, X_WT: RigidTransform, centreline_W: np.ndarray) -> dict:
     """Splits a clip's error: localization (target vs true centreline) and tracking (tip vs target)."""
     if target is None or not np.all(np.isfinite(target.p_W)):
         return {}
-    dense = densify(centreline_W)
+    dense = subdivide_polyline(centreline_W, 1e-4)  # nearest vertex: the distance to within 0.05 mm
     return {"target_error_m": float(np.min(np.linalg.norm(dense - target.p_W, axis=1))),
             "tip_error_m": float(np.linalg.norm(X_WT.translation() - target.p_W))}

@@ -1,11 +1,10 @@
-"""Sim-only LeafSystems of the placed clips.
+"""Sim-only LeafSystems of the placed clips (docs/architecture.md, "The diagram" and "Metrics").
 
-``ClipEvaluator`` watches the gate: at each "close" event it takes the tip pose X_WT from the arm's
-measured state (its own plant, forward kinematics), scores it against the true centreline
-(evaluate.py), and appends a placed clip to its state; it also keeps the largest RCM deviation the
-controller reported per plan. Output ``placed_clips``: list of dicts {vessel, index, t, X_WT,
-plan_id, success, lateral_error_m, angle_error_deg, reason, target_error_m, tip_error_m,
-tracking_error_m}; output ``rcm_max``: plan id -> largest RCM error, m.
+``ClipEvaluator`` watches the gate: at each "close" event (types.GateEvent) it takes the tip pose X_WT from
+the arm's measured state (its own plant, forward kinematics), scores it against the true centreline
+(evaluate.py), and appends a types.PlacedClip to its state; it also keeps the largest RCM deviation the
+controller reported (types.ControllerStatus) per plan id. Output ``placed_clips``: the tuple of PlacedClip
+in placement order; output ``rcm_max``: plan id -> largest RCM error, m.
 
 ``ClipPoses`` (inside the simulated station) turns placed clips into the poses of the station's clip
 bodies (FramePoseVector for SceneGraph): a placed clip's body sits at its X_WT, the others are parked
@@ -15,7 +14,7 @@ as in the paper, with no Python outside the diagram.
 
 from __future__ import annotations
 
-import copy
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,21 +24,17 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from lapclip.systems.clips.evaluate import diagnose, evaluate_clip
+from lapclip.systems.types import ClipRecord, ControllerStatus, GateEvent, PlacedClip, _Immutable
 
 # Where unplaced clip bodies wait (W), m: far below the table and out of every crop box.
 PARKED = RigidTransform([0.0, 0.0, -5.0])
 
 
-@dataclass
-class _EvalState:
-    placed: list = field(default_factory=list)
+@dataclass(frozen=True)
+class _EvalState(_Immutable):
+    placed: tuple[PlacedClip, ...] = ()
     seen_events: int = 0
-    rcm_max: dict = field(default_factory=dict)
-
-    def __deepcopy__(self, memo):
-        other = copy.copy(self)
-        other.placed, other.rcm_max = list(self.placed), dict(self.rcm_max)
-        return other
+    rcm_max: dict = field(default_factory=dict)   # plan id -> m; a new dict on each change
 
 
 class ClipEvaluator(LeafSystem):
@@ -57,11 +52,15 @@ class ClipEvaluator(LeafSystem):
         - placed_clips
         - rcm_max
 
+    ``events``: the gate's tuple of types.GateEvent; ``records``: its tuple of types.ClipRecord (the
+    localized target and the planned clip pose of each clip); ``controller_status``: types.ControllerStatus;
+    ``panda.state_estimated``: (14,) measured [q rad; v rad/s].
+
     Args:
         plant: a finalized MultibodyPlant of the Panda with the tool (MakePandaPlant), for the tip pose.
         centrelines_W: vessel name -> (M, 3) true centreline in W.
         period_s: how often it looks at the gate's events.
-        on_clip: optional callback(placed_clip_dict) for console progress.
+        on_clip: optional callback(PlacedClip) for console progress.
     """
 
     def __init__(self, plant, centrelines_W: dict, *, period_s: float = 0.01, on_clip=None,
@@ -72,14 +71,14 @@ class ClipEvaluator(LeafSystem):
         self._tip = plant.GetFrameByName(tip_frame)
         self._centrelines = {k: np.asarray(v, float) for k, v in centrelines_W.items()}
         self._on_clip = on_clip
-        self._events = self.DeclareAbstractInputPort("events", Value[object]([]))
-        self._records = self.DeclareAbstractInputPort("records", Value[object]([]))
-        self._ctrl = self.DeclareAbstractInputPort("controller_status", AbstractValue.Make({}))
+        self._events = self.DeclareAbstractInputPort("events", Value[object](()))
+        self._records = self.DeclareAbstractInputPort("records", Value[object](()))
+        self._ctrl = self.DeclareAbstractInputPort("controller_status", AbstractValue.Make(ControllerStatus()))
         self._state_port = self.DeclareVectorInputPort("panda.state_estimated", 14)
         self._state = self.DeclareAbstractState(Value[object](_EvalState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
-        self.DeclareAbstractOutputPort("placed_clips", lambda: Value[object]([]),
-                                       lambda c, o: o.set_value(list(self._s(c).placed)))
+        self.DeclareAbstractOutputPort("placed_clips", lambda: Value[object](()),
+                                       lambda c, o: o.set_value(self._s(c).placed))
         self.DeclareAbstractOutputPort("rcm_max", lambda: Value[object]({}),
                                        lambda c, o: o.set_value(dict(self._s(c).rcm_max)))
 
@@ -91,35 +90,42 @@ class ClipEvaluator(LeafSystem):
         return self._plant.CalcRelativeTransform(self._plant_context, self._plant.world_frame(), self._tip)
 
     def _update(self, context, state):
-        s = copy.deepcopy(self._s(context))
-        ctrl = self._ctrl.Eval(context) if self._ctrl.HasValue(context) else {}
-        if ctrl.get("plan_id"):
-            measured = [float(ctrl[k]) for k in ("max_rcm_error_m", "rcm_error_measured_m")
-                        if ctrl.get(k) is not None and np.isfinite(ctrl[k])]
+        s = self._s(context)
+        rcm_max, placed, seen = s.rcm_max, s.placed, s.seen_events
+        ctrl: ControllerStatus | None = self._ctrl.Eval(context) if self._ctrl.HasValue(context) else None
+        if ctrl is not None and ctrl.plan_id:
+            measured = [float(v) for v in (ctrl.max_rcm_error_m, ctrl.rcm_error_measured_m) if math.isfinite(v)]
             if measured:
-                s.rcm_max[ctrl["plan_id"]] = max([s.rcm_max.get(ctrl["plan_id"], 0.0)] + measured)
-        events = self._events.Eval(context) if self._events.HasValue(context) else []
-        if len(events) > s.seen_events:
-            records = self._records.Eval(context) if self._records.HasValue(context) else []
+                before = rcm_max[ctrl.plan_id] if ctrl.plan_id in rcm_max else 0.0
+                worst = max([before] + measured)
+                if ctrl.plan_id not in rcm_max or worst != before:
+                    rcm_max = {**rcm_max, ctrl.plan_id: worst}
+        events: tuple[GateEvent, ...] = self._events.Eval(context) if self._events.HasValue(context) else ()
+        if len(events) > seen:
+            records = self._records.Eval(context) if self._records.HasValue(context) else ()
             q = np.asarray(self._state_port.Eval(context))[:7]
-            for event in events[s.seen_events:]:
-                if event["type"] == "close":
-                    s.placed.append(self._place(event, q, records))
-            s.seen_events = len(events)
-        state.get_mutable_abstract_state(self._state).set_value(s)
+            new = tuple(self._place(event, q, records) for event in events[seen:] if event.type == "close")
+            placed, seen = placed + new, len(events)
+        if rcm_max is not s.rcm_max or placed is not s.placed or seen != s.seen_events:
+            state.get_mutable_abstract_state(self._state).set_value(
+                _EvalState(placed=placed, seen_events=seen, rcm_max=rcm_max))
 
-    def _place(self, event, q, records) -> dict:
+    def _place(self, event: GateEvent, q, records: tuple[ClipRecord, ...]) -> PlacedClip:
         X_WT = self.tip_pose(q)
-        vessel, index = event["vessel"], int(event["index"])
-        result = evaluate_clip(X_WT, self._centrelines[vessel])
+        vessel, index = event.vessel, int(event.index)
+        centreline = self._centrelines[vessel]
+        score = evaluate_clip(X_WT, centreline)
+        extra = {}
         record = next((r for r in records if (r.vessel, r.index) == (vessel, index)), None)
         if record is not None:
-            result.update(diagnose(record.target, X_WT, self._centrelines[vessel]))
+            extra.update(diagnose(record.target, X_WT, centreline))
             if record.X_WT_planned is not None:
-                result["tracking_error_m"] = float(np.linalg.norm(X_WT.translation()
-                                                                  - record.X_WT_planned.translation()))
-        placed = dict(result, vessel=vessel, index=index, t=float(event["t"]), X_WT=X_WT,
-                      plan_id=event.get("plan_id", ""))
+                extra["tracking_error_m"] = float(np.linalg.norm(X_WT.translation()
+                                                                 - record.X_WT_planned.translation()))
+        placed = PlacedClip(vessel=vessel, index=index, t_s=float(event.t), X_WT=X_WT, plan_id=event.plan_id or "",
+                            success=score["success"], lateral_error_m=score["lateral_error_m"],
+                            angle_error_rad=score["angle_error_rad"], along_shaft_m=score["along_shaft_m"],
+                            reason=score["reason"], **extra)
         if self._on_clip is not None:
             self._on_clip(placed)
         return placed
@@ -128,19 +134,28 @@ class ClipEvaluator(LeafSystem):
 class ClipPoses(LeafSystem):
     """Placed clips -> FramePoseVector of the station's clip body frames (parked when not placed).
 
-    Input ``placed_clips`` (list of dicts with "X_WT", in placement order) may stay unconnected: all
-    bodies are then parked. ``frame_ids``: the SceneGraph frames of the clip bodies, one per clip slot.
+    .. pydrake_system::
+
+        name: ClipPoses
+        input_ports:
+        - placed_clips
+        output_ports:
+        - poses
+
+    Input ``placed_clips`` (a sequence of types.PlacedClip, or anything with an ``X_WT``, in placement
+    order) may stay unconnected: all bodies are then parked. ``frame_ids``: the SceneGraph frames of the
+    clip bodies, one per clip slot.
     """
 
     def __init__(self, frame_ids: list):
         super().__init__()
         self._frame_ids = list(frame_ids)
-        self._placed = self.DeclareAbstractInputPort("placed_clips", Value[object]([]))
+        self._placed = self.DeclareAbstractInputPort("placed_clips", Value[object](()))
         self.DeclareAbstractOutputPort("poses", lambda: AbstractValue.Make(FramePoseVector()), self._calc)
 
     def _calc(self, context, output):
-        placed = self._placed.Eval(context) if self._placed.HasValue(context) else []
+        placed = self._placed.Eval(context) if self._placed.HasValue(context) else ()
         poses = output.get_mutable_value()
         poses.clear()
         for k, frame_id in enumerate(self._frame_ids):
-            poses.set_value(frame_id, placed[k]["X_WT"] if k < len(placed) else PARKED)
+            poses.set_value(frame_id, placed[k].X_WT if k < len(placed) else PARKED)

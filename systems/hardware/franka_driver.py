@@ -1,32 +1,26 @@
 """The robot-side driver: drake-franka-driver's LCM contract over franka-rs (``lapclip driver franka``).
 
 It runs on the robot PC (or beside the diagram, on one PC) and speaks to the control box through
-franka-rs, whose 1 kHz loop runs on a Rust thread (hardware-notes.md: a 1 kHz loop in Python was
-unreliable). This module is the driver's Python side, in three parts that are tested alone:
+franka-rs, whose 1 kHz loop runs on a Rust thread (docs/reference/hardware.md: a 1 kHz loop in Python was
+unreliable). The contract (channels, control mode, robot model, command expiry, command period) is the
+``LcmContract`` the hardware station holds too (``contract.py``); the per-message logic (``CommandFilter``,
+``status_message``, ``CommandPlayer``) is in ``franka_commands.py``. This module is the loop:
 
-- ``CommandFilter``: which PANDA_COMMAND messages are obeyed. As drake-franka-driver in position mode:
-  the command's ``control_mode_expected`` must be position, ``num_joint_position`` 7 (and the array that
-  long), every value finite, and its ``utime`` within ``expire_sec`` of the driver's WALL clock (a
-  simulation-time stamp is decades off and is dropped). Beyond the contract it drops a command outside
-  the model's joint range (``--model panda|fr3``). A dropped command changes nothing: the robot keeps
-  the last accepted target, i.e. holds.
-- ``status_message``: the lcmt_panda_status of one robot state (robot_mode with libfranka's numbering,
-  4 = reflex; ``control_command_success_rate``; ``robot_utime`` from the robot's clock).
-- ``FrankaDriver``: the loop. It reads the robot once, starts a franka-rs joint target loop whose target
-  is the measured position (so the first motion is none), then every tick (``status_hz``, default 1 kHz)
-  takes the newest command, passes it through the filter, hands an accepted one to franka-rs and
-  publishes PANDA_STATUS. franka-rs shapes every target to ``fraction`` of the robot's velocity,
-  acceleration and jerk limits, so an unsmooth command never reaches the robot as a step. By default
-  the accepted commands are replayed to it as a 1 kHz ramp a fixed delay behind the newest
-  (``CommandPlayer``, ``JointTargets.follow``), not as one new target each (``feed="direct"``,
-  ``move_to``): the diagram's stream comes in bursts, and a staircase target is what tripped franka-sim's
-  reflexes after late control cycles (``CommandPlayer``'s docstring). When franka-rs's loop ends by
-  itself (a reflex), the driver publishes the robot's mode and stops with ``DriverFault``; on ``stop()``
-  (Ctrl-C, SIGTERM) the target loop is stopped, which settles on the last target: the arm holds.
+``FrankaDriver`` reads the robot once, starts a franka-rs joint target loop whose target is the measured
+position (so the first motion is none), then every tick (``status_hz``, default 1 kHz) takes the newest
+command, passes it through the filter, hands an accepted one to franka-rs and publishes PANDA_STATUS.
+franka-rs shapes every target to ``fraction`` of the robot's velocity, acceleration and jerk limits, so an
+unsmooth command never reaches the robot as a step. By default the accepted commands are replayed to it as
+a 1 kHz ramp a fixed delay behind the newest (``CommandPlayer``, ``JointTargets.follow``), not as one new
+target each (``feed="direct"``, ``move_to``): the diagram's stream comes in bursts, and a staircase target
+is what tripped franka-sim's reflexes after late control cycles (``CommandPlayer``'s docstring). When
+franka-rs's loop ends by itself (a reflex), the driver publishes the robot's mode and stops with
+``DriverFault``; on ``stop()`` (Ctrl-C, SIGTERM) the target loop is stopped, which settles on the last
+target: the arm holds.
 
 franka-rs is an optional extra (``pip install -e '.[franka]'``); without it the command says so in one
-line. Tests: tests/test_driver_franka.py (the filter and messages alone; the loop against franka-sim
-on 127.0.0.1).
+line. Tests: tests/test_driver_commands.py (the filter and messages alone), tests/test_driver_franka.py
+(the loop against franka-sim on 127.0.0.1).
 """
 
 from __future__ import annotations
@@ -39,16 +33,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lapclip.models.robot import PandaLimits
+from lapclip.systems.hardware.contract import LcmContract
+from lapclip.systems.hardware.franka_commands import CommandFilter, CommandPlayer, status_message
 
-CONTROL_MODE_POSITION = 1     # drake-franka-driver's kPosition bit
-ROBOT_MODES = {"other": 0, "idle": 1, "move": 2, "guiding": 3, "reflex": 4, "user_stopped": 5,
-               "automatic_error_recovery": 6}   # libfranka's RobotMode, as lcmt_panda_status numbers it
-REFLEX = ROBOT_MODES["reflex"]
-# The FR3's joint range (its URDF, as franka-sim serves it; Franka's FR3 datasheet), rad.
-FR3_Q_MIN = np.array([-2.7501, -1.7918, -2.9065, -3.0481, -2.8101, 0.5409, -3.0196])
-FR3_Q_MAX = np.array([2.7501, 1.7918, 2.9065, -0.1458, 2.8101, 4.5205, 3.0196])
-RANGE_MARGIN_RAD = 0.01       # a command this close to a joint stop is still refused
+BACKENDS = ("robot", "impedance")
+FEEDS = ("playback", "direct")
 
 
 class DriverError(RuntimeError):
@@ -59,158 +48,17 @@ class DriverFault(RuntimeError):
     """The robot ended the motion by itself (a reflex, a lost connection)."""
 
 
-def joint_range(model: str) -> tuple[np.ndarray, np.ndarray]:
-    """(q_min, q_max) the driver accepts for ``model`` ('panda' or 'fr3'), inside the stops by a margin."""
-    if model == "panda":
-        lim = PandaLimits()
-        lo, hi = lim.q_min, lim.q_max
-    elif model == "fr3":
-        lo, hi = FR3_Q_MIN, FR3_Q_MAX
-    else:
-        raise ValueError(f"unknown robot model {model!r} (panda or fr3)")
-    return lo + RANGE_MARGIN_RAD, hi - RANGE_MARGIN_RAD
-
-
-class CommandFilter:
-    """Decides which PANDA_COMMAND messages the driver obeys (module docstring)."""
-
-    def __init__(self, model: str = "panda", expire_sec: float = 0.1):
-        if not expire_sec > 0:
-            raise ValueError(f"expire_sec must be > 0, got {expire_sec}")
-        self.q_lo, self.q_hi = joint_range(model)
-        self.expire_us = int(expire_sec * 1e6)
-        self.counts: Counter = Counter()
-
-    def accept(self, msg, now_us: int) -> tuple[np.ndarray | None, str]:
-        """(joint target or None, reason); counts every reason in ``counts``."""
-        q, why = self._check(msg, now_us)
-        self.counts[why] += 1
-        return q, why
-
-    def _check(self, msg, now_us: int):
-        if not msg.control_mode_expected & CONTROL_MODE_POSITION:
-            return None, "wrong control mode"
-        if msg.num_joint_position != 7 or len(msg.joint_position) != 7:
-            return None, "wrong size"
-        if abs(int(msg.utime) - int(now_us)) > self.expire_us:
-            return None, "expired"
-        q = np.asarray(msg.joint_position, float)
-        if not np.all(np.isfinite(q)):
-            return None, "not finite"
-        if np.any(q < self.q_lo) or np.any(q > self.q_hi):
-            return None, "outside the joint range"
-        return q, "ok"
-
-    def success_rate(self) -> float:
-        n = sum(self.counts.values())
-        return 1.0 if n == 0 else self.counts["ok"] / n
-
-
-def status_message(state, q_target, now_us: int, command_success_rate: float | None = None):
-    """lcmt_panda_status of a franka-rs RobotState (or any object with q, dq, q_d, dq_d, ddq_d, tau_J,
-    tau_J_d, tau_ext_hat_filtered, robot_mode (str), time (s), control_command_success_rate)."""
-    from drake import lcmt_panda_status
-
-    msg = lcmt_panda_status()
-    msg.utime = int(now_us)
-    msg.num_joints = 7
-    msg.joint_position = [float(v) for v in state.q]
-    msg.joint_position_desired = [float(v) for v in (state.q_d if q_target is None else q_target)]
-    msg.joint_velocity = [float(v) for v in state.dq]
-    msg.joint_velocity_desired = [float(v) for v in state.dq_d]
-    msg.joint_acceleration_desired = [float(v) for v in state.ddq_d]
-    msg.joint_torque = [float(v) for v in state.tau_J]
-    msg.joint_torque_desired = [float(v) for v in state.tau_J_d]
-    msg.joint_torque_external = [float(v) for v in state.tau_ext_hat_filtered]
-    rate = state.control_command_success_rate if command_success_rate is None else command_success_rate
-    msg.control_command_success_rate = float(rate)
-    msg.robot_mode = ROBOT_MODES.get(str(state.robot_mode), 0)
-    msg.robot_utime = int(round(float(state.time) * 1e6))
-    msg.control_mode = CONTROL_MODE_POSITION
-    return msg
-
-
-class CommandPlayer:
-    """Plays the command stream back at its own rate, a fixed delay behind the newest command.
-
-    The diagram publishes one command per ``period_s`` of its time, but in bursts: its simulator runs
-    ahead and sleeps, so a dozen commands arrive within a millisecond and then none for ten. Handed to
-    franka-rs one by one (``move_to``), such a stream is a staircase: franka-rs's generator catches up
-    with each stair and brakes onto it, and a control cycle that is late at that moment (the control
-    box then extrapolates, and franka-rs re-anchors on that echo, past the stair) turned into a
-    velocity step the robot refused (franka-sim: ``joint_motion_generator_velocity_discontinuity``,
-    13-24 rad/s^2 of 10, 3 runs of 24 at low joint speed). Played back as a ramp, one row per
-    millisecond (``JointTargets.follow``), the target never stops ahead of a moving generator.
-
-    ``push`` takes each accepted command and returns the rows to follow from now (row i at i x
-    ``period_s``): from where playback is, through every buffered command, to the newest, which is then
-    held. Playback runs ``delay_s`` behind the newest command, at a rate nudged within
-    [``min_rate``, ``max_rate``] to keep that lag (a diagram that stalls drains the buffer, the target
-    holds, and playback then resumes slower until the lag is rebuilt). The rows are the commands
-    themselves, linearly interpolated: the target never passes the newest accepted command.
-    """
-
-    def __init__(self, period_s: float = 0.001, delay_s: float = 0.02, min_rate: float = 0.8,
-                 max_rate: float = 1.25, capacity: int = 2000):
-        if not (period_s > 0 and delay_s >= 0 and 0 < min_rate <= 1 <= max_rate):
-            raise ValueError("CommandPlayer needs period_s > 0, delay_s >= 0 and 0 < min_rate <= 1 <= max_rate")
-        self.period = float(period_s)
-        self.lag = float(delay_s) / self.period          # in commands
-        self.min_rate, self.max_rate = float(min_rate), float(max_rate)
-        self.capacity = int(capacity)
-        self._q: list[np.ndarray] = []   # buffered commands; index 0 is command number self._k0
-        self._k0 = 0
-        self._s = 0.0                    # playback position (command number) at time self._t
-        self._t = 0.0
-        self._rate = 1.0
-
-    @property
-    def newest(self) -> int:
-        return self._k0 + len(self._q) - 1
-
-    def position(self, now: float) -> float:
-        """Where playback is at ``now`` (command number, fractional), never past the newest command."""
-        if not self._q:
-            return 0.0
-        return min(self._s + self._rate * (now - self._t) / self.period, float(self.newest))
-
-    def _at(self, s: float) -> np.ndarray:
-        i = min(max(s - self._k0, 0.0), len(self._q) - 1.0)
-        lo = int(np.floor(i))
-        hi = min(lo + 1, len(self._q) - 1)
-        w = i - lo
-        return (1.0 - w) * self._q[lo] + w * self._q[hi]
-
-    def push(self, q, now: float) -> np.ndarray:
-        q = np.asarray(q, float).copy()
-        if not self._q:
-            self._q, self._k0, self._s, self._t = [q], 0, 0.0, now
-            return q[None, :]
-        s = self.position(now)
-        self._q.append(q)
-        behind = self.newest - s
-        # The rate follows the lag slowly (each burst of the diagram moves the instantaneous lag by its own
-        # length: a fast rate law turned that jitter into +-25 % of the commanded velocity, which franka-rs
-        # then shaped as stop-and-go again), and at once when the buffer runs low.
-        want = float(np.clip(1.0 + 0.25 * (behind - self.lag) / max(self.lag, 1.0), self.min_rate, self.max_rate))
-        self._rate = want if behind < 0.5 * self.lag else self._rate + 0.01 * (want - self._rate)
-        self._s, self._t = s, now
-        drop = int(np.floor(s)) - self._k0 - 1
-        if drop > 0 or len(self._q) > self.capacity:
-            drop = max(drop, len(self._q) - self.capacity)
-            del self._q[:drop]
-            self._k0 += drop
-        n = int(np.ceil(behind / self._rate)) + 1
-        ss = np.minimum(s + self._rate * np.arange(n), self.newest)
-        return np.array([self._at(x) for x in ss])
-
-
 @dataclass
 class DriverConfig:
+    """The robot-side driver's settings: where the robot and the bus are, the LCM contract it keeps, and
+    how it hands commands to franka-rs."""
+
+    # The control box's address (franka-sim: 127.0.0.1).
     robot_ip: str = "172.16.0.2"
+    # The LCM URL the diagram's hardware station publishes on (its scenario's lcm_buses entry).
     lcm_url: str = "udpm://239.255.76.67:7667?ttl=0"
-    model: str = "panda"
-    expire_sec: float = 0.1
+    # drake-franka-driver's LCM contract, the one the hardware station holds (scenario hardware.contract).
+    contract: LcmContract = field(default_factory=LcmContract)
     # Budget of franka-rs's target shaping: this fraction of the robot's velocity, acceleration and jerk
     # limits (the Panda's on a Panda; the FR3's on an FR3 or franka-sim). A lost command packet is
     # extrapolated by the control box at frozen acceleration, and the next real packet then reads as a jerk
@@ -219,9 +67,8 @@ class DriverConfig:
     # 6 tripped at 5,012-5,094 rad/s^3 of 5,000). 0.4 leaves 20 %; at 0.2 the lag behind a 0.43 rad/s path was
     # ~2.7 deg, near the controller's 0.05 rad (2.9 deg) deviation limit.
     fraction: float = 0.4
+    # PANDA_STATUS rate, Hz.
     status_hz: float = 1000.0
-    status_channel: str = "PANDA_STATUS"
-    command_channel: str = "PANDA_COMMAND"
     # "robot": the robot's own joint controller tracks the shaped target (drake-franka-driver's position
     # mode); "impedance": franka-rs's joint impedance law.
     backend: str = "robot"
@@ -229,14 +76,37 @@ class DriverConfig:
     # ``playback_delay_s`` behind the newest command) or "direct" (each command its new target, move_to).
     feed: str = "playback"
     playback_delay_s: float = 0.02
-    command_period_s: float = 0.001   # the diagram's publish period (scenario time_step)
-    realtime: str = ""            # "enforce" | "ignore" | "" (FRANKA_REALTIME decides)
+    # libfranka's real-time check: "enforce", "ignore", or "" (FRANKA_REALTIME decides).
+    realtime: str = ""
     # SCHED_FIFO priority of franka-rs's 1 kHz thread (None: franka-rs's default).
     realtime_priority: int | None = None
     # Robot simulators only: move here (rad) before serving LCM, e.g. the scenario's q_home with the
     # instrument in the trocar. On the real bench a person guides the arm there; the driver never does.
     start_at: tuple | None = None
+    # How long the move to start_at may take, s.
     start_timeout_s: float = 60.0
+
+    def validate(self) -> None:
+        """Raises ValueError, naming the field first (``contract.`` for the contract's)."""
+        try:
+            self.contract.validate()
+        except ValueError as e:
+            raise ValueError(f"contract.{e}") from None
+        if not 0 < self.fraction <= 1:
+            raise ValueError(f"fraction must be in (0, 1], got {self.fraction}")
+        if not self.status_hz > 0:
+            raise ValueError(f"status_hz must be > 0, got {self.status_hz}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.feed not in FEEDS:
+            raise ValueError(f"feed must be 'playback' or 'direct', got {self.feed!r}")
+        if not 0 <= self.playback_delay_s < self.contract.command_expiry_s:
+            raise ValueError(f"playback_delay_s must be in [0, contract.command_expiry_s = "
+                             f"{self.contract.command_expiry_s:g}), got {self.playback_delay_s}")
+        if self.realtime not in ("", "enforce", "ignore"):
+            raise ValueError(f"realtime must be 'enforce', 'ignore' or '', got {self.realtime!r}")
+        if not self.start_timeout_s > 0:
+            raise ValueError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
 
 
 @dataclass
@@ -283,7 +153,8 @@ class FrankaDriver:
         self.lcm = lcm
         self.pump = pump
         self.clock = clock
-        self.filter = CommandFilter(config.model, config.expire_sec)
+        config.validate()
+        self.filter = CommandFilter(config.contract)
         self.stats = DriverStats()
         self._lock = threading.Lock()
         self._newest = None
@@ -291,11 +162,9 @@ class FrankaDriver:
         self.started = threading.Event()
         from drake import lcmt_panda_command
 
-        if config.feed not in ("playback", "direct"):
-            raise ValueError(f"feed must be 'playback' or 'direct', got {config.feed!r}")
         self._arm = None          # the running franka-rs target loop
         self._target = None
-        self._player = CommandPlayer(config.command_period_s, config.playback_delay_s) \
+        self._player = CommandPlayer(config.contract.command_period_s, config.playback_delay_s) \
             if config.feed == "playback" else None
 
         def on_command(data):
@@ -306,7 +175,7 @@ class FrankaDriver:
             else:
                 self._obey(msg)
                 self.flush()
-        lcm.Subscribe(config.command_channel, on_command)
+        lcm.Subscribe(config.contract.command_channel, on_command)
 
     def stop(self) -> None:
         self._stop.set()
@@ -332,7 +201,7 @@ class FrankaDriver:
             if self._player is None:
                 arm.move_to(q)
             else:
-                arm.follow(self._player.push(q, time.monotonic()), dt=self.cfg.command_period_s)
+                arm.follow(self._player.push(q, time.monotonic()), dt=self.cfg.contract.command_period_s)
 
     def flush(self) -> None:
         """With ``pump=False`` (in-process, see the class doc): publish the robot's current status from the
@@ -349,8 +218,8 @@ class FrankaDriver:
 
     def _publish(self, state, target) -> None:
         now = int(self.clock() * 1e6)
-        msg = status_message(state, target, now)
-        self.lcm.Publish(self.cfg.status_channel, msg.encode())
+        msg = status_message(state, target, now, control_mode=self.cfg.contract.control_mode_bit)
+        self.lcm.Publish(self.cfg.contract.status_channel, msg.encode())
         s = self.stats
         s.modes[msg.robot_mode] += 1
         s.robot_success_rate_min = min(s.robot_success_rate_min, msg.control_command_success_rate)
@@ -358,7 +227,8 @@ class FrankaDriver:
     def _go_to_start(self, arm) -> np.ndarray:
         goal = np.asarray(self.cfg.start_at, float)
         if goal.shape != (7,) or np.any(goal < self.filter.q_lo) or np.any(goal > self.filter.q_hi):
-            raise DriverError(f"start pose {goal.tolist()} is not 7 joint angles inside the {self.cfg.model}'s range")
+            raise DriverError(f"start pose {goal.tolist()} is not 7 joint angles inside the "
+                              f"{self.cfg.contract.model}'s range")
         arm.move_to(goal)
         t0 = time.monotonic()
         while time.monotonic() - t0 < self.cfg.start_timeout_s:

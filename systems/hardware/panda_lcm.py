@@ -11,7 +11,8 @@
   repeated (position mode holds it) and the status says why. The first command equals the measured
   position.
 
-``MakeHardwareStation`` (diagrams/hardware.py) wires them to LCM.
+``MakeHardwareStation`` (diagrams/hardware.py) wires them to LCM with the scenario's ``LcmContract``
+(systems/hardware/contract.py: channels, status timeout, command period, control mode).
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import LeafSystem
 
 from lapclip.models.robot import PandaLimits
+from lapclip.systems.hardware.contract import CONTROL_MODE_POSITION
 
-CONTROL_MODE_POSITION = 1  # drake-franka-driver's kPosition bit
 LIMIT_MARGIN = 0.95        # command limits as a fraction of the published table
 
 
@@ -107,11 +108,13 @@ class CommandGuard(LeafSystem):
         - status
     """
 
-    def __init__(self, dt: float = 0.001, limits: PandaLimits | None = None):
+    def __init__(self, dt: float = 0.001, limits: PandaLimits | None = None,
+                 control_mode: int = CONTROL_MODE_POSITION):
         super().__init__()
         from drake import lcmt_panda_command
 
         self._cmd_type = lcmt_panda_command
+        self._control_mode = int(control_mode)
         lim = limits or PandaLimits()
         # Shrink each joint range about its middle (joints 4 and 6 are not symmetric about 0).
         mid = 0.5 * (lim.q_min + lim.q_max)
@@ -161,7 +164,7 @@ class CommandGuard(LeafSystem):
         q = context.get_abstract_state(self._index).get_value()["last"]
         msg = self._cmd_type()
         msg.utime = wall_utime()
-        msg.control_mode_expected = CONTROL_MODE_POSITION
+        msg.control_mode_expected = self._control_mode
         if q is not None:
             msg.num_joint_position = 7
             msg.joint_position = [float(v) for v in q]

@@ -1,4 +1,4 @@
-"""Spline localizer (issue 4): target region -> skeleton -> cubic B-spline -> three clip targets per vessel.
+"""Spline localizer: target region -> skeleton -> cubic B-spline -> three clip targets per vessel.
 
 Modules:
     config    LocalizerConfig, SkeletonConfig (Scenario.localizer).

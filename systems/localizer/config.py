@@ -1,4 +1,4 @@
-"""Configuration of the spline localizer (nested by the lead as ``Scenario.localizer``).
+"""Configuration of the spline localizer (nested in the Scenario as ``Scenario.localizer``).
 
 All fields are SI (metres, radians, seconds). Load with ``pydrake.common.yaml.yaml_load_typed``.
 """
@@ -41,7 +41,7 @@ class SkeletonConfig:
 
 @dataclass
 class LocalizerConfig:
-    """Spline localizer settings (architecture.md, issue 4)."""
+    """Spline localizer settings (docs/architecture.md)."""
 
     # A target region with fewer segmented points gets no spline (paper: 15).
     min_points: int = 15

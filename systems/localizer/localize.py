@@ -115,12 +115,7 @@ def fit_surface_offset(surface_C: VesselSpline, points_C: np.ndarray, radius: fl
     """
     if radius <= 0 or len(points_C) == 0:
         return 0.0
-    s, foot, _ = surface_C.closest(points_C, newton_steps=3)
-    q = points_C - foot
-    vp = _view_perp(surface_C, s, foot)
-    across = np.cross(surface_C.tangent(s), vp)
-    a = np.sum(q * vp, axis=1)
-    b = np.sum(q * across, axis=1)
+    _, a, b = _frame_offsets(surface_C, points_C)
     ok = np.abs(b) < 0.9 * radius
     if not ok.any():
         return 2.0 * radius / np.pi

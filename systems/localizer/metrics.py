@@ -1,4 +1,4 @@
-"""The paper's spline metrics (architecture.md "Metrics"), done right, plus the reference's variant.
+"""The paper's spline metrics (docs/architecture.md "Metrics"), done right, plus the reference's variant.
 
 * :func:`chamfer_to_curve`: asymmetric chamfer from 200 points evenly spaced *in arc length* along the
   reference spline, 10 % trimmed at each end (the middle 160), to the predicted *curve* (closest points
@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.math import RigidTransform
 
+from lapclip.systems.geometry import TARGET_HALF_LENGTH_M, arc_lengths, project_onto_polyline, resample_polyline
 from lapclip.systems.localizer.config import LocalizerConfig
 from lapclip.systems.localizer.localize import localize_vessel
 from lapclip.systems.types import VESSEL_TARGET_LABEL, VESSELS
@@ -24,7 +25,6 @@ from lapclip.systems.types import VESSEL_TARGET_LABEL, VESSELS
 SUCCESS_THRESHOLD_M = 0.00075
 N_REFERENCE = 200
 TRIM = 0.1
-TARGET_HALF_LENGTH_M = 0.030
 
 
 def _trimmed_reference(n: int, trim: float) -> slice:
@@ -54,16 +54,6 @@ def chamfer_nearest_sample(reference, predicted, n: int = N_REFERENCE, n_pred: i
     return float(np.mean(np.sqrt(d2.min(axis=1))))
 
 
-def polyline_resample(points: np.ndarray, n: int, s0: float | None = None, s1: float | None = None) -> np.ndarray:
-    """(n, 3) points evenly spaced in arc length along a polyline (M, 3) between arc lengths s0 and s1."""
-    P = np.asarray(points, float)
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
-    s0 = 0.0 if s0 is None else max(0.0, s0)
-    s1 = cum[-1] if s1 is None else min(cum[-1], s1)
-    s = np.linspace(s0, s1, n)
-    return np.stack([np.interp(s, cum, P[:, i]) for i in range(3)], axis=1)
-
-
 def centreline_region(centreline: np.ndarray, centre: np.ndarray | None,
                       half_length: float = TARGET_HALF_LENGTH_M, n: int = N_REFERENCE,
                       visible_points: np.ndarray | None = None) -> np.ndarray:
@@ -71,25 +61,19 @@ def centreline_region(centreline: np.ndarray, centre: np.ndarray | None,
     the vessel) of the target centre (its closest point on the polyline; the middle by arc length when
     ``centre`` is None). With ``visible_points`` (K, 3) (the ground-truth labelled region), the part is
     further limited to the arc-length span of their closest points on the centreline (where the vessel
-    is seen at all)."""
+    is seen at all). Closest points are the nearest of ``max(2000, M)`` samples evenly spaced along the
+    polyline (M: its vertex count)."""
     P = np.asarray(centreline, float)
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
-    dense = polyline_resample(P, max(2000, len(P)))
-    s_dense = np.linspace(0.0, cum[-1], len(dense))
-
-    def arc_of(q: np.ndarray) -> np.ndarray:
-        q = np.atleast_2d(q)
-        return s_dense[np.argmin(np.sum((q[:, None, :] - dense[None]) ** 2, axis=2), axis=1)]
-
+    samples = max(2000, len(P))
     if centre is None or not np.all(np.isfinite(centre)):
-        s_c = 0.5 * cum[-1]
+        s_c = 0.5 * arc_lengths(P)[-1]
     else:
-        s_c = float(arc_of(np.asarray(centre, float))[0])
+        s_c = float(project_onto_polyline(np.asarray(centre, float), P, samples=samples)[0][0])
     s0, s1 = s_c - half_length, s_c + half_length
     if visible_points is not None and len(visible_points):
-        s_vis = arc_of(np.asarray(visible_points, float))
+        s_vis, _ = project_onto_polyline(np.asarray(visible_points, float), P, samples=samples)
         s0, s1 = max(s0, float(s_vis.min())), min(s1, float(s_vis.max()))
-    return polyline_resample(P, n, s0, s1)
+    return resample_polyline(P, n, start=s0, stop=s1)
 
 
 def chamfer_centreline(centreline: np.ndarray, centre, predicted, trim: float = TRIM,

@@ -16,14 +16,15 @@ The pipeline is deterministic (no random starts anywhere):
    neighbourhood (fixed connectivity, current positions). It stops when the mean local thickness
    ``sqrt(l0 + l1)`` has fallen to ``thickness_ratio_stop`` of its start (the point-cloud analogue of
    Cao's volume ratio) or after ``max_iterations``.
-3. :func:`order_along_curve` orders the contracted points: the diameter path of their Euclidean
-   minimum spanning tree, lightly smoothed, is the curve; every point gets the arc length of its
-   projection onto it.
-4. :func:`bin_nodes` samples skeleton nodes by binning the arc length (``node_spacing_m``); a node is
-   the mean of the contracted points in its bin (deterministic, unlike a random-start FPS). The nodes
-   lie on the centroid of the *visible* cross-section (the upper surface of a vessel), not on its
-   centreline; :mod:`localize` corrects that. Contraction shortens a region at its ends (most where the
-   points are sparse); :func:`extend_ends` prolongs the chain to the farthest points.
+3. ``order_along_curve`` (lapclip.systems.geometry) orders the contracted points: the diameter path of
+   their Euclidean minimum spanning tree, lightly smoothed, is the curve; every point gets the arc length
+   of its projection onto it.
+4. ``bin_nodes`` (lapclip.systems.geometry) samples skeleton nodes by binning the arc length
+   (``node_spacing_m``); a node is the mean of the contracted points in its bin (deterministic, unlike a
+   random-start FPS). The nodes lie on the centroid of the *visible* cross-section (the upper surface of
+   a vessel), not on its centreline; :mod:`localize` corrects that. Contraction shortens a region at its
+   ends (most where the points are sparse); ``extend_ends`` (lapclip.systems.geometry) prolongs the chain
+   to the farthest points.
 
 Fallback: when the contraction degenerates (a failed solve, non-finite values, or a diameter path
 shorter than half the region's principal extent), the arc length is the projection of the points
@@ -39,10 +40,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
-from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
+from lapclip.systems.geometry import bin_nodes, extend_ends, gap_components, order_along_curve
 from lapclip.systems.localizer.config import SkeletonConfig
 
 log = logging.getLogger(__name__)
@@ -105,13 +106,6 @@ def clean_points(points: np.ndarray, decimals: int = 6) -> tuple[np.ndarray, lis
             notes.append(f"dropped {len(P) - len(first)} duplicated points")
             P = P[np.sort(first)]
     return P, notes
-
-
-def gap_components(P: np.ndarray, gap_m: float) -> tuple[int, np.ndarray]:
-    """Connected components of the points P (N, 3) linked closer than ``gap_m``: (count, (N,) labels)."""
-    pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
-    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
-    return connected_components(G, directed=False)
 
 
 def keep_main_components(P: np.ndarray, gap_m: float) -> tuple[np.ndarray, int]:
@@ -203,100 +197,6 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
         w_h = np.clip(np.sqrt(area0 / area), 1.0, config.attraction_weight_max)
         w_l = min(w_l * config.laplacian_weight_growth, config.laplacian_weight_max)
     return Q, it, ratio
-
-
-def polyline_arclength(Q: np.ndarray, V: np.ndarray) -> np.ndarray:
-    """Arc length along polyline V (M, 3) of the projection of each point of Q (N, 3)."""
-    seg = V[1:] - V[:-1]  # (M-1, 3)
-    seg_len = np.linalg.norm(seg, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    safe = np.maximum(seg_len * seg_len, 1e-24)
-    t = np.einsum("nmi,mi->nm", Q[:, None, :] - V[None, :-1, :], seg) / safe
-    t = np.clip(t, 0.0, 1.0)
-    foot = V[None, :-1, :] + t[..., None] * seg[None]
-    d2 = np.sum((Q[:, None, :] - foot) ** 2, axis=2)
-    j = np.argmin(d2, axis=1)
-    return cum[j] + t[np.arange(len(Q)), j] * seg_len[j]
-
-
-def order_along_curve(Q: np.ndarray) -> tuple[np.ndarray, float]:
-    """Arc-length coordinate of each contracted point along its MST diameter path.
-
-    Args:
-        Q: (N, 3) contracted points.
-    Returns:
-        (s (N,) metres from one end of the path, path length in metres).
-    """
-    n = len(Q)
-    # Euclidean MST, from the 10-NN graph when that is connected (it nearly always is), else dense.
-    # 1e-12 keeps coincident points linked (a zero weight would mean "no edge").
-    k = min(10, n - 1)
-    dist, idx = cKDTree(Q).query(Q, k=k + 1)
-    G = sp.coo_matrix((dist[:, 1:].ravel() + 1e-12, (np.repeat(np.arange(n), k), idx[:, 1:].ravel())),
-                      shape=(n, n)).tocsr()
-    if connected_components(G, directed=False)[0] == 1:
-        T = minimum_spanning_tree(G)
-    else:
-        D = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=2) + 1e-12
-        np.fill_diagonal(D, 0.0)
-        T = minimum_spanning_tree(D)
-    T = T + T.T
-    d0 = dijkstra(T, indices=0)
-    a = int(np.argmax(d0))
-    da, pred = dijkstra(T, indices=a, return_predecessors=True)
-    b = int(np.argmax(da))
-    path = [b]
-    while path[-1] != a:
-        if pred[path[-1]] < 0:
-            raise RuntimeError("minimum spanning tree is not connected")
-        path.append(int(pred[path[-1]]))
-    V = Q[path[::-1]]
-    if len(V) >= 5:  # smooth the zig-zag of the tree path, keep its ends
-        Vs = V.copy()
-        Vs[1:-1] = (V[:-2] + V[1:-1] + V[2:]) / 3.0
-        V = Vs
-    if len(V) < 2:
-        return np.zeros(n), 0.0
-    s = polyline_arclength(Q, V)
-    return s, float(np.sum(np.linalg.norm(V[1:] - V[:-1], axis=1)))
-
-
-def bin_nodes(P: np.ndarray, s: np.ndarray, spacing: float) -> np.ndarray:
-    """Skeleton nodes: means of the points P (N, 3) in consecutive arc-length bins of ``s``.
-
-    The bin count is ``round(span / spacing)`` (at least 4, so a cubic fits), bins are equal-width over
-    the span of ``s``; empty bins are skipped. Returns (M, 3) ordered by increasing s.
-    """
-    lo, hi = float(s.min()), float(s.max())
-    n_bins = max(4, int(round((hi - lo) / spacing)))
-    b = np.minimum(((s - lo) / max(hi - lo, 1e-12) * n_bins).astype(int), n_bins - 1)
-    counts = np.bincount(b, minlength=n_bins)
-    sums = np.stack([np.bincount(b, weights=P[:, i], minlength=n_bins) for i in range(3)], axis=1)
-    nz = counts > 0
-    return sums[nz] / counts[nz, None]
-
-
-def extend_ends(nodes: np.ndarray, P: np.ndarray, s: np.ndarray, spacing: float) -> np.ndarray:
-    """Undo the contraction's shortening: prolong the node chain (M, 3) straight along its end
-    directions up to the farthest projection of the region's points P (N, 3) there.
-
-    Only points in the first / last quarter of the arc length ``s`` (N,) count for each end, and an
-    end moves only when the points reach more than a quarter node spacing beyond it.
-    """
-    if len(nodes) < 3:
-        return nodes
-    L = float(s.max())
-    out = [nodes]
-    for end in (0, 1):
-        chain = nodes if end == 0 else nodes[::-1]
-        t = chain[0] - chain[2]
-        t /= max(np.linalg.norm(t), 1e-12)
-        near = P[s <= 0.25 * L] if end == 0 else P[s >= 0.75 * L]
-        e = float(np.max((near - chain[0]) @ t)) if len(near) else 0.0
-        if e > 0.25 * spacing:
-            new = chain[0] + e * t
-            out = [new[None], *out] if end == 0 else [*out, new[None]]
-    return np.concatenate(out, axis=0)
 
 
 def extract_skeleton(points: np.ndarray, config: SkeletonConfig | None = None,

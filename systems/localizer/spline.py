@@ -23,6 +23,8 @@ from pydrake.math import RigidTransform
 from scipy.interpolate import BSpline, splprep
 from scipy.spatial import cKDTree
 
+from lapclip.systems.geometry import polyline_length
+
 log = logging.getLogger(__name__)
 
 _GAUSS5 = np.polynomial.legendre.leggauss(5)
@@ -183,7 +185,7 @@ def fit_vessel_spline(nodes: np.ndarray, smoothing_per_point_m2: float, frame: s
     if course is not None:
         X = orient_nodes(X, np.asarray(course, float))
     k = min(3, len(X) - 1)
-    poly_len = float(np.sum(np.linalg.norm(np.diff(X, axis=0), axis=1)))
+    poly_len = polyline_length(X)
     s_total = len(X) * max(smoothing_per_point_m2, 0.0)
     for attempt in range(6):
         with warnings.catch_warnings():

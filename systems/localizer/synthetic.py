@@ -4,6 +4,8 @@ A tube of radius r around a centreline c(s) is sampled densely on its surface; a
 when it faces the camera (its outward normal has a positive component towards the camera centre) and,
 optionally, when it is not below ``min_height`` (the liver behind). The kept points are voxelised
 (voxel centroids, as the preprocessing does) and Gaussian noise is added. Deterministic per seed.
+A camera at ``BENCH_CAMERA_W`` looking at ``BENCH_LOOK_AT_W`` is
+``lapclip.systems.geometry.look_at_pose(BENCH_CAMERA_W, BENCH_LOOK_AT_W)``.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
+from lapclip.systems.geometry import voxel_means
 
 
 def _frames(centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,11 +62,7 @@ def tube_surface(curve: Callable[[np.ndarray], np.ndarray], u_range: tuple[float
     visible = np.einsum("kai,kai->ka", normal, to_cam) > 0.0
     pts = pts[visible]
     if voxel > 0:
-        key = np.floor(pts / voxel).astype(np.int64)
-        _, inv = np.unique(key, axis=0, return_inverse=True)
-        inv = inv.ravel()
-        cnt = np.bincount(inv)
-        pts = np.stack([np.bincount(inv, weights=pts[:, i]) for i in range(3)], axis=1) / cnt[:, None]
+        pts = voxel_means(pts, voxel)
     rng = np.random.default_rng(seed)
     pts = pts + rng.normal(0.0, noise_m, pts.shape)
     return pts, centre
@@ -88,21 +88,6 @@ def helix(centre, radius: float, pitch: float) -> Callable[[np.ndarray], np.ndar
                                               radius * np.sin(a)], axis=1)
 
 
-def look_at_X_WC(p_W_camera, p_W_target, up_W=(0.0, 0.0, 1.0)):
-    """Camera pose X_WC (Drake RgbdSensor convention: +z forward, +x right, +y down) looking at a point."""
-    from pydrake.math import RigidTransform, RotationMatrix
-
-    p_W_camera = np.asarray(p_W_camera, float)
-    z = np.asarray(p_W_target, float) - p_W_camera
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up_W, float))
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p_W_camera)
-
-
-# The bench camera of the lead's Sim scenario (bench layout).
+# The bench camera of the Sim scenario (bench layout).
 BENCH_CAMERA_W = np.array([1.50, 0.25, 0.95])
 BENCH_LOOK_AT_W = np.array([0.60, 0.0, 0.04])

@@ -1,6 +1,6 @@
 """Clip targets and clip poses on a fitted vessel spline.
 
-The clip applier tip frame T (architecture.md): +z along the shaft, pointing out of the tool end (into
+The clip applier tip frame T (docs/architecture.md): +z along the shaft, pointing out of the tool end (into
 the body); +x across the jaw opening; +y normal to the jaw plane. A vessel is clipped when it runs
 along T's y axis. For a target point p on the centreline with unit tangent t (gallbladder neck
 onwards) and the trocar point p_WR:

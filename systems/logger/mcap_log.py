@@ -44,308 +44,70 @@ summary. A process killed outright (SIGKILL, power loss) leaves a file whose rec
 chunk are intact; only the summary (index, statistics) and the footer are missing. Such a file is read
 sequentially with mcap's non-seeking reader (``mcap.reader.NonSeekingReader``), which stops at the cut
 with ``mcap.exceptions.EndOfFile`` (or ``struct.error`` when the cut falls inside a record header);
-``iter_log`` below does exactly that and reports the truncation instead of raising. Foxglove and
+``iter_log`` does exactly that and reports the truncation instead of raising. Foxglove and
 ``mcap recover`` also open such files.
+
+This module holds the writer (:class:`McapLog`) and re-exports the rest of the log's API from the modules
+that hold it: the channel names and times (channels.py), the Foxglove messages (foxglove_messages.py) and
+reading and repair (reader.py).
 """
 
 from __future__ import annotations
 
 import atexit
 import json
-import logging
-import math
 import time
 import weakref
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from lapclip.systems.logger.channels import (
+    CAMERA_FRAME,
+    PANDA_JOINT_NAMES,
+    TOPIC_CAPTURE,
+    TOPIC_COMMAND,
+    TOPIC_EVENTS,
+    TOPIC_JOINT_STATES,
+    TOPIC_LOCALIZATION,
+    TOPIC_PLAN,
+    TOPIC_POINTS,
+    TOPIC_SCENARIO,
+    TOPIC_SCENE,
+    TOPIC_SEGMENTATION,
+    TOPIC_SEGMENTATION_INFO,
+    TOPIC_STATUS_PREFIX,
+    TOPIC_TF,
+    WORLD_FRAME,
+    _jsonable,
+    seconds_to_ns,
+)
+from lapclip.systems.logger.foxglove_messages import (
+    _timestamp,
+    clips_scene_update,
+    decode_point_cloud,
+    frame_transform_message,
+    joint_states_message,
+    localization_scene_update,
+    plan_scene_update,
+    point_cloud_message,
+)
+from lapclip.systems.logger.reader import LogMessage, LogReadResult, iter_log, repair_log
 
-PANDA_JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
-WORLD_FRAME = "world"
-CAMERA_FRAME = "camera"
-
-TOPIC_POINTS = "/camera/points"
-TOPIC_CAPTURE = "/camera/capture"
-TOPIC_SEGMENTATION = "/perception/segmentation"
-TOPIC_SEGMENTATION_INFO = "/perception/segmentation_info"
-TOPIC_LOCALIZATION = "/perception/localization"
-TOPIC_SCENE = "/perception/scene"
-TOPIC_PLAN = "/plan"
-TOPIC_TF = "/tf"
-TOPIC_JOINT_STATES = "/panda/joint_states"
-TOPIC_COMMAND = "/panda/command"
-TOPIC_EVENTS = "/operator/events"
-TOPIC_STATUS_PREFIX = "/status/"
-TOPIC_SCENARIO = "/scenario"
-
-
-def seconds_to_ns(t_s: float) -> int:
-    """Simulation time (s) -> integer nanoseconds (>= 0) as MCAP stores it."""
-    if not math.isfinite(t_s) or t_s < 0:
-        raise ValueError(f"log time must be a finite, non-negative number of seconds, got {t_s}")
-    return int(round(t_s * 1e9))
-
-
-def _jsonable(obj: Any) -> Any:
-    """Convert numpy values, RigidTransforms, tuples and dataclass-like objects into JSON types."""
-    from pydrake.math import RigidTransform
-
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None  # JSON has no NaN: missing values are null
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, RigidTransform):
-        return _jsonable(obj.GetAsMatrix4())
-    if obj is None or isinstance(obj, (str, int, bool)):
-        return obj
-    if hasattr(obj, "__dataclass_fields__"):
-        return {k: _jsonable(getattr(obj, k)) for k in obj.__dataclass_fields__}
-    return str(obj)
+__all__ = [
+    "CAMERA_FRAME", "PANDA_JOINT_NAMES", "TOPIC_CAPTURE", "TOPIC_COMMAND", "TOPIC_EVENTS", "TOPIC_JOINT_STATES",
+    "TOPIC_LOCALIZATION", "TOPIC_PLAN", "TOPIC_POINTS", "TOPIC_SCENARIO", "TOPIC_SCENE", "TOPIC_SEGMENTATION",
+    "TOPIC_SEGMENTATION_INFO", "TOPIC_STATUS_PREFIX", "TOPIC_TF", "WORLD_FRAME", "LogMessage", "LogReadResult",
+    "McapLog", "clips_scene_update", "decode_point_cloud", "frame_transform_message", "iter_log",
+    "joint_states_message", "localization_scene_update", "localization_to_dict", "plan_scene_update",
+    "point_cloud_message", "repair_log", "seconds_to_ns",
+]
 
 
 def _json_schema(title: str) -> bytes:
     return json.dumps({"title": title, "type": "object"}).encode()
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Foxglove message builders (pure functions, each unit-tested through the writer).
-
-
-def _timestamp(t_s: float):
-    from google.protobuf.timestamp_pb2 import Timestamp
-
-    ts = Timestamp()
-    ts.FromNanoseconds(seconds_to_ns(t_s))
-    return ts
-
-
-def _pose(X):
-    """foxglove.Pose of a RigidTransform (or None -> identity)."""
-    from foxglove_schemas_protobuf.Pose_pb2 import Pose
-    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
-    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-
-    if X is None:
-        return Pose(position=Vector3(x=0, y=0, z=0), orientation=Quaternion(x=0, y=0, z=0, w=1))
-    p = X.translation()
-    q = X.rotation().ToQuaternion()
-    return Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=Quaternion(x=q.x(), y=q.y(), z=q.z(), w=q.w()))
-
-
-def _color(rgb, a: float = 1.0):
-    from foxglove_schemas_protobuf.Color_pb2 import Color
-
-    return Color(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
-
-
-def point_cloud_message(points: np.ndarray, labels: np.ndarray | None, t_s: float, frame_id: str = CAMERA_FRAME):
-    """A foxglove.PointCloud with float32 x, y, z and a uint8 ``label`` per point (stride 16 bytes).
-
-    Args:
-        points: (N, 3) metres in ``frame_id``.
-        labels: (N,) class ids, or None (written as 255, unknown).
-        t_s: timestamp, seconds.
-    """
-    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
-    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-
-    from lapclip.systems.viz.common import UNKNOWN_LABEL
-
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    n = len(points)
-    if labels is None:
-        labels = np.full(n, UNKNOWN_LABEL, np.uint8)
-    labels = np.asarray(labels).reshape(-1)
-    if len(labels) != n:
-        raise ValueError(f"point cloud has {n} points but {len(labels)} labels")
-    rec = np.zeros(n, dtype=np.dtype({"names": ["x", "y", "z", "label"],
-                                      "formats": ["<f4", "<f4", "<f4", "u1"],
-                                      "offsets": [0, 4, 8, 12], "itemsize": 16}))
-    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
-    rec["label"] = np.clip(labels, 0, 255).astype(np.uint8)
-    F = PackedElementField
-    return PointCloud(
-        timestamp=_timestamp(t_s), frame_id=frame_id, pose=_pose(None), point_stride=16,
-        fields=[F(name="x", offset=0, type=F.FLOAT32), F(name="y", offset=4, type=F.FLOAT32),
-                F(name="z", offset=8, type=F.FLOAT32), F(name="label", offset=12, type=F.UINT8)],
-        data=rec.tobytes())
-
-
-def decode_point_cloud(msg) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of ``point_cloud_message`` for any PointCloud with float32 x/y/z and a uint8/float32 label.
-
-    Returns:
-        points (N, 3) float32 and labels (N,) uint8 (255 where the cloud has no label field).
-    """
-    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField as F
-
-    types = {F.FLOAT32: "<f4", F.FLOAT64: "<f8", F.UINT8: "u1", F.INT32: "<i4", F.UINT32: "<u4",
-             F.UINT16: "<u2", F.INT16: "<i2", F.INT8: "i1"}
-    fields = {f.name: f for f in msg.fields}
-    for axis in "xyz":
-        if axis not in fields:
-            raise ValueError(f"point cloud has no {axis!r} field")
-    names = list(fields)
-    dt = np.dtype({"names": names, "formats": [types[fields[k].type] for k in names],
-                   "offsets": [fields[k].offset for k in names], "itemsize": msg.point_stride})
-    rec = np.frombuffer(msg.data, dtype=dt)
-    points = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
-    labels = rec["label"].astype(np.uint8) if "label" in fields else np.full(len(rec), 255, np.uint8)
-    return points, labels
-
-
-def frame_transform_message(t_s: float, parent: str, child: str, X_PC):
-    """foxglove.FrameTransform: the pose X_PC of ``child`` in ``parent``."""
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-
-    pose = _pose(X_PC)
-    return FrameTransform(timestamp=_timestamp(t_s), parent_frame_id=parent, child_frame_id=child,
-                          translation=pose.position, rotation=pose.orientation)
-
-
-def joint_states_message(t_s: float, q: np.ndarray, v: np.ndarray | None = None,
-                         names: Iterable[str] = PANDA_JOINT_NAMES):
-    """foxglove.JointStates with position (rad) and, when given, velocity (rad/s)."""
-    from foxglove_schemas_protobuf.JointState_pb2 import JointState
-    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
-
-    names = list(names)
-    q = np.asarray(q, dtype=float).reshape(-1)
-    if len(q) != len(names):
-        raise ValueError(f"{len(q)} joint positions for {len(names)} joint names")
-    joints = []
-    for i, name in enumerate(names):
-        js = JointState(name=name, position=float(q[i]))
-        if v is not None:
-            js.velocity = float(np.asarray(v).reshape(-1)[i])
-        joints.append(js)
-    return JointStates(timestamp=_timestamp(t_s), joints=joints)
-
-
-def _axis_arrows(X_WT, length: float = 0.02):
-    """Three foxglove.ArrowPrimitive along the x (red), y (green), z (blue) axes of X_WT."""
-    from foxglove_schemas_protobuf.ArrowPrimitive_pb2 import ArrowPrimitive
-    from pydrake.math import RigidTransform, RollPitchYaw
-
-    # An ArrowPrimitive points along its pose's +x axis: rotate x onto y (RotZ(pi/2)) and onto z (RotY(-pi/2)).
-    to_axis = [RigidTransform(), RigidTransform(RollPitchYaw(0, 0, np.pi / 2), np.zeros(3)),
-               RigidTransform(RollPitchYaw(0, -np.pi / 2, 0), np.zeros(3))]
-    colors = [(1, 0, 0), (0, 1, 0), (0, 0, 1)]
-    return [ArrowPrimitive(pose=_pose(X_WT @ X_axis), shaft_length=0.75 * length, shaft_diameter=0.1 * length,
-                           head_length=0.25 * length, head_diameter=0.2 * length, color=_color(c))
-            for X_axis, c in zip(to_axis, colors)]
-
-
-def _points3(pts):
-    from foxglove_schemas_protobuf.Point3_pb2 import Point3
-
-    return [Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in np.asarray(pts).reshape(-1, 3)]
-
-
-def _kv(metadata: dict):
-    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
-
-    return [KeyValuePair(key=str(k), value=str(v)) for k, v in metadata.items()]
-
-
-def localization_scene_update(t_s: float, localization, spline_samples: int = 100):
-    """foxglove.SceneUpdate for a types.Localization: world-frame splines and the clip targets.
-
-    Entities ``spline/<vessel>`` (LINE_STRIP, the vessel's target-label colour) and
-    ``target/<vessel>/<index>`` (a 4 mm sphere at p_W and the axes of X_WT). Vessels without a spline and
-    targets not found are deleted from the scene (a SceneEntityDeletion by id).
-    """
-    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-    from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-    from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
-    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-
-    from lapclip.systems.types import VESSEL_TARGET_LABEL, VESSELS
-    from lapclip.systems.viz.common import CLASS_COLORS_RGB, sample_curve
-
-    ts = _timestamp(t_s)
-    entities, deletions = [], []
-    for vessel in sorted(set(VESSELS) | set(localization.splines_W)):
-        pts = sample_curve(localization.splines_W.get(vessel), spline_samples)
-        eid = f"spline/{vessel}"
-        if pts is None or len(pts) < 2 or not np.all(np.isfinite(pts)):
-            deletions.append(SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletion.MATCHING_ID, id=eid))
-            continue
-        rgb = CLASS_COLORS_RGB[VESSEL_TARGET_LABEL.get(vessel, 0)]
-        line = LinePrimitive(type=LinePrimitive.LINE_STRIP, pose=_pose(None), thickness=0.002,
-                             scale_invariant=False, points=_points3(pts), color=_color(rgb))
-        entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id=eid, lines=[line],
-                                    metadata=_kv({"capture_id": localization.capture_id})))
-    for target in localization.targets:
-        eid = f"target/{target.vessel}/{target.index}"
-        p = np.asarray(target.p_W, dtype=float)
-        if not target.found or not np.all(np.isfinite(p)):
-            deletions.append(SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletion.MATCHING_ID, id=eid))
-            continue
-        from pydrake.math import RigidTransform
-
-        sphere = SpherePrimitive(pose=_pose(RigidTransform(p)), size=Vector3(x=0.004, y=0.004, z=0.004),
-                                 color=_color((1.0, 0.6, 0.0), 0.9))
-        entities.append(SceneEntity(
-            timestamp=ts, frame_id=WORLD_FRAME, id=eid, spheres=[sphere], arrows=_axis_arrows(target.X_WT),
-            metadata=_kv({"fraction": target.fraction, "flags": "; ".join(target.flags),
-                          "capture_id": localization.capture_id})))
-    return SceneUpdate(deletions=deletions, entities=entities)
-
-
-def plan_scene_update(t_s: float, plan):
-    """foxglove.SceneUpdate with entity ``plan/current``: the planned tip path p_WT (LINE_STRIP; green when the
-    plan passed verification, red otherwise) and the axes of its target pose."""
-    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
-    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
-    ts = _timestamp(t_s)
-    pts = np.asarray(plan.p_WT, dtype=float).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    rgb = (0.1, 0.9, 0.2) if plan.ok else (1.0, 0.1, 0.1)
-    lines = []
-    if len(pts) >= 2:
-        lines = [LinePrimitive(type=LinePrimitive.LINE_STRIP, pose=_pose(None), thickness=0.0015,
-                               points=_points3(pts), color=_color(rgb))]
-    entity = SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="plan/current", lines=lines,
-                         arrows=_axis_arrows(plan.X_WT_target, 0.03),
-                         metadata=_kv({"plan_id": plan.plan_id, "vessel": plan.vessel, "index": plan.index,
-                                       "ok": plan.ok, "reason": plan.reason}))
-    return SceneUpdate(entities=[entity])
-
-
-def clips_scene_update(t_s: float, clips_X_WT: list):
-    """foxglove.SceneUpdate with one cube entity ``clip/<k>`` per placed clip (a closed clip: 9 x 1.5 x 2 mm
-    box, long side along T's x axis, across the vessel), in the order placed."""
-    from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
-    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-
-    ts = _timestamp(t_s)
-    entities = [SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id=f"clip/{k}",
-                            cubes=[CubePrimitive(pose=_pose(X), size=Vector3(x=0.009, y=0.0015, z=0.002),
-                                                 color=_color((0.75, 0.75, 0.8)))])
-                for k, X in enumerate(clips_X_WT)]
-    return SceneUpdate(entities=entities)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -539,130 +301,3 @@ def localization_to_dict(loc) -> dict:
                      "p_W": t.p_W, "tangent_W": t.tangent_W, "X_WT": t.X_WT, "flags": list(t.flags)}
                     for t in loc.targets],
     }
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Reading.
-
-
-class _JsonDecoderFactory:
-    """mcap DecoderFactory for the log's JSON channels."""
-
-    def decoder_for(self, message_encoding, schema):
-        if message_encoding != "json":
-            return None
-        return lambda data: json.loads(data)
-
-
-@dataclass
-class LogMessage:
-    """One decoded message: topic, schema name, log/publish time (ns), sequence and the decoded value
-    (a protobuf message for Foxglove channels, a dict for JSON channels)."""
-
-    topic: str
-    schema_name: str
-    log_time_ns: int
-    publish_time_ns: int
-    sequence: int
-    value: Any
-
-
-@dataclass
-class LogReadResult:
-    """What ``iter_log`` found besides the messages: ``truncated`` when the file ended before its footer
-    (an interrupted run), ``error`` the reader's message then."""
-
-    truncated: bool = False
-    error: str = ""
-    topics: set = field(default_factory=set)
-
-
-def iter_log(path: str | Path, topics: Iterable[str] | None = None,
-             result: LogReadResult | None = None) -> Iterator[LogMessage]:
-    """Decode the messages of an MCAP log in file order, tolerating a truncated file.
-
-    Uses mcap's non-seeking reader, which needs no summary, so an interrupted run's file is read up to its
-    last complete record; the truncation is then recorded in ``result`` (if given) and logged, not raised.
-
-    Raises:
-        FileNotFoundError: no such file. ``ValueError``: not an MCAP file.
-    """
-    import struct
-
-    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-    from mcap.reader import NonSeekingReader
-    from mcap_protobuf.decoder import DecoderFactory
-
-    path = Path(path)
-    result = result if result is not None else LogReadResult()
-    topics = None if topics is None else list(topics)
-    if path.stat().st_size < 8:  # not even the magic: a run killed at once
-        result.truncated, result.error = True, "file shorter than the MCAP magic"
-        return
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f, decoder_factories=[DecoderFactory(), _JsonDecoderFactory()])
-        try:
-            for schema, channel, message, value in reader.iter_decoded_messages(topics=topics,
-                                                                                  log_time_order=False):
-                result.topics.add(channel.topic)
-                yield LogMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                 message.publish_time, message.sequence, value)
-        except InvalidMagic as e:
-            raise ValueError(f"{path} is not an MCAP file ({e})") from None
-        except (EndOfFile, McapError, EOFError, struct.error) as e:
-            result.truncated = True
-            result.error = f"{type(e).__name__}: {e}"
-            log.warning("MCAP log %s ends early (interrupted run?): %s", path, result.error)
-
-
-def repair_log(src: str | Path, dst: str | Path | None = None) -> dict:
-    """Rewrite an interrupted (e.g. SIGKILLed) MCAP log as a complete, indexed file.
-
-    A killed run leaves chunks but no summary: only streaming readers can read it. This copies every
-    complete message (schemas, channels, times and sequence numbers unchanged) into a new file with a
-    summary and indexes, written atomically to ``dst`` (default: ``src`` itself, replaced once the copy
-    is complete; the original bytes are never lost half-way).
-
-    Returns:
-        {"messages", "channels", "truncated", "error"}.
-    Raises:
-        FileNotFoundError, ValueError (not an MCAP file).
-    """
-    import os
-    import struct
-
-    from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-    from mcap.reader import NonSeekingReader
-    from mcap.writer import CompressionType, Writer
-
-    src = Path(src)
-    dst = Path(dst) if dst is not None else src
-    if not src.is_file():
-        raise FileNotFoundError(f"{src}: no such file")
-    tmp = dst.with_name(f".{dst.name}.repair-tmp")
-    n, truncated, error = 0, False, ""
-    schemas, channels = {}, {}
-    with open(src, "rb") as f, open(tmp, "wb") as out:
-        writer = Writer(out, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="lapclip repair_log")
-        reader = NonSeekingReader(f)
-        try:
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is not None and schema.id not in schemas:
-                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                if channel.id not in channels:
-                    channels[channel.id] = writer.register_channel(
-                        channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0),
-                        dict(channel.metadata))
-                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
-                                   message.sequence)
-                n += 1
-        except InvalidMagic as e:
-            out.close()
-            tmp.unlink(missing_ok=True)
-            raise ValueError(f"{src} is not an MCAP file ({e})") from None
-        except (EndOfFile, McapError, EOFError, struct.error) as e:
-            truncated, error = True, f"{type(e).__name__}: {e}"
-        writer.finish()
-    os.replace(tmp, dst)
-    return {"messages": n, "channels": len(channels), "truncated": truncated, "error": error}

@@ -14,20 +14,21 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.logger.config import LoggingConfig
 from lapclip.systems.logger.mcap_log import CAMERA_FRAME, TOPIC_COMMAND, WORLD_FRAME, McapLog, _jsonable
+from lapclip.systems.types import ControllerStatus
 
 log = logging.getLogger(__name__)
 
 # The stages whose status is logged, named as the diagram names their systems (procedure.py), each with an
-# example of its status value: the input port's type must match the output's ("" -> std::string; a dict
-# -> a Python object).
+# example of its status value: the input port's type must match the output's ("" -> std::string; a
+# types.ControllerStatus or a dict -> a Python object).
 DEFAULT_STATUS_STAGES = {"point_cloud_source": "", "segmenter": "", "spline_localizer": "", "operator_gate": "",
-                         "rcm_controller": {}}
+                         "rcm_controller": ControllerStatus()}
 
 
 def _clip_pose(clip) -> RigidTransform:
     """A placed clip as a RigidTransform X_WT, an object with ``X_WT``, or a dict with "X_WT" (4x4 or
     RigidTransform)."""
-    X = clip.get("X_WT") if isinstance(clip, dict) else getattr(clip, "X_WT", clip)
+    X = clip["X_WT"] if isinstance(clip, dict) else getattr(clip, "X_WT", clip)
     if isinstance(X, RigidTransform):
         return X
     return RigidTransform(np.asarray(X, dtype=float).reshape(4, 4))
@@ -63,9 +64,11 @@ class McapLogger(LeafSystem):
     - ``segmentation`` (types.Segmentation): once per capture_id (predicted labels, if config.log_segmentations).
     - ``localization`` (types.Localization): once per capture_id (splines, targets).
     - ``plan`` (types.Plan or None): once per plan_id.
-    - ``operator_events`` (list of dicts, append-only): each new entry once.
-    - ``placed_clips`` (list of RigidTransform X_WT, or objects / dicts with X_WT): when the count changes.
-    - ``<stage>_status`` (str or dict) for each of ``status_stages``: on change, to /status/<stage>.
+    - ``operator_events`` (sequence of types.GateEvent or dicts, append-only): each new entry once.
+    - ``placed_clips`` (sequence of types.PlacedClip, RigidTransform X_WT, or objects / dicts with X_WT): when
+      the count changes.
+    - ``<stage>_status`` (str, types.ControllerStatus or dict) for each of ``status_stages``: on change, to
+      /status/<stage>.
     - ``panda.state_estimated`` (14: q rad, v rad/s) and ``panda.position`` (7, commanded q rad): periodically
       at config.joint_rate_hz; with ``plant`` given, also the world poses of ``tf_frames`` on /tf.
 
@@ -221,7 +224,8 @@ class McapLogger(LeafSystem):
             if len(events) < self._n_events:  # a new list: start over
                 self._n_events = 0
             for event in events[self._n_events:]:
-                self._log.log_event(t, event)  # a dict (or a dataclass, logged by its fields)
+                # A types.GateEvent is logged by its to_dict() (the fields of its type); a dict as it is.
+                self._log.log_event(t, event.to_dict() if hasattr(event, "to_dict") else event)
             self._n_events = len(events)
         clips = self._value(self._clips_port, context)
         if clips is not None and len(clips) != self._n_clips:
@@ -231,6 +235,8 @@ class McapLogger(LeafSystem):
             status = self._value(port, context)
             if status is None:
                 continue
+            if hasattr(status, "to_dict"):  # a types.ControllerStatus: logged as its fields
+                status = status.to_dict()
             key = json.dumps(_jsonable(status), sort_keys=True)
             if key != self._last_status.get(stage):
                 self._last_status[stage] = key

@@ -1,4 +1,4 @@
-"""Configuration of the operator gate and the operators that drive it."""
+"""Configuration of the operator gate and the operators that drive it (docs/architecture.md, "The diagram")."""
 
 
 from dataclasses import dataclass, field

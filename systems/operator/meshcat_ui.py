@@ -1,4 +1,5 @@
-"""The operator's screen: a Meshcat page in the browser (``operator: {kind: meshcat}``).
+"""The operator's screen: a Meshcat page in the browser (``operator: {kind: meshcat}``; docs/architecture.md,
+"The diagram").
 
 The page shows what the diagram's MeshcatPerception draws (the cloud coloured by predicted class, the
 fitted splines, the three targets per vessel) and, from this operator, the current target highlighted
@@ -23,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from lapclip.systems.operator.config import OperatorConfig
-from lapclip.systems.operator.operators import Decision, ScriptedOperator
+from lapclip.systems.operator.decision import Decision, clip_order, next_in_order
 from lapclip.systems.types import ClipTarget, Plan
 
 BUTTONS = {
@@ -53,7 +54,7 @@ class MeshcatOperator:
     def __init__(self, meshcat, config: OperatorConfig | None = None, p_WR=None):
         self.meshcat = meshcat
         self.config = config or OperatorConfig()
-        self._order = ScriptedOperator(self.config)
+        self._order = clip_order(self.config)
         self._p_WR = None if p_WR is None else np.asarray(p_WR, float)
         for label in BUTTONS.values():
             meshcat.AddButton(label)
@@ -127,10 +128,10 @@ class MeshcatOperator:
 
     @property
     def order(self):
-        return self._order.order
+        return list(self._order)
 
     def choose_next(self, remaining, localization):
-        return self._order.choose_next(remaining, localization)
+        return next_in_order(self._order, remaining)
 
     def review_target(self, target: ClipTarget, localization) -> Decision | None:
         who = f"{NAMES.get(target.vessel, target.vessel)} clip {target.index}"

@@ -1,6 +1,6 @@
 """Operators: who decides at the gate. Pluggable; the gate asks, the operator answers.
 
-The gate asks three kinds of questions (see gate.py):
+The gate (gate.py; docs/architecture.md, "The diagram") asks four kinds of questions:
 - ``choose_next(remaining, localization)``: which clip next ("vessel", index), or None to finish;
 - ``review_target(target, localization)``: a Decision on the proposed clip target (approve it as is,
   adjust it along its spline, re-acquire, skip the clip, abort, or swap the duct/artery identity of
@@ -16,51 +16,16 @@ spline is missing, as the paper's operator did. ``TerminalOperator`` prompts on 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from lapclip.systems.operator.config import OperatorConfig
-from lapclip.systems.types import TARGETS_PER_VESSEL, VESSELS, ClipTarget, Localization, Plan
+from lapclip.systems.operator.decision import ACTIONS, Decision, clip_order, default_order, next_in_order, parse_order
+from lapclip.systems.types import ClipTarget, Localization, Plan
 
-ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort", "swap")
-
-
-@dataclass(frozen=True)
-class Decision:
-    """An operator's answer.
-
-    Attributes:
-        action: one of ACTIONS.
-        plan_id: for "approve" of a plan: the exact plan id approved.
-        shift_m: for "adjust": signed move of the target along its spline, m.
-        note: free text for the log.
-    """
-
-    action: str
-    plan_id: str = ""
-    shift_m: float = 0.0
-    note: str = ""
-
-    def __post_init__(self):
-        if self.action not in ACTIONS:
-            raise ValueError(f"unknown operator action '{self.action}' (one of {', '.join(ACTIONS)})")
-
-
-def default_order() -> list[tuple[str, int]]:
-    """The paper's order: the duct's three clips from the gallbladder side, then the artery's."""
-    return [(v, i) for v in VESSELS for i in range(TARGETS_PER_VESSEL)]
-
-
-def parse_order(order: list[str]) -> list[tuple[str, int]]:
-    """["cystic_duct:0", ...] -> [("cystic_duct", 0), ...]; raises ValueError on a bad entry."""
-    result = []
-    for entry in order:
-        vessel, _, index = str(entry).partition(":")
-        if vessel not in VESSELS or not index.isdigit() or int(index) >= TARGETS_PER_VESSEL:
-            raise ValueError(f"bad clip '{entry}' in operator.order (use e.g. 'cystic_duct:0')")
-        result.append((vessel, int(index)))
-    return result
+# Decision and the order helpers live in decision.py (shared with the Meshcat operator); they are used from here.
+__all__ = ["ACTIONS", "Decision", "MakeOperator", "ScriptedOperator", "TerminalOperator", "clip_order",
+           "default_order", "next_in_order", "parse_order"]
 
 
 class ScriptedOperator:
@@ -68,9 +33,7 @@ class ScriptedOperator:
 
     def __init__(self, config: OperatorConfig | None = None):
         self.config = config or OperatorConfig()
-        self._order = parse_order(self.config.order) if self.config.order else default_order()
-        if self.config.max_clips > 0:
-            self._order = self._order[: self.config.max_clips]
+        self._order = clip_order(self.config)
         self._adjust = {(a.vessel, a.index): a.shift_m for a in self.config.adjustments}
         self._adjusted: set[tuple[str, int]] = set()
         self._reacquired: dict[tuple[str, int], int] = {}
@@ -81,10 +44,7 @@ class ScriptedOperator:
         return list(self._order)
 
     def choose_next(self, remaining, localization: Localization | None):
-        for clip in self._order:
-            if clip in remaining:
-                return clip
-        return None
+        return next_in_order(self._order, remaining)
 
     def review_target(self, target: ClipTarget, localization: Localization | None) -> Decision:
         key = (target.vessel, target.index)

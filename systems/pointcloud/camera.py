@@ -3,12 +3,13 @@
 The pieces, from pure to Drake-bound:
 
 * :func:`render_intrinsics` scales a :class:`CameraConfig`'s intrinsics to its render resolution.
-* :func:`look_at_pose` builds ``X_WC`` from a camera position and a look-at point (frame C as Drake's
-  RgbdSensor: +z forward, +x right, +y down).
+* :func:`camera_pose` and :func:`believed_camera_pose` give a CameraConfig's ``X_WC`` (the look-at pose is
+  :func:`lapclip.systems.geometry.look_at_pose`; frame C as Drake's RgbdSensor: +z forward, +x right,
+  +y down).
 * :func:`depth_to_points` back-projects a depth image (H, W) float32 m into points in C.
-* :func:`project_onto_polyline` and :func:`label_targets` relabel vessel points (classes 5/6) that lie
-  within ``half_length`` of the vessel's target centre *measured along the centreline* as target
-  classes 1/2.
+* :func:`label_targets` relabels vessel points (classes 5/6) that lie within ``half_length`` of the
+  vessel's target centre *measured along the centreline* (:func:`lapclip.systems.geometry.project_onto_polyline`)
+  as target classes 1/2.
 * :class:`CloudRenderer` owns one SceneGraph + RgbdSensor diagram with a headless RenderEngineVtk and
   renders depth (float32, m) and label images (mapped to class ids with ``render_labels_to_classes``).
 
@@ -37,6 +38,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from lapclip.systems.geometry import TARGET_HALF_LENGTH_M, look_at_pose, project_onto_polyline
 from lapclip.systems.pointcloud.config import CameraConfig
 from lapclip.systems.types import (
     ARTERY_OTHER,
@@ -71,26 +73,6 @@ def intrinsics_matrix(intrinsics) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def look_at_pose(p_WC, p_Wtarget, up_W=(0.0, 0.0, 1.0)) -> RigidTransform:
-    """Pose X_WC of a camera at ``p_WC`` (m) looking at ``p_Wtarget`` with W's ``up_W`` up in the image.
-
-    C follows Drake's RgbdSensor convention: +z forward (towards the target), +x right, +y down.
-    """
-    p_WC = np.asarray(p_WC, float)
-    z = np.asarray(p_Wtarget, float) - p_WC
-    n = np.linalg.norm(z)
-    if n < 1e-9:
-        raise ValueError("camera position and look-at point coincide")
-    z /= n
-    up = np.asarray(up_W, float)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:  # looking along up: pick any right direction
-        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p_WC)
-
-
 def camera_pose(camera) -> RigidTransform:
     """X_WC of a CameraConfig: ``position`` with ``rpy_deg`` when given (a calibrated pose), else the
     look-at orientation towards ``look_at``."""
@@ -100,7 +82,6 @@ def camera_pose(camera) -> RigidTransform:
         return RigidTransform(RollPitchYaw(np.radians(np.asarray(camera.rpy_deg, float))),
                               np.asarray(camera.position, float))
     return look_at_pose(camera.position, camera.look_at)
-
 
 
 def believed_camera_pose(camera) -> RigidTransform:
@@ -147,49 +128,8 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.nd
     return pts, valid
 
 
-def polyline_arc_lengths(polyline: np.ndarray) -> np.ndarray:
-    """Cumulative arc length (M,) of a polyline (M, 3), from 0 at its first vertex."""
-    seg = np.linalg.norm(np.diff(polyline, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(seg)])
-
-
-def project_onto_polyline(points: np.ndarray, polyline: np.ndarray,
-                          chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point of a polyline to each point.
-
-    Args:
-        points: (N, 3) m. polyline: (M, 3) m, M >= 2, same frame.
-
-    Returns:
-        s: (N,) arc length along the polyline of each closest point, m.
-        d: (N,) distance from each point to the polyline, m.
-    """
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
-    line = np.asarray(polyline, np.float64)
-    if line.ndim != 2 or line.shape[1] != 3 or len(line) < 2:
-        raise ValueError(f"polyline must be (M>=2, 3), got {line.shape}")
-    a = line[:-1]
-    ab = line[1:] - a
-    len2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
-    s0 = polyline_arc_lengths(line)[:-1]
-    seg_len = np.sqrt(len2)
-    s_out = np.empty(len(pts))
-    d_out = np.empty(len(pts))
-    for i in range(0, len(pts), chunk):
-        p = pts[i:i + chunk]
-        ap = p[:, None, :] - a[None]                                  # (n, M-1, 3)
-        t = np.clip(np.einsum("nmk,mk->nm", ap, ab) / len2, 0.0, 1.0)  # (n, M-1)
-        diff = ap - t[..., None] * ab[None]
-        d2 = np.einsum("nmk,nmk->nm", diff, diff)
-        j = np.argmin(d2, axis=1)
-        r = np.arange(len(p))
-        s_out[i:i + chunk] = s0[j] + t[r, j] * seg_len[j]
-        d_out[i:i + chunk] = np.sqrt(d2[r, j])
-    return s_out, d_out
-
-
 def label_targets(points_C: np.ndarray, labels: np.ndarray, centrelines_C: Mapping[str, np.ndarray],
-                  centres: Mapping[str, np.ndarray], half_length: float = 0.03,
+                  centres: Mapping[str, np.ndarray], half_length: float = TARGET_HALF_LENGTH_M,
                   radii: Mapping[str, float] | None = None, tolerance: float = 0.002) -> np.ndarray:
     """Relabel vessel points near each vessel's target centre as target classes.
 

@@ -14,6 +14,7 @@ import numpy as np
 from pydrake.geometry import Box, Cylinder, Ellipsoid, GeometryInstance, PerceptionProperties, RenderLabel, Rgba, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 
+from lapclip.systems.geometry import arc_lengths
 from lapclip.systems.types import (
     ARTERY_OTHER,
     BACKGROUND,
@@ -61,7 +62,7 @@ def make_test_scene(seed: int = 0, radius: float | None = None) -> StandInScene:
         z = 0.045 - 0.15 * x + rng.uniform(-0.003, 0.003)
         line = np.column_stack([x + 0.005, y, z])
         scene.vessels[name] = StandInVessel(line, r)
-        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+        s = arc_lengths(line)
         i = int(np.searchsorted(s, s[-1] / 2))
         scene.target_centres[name] = line[i].copy()
     return scene

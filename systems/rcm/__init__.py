@@ -5,9 +5,10 @@ Modules:
     qp: ``RcmQp``, the joint-velocity QP (osqp, fixed sparsity, updated in place, warm-started).
     kinematics: ``RcmKinematics`` (Jacobians and RCM error from a cached plant context).
     planner: ``ClipPlanner`` / ``plan_clip`` / ``plan_retract`` -> ``lapclip.systems.types.Plan``.
+    paths: the ptsd lines of a plan's phases and their toppra time scaling.
+    plan_checks: ``failed_plan`` and ``verify_plan`` (limits, RCM tolerance, clearance of a sampled plan).
     controller: ``RcmController`` LeafSystem and its pure logic ``RcmTracker``.
     config: ``PlannerConfig`` (Scenario.planner) and ``ControllerConfig`` (Scenario.controller).
-    bench: ``bench_rcm()`` speed figures and ``reachability_report()``.
 """
 
 from lapclip.systems.rcm.config import ControllerConfig, PlannerConfig

@@ -1,7 +1,9 @@
 """RcmController: executes approved clip plans at 1 kHz with the RCM diff-IK QP.
 
 The pure logic is :class:`RcmTracker` (``step(memory, t, x, plan)``), unit-tested without a Simulator;
-:class:`RcmController` is the LeafSystem shell around it.
+:class:`RcmController` is the LeafSystem shell around it. Its ``status`` output is a
+:class:`lapclip.systems.types.ControllerStatus` (docs/architecture.md, "Values on ports"), read by the
+operator gate and the clip evaluator by attribute.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pydrake.systems.framework import LeafSystem
 from lapclip.systems.rcm.config import ControllerConfig
 from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error, rotation_error_floats
 from lapclip.systems.rcm.qp import RcmQp
-from lapclip.systems.types import Plan
+from lapclip.systems.types import ControllerStatus, Plan
 
 log = logging.getLogger(__name__)
 
@@ -79,15 +81,15 @@ class ControllerMemory:
         d["q_meas_last"] = self.q_meas_last.copy()
         return new
 
-    def status(self) -> dict:
-        """The status dict published on the ``status`` port."""
-        return {"mode": self.mode, "phase": self.phase or self.mode, "plan_id": self.plan_id,
-                "progress": self.progress, "done": self.mode == DONE, "done_plan_id": self.done_plan_id,
-                "holding": self.mode in (HOLD, FAULT), "refused_plan_id": self.refused_plan_id,
-                "rcm_error_m": self.rcm_error_m, "rcm_error_measured_m": self.rcm_error_measured_m,
-                "max_rcm_error_m": self.max_rcm_error_m, "tracking_error_m": self.tracking_error_m,
-                "tracking_error_rad": self.tracking_error_rad, "solver": self.solver,
-                "reason": self.reason}
+    def status(self) -> ControllerStatus:
+        """The value published on the ``status`` port."""
+        return ControllerStatus(
+            mode=self.mode, phase=self.phase or self.mode, plan_id=self.plan_id, progress=self.progress,
+            done=self.mode == DONE, done_plan_id=self.done_plan_id, holding=self.mode in (HOLD, FAULT),
+            refused_plan_id=self.refused_plan_id, rcm_error_m=self.rcm_error_m,
+            rcm_error_measured_m=self.rcm_error_measured_m, max_rcm_error_m=self.max_rcm_error_m,
+            tracking_error_m=self.tracking_error_m, tracking_error_rad=self.tracking_error_rad,
+            solver=self.solver, reason=self.reason)
 
 
 def plan_reference(plan: Plan, tau: float):
@@ -377,10 +379,10 @@ class RcmController(LeafSystem):
       and its first sample matches the measured configuration.
     - ``panda.position``: (7,) commanded joint positions (rad), latched from the measured state at
       initialization, then ``q_cmd += v dt`` with |v| <= v_max.
-    - ``status``: abstract dict (mode, phase, plan_id, progress, done, done_plan_id, holding,
-      refused_plan_id, rcm_error_m (commanded), rcm_error_measured_m, max_rcm_error_m (measured, since
-      the plan started), tracking_error_m, tracking_error_rad, solver, reason). A refused plan shows as
-      ``plan_id`` = its id with ``holding`` True and the reason.
+    - ``status``: abstract :class:`lapclip.systems.types.ControllerStatus` (mode, phase, plan_id, progress,
+      done, done_plan_id, holding, refused_plan_id, rcm_error_m (commanded), rcm_error_measured_m,
+      max_rcm_error_m (measured, since the plan started), tracking_error_m, tracking_error_rad, solver,
+      reason). A refused plan shows as ``plan_id`` = its id with ``holding`` True and the reason.
 
     On a QP failure, a stale or jumping measured state or an RCM error above the threshold it holds the
     last command and reports why (mode "fault"); a new plan id is needed to move again.
@@ -403,7 +405,7 @@ class RcmController(LeafSystem):
         # step) is a C++ state output port rather than a Python callback; the memory stays the truth.
         self._q_index = self.DeclareDiscreteState(7)
         self.DeclareStateOutputPort("panda.position", self._q_index)
-        self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make({}),
+        self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make(ControllerStatus()),
                                        calc=self._calc_status,
                                        prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)

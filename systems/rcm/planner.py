@@ -17,64 +17,20 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-from collections.abc import Callable
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
+from lapclip.systems.geometry import rot_z
 from lapclip.systems.rcm.config import PlannerConfig
 from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error
-from lapclip.systems.rcm.ptsd import PtsdLimits, pose_to_ptsd, ptsd_to_pose, rot_z, wrap_angle
+from lapclip.systems.rcm.paths import joint_limit_constraints, sample_ptsd_line, time_scale_phase
+from lapclip.systems.rcm.plan_checks import SceneQuery, failed_plan, ptsd_limits_from_config, verify_plan
+from lapclip.systems.rcm.ptsd import pose_to_ptsd, ptsd_to_pose, wrap_angle
 from lapclip.systems.rcm.qp import RcmQp
 from lapclip.systems.types import Plan
 
 log = logging.getLogger(__name__)
-
-SceneQuery = Callable[[np.ndarray], float]
-
-
-def ptsd_limits_from_config(config: PlannerConfig) -> PtsdLimits:
-    """PtsdLimits (spin unlimited: joint 7's limits are checked on the joint path)."""
-    lim = config.limits
-    return PtsdLimits(pan_min=-lim.pan_max, pan_max=lim.pan_max, tilt_min=-lim.tilt_max,
-                      tilt_max=lim.tilt_max, spin_min=-np.inf, spin_max=np.inf,
-                      depth_min=lim.depth_min, depth_max=lim.depth_max)
-
-
-def failed_plan(reason: str, X_WT_target=None, vessel: str = "", index: int = -1,
-                plan_id: str = "") -> Plan:
-    """An empty Plan with ok=False (shapes: t_s (0,), q (0, 7), p_WT (0, 3), R_WT (0, 3, 3))."""
-    return Plan(plan_id=plan_id or "rejected", vessel=vessel, index=index,
-                X_WT_target=X_WT_target if isinstance(X_WT_target, RigidTransform) else RigidTransform(),
-                t_s=np.zeros(0), q=np.zeros((0, 7)), p_WT=np.zeros((0, 3)), R_WT=np.zeros((0, 3, 3)),
-                phase=np.zeros(0, dtype=object), t_insert_end_s=float("nan"), duration_s=0.0,
-                ok=False, reason=reason, verification={})
-
-
-_PATH_SPEED_CLASS = None
-
-
-def _path_speed_constraint(sd_max_func, dof: int):
-    """toppra constraint sdot <= sd_max(s) (a first-order bound, written as bounds on x = sdot^2)."""
-    global _PATH_SPEED_CLASS
-    if _PATH_SPEED_CLASS is None:
-        from toppra.constraint import LinearConstraint
-
-        class PathSpeedConstraint(LinearConstraint):
-            def __init__(self, func, n_dof):
-                super().__init__()
-                self.dof = n_dof
-                self._func = func
-                self._format_string = "    Path speed limit\n"
-
-            def compute_constraint_params(self, path, gridpoints):
-                sd = np.array([self._func(s) for s in gridpoints])
-                xbound = np.zeros((len(gridpoints), 2))
-                xbound[:, 1] = sd ** 2
-                return None, None, None, None, None, None, xbound
-
-        _PATH_SPEED_CLASS = PathSpeedConstraint
-    return _PATH_SPEED_CLASS(sd_max_func, dof)
 
 
 class ClipPlanner:
@@ -328,16 +284,6 @@ class ClipPlanner:
         h = hashlib.sha1(np.concatenate((q0, ptsd_end)).round(7).tobytes()).hexdigest()[:8]
         return f"{kind}-{vessel or 'target'}-{index}-{self._count}-{h}"
 
-    def _sample_phase(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """(N, 4) ptsd samples on the straight ptsd line from a to b (N >= 2)."""
-        c = self.config
-        d = max(a[3], b[3])
-        travel = max(abs(b[3] - a[3]), d * abs(b[0] - a[0]), d * abs(b[1] - a[1]))
-        rot = max(abs(b[0] - a[0]), abs(b[1] - a[1]), abs(b[2] - a[2]))
-        n = max(1, int(math.ceil(max(travel / c.path_step_m, rot / c.path_step_rad))))
-        s = np.linspace(0.0, 1.0, n + 1)
-        return a[None, :] + s[:, None] * (b - a)[None, :]
-
     def _track(self, q, samples, name, goal=None):
         """Joint path along ptsd samples by diff-IK from q. With ``goal`` (a joint solution of the last
         sample's pose) the redundancy is pulled, at every sample, towards the straight joint-space line
@@ -394,25 +340,17 @@ class ClipPlanner:
 
     def _plan_phases(self, q0, phases, p_tissue, X_reached, scene_query, vessel, index, plan_id,
                      insert_end: bool) -> Plan:
-        import toppra as ta
-        import toppra.algorithm as algo
-        import toppra.constraint as constraint
-
         c = self.config
         self._reset_ik()
         if self._toppra_limits is None:     # built once: their constructors format long strings
-            lim = self.limits
-            vlim = np.vstack((-lim.v_max, lim.v_max)).T * c.velocity_margin
-            alim = np.vstack((-lim.a_max, lim.a_max)).T * c.acceleration_margin
-            self._toppra_limits = [constraint.JointVelocityConstraint(vlim),
-                                   constraint.JointAccelerationConstraint(alim)]
+            self._toppra_limits = joint_limit_constraints(self.limits, c)
         q = q0
         t_all, q_all, qd_all, qdd_all, ph_all = [], [], [], [], []
         t_offset = 0.0
         t_insert_end = float("nan")
         max_ik_err = 0.0
         for name, a, b in phases:
-            samples = self._sample_phase(a, b)
+            samples = sample_ptsd_line(a, b, c)
             if np.max(np.abs(b - a)) < 1e-9:
                 continue
             qs, p_path, why, err = self._track(q, samples, name)
@@ -428,25 +366,7 @@ class ClipPlanner:
                 return failed_plan(why, X_reached, vessel, index, plan_id)
             max_ik_err = max(max_ik_err, err)
             q = qs[-1]
-            ss = np.linspace(0.0, 1.0, len(qs))
-            path = ta.SplineInterpolator(ss, qs)
-            # Path-speed bound from the tip speed and angular speed limits (ptsd lines: constant rates).
-            dp = np.linalg.norm(np.diff(p_path, axis=0), axis=1) * (len(qs) - 1)      # |dp/ds| per segment
-            d_tissue = np.linalg.norm(p_path - p_tissue, axis=1)
-            dang = max(abs(b[0] - a[0]), abs(b[1] - a[1]), abs(b[2] - a[2]))
-            sd_rot = c.tip_angular_speed_max / dang if dang > 1e-9 else np.inf
-
-            def sd_max(s, dp=dp, d_tissue=d_tissue, n=len(qs) - 1, sd_rot=sd_rot):
-                k = min(int(s * n), n - 1)
-                near = min(d_tissue[k], d_tissue[k + 1]) < c.near_tissue_m
-                v = c.tip_speed_near_tissue if near else c.tip_speed_max
-                sd = v / dp[k] if dp[k] > 1e-12 else np.inf
-                return min(sd, sd_rot, 1e3)
-
-            cons = self._toppra_limits + [_path_speed_constraint(sd_max, 7)]
-            grid = np.linspace(0.0, 1.0, c.toppra_gridpoints)
-            inst = algo.TOPPRA(cons, path, gridpoints=grid, parametrizer="ParametrizeSpline")
-            traj = inst.compute_trajectory(0.0, 0.0)
+            traj = time_scale_phase(qs, p_path, a, b, p_tissue, c, self._toppra_limits)
             if traj is None:
                 return failed_plan(f"toppra found no time scaling for the {name} phase", X_reached,
                                    vessel, index, plan_id)
@@ -480,71 +400,8 @@ class ClipPlanner:
 
     def _verify(self, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue, scene_query, vessel, index, plan_id,
                 t_end) -> Plan:
-        c = self.config
-        lim = self.limits
-        K = len(t_s)
-        p_WT = np.zeros((K, 3))
-        R_WT = np.zeros((K, 3, 3))
-        rcm = np.zeros(K)
-        for k in range(K):
-            R_WT[k], p_WT[k], rcm[k] = self.kin.tip_and_rcm(Q[k])
-        # The last sample is the exact clip pose (its joint solution is within ik_tol of it).
-        p_WT[-1] = X_reached.translation()
-        R_WT[-1] = X_reached.rotation().matrix()
-        margin = np.minimum(Q - lim.q_min, lim.q_max - Q)
-        ver = {
-            "n_samples": K,
-            "duration_s": float(t_s[-1]),
-            "min_joint_limit_margin_rad": float(margin.min()),
-            "max_velocity_ratio": float(np.max(np.abs(Qd) / lim.v_max)),
-            "max_acceleration_ratio": float(np.max(np.abs(Qdd) / lim.a_max)),
-            "max_rcm_error_m": float(rcm.max()),
-            "max_tip_speed_m_s": float(np.max(np.linalg.norm(np.diff(p_WT, axis=0), axis=1)
-                                              / np.maximum(np.diff(t_s), 1e-9))) if K > 1 else 0.0,
-            "min_clearance_m": float("nan"),
-        }
-        if K > 1:
-            sp = np.linalg.norm(np.diff(p_WT, axis=0), axis=1) / np.maximum(np.diff(t_s), 1e-9)
-            near = np.linalg.norm(p_WT[1:] - p_tissue, axis=1) < c.near_tissue_m
-            ver["max_tip_speed_near_tissue_m_s"] = float(sp[near].max()) if np.any(near) else 0.0
-        # A measured start a little off the trocar (a real arm, which holds its pose to a few mrad; at most
-        # max_start_rcm_error_m, checked before planning) is corrected within the first phase: the RCM
-        # error there may not exceed the start's own, and everywhere after it must be within tolerance.
-        rcm_bound = np.full(K, c.max_rcm_error_m)
-        first = np.asarray(phase) == phase[0]
-        rcm_bound[first] = max(c.max_rcm_error_m, float(rcm[0]) + 1e-5)
-        reason = ""
-        if ver["min_joint_limit_margin_rad"] < 0.0:
-            k, j = np.unravel_index(np.argmin(margin), margin.shape)
-            reason = f"joint limit exceeded: panda_joint{j + 1} at t = {t_s[k]:.2f} s ({phase[k]})"
-        elif ver["max_velocity_ratio"] > 1.0:
-            k, j = np.unravel_index(np.argmax(np.abs(Qd) / lim.v_max), Qd.shape)
-            reason = (f"joint velocity limit exceeded: panda_joint{j + 1} at {ver['max_velocity_ratio']:.2f}x "
-                      f"at t = {t_s[k]:.2f} s ({phase[k]})")
-        elif ver["max_acceleration_ratio"] > 1.0:
-            k, j = np.unravel_index(np.argmax(np.abs(Qdd) / lim.a_max), Qdd.shape)
-            reason = (f"joint acceleration limit exceeded: panda_joint{j + 1} at "
-                      f"{ver['max_acceleration_ratio']:.2f}x at t = {t_s[k]:.2f} s ({phase[k]})")
-        elif np.any(rcm > rcm_bound):
-            k = int(np.argmax(rcm - rcm_bound))
-            reason = (f"RCM error {rcm[k] * 1e3:.2f} mm > {rcm_bound[k] * 1e3:.2f} mm at "
-                      f"t = {t_s[k]:.2f} s ({phase[k]})")
-        if not reason and scene_query is not None:
-            idx = sorted(set(range(0, K, max(1, c.clearance_every))) | {K - 1})
-            d_min, k_min = np.inf, 0
-            for k in idx:
-                d = float(scene_query(Q[k]))
-                if not np.isfinite(d):
-                    d = -np.inf
-                if d < d_min:
-                    d_min, k_min = d, k
-            ver["min_clearance_m"] = d_min
-            if d_min < c.min_clearance_m:
-                reason = (f"collision: shaft clearance {d_min * 1e3:.1f} mm < {c.min_clearance_m * 1e3:.1f} mm "
-                          f"at t = {t_s[k_min]:.2f} s ({phase[k_min]})")
-        return Plan(plan_id=plan_id, vessel=vessel, index=index, X_WT_target=X_reached, t_s=t_s, q=Q,
-                    p_WT=p_WT, R_WT=R_WT, phase=phase, t_insert_end_s=float(t_end),
-                    duration_s=float(t_s[-1]), ok=not reason, reason=reason, verification=ver)
+        return verify_plan(self.kin, self.limits, self.config, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue,
+                           scene_query, vessel, index, plan_id, t_end)
 
 
 def plan_clip(plant_or_planner, q_start, X_WT_target: RigidTransform, X_WR: RigidTransform | None = None,

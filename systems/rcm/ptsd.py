@@ -22,25 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lapclip.systems.geometry import rot_x, rot_y, rot_z
+
 PTSD_NAMES = ("pan", "tilt", "spin", "depth")
-
-
-def rot_x(a: float) -> np.ndarray:
-    """(3, 3) rotation about x by ``a`` rad."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    """(3, 3) rotation about y by ``a`` rad."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    """(3, 3) rotation about z by ``a`` rad."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def skew(w: np.ndarray) -> np.ndarray:

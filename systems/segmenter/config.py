@@ -3,6 +3,8 @@
 
 from dataclasses import dataclass
 
+from lapclip.systems.geometry import TARGET_LENGTH_M
+
 # Ways a network's output becomes labels (SegmenterConfig.decode; decode.py).
 DECODINGS = ("region", "middle", "argmax", "debiased", "completed")
 
@@ -44,7 +46,7 @@ class SegmenterConfig:
     tta_deg: float = 20.0
     # Length of a target region along its vessel, m (docs/architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
-    target_length_m: float = 0.060
+    target_length_m: float = TARGET_LENGTH_M
     region_gap_m: float = 0.015
     # Region points need p_target > region_tissue_odds x p(background + gallbladder + fat).
     region_tissue_odds: float = 3.0

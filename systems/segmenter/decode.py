@@ -1,6 +1,6 @@
 """Target-region decoding: from per-point 7-class probabilities to one contiguous target region per vessel.
 
-A target region is defined along its vessel (architecture.md "Classes": the cystic duct / artery within
+A target region is defined along its vessel (docs/architecture.md "Classes": the cystic duct / artery within
 30 mm of its middle, measured along the vessel), so it is one tube segment of known length. Per-point
 argmax ignores that: measured on 72 held-out phantom clouds, the network's argmax regions were mostly
 pure but often short (ends labelled as the non-target part of the vessel), and a short region moves the
@@ -48,7 +48,17 @@ from __future__ import annotations
 
 import numpy as np
 
-# Class ids (architecture.md): target and non-target part of each vessel.
+from lapclip.systems.geometry import (
+    TARGET_LENGTH_M,
+    bin_nodes,
+    extend_ends,
+    gap_components,
+    order_along_curve,
+    project_onto_polyline,
+    voxel_means,
+)
+
+# Class ids (docs/architecture.md): target and non-target part of each vessel.
 _TARGET = {1: 1, 2: 2}
 _NON_TARGET = {1: 5, 2: 6}
 _BACKGROUND = (0, 3, 4)
@@ -94,7 +104,7 @@ def debiased_labels(probs7: np.ndarray, class_weights, power: float = 0.5) -> np
 
 
 def completed_labels(points: np.ndarray, probs7: np.ndarray, class_weights, *, power: float = 0.5,
-                     grow_power: float = 0.25, length_m: float = 0.060, gap_m: float = 0.015,
+                     grow_power: float = 0.25, length_m: float = TARGET_LENGTH_M, gap_m: float = 0.015,
                      min_points: int = 15) -> np.ndarray:
     """(N,) uint8 labels {0, 1, 2}: the debiased labels, each vessel's region grown to the target length
     where it is shorter ("completed" decoding, the fine-tuning default).
@@ -121,8 +131,6 @@ def completed_labels(points: np.ndarray, probs7: np.ndarray, class_weights, *, p
         raise ValueError(f"probs7 must have one row per point ({len(P)}), got {len(seed)}")
     cand = debiased_labels(probs7, class_weights, grow_power)
     out = seed.copy()
-    from lapclip.systems.localizer.skeleton import gap_components
-
     for v in (1, 2):
         region = seed == v
         idx = np.flatnonzero((cand == v) | region)
@@ -158,17 +166,12 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
     """(N,) arc-length coordinate of the points of one vessel (N, 3) along a coarse centreline, m.
 
     The centreline: means of the points in ``spacing`` voxels (about on the axis of a 5 mm tube),
-    ordered along their minimum-spanning-tree diameter path and averaged in arc-length bins (the
-    localizer's order_along_curve and bin_nodes). A few milliseconds for a whole vessel, where the
-    localizer's Laplacian contraction costs ~10 ms; the window only needs the arc length to ~1 mm.
+    ordered along their minimum-spanning-tree diameter path and averaged in arc-length bins
+    (lapclip.systems.geometry's order_along_curve and bin_nodes, as the localizer's skeleton). A few
+    milliseconds for a whole vessel, where the localizer's Laplacian contraction costs ~10 ms; the window
+    only needs the arc length to ~1 mm.
     """
-    from lapclip.systems.localizer.skeleton import bin_nodes, extend_ends, order_along_curve, polyline_arclength
-
-    key = np.floor(P / spacing).astype(np.int64)
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    counts = np.bincount(inv)
-    C = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / counts[:, None]
+    C = voxel_means(P, spacing)
     if len(C) >= 4:
         s_c, _ = order_along_curve(C)
         rough = bin_nodes(C, s_c, spacing)
@@ -176,15 +179,15 @@ def vessel_arc_length(P: np.ndarray, spacing: float = 0.009) -> np.ndarray:
             # The voxel means zig-zag across the tube (a voxel boundary can split its width), which
             # inflates the path's length by a few %: re-bin all points at twice the spacing along the
             # rough path (means over whole cross-sections), then prolong the ends to the last points.
-            s0 = polyline_arclength(P, rough)
+            s0, _ = project_onto_polyline(P, rough)
             nodes = bin_nodes(P, s0, 2 * spacing)
             nodes = extend_ends(nodes, P, s0 - s0.min(), 2 * spacing)
-            return polyline_arclength(P, nodes)
+            return project_onto_polyline(P, nodes)[0]
     axis = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][0]
     return (P - P.mean(0)) @ axis
 
 
-def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = 0.060,
+def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: float = TARGET_LENGTH_M,
                           gap_m: float = 0.015, tissue_odds: float = 3.0,
                           min_points: int = 15, place: str = "region") -> tuple[np.ndarray, list[str]]:
     """Labels {0, 1, 2} with one contiguous target region per vessel (module docstring).
@@ -201,8 +204,6 @@ def decode_target_regions(points: np.ndarray, probs7: np.ndarray, *, length_m: f
     Returns:
         (labels (N,) uint8, notes: one line per vessel that fell back to the argmax labels).
     """
-    from lapclip.systems.localizer.skeleton import gap_components
-
     P = np.asarray(points, np.float64).reshape(-1, 3)
     p = np.asarray(probs7, np.float64)
     if p.shape != (len(P), 7):

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from lapclip.models.phantom.phantom import TARGET_HALF_LENGTH, project_to_centreline
+from lapclip.systems.geometry import TARGET_HALF_LENGTH_M, project_onto_polyline
 from lapclip.systems.types import VESSEL_TARGET_LABEL, Cloud, Segmentation
 
 
@@ -38,9 +38,9 @@ class GeometricOracle:
         points_P = self._X_PW.multiply(cloud.X_WC.multiply(points_C.T)).T
         labels = np.zeros(len(points_C), np.uint8)
         for name, vessel in self._phantom.vessels.items():
-            s, dist = project_to_centreline(vessel, points_P)
+            s, dist = project_onto_polyline(points_P, vessel.centreline)
             s_target = self._phantom.target_arclength(name)
-            on = (dist <= vessel.radius + self._tol) & (np.abs(s - s_target) <= TARGET_HALF_LENGTH)
+            on = (dist <= vessel.radius + self._tol) & (np.abs(s - s_target) <= TARGET_HALF_LENGTH_M)
             labels[on] = VESSEL_TARGET_LABEL[name]
         return Segmentation(points=np.asarray(points_C, np.float32), labels=labels,
                             scores=np.eye(3, dtype=np.float32)[labels], X_WC=cloud.X_WC,

@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from lapclip.systems.geometry import rot_x, rot_y, rot_z
+
 
 def rotation_matrix(axis: int, angle_rad: float) -> np.ndarray:
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    if axis == 0:
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == 1:
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    """(3, 3) rotation by ``angle_rad`` about x (axis 0), y (1) or z (any other)."""
+    return (rot_x if axis == 0 else rot_y if axis == 1 else rot_z)(angle_rad)
 
 
 def about_centroid(points, M):

@@ -23,7 +23,9 @@ from franka_sim_server import FrankaSim
 from pydrake.lcm import DrakeLcm
 
 from lapclip.models.robot import Q_HOME
-from lapclip.systems.hardware.franka_driver import REFLEX, DriverConfig, FrankaDriver, run_in_thread
+from lapclip.systems.hardware.contract import LcmContract
+from lapclip.systems.hardware.franka_commands import REFLEX
+from lapclip.systems.hardware.franka_driver import DriverConfig, FrankaDriver, run_in_thread
 
 feed, secs, work = sys.argv[1], float(sys.argv[2]), Path(sys.argv[3])
 hog_ms = float(sys.argv[4]) if len(sys.argv) > 4 else 1.5
@@ -46,8 +48,8 @@ try:
     lcm = DrakeLcm("memq://")
     status = []
     lcm.Subscribe("PANDA_STATUS", lambda d: status.append(lcmt_panda_status.decode(d)))
-    drv = FrankaDriver(DriverConfig(robot_ip="127.0.0.1", lcm_url="memq://", model="fr3", feed=feed,
-                                    realtime_priority=40, start_at=tuple(Q_HOME)), lcm, pump=False)
+    drv = FrankaDriver(DriverConfig(robot_ip="127.0.0.1", lcm_url="memq://", contract=LcmContract(model="fr3"),
+                                    feed=feed, realtime_priority=40, start_at=tuple(Q_HOME)), lcm, pump=False)
     th = run_in_thread(drv, timeout_s=60)
     if hog_ms > 0:
         hogs = [subprocess.Popen([sys.executable, "-c", HOG, str(c), str(hog_ms), str(p)])
