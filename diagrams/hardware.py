@@ -11,7 +11,8 @@
 - PANDA_STATUS is decoded by ``PandaStatusDecoder`` and the controller's command leaves through
   ``CommandGuard`` (both in systems/hardware/panda_lcm.py: staleness, wall-clock stamps, the Panda's
   limits checked before a command leaves, hold without a fresh status), one command per
-  ``contract.command_period_s``.
+  ``contract.command_period_s``, published by ``CommandPublisher`` with its tag when the contract names a
+  key (``contract.key_file``; required when the bus can leave the host: systems/hardware/command_auth.py).
 - The camera: ``hardware.camera: zivid`` captures with a Zivid camera on request (``ZividCamera``, the
   optional ``zivid`` package; systems/hardware/cameras.py); ``folder`` (the default): ``NewestCloudFile``
   serves the newest PLY/PCD file in
@@ -28,17 +29,18 @@ from __future__ import annotations
 from pydrake.common.value import AbstractValue
 from pydrake.lcm import DrakeLcm
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem
+from pydrake.systems.lcm import LcmInterfaceSystem, LcmSubscriberSystem
 from pydrake.systems.primitives import ConstantValueSource
 
 from lapclip.systems.hardware.cameras import NewestCloudFile, ZividCamera
-from lapclip.systems.hardware.panda_lcm import CommandGuard, PandaStatusDecoder
+from lapclip.systems.hardware.command_auth import key_or_refusal
+from lapclip.systems.hardware.panda_lcm import CommandGuard, CommandPublisher, PandaStatusDecoder
 
 
 def MakeHardwareStation(scenario, *, lcm=None):
     """The hardware station Diagram (module docstring). ``lcm``: a DrakeLcm (default: one on the scenario's
     ``lcm_buses[hardware.lcm_bus]``)."""
-    from drake import lcmt_panda_command, lcmt_panda_status
+    from drake import lcmt_panda_status
 
     from lapclip.systems.pointcloud.camera import camera_pose
 
@@ -50,6 +52,8 @@ def MakeHardwareStation(scenario, *, lcm=None):
     contract = hw.contract
     builder = DiagramBuilder()
     lcm = lcm or DrakeLcm(scenario.lcm_buses[hw.lcm_bus])
+    # A bus that can leave this host carries only tagged commands (the key both ends share).
+    key = key_or_refusal(lcm.get_lcm_url(), contract.key_file, "hardware.contract.key_file")
     builder.AddNamedSystem("lcm", LcmInterfaceSystem(lcm))
     sub = builder.AddNamedSystem("panda.status_subscriber", LcmSubscriberSystem.Make(
         contract.status_channel, lcmt_panda_status, lcm))
@@ -60,8 +64,8 @@ def MakeHardwareStation(scenario, *, lcm=None):
         contract.command_period_s, control_mode=contract.control_mode_bit))
     builder.Connect(decoder.GetOutputPort("panda.position_measured"), guard.GetInputPort("panda.position_measured"))
     builder.Connect(decoder.GetOutputPort("fresh"), guard.GetInputPort("fresh"))
-    pub = builder.AddNamedSystem("panda.command_publisher", LcmPublisherSystem.Make(
-        contract.command_channel, lcmt_panda_command, lcm, publish_period=contract.command_period_s))
+    pub = builder.AddNamedSystem("panda.command_publisher", CommandPublisher(
+        lcm, contract.command_channel, contract.command_period_s, key))
     builder.Connect(guard.GetOutputPort("lcmt_panda_command"), pub.get_input_port())
     builder.ExportInput(guard.GetInputPort("panda.position"), "panda.position")
     for name in ("panda.position_measured", "panda.velocity_estimated", "panda.state_estimated",

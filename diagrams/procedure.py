@@ -34,6 +34,7 @@ import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from lapclip.diagrams.calibration import AddToolRegistration, MakeToolCheck, clip_corrections_mm
 from lapclip.diagrams.scenario import X_WP, X_WR, DumpScenario, Scenario
 from lapclip.diagrams.station import MakeStation
 from lapclip.models.robot import MakePandaPlant
@@ -46,6 +47,7 @@ from lapclip.systems.clips.evaluate import (  # noqa: E402,F401
     MAX_LATERAL_ERROR_M,
     evaluate_clip,
 )
+from lapclip.systems.rcm.cloud_clearance import clearance_summary, plan_clearances_mm
 from lapclip.systems.types import VESSELS, ClipRecord, PlacedClip
 
 
@@ -66,11 +68,13 @@ class ProcedureDiagram:
     evaluator: object | None = None   # ClipEvaluator (simulation only)
 
 
-def _make_scene_query(parts, scenario):
-    """Minimum distance (m) from the clip applier's shaft to the phantom, for plan verification."""
+def _make_scene_query(parts, scenario, hardware: bool):
+    """The shaft clearance check scenario.planner.clearance names; simulation: the phantom meshes beside it."""
     from lapclip.systems.clips.clearance import ShaftClearance
+    from lapclip.systems.rcm.cloud_clearance import scene_query_for
 
-    return ShaftClearance(parts.phantom, X_WP(scenario))
+    truth = None if hardware or scenario.planner.clearance == "none" else ShaftClearance(parts.phantom, X_WP(scenario))
+    return scene_query_for(scenario.planner, X_WR(scenario), truth=truth, hardware=hardware)
 
 
 def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bool = False, phantom=None,
@@ -104,7 +108,6 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
 
     source = builder.AddNamedSystem("point_cloud_source", PointCloudSource(scenario.preprocess))
     builder.Connect(station.GetOutputPort("camera.point_cloud"), source.GetInputPort("point_cloud"))
-    builder.Connect(station.GetOutputPort("camera.X_WC"), source.GetInputPort("X_WC"))
     oracle = None
     if scenario.segmenter.use_ground_truth and hardware:
         raise ValueError("segmenter.use_ground_truth needs the simulated station (ground truth)")
@@ -125,9 +128,8 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     # own, so no plant is used by two threads.
     planner_plant, _, _ = MakePandaPlant()
     planner = ClipPlanner(planner_plant, X_WR(scenario), scenario.planner)
-    # Clearance is checked against the phantom model in simulation; on hardware there is no model of
-    # the patient's tissue, so plans are verified without it (the operator reviews every motion).
-    scene_query = None if hardware else _make_scene_query(parts, scenario)
+    # Clearance is checked against the capture each plan was made from, on the bench and on the arm alike.
+    scene_query = _make_scene_query(parts, scenario, hardware)
 
     def adjust(target, localization, shift_m):
         spline = localization.splines_W.get(target.vessel)
@@ -139,10 +141,12 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     # the real arm the gate polls, and the diagram runs on while the planner works.
     gate = builder.AddNamedSystem("operator_gate", OperatorGate(
         operator, planner, clips=operator.order, adjust_fn=adjust,
-        scene_query=scene_query, wait_for_plans=not hardware))
+        scene_query=scene_query, wait_for_plans=not hardware, tool_check=MakeToolCheck(scenario)))
+    # The source's camera pose and capture trigger: the station's and the gate's, or through the tool registration.
+    AddToolRegistration(builder, station, gate, scenario, source)
     builder.Connect(localizer.GetOutputPort("localization"), gate.GetInputPort("localization"))
     builder.Connect(station.GetOutputPort("panda.state_estimated"), gate.GetInputPort("panda.state_estimated"))
-    builder.Connect(gate.GetOutputPort("capture_request"), source.GetInputPort("capture_request"))
+    builder.Connect(source.GetOutputPort("cloud"), gate.GetInputPort("cloud"))
 
     controller = builder.AddNamedSystem("rcm_controller", RcmController(
         controller_plant, p_WR, scenario.controller))
@@ -451,6 +455,8 @@ def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
             "target_error_mm": _num(ev.target_error_m, 1e3) if ev else None,
             "tip_error_mm": _num(ev.tip_error_m, 1e3) if ev else None,
             "tracking_error_mm": _num(ev.tracking_error_m, 1e3) if ev else None,
+            **plan_clearances_mm(built.gate.GetOutputPort("events").Eval(gate_context), record.plan_ids),
+            **clip_corrections_mm(built.gate.GetOutputPort("events").Eval(gate_context), record),
             "status": record.status,
             "note": note,
         })
@@ -483,9 +489,11 @@ def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, m
         "clip_count": sum(r["clip_count"] for r in reports),
         "reacquisitions": sum(c["reacquisitions"] for r in reports for c in r["clips"]),
         "lateral_errors_mm": [c["lateral_error_mm"] for r in reports for c in r["clips"]],
+        **clearance_summary([c for r in reports for c in r["clips"]]),
         "wall_s": sum(r["wall_s"] for r in reports), "sim_s": sum(r["sim_s"] for r in reports),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"over {n_phantoms} phantoms: {summary['success_count']} / {summary['clip_count']} clips, "
-          f"{summary['reacquisitions']} re-acquisitions")
+          f"{summary['reacquisitions']} re-acquisitions, clearance |cloud - truth| <= "
+          f"{summary['clearance_disagreement_mm']} mm")
     return summary

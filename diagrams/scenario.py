@@ -40,6 +40,7 @@ from lapclip.diagrams.stage_configs import (
     SegmenterConfig,
 )
 from lapclip.models.robot import Q_HOME
+from lapclip.systems.calibration.config import CalibrationConfig
 from lapclip.systems.hardware.contract import LcmContract
 from lapclip.systems.pointcloud.config import CameraConfig, PreprocessConfig
 
@@ -204,6 +205,10 @@ class Scenario:
 
     # The RCM controller (its own 1 kHz period_s, the control rate users tune).
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    # The tool registration: the shaft seen in each capture corrects the targets (the camera's pose error),
+    # and the last-millimetre check at the align waypoint corrects the insertion.
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     # The MCAP log: what is logged, at which rates, how it is chunked and compressed.
     logging: LoggingConfig = field(default_factory=LoggingConfig)

@@ -300,6 +300,10 @@ class GateEvent(_Immutable):
         outcome: how the procedure ended ("completed", "aborted", "fault"; "done" events).
         capture_request: the capture counter requested ("capture" events).
         swapped: the duct/artery identity is now swapped ("swap_identity" events).
+        clearance_m: the smallest shaft clearance the new plan was verified with, m ("plan", "plan_retract").
+        check_clearance_m: the simulator's phantom-mesh clearance at the same samples, m (a check, never deciding).
+        correction_mm: (3,) the tool registration's correction of the target in W, mm; change_mm: how far it
+            moves the pose planned before, mm ("tool_correction", "final_check"; ``ok``: applied).
     """
 
     t: float
@@ -319,6 +323,10 @@ class GateEvent(_Immutable):
     outcome: str | None = None
     capture_request: int | None = None
     swapped: bool | None = None
+    clearance_m: float | None = None
+    check_clearance_m: float | None = None
+    correction_mm: tuple | None = None
+    change_mm: float | None = None
 
     def to_dict(self) -> dict:
         """The fields that belong to this event (not None), in declaration order (the logged message)."""

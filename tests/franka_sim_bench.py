@@ -30,7 +30,8 @@ class Bench:
         self.lcm = DrakeLcm("memq://")
         self.status: list = []
         self.lcm.Subscribe("PANDA_STATUS", lambda d: self.status.append(lcmt_panda_status.decode(d)))
-        config = DriverConfig(robot_ip="127.0.0.1", lcm_url="memq://", contract=LcmContract(model="fr3"), **cfg)
+        contract = cfg.pop("contract", LcmContract(model="fr3"))
+        config = DriverConfig(robot_ip="127.0.0.1", lcm_url="memq://", contract=contract, **cfg)
         self.driver = FrankaDriver(config, self.lcm, pump=False)
         self.thread = run_in_thread(self.driver, timeout_s=60)
 
@@ -40,8 +41,8 @@ class Bench:
         while (t := time.monotonic() - t0) < seconds:
             if publish is not None:
                 msg = publish(t)
-                if msg is not None:
-                    self.lcm.Publish("PANDA_COMMAND", msg.encode())
+                if msg is not None:   # a message, or its wire bytes (a tagged command)
+                    self.lcm.Publish("PANDA_COMMAND", msg if isinstance(msg, bytes) else msg.encode())
             self.driver.flush()
             self.lcm.HandleSubscriptions(0)
             time.sleep(period)

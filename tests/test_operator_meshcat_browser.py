@@ -109,9 +109,16 @@ def _operate(url: str, screenshot: Path, log: list) -> None:
         time.sleep(0.5)
         driver.save_screenshot(str(screenshot))
         log.append(f"before approve plan: {_status(driver)}")
+        previewed = _status(driver)
         _click(driver, "Approve plan")
         log.append("approve plan")
-        _wait(lambda: "jaws are at" in _status(driver), "the close question", driver=driver)
+        # The last-millimetre check stops at the align waypoint and offers the corrected insertion for review.
+        _wait(lambda: "jaws are at" in _status(driver) or
+              ("previewed" in _status(driver) and _status(driver) != previewed), "the close question", driver=driver)
+        if "jaws are at" not in _status(driver):
+            _click(driver, "Approve plan")
+            log.append("approve corrected insertion")
+            _wait(lambda: "jaws are at" in _status(driver), "the close question", driver=driver)
         _click(driver, "Close clip")
         log.append("close")
         _wait(lambda: "previewed" in _status(driver) and "retract" in _status(driver), "the retraction plan",

@@ -78,7 +78,9 @@ def test_adjusted_target_is_planned_without_a_crash():
     from lapclip.diagrams.procedure import MakeClipPositioningDiagram
 
     scenario = LoadScenario(scenario_name="OneOfEverything",
-                            data='{operator: {order: ["cystic_duct:2"], max_clips: 1}}')
+                            data='{operator: {order: ["cystic_duct:2"], max_clips: 1}, '
+                                 # this test is about the adjustment; the camera correction is tested on its own
+                                 'calibration: {correct_camera: false}}')
     built = MakeClipPositioningDiagram(scenario)
     sim = Simulator(built.diagram)
     ctx = built.gate.GetMyContextFromRoot(sim.get_mutable_context())
@@ -120,13 +122,14 @@ def test_sigterm_is_handled_like_ctrl_c(tmp_path):
 def test_out_refuses_an_earlier_run_unless_overwrite(tmp_path):
     from lapclip.diagrams.cli.simulate import OutDirError, prepare_out_dir, writable_dir
 
+    prepare_out_dir(tmp_path)                                # an earlier run: its manifest lists report.json
     (tmp_path / "report.json").write_text("{}")
     writable_dir(tmp_path)                                   # a single-file output (bench JSON) may share it
-    (tmp_path / "phantom_3").mkdir()
+    (tmp_path / "phantom_3").mkdir()                         # a folder the run did not make
     with pytest.raises(OutDirError, match="--overwrite"):
         prepare_out_dir(tmp_path)
     prepare_out_dir(tmp_path, overwrite=True)
-    assert not (tmp_path / "report.json").exists() and not (tmp_path / "phantom_3").exists()
+    assert not (tmp_path / "report.json").exists() and (tmp_path / "phantom_3").is_dir()
     prepare_out_dir(tmp_path / "new")                        # a new folder is fine
 
 

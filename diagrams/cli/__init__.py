@@ -18,6 +18,7 @@ import sys
 
 from lapclip.diagrams.cli.errors import UserError, report
 from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_USER_ERROR
+from lapclip.diagrams.cli.signals import INTERRUPTS
 
 # numpy's OpenBLAS threads spin after each call and steal the cores from torch's threads: with them,
 # perception (preprocess + segment + localize) measured 208-217 ms, single-threaded 164-171 ms on the
@@ -50,6 +51,10 @@ COMMANDS = {
     "calibrate": ("lapclip.diagrams.cli.calibrate", "calibrate", "camera-to-world transform X_WC from point pairs"),
     "reach": ("lapclip.diagrams.cli.reach", "reach", "which typical clip targets plan through the trocar"),
 }
+
+
+# The commands whose Ctrl-C / SIGTERM is held back during their set-up and then ends them with a report.
+HOLD_SIGNALS = ("simulate", "run")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -95,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     if command is not None and command not in COMMANDS:
         return report(None, UserError(f"unknown command '{command}' (choose from {', '.join(COMMANDS)})"))
     args = None
+    held = command in HOLD_SIGNALS
+    if held:   # from the first instant: a signal during the set-up still gets its report (signals.py)
+        INTERRUPTS.install(hold=True)
     try:
         parser = _parser(command)
         args = parser.parse_args(argv)
@@ -112,3 +120,6 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("LAPCLIP_DEBUG"):
             raise
         return report(args.command if args is not None else None, e)
+    finally:
+        if held:
+            INTERRUPTS.uninstall()

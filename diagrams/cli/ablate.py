@@ -47,6 +47,9 @@ def run_ablate(args: argparse.Namespace) -> int:
         path = args.figure or args.out / "summary.png"
         print(f"{', '.join(summary_figure(args.out, path))} -> {path}")
         return 0
+    for name, v in (("--seeds", args.seeds), ("--epochs", args.epochs), ("--points", args.points)):
+        if v < 1:
+            raise AblateError(f"{name} must be >= 1, got {v}")
     runs = runs_of(args.table, args.seeds)
     if args.collect:
         result = collect(args.out, args.table)

@@ -20,8 +20,16 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
 
 @user_errors("calibrate", ValueError, OSError)
 def run_calibrate(args) -> int:
+    import math
+
     from lapclip.systems.pointcloud.calibration import fit_camera_pose, read_pairs
 
+    if not (math.isfinite(args.max_rms_mm) and args.max_rms_mm > 0):
+        raise UserError(f"--max-rms-mm must be a positive number of millimetres, got {args.max_rms_mm}")
+    if args.json:
+        from lapclip.diagrams.cli.outputs import refuse_unwritable_file
+
+        refuse_unwritable_file(args.json, "--json")
     cal = fit_camera_pose(*read_pairs(args.pairs))
     print(f"{len(cal.residuals_m)} pairs: RMS residual {cal.rms_mm:.3f} mm, max {cal.max_mm:.3f} mm "
           f"(pair {int(cal.residuals_m.argmax()) + 1})")

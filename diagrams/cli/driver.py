@@ -1,11 +1,17 @@
-"""``lapclip driver franka --robot-ip IP [--lcm-url URL] [--model panda|fr3]``: the robot-side program.
+"""``lapclip driver franka --robot-ip IP [--lcm-url URL] [--key-file KEY] [--model panda|fr3]``: the robot side.
 
 drake-franka-driver's LCM contract (PANDA_COMMAND in, PANDA_STATUS out, position mode: the ``LcmContract``
 of systems/hardware/contract.py, which the diagram's hardware station keeps too) over franka-rs; the loop is
 systems/hardware/franka_driver.py, the per-message logic systems/hardware/franka_commands.py. Runs until
 Ctrl-C / SIGTERM (the arm then holds the last accepted command), ``--duration-s``, or a robot fault (exit 2,
 the reason in one line). ``--stats-json`` writes what the loop measured (loop rate, gaps, tracking, command
-counts).
+counts, refusals).
+
+It prints the bus it listens on and who can reach it. ``--key-file``: the key the workstation's scenario
+names too (``hardware.contract.key_file``); then only commands with a valid tag move the arm. Required
+when the bus can leave this host (udpm ttl > 0): without it such a bus is refused. On a host-only bus
+without a key it warns that any local process can command the arm. What it refuses:
+docs/guide.md, "The real arm in detail".
 """
 
 from __future__ import annotations
@@ -23,7 +29,8 @@ from lapclip.systems.hardware.contract import ROBOT_MODELS
 # DriverConfig's fields (as its validate() names them) and the flags that set them.
 FLAGS = {"fraction": "--fraction", "status_hz": "--status-hz", "playback_delay_s": "--playback-delay-s",
          "contract.command_expiry_s": "--expire-sec", "contract.status_channel": "--status-channel",
-         "contract.command_channel": "--command-channel", "contract.model": "--model"}
+         "contract.command_channel": "--command-channel", "contract.model": "--model",
+         "contract.command_period_s": "--expire-sec", "lcm_url": "--lcm-url", "max_jump_rad": "--max-jump-rad"}
 
 
 def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,6 +41,12 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("robot", choices=["franka"], help="the robot kind (franka: Panda or FR3 through franka-rs)")
     parser.add_argument("--robot-ip", required=True, help="the control box's address (franka-sim: 127.0.0.1)")
     parser.add_argument("--lcm-url", default=d.lcm_url, help=f"LCM URL (default {d.lcm_url})")
+    parser.add_argument("--key-file", default="",
+                        help="the shared key (the scenario's hardware.contract.key_file): only commands tagged "
+                             "with it are obeyed; required when the bus can leave this host (ttl > 0)")
+    parser.add_argument("--max-jump-rad", type=float, default=d.max_jump_rad,
+                        help="refuse a command farther than this from the measured position, any joint "
+                             f"(default {d.max_jump_rad:g} rad)")
     parser.add_argument("--model", choices=list(ROBOT_MODELS), default=c.model,
                         help=f"which joint range commands are checked against (default {c.model})")
     parser.add_argument("--expire-sec", type=float, default=c.command_expiry_s,
@@ -69,6 +82,7 @@ def add_driver_arguments(parser: argparse.ArgumentParser) -> None:
 def run_driver(args) -> int:
     from pydrake.lcm import DrakeLcm, DrakeLcmParams
 
+    from lapclip.systems.hardware.command_auth import key_or_refusal
     from lapclip.systems.hardware.contract import LcmContract
     from lapclip.systems.hardware.franka_driver import (
         DriverConfig,
@@ -79,25 +93,37 @@ def run_driver(args) -> int:
     )
 
     contract = LcmContract(status_channel=args.status_channel, command_channel=args.command_channel,
-                           model=args.model, command_expiry_s=args.expire_sec)
+                           model=args.model, command_expiry_s=args.expire_sec, key_file=args.key_file)
     cfg = DriverConfig(robot_ip=args.robot_ip, lcm_url=args.lcm_url, contract=contract, fraction=args.fraction,
                        status_hz=args.status_hz, backend=args.backend, feed=args.feed,
                        playback_delay_s=args.playback_delay_s, realtime=args.realtime or "",
-                       realtime_priority=args.rt_priority)
+                       realtime_priority=args.rt_priority, max_jump_rad=args.max_jump_rad)
     try:
         cfg.validate()
     except ValueError as e:   # the config's field named first: say which flag sets it
         field, _, rest = str(e).partition(" ")
         raise UserError(f"{FLAGS.get(field, field)} {rest}") from None
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise UserError(f"--duration-s must be a positive number of seconds, got {args.duration_s}")
+    try:   # the bus's reach and the key: refused before the bus is even opened
+        key_or_refusal(cfg.lcm_url, cfg.contract.key_file, "--key-file")
+    except ValueError as e:
+        raise UserError(str(e)) from None
     try:
         import_franka()
     except DriverError as e:  # the optional extra is missing
         raise UserError(str(e)) from None
-    driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
+    try:
+        driver = FrankaDriver(cfg, DrakeLcm(DrakeLcmParams(lcm_url=cfg.lcm_url)))
+    except DriverError as e:
+        raise UserError(str(e)) from None
+    except RuntimeError as e:   # DrakeLcm could not open the URL
+        raise UserError(f"--lcm-url {cfg.lcm_url}: {str(e).strip().splitlines()[0]}") from None
     previous = signal.signal(signal.SIGTERM, lambda *_: driver.stop())
     signal.signal(signal.SIGINT, lambda *_: driver.stop())
     print(f"lapclip driver: {args.model} at {args.robot_ip}, LCM {cfg.lcm_url}, status at {cfg.status_hz:g} Hz; "
           "Ctrl-C to stop (the arm holds)", file=sys.stderr, flush=True)
+    print(f"lapclip driver: {driver.announce()}", file=sys.stderr, flush=True)
     code = EXIT_OK
     try:
         driver.run(args.duration_s)

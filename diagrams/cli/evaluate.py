@@ -44,12 +44,20 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from lapclip.diagrams.cli.outputs import refuse_unwritable_file
     from lapclip.diagrams.experiments.evaluate import evaluate_dataset, write_json
+    from lapclip.diagrams.experiments.generate import check_samples_match_manifest
     from lapclip.systems.segmenter.config import SegmenterConfig
     from lapclip.systems.segmenter.segmenter import OracleSegmenter, Segmenter
 
     if not Path(args.data).is_dir():
         raise UserError(f"{args.data}: no such folder")
+    if args.limit < 0:
+        raise UserError(f"--limit must be >= 0, got {args.limit}")
+    refuse_unwritable_file(args.json, "--json")      # before the work, not after it
+    if args.figure:
+        refuse_unwritable_file(args.figure, "--figure")
+    check_samples_match_manifest(args.data)
     cfg = SegmenterConfig(merge_mode=args.merge, threads=args.threads, decode=args.decode, tta=args.tta)
     seg = OracleSegmenter() if args.oracle else Segmenter(cfg, weights=args.weights)
     res = evaluate_dataset(args.data, segmenter=seg, limit=args.limit, spline_metrics=not args.no_splines,

@@ -28,7 +28,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from lapclip.diagrams.cli.exitcodes import procedure_exit_code
+from lapclip.diagrams.cli.errors import UserError, user_errors
+from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, procedure_exit_code
 
 
 class NoRobotStatus(RuntimeError):
@@ -46,7 +47,9 @@ def wait_for_status(lcm, channel: str, timeout_s: float, before_handle=None) -> 
     # (pydrake's DrakeLcm cannot unsubscribe; the handler only records the first arrival.)
     lcm.Subscribe(channel, lambda data: got.append(time.monotonic()) if not got else None)
     t0 = time.monotonic()
-    while not got and time.monotonic() - t0 < timeout_s:
+    from lapclip.diagrams.cli.signals import INTERRUPTS
+
+    while not got and time.monotonic() - t0 < timeout_s and not INTERRUPTS.pending():
         if before_handle is not None:
             before_handle()
         lcm.HandleSubscriptions(10 if before_handle is not None else 50)
@@ -79,33 +82,83 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --with-driver, robot simulators only: move to robot.q_home first")
 
 
+@user_errors("run", ValueError, OSError)
 def run_run(args) -> int:
+    import math
+
     from pydrake.lcm import DrakeLcm
 
-    from lapclip.diagrams.cli.simulate import prepare_out_dir, scenario_from_args
-    from lapclip.diagrams.procedure import RunProcedure
+    from lapclip.diagrams.cli.outputs import OutputPlan
+    from lapclip.diagrams.cli.signals import INTERRUPTS
+    from lapclip.diagrams.cli.simulate import (
+        check_run_inputs,
+        run_files,
+        run_inputs,
+        scenario_from_args,
+        write_interrupted,
+    )
+    from lapclip.systems.hardware.command_auth import bus_reach, describe_bus, key_or_refusal
 
+    if not (math.isfinite(args.wait_status_s) and args.wait_status_s > 0):
+        raise UserError(f"--wait-status-s must be a positive number of seconds, got {args.wait_status_s}")
     scenario = scenario_from_args(args)
     if scenario.station != "hardware":
-        raise ValueError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
-                         "`lapclip simulate`, or a scenario with station: hardware")
+        raise UserError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
+                        "`lapclip simulate`, or a scenario with station: hardware")
     scenario.operator.kind = args.operator
     if args.with_driver and not args.robot_ip:
-        raise ValueError("--with-driver needs --robot-ip")
+        raise UserError("--with-driver needs --robot-ip")
     if (args.robot_ip or args.driver_start_home) and not args.with_driver:
-        raise ValueError("--robot-ip / --driver-start-home only go with --with-driver (else start `lapclip driver`)")
-    out = prepare_out_dir(args.out, overwrite=args.overwrite)
-    lcm = DrakeLcm(scenario.lcm_buses[scenario.hardware.lcm_bus])
+        raise UserError("--robot-ip / --driver-start-home only go with --with-driver (else start `lapclip driver`)")
+    check_run_inputs(scenario)
+    plan = OutputPlan(args.out, run_files(scenario, hardware=True), command="run", overwrite=args.overwrite,
+                      inputs=run_inputs(scenario)).check()
+    # With the driver in this process the bus is memq://: no LCM traffic leaves the process, whatever bus
+    # the scenario names for a driver on another PC.
+    url = "memq://" if args.with_driver else scenario.lcm_buses[scenario.hardware.lcm_bus].lcm_url
+    try:
+        bus_reach(url)
+    except ValueError as e:
+        raise UserError(f"lcm_buses.{scenario.hardware.lcm_bus}.lcm_url {e}") from None
+    try:   # a bus that can leave the host needs the key: refused before the bus is opened
+        key_or_refusal(url, scenario.hardware.contract.key_file, "hardware.contract.key_file")
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    lcm = DrakeLcm(url)
+    print(f"LCM {describe_bus(url)}", flush=True)
     status_channel = scenario.hardware.contract.status_channel
     driver = thread = None
-    if args.with_driver:
-        driver, thread = _start_driver(args, scenario, lcm)
+    out = None
+    wall0 = time.monotonic()
+    report = None
     try:
-        waited = wait_for_status(lcm, status_channel, args.wait_status_s,
-                                 before_handle=None if driver is None else driver.flush)
+        if args.with_driver:
+            driver, thread = _start_driver(args, scenario, lcm)
+        try:
+            waited = wait_for_status(lcm, status_channel, args.wait_status_s,
+                                     before_handle=None if driver is None else driver.flush)
+        except NoRobotStatus as e:
+            if not INTERRUPTS.pending():
+                raise UserError(str(e)) from None
+            waited = None
+        if waited is None and not plan.removes_nothing:
+            # Interrupted before the robot answered: the earlier run in --out stays (the new one never began).
+            print(f"lapclip run: interrupted before the robot's status came; {plan.out} left as it was", flush=True)
+            return EXIT_NOT_COMPLETED
+        out = plan.commit()    # the run is validated (and the robot answered): the earlier run may go now
+        INTERRUPTS.arm()
         print(f"robot status on {status_channel} after {waited:.2f} s; running at wall-clock rate", flush=True)
         # At the scenario's simulator_config (LoadScenario holds a hardware scenario to target_realtime_rate 1).
+        from lapclip.diagrams.procedure import RunProcedure
+
         report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm)
+    except KeyboardInterrupt:
+        if out is None and plan.removes_nothing:
+            out = plan.commit()
+        if out is not None:
+            write_interrupted(out, scenario, wall_s=time.monotonic() - wall0, hardware=True)
+        print("lapclip run: interrupted" + (" (report.json: interrupted)" if out is not None else ""), flush=True)
+        return EXIT_NOT_COMPLETED
     finally:
         fault = _stop_driver(driver, thread, out)
     if fault:
@@ -119,6 +172,7 @@ def _start_driver(args, scenario, lcm):
     """The robot-side driver in this process, on ``lcm`` and the scenario's own LcmContract."""
     import dataclasses
 
+    from lapclip.diagrams.cli.signals import INTERRUPTS
     from lapclip.systems.hardware.franka_driver import DriverConfig, FrankaDriver, run_in_thread
 
     hw = scenario.hardware
@@ -127,7 +181,12 @@ def _start_driver(args, scenario, lcm):
                        start_at=tuple(float(v) for v in scenario.robot.q_home) if args.driver_start_home else None,
                        realtime_priority=args.driver_rt_priority)
     driver = FrankaDriver(cfg, lcm, pump=False)   # the diagram's LcmInterfaceSystem pumps this DrakeLcm
-    thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10)
+    print(f"driver: {driver.announce()}", flush=True)
+    try:
+        thread = run_in_thread(driver, timeout_s=cfg.start_timeout_s + 10, give_up=INTERRUPTS.pending)
+    except BaseException:   # a signal or a failed start: the driver's thread is told to stop
+        driver.stop()
+        raise
     print(f"driver: connected to {args.robot_ip} ({contract.model})", flush=True)
     return driver, thread
 
@@ -143,6 +202,7 @@ def _stop_driver(driver, thread, out) -> str:
     thread.join(15)
     fault = "" if thread.error is None else str(thread.error)
     stats = {**driver.stats.as_dict(), "fault": fault}
-    (out / "driver.json").write_text(json.dumps(stats, indent=1))
+    if out is not None:
+        (out / "driver.json").write_text(json.dumps(stats, indent=1))
     print("driver: " + json.dumps(stats), flush=True)
     return fault

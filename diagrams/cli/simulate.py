@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 from pathlib import Path
 
+from lapclip.diagrams.cli.errors import user_errors
 from lapclip.diagrams.scenario import LoadScenario, Scenario
 
 
@@ -32,7 +34,9 @@ def scenario_from_args(args) -> Scenario:
     return scenario
 
 
-RUN_OUTPUTS = ("report.json", "log.mcap", "replay.html", "summary.json")
+# What one procedure writes into its folder (diagrams/procedure.py RunProcedure); with --phantoms N each
+# phantom's go to phantom_<seed>/ beside summary.json.
+RUN_OUTPUTS = ("report.json", "log.mcap", ".log.mcap.repair-tmp", "replay.html")
 
 
 class OutDirError(ValueError):
@@ -53,33 +57,88 @@ def writable_dir(out: str | Path) -> Path:
     return path
 
 
-def prepare_out_dir(out: str | Path, overwrite: bool = False) -> Path:
-    """Creates --out and checks it is writable; refuses a non-empty folder unless ``overwrite``.
+def run_files(scenario: Scenario, n_phantoms: int = 1, hardware: bool = False) -> list[str]:
+    """The files a `simulate` / `run` writes into --out (the manifest's list, diagrams/cli/outputs.py)."""
+    if hardware:
+        return [*RUN_OUTPUTS, "driver.json"]
+    if n_phantoms <= 1:
+        return list(RUN_OUTPUTS)
+    seeds = [scenario.phantom.seed + k for k in range(n_phantoms)]
+    return ["summary.json"] + [f"phantom_{s}/{name}" for s in seeds for name in RUN_OUTPUTS]
 
-    With ``overwrite`` the earlier run's outputs (report.json, log.mcap, replay.html, summary.json and
-    the phantom_<seed>/ folders of --phantoms) are removed first, so a new run, even one killed early,
-    never leaves an old report beside a new log.
-    """
-    import shutil
 
-    path = Path(out)
-    if path.is_dir() and any(path.iterdir()):
-        if not overwrite:
-            raise OutDirError(f"--out {path} is not empty (an earlier run?); choose another folder or add "
-                              "--overwrite to replace it")
-        for name in RUN_OUTPUTS:
-            (path / name).unlink(missing_ok=True)
-        for sub in path.glob("phantom_*"):
-            if sub.is_dir():
-                shutil.rmtree(sub)
+def run_inputs(scenario: Scenario) -> list[str]:
+    """The files and folders a run reads, which an --overwrite never removes."""
+    from lapclip.systems.segmenter.segmenter import resolve_weights
+
+    paths = [scenario.phantom.directory, scenario.hardware.cloud_dir, scenario.hardware.contract.key_file]
+    if not scenario.segmenter.use_ground_truth and scenario.segmenter.weights:
+        paths.append(str(resolve_weights(scenario.segmenter.weights)))
+    return [p for p in paths if p]
+
+
+def check_run_inputs(scenario: Scenario) -> None:
+    """What the build would find missing, found before --out is touched: the weights and the phantom."""
+    from lapclip.systems.segmenter.segmenter import resolve_weights
+
+    seg = scenario.segmenter
+    if not seg.use_ground_truth and seg.weights and not resolve_weights(seg.weights).is_file():
+        raise FileNotFoundError(f"segmenter.weights: no checkpoint {resolve_weights(seg.weights)}")
+    if scenario.phantom.directory and not (Path(scenario.phantom.directory) / "phantom.json").is_file():
+        raise FileNotFoundError(f"phantom.directory: no phantom.json in {scenario.phantom.directory}")
+
+
+def prepare_out_dir(out: str | Path, overwrite: bool = False, *, files=RUN_OUTPUTS, inputs=(),
+                    command: str = "simulate") -> Path:
+    """Checks and commits --out in one step (diagrams/cli/outputs.py, ``OutputPlan``): refuses a non-empty
+    folder unless ``overwrite``; with it removes only what the earlier run's manifest lists, never an
+    input, never a folder it did not make. Raises OutDirError / PermissionError (one line)."""
+    from lapclip.diagrams.cli.errors import UserError
+    from lapclip.diagrams.cli.outputs import OutputPlan
+
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".lapclip-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise PermissionError(f"cannot write to --out {path}: {e.strerror or e}") from None
-    return path
+        return OutputPlan(out, files, command=command, overwrite=overwrite, inputs=inputs).check().commit()
+    except UserError as e:
+        raise OutDirError(str(e)) from None
+
+
+def write_interrupted(out: Path, scenario: Scenario, *, wall_s: float, n_phantoms: int = 1,
+                      hardware: bool = False) -> None:
+    """After a signal that came before the procedure wrote its own: an interrupted report.json (or
+    summary.json) and a readable log.mcap (the run's own, repaired, or one holding the scenario)."""
+    import json
+
+    from lapclip.diagrams.scenario import DumpScenario
+
+    if n_phantoms > 1:
+        if not (out / "summary.json").exists():
+            summary = {"phantom_seeds": [], "statuses": ["interrupted"] + ["not run"] * (n_phantoms - 1),
+                       "success_count": 0, "clip_count": 0, "reacquisitions": 0, "lateral_errors_mm": [],
+                       "wall_s": wall_s, "sim_s": 0.0}
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return
+    if not (out / "report.json").exists():
+        report = {"clips": [], "success_count": 0, "closed_count": 0, "ground_truth": not hardware,
+                  "clip_count": 0, "wall_s": wall_s, "sim_s": 0.0,
+                  "phantom_seed": None if scenario.phantom.directory else int(scenario.phantom.seed),
+                  "status": "interrupted"}
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+    log = out / "log.mcap"
+    try:
+        from lapclip.systems.logger.reader import is_mcap, log_is_complete
+
+        if log.is_file() and log.stat().st_size > 0 and is_mcap(log):
+            from lapclip.systems.logger.mcap_log import repair_log
+
+            if not log_is_complete(log):
+                repair_log(log)
+        else:   # none yet, or not even its header: one that holds the scenario
+            from lapclip.systems.logger.mcap_log import McapLog
+
+            with McapLog(log) as mlog:
+                mlog.log_scenario(0.0, DumpScenario(scenario))
+    except (OSError, ValueError) as e:
+        print(f"lapclip: the log could not be completed: {e}", flush=True)
 
 
 def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -95,10 +154,14 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view")
 
 
+@user_errors("simulate", ValueError, OSError)
 def run_simulate(args) -> int:
     """Exit codes (diagrams/exitcodes.py): 0 completed, every clip succeeded; 2 not completed (fault,
-    abort, interrupt, timeout); 3 completed with failed or skipped clips; 1 a user mistake."""
+    abort, interrupt, timeout); 3 completed with failed or skipped clips; 1 a user mistake (nothing
+    written). Ctrl-C / SIGTERM at any moment after the checks: report.json says interrupted."""
     from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, procedure_exit_code
+    from lapclip.diagrams.cli.outputs import OutputPlan
+    from lapclip.diagrams.cli.signals import INTERRUPTS
 
     scenario = scenario_from_args(args)
     if scenario.station == "hardware":
@@ -108,22 +171,32 @@ def run_simulate(args) -> int:
         raise ValueError(f"--phantoms must be >= 1, got {args.phantoms}")
     if args.operator:
         scenario.operator.kind = args.operator
-    out = prepare_out_dir(args.out, overwrite=args.overwrite)
-    from lapclip.diagrams.procedure import RunProcedure, RunProcedures
+    check_run_inputs(scenario)
+    # Only now, the run validated, does --overwrite remove the earlier run (its manifest's files only).
+    out = OutputPlan(args.out, run_files(scenario, args.phantoms), command="simulate", overwrite=args.overwrite,
+                     inputs=run_inputs(scenario)).check().commit()
+    wall0 = time.perf_counter()
+    try:
+        INTERRUPTS.arm()   # a signal during the set-up above ends the run here, with its report
+        from lapclip.diagrams.procedure import RunProcedure, RunProcedures
 
-    meshcat = None
-    if args.meshcat:
-        from pydrake.geometry import StartMeshcat
+        meshcat = None
+        if args.meshcat:
+            from pydrake.geometry import StartMeshcat
 
-        meshcat = StartMeshcat()
-        print(f"Meshcat: {meshcat.web_url()}")
-    if args.phantoms > 1:
-        summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
-        codes = [procedure_exit_code(s, 1, 1) for s in summary["statuses"]]
-        if any(codes):
-            return EXIT_NOT_COMPLETED
-        return procedure_exit_code("completed", summary["success_count"], summary["clip_count"])
-    report = RunProcedure(scenario, out_dir=out, meshcat=meshcat)
+            meshcat = StartMeshcat()
+            print(f"Meshcat: {meshcat.web_url()}")
+        if args.phantoms > 1:
+            summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
+            codes = [procedure_exit_code(s, 1, 1) for s in summary["statuses"]]
+            if any(codes):
+                return EXIT_NOT_COMPLETED
+            return procedure_exit_code("completed", summary["success_count"], summary["clip_count"])
+        report = RunProcedure(scenario, out_dir=out, meshcat=meshcat)
+    except KeyboardInterrupt:
+        write_interrupted(out, scenario, wall_s=time.perf_counter() - wall0, n_phantoms=args.phantoms)
+        print("lapclip simulate: interrupted (report.json: interrupted)", flush=True)
+        return EXIT_NOT_COMPLETED
     return procedure_exit_code(report["status"], report["success_count"], report["clip_count"])
 
 
@@ -134,6 +207,7 @@ def add_diagram_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", type=int, default=1, help="how many levels of sub-diagrams to expand")
 
 
+@user_errors("diagram", ValueError, OSError)
 def run_diagram(args) -> int:
     import shutil
     import subprocess

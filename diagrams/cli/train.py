@@ -79,6 +79,8 @@ def run_train(args: argparse.Namespace) -> int:
     for name, v in (("--epochs", args.epochs), ("--batch", args.batch)):
         if v is not None and v < 1:
             raise UserError(f"{name} must be >= 1")
+    if not 0 <= args.hold_out < 1:
+        raise UserError(f"--hold-out must be a fraction in [0, 1), got {args.hold_out}")
     summary = train(config_from_args(args), args.data, args.out, init=args.init, resume=args.resume,
                     progress=not args.no_progress, device=args.device)
     if summary["log"]:

@@ -13,7 +13,8 @@ import statistics
 import time
 
 KEYS = ("segmenter_ms_p50", "segmenter_tta8_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50",
-        "perception_ms_p50", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "sim_realtime_factor",
+        "perception_ms_p50", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "clearance_ms_p50",
+        "registration_ms_p50", "sim_realtime_factor",
         "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms", "reachability_planned_of_ik")
 
 
@@ -46,8 +47,12 @@ def bench_perception(scenario, repeats: int = 5) -> dict:
         localize_segmentation(seg, scenario.localizer)
         times.append(time.perf_counter() - t0)
         n_points = len(cloud.points)
+    from lapclip.diagrams.experiments.bench_calibration import bench_registration
+    from lapclip.diagrams.experiments.bench_rcm import bench_clearance
+
     return {"perception_ms_p50": 1e3 * statistics.median(times), "perception_raw_points": int(len(raw)),
-            "perception_cloud_points": int(n_points)}
+            "perception_cloud_points": int(n_points), **bench_clearance(scenario, cloud),
+            **bench_registration(scenario, raw, X_WC)}
 
 
 def bench_procedure(scenario) -> dict:

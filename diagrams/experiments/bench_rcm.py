@@ -4,7 +4,8 @@
 - qp_solve_ms_p50: one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
   sequence of problems of a real plan execution;
 - controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
-- plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification).
+- plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification);
+- clearance_ms_p50 (:func:`bench_clearance`, on a capture of the bench): the shaft clearance check of one plan.
 All are wall-clock medians; on a shared machine the ``*_cpu_ms_p50`` figures (this thread's CPU time)
 show the cost without the other processes' share.
 """
@@ -147,6 +148,40 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
     out["qp_osqp_iterations_p50"] = float(np.percentile(osqp_iter, 50))
     out["controller_final_mode"] = m.mode
     return out
+
+
+def bench_clearance(scenario, cloud, repeats: int = 20) -> dict:
+    """The shaft clearance check of one plan against a capture (systems/rcm/cloud_clearance.py), ms:
+    ``clearance_ms_p50`` the query over the samples verification checks (every clearance_every-th),
+    ``clearance_build_ms`` the capture's occupancy (once per capture and clip pose), ``clearance_points`` its
+    size, on the first typical target the planner reaches from Q_HOME."""
+    from lapclip.diagrams.scenario import X_WR
+    from lapclip.models.robot import Q_HOME, MakePandaPlant
+    from lapclip.systems.operator.gate_core import PlanRequest
+    from lapclip.systems.rcm.cloud_clearance import CloudClearance
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    plant, _, _ = MakePandaPlant()
+    planner = ClipPlanner(plant, X_WR(scenario), scenario.planner)
+    query = CloudClearance(X_WR(scenario), scenario.planner.cloud)
+    for _, X in typical_targets(X_WR(scenario)):
+        request = PlanRequest(1, "clip", Q_HOME, "cystic_duct", 0, X, cloud=cloud)
+        t0 = time.perf_counter()
+        capture = query.for_request(request)
+        build_ms = (time.perf_counter() - t0) * 1e3
+        plan = planner.plan_clip(Q_HOME, X)
+        if plan.ok:
+            break
+    else:
+        return {"clearance_ms_p50": None}
+    idx = np.arange(0, len(plan.t_s), planner.config.clearance_every)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        capture.plan_clearance(plan.q[idx], plan.R_WT[idx], plan.p_WT[idx])
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"clearance_ms_p50": float(np.percentile(times, 50)), "clearance_build_ms": build_ms,
+            "clearance_points": int(len(capture.occupancy.points_W)), "clearance_plan_samples": int(len(idx))}
 
 
 def _ik_clip_pose(plant, X_WR: RigidTransform, p_WT: np.ndarray, tangent_W: np.ndarray, seeds) -> bool:

@@ -286,6 +286,42 @@ def dataset_identity(kind: str, seed: int, phantom_dir, scene: str, family: str,
                and phantoms != PHANTOMS_PER_DATASET else {})}
 
 
+def check_samples_match_manifest(folder: Path | str) -> None:
+    """Refuse a folder whose samples are not the dataset its manifest names: each generated sample i
+    carries its kind, its seed (from the dataset seed and i) and, for the phantom kind, its phantom seed
+    (``SEED * 1000 + i % N``); a sample copied in from another seed or kind differs. Reads only those
+    fields. Raises ValueError naming the first sample that differs."""
+    import json
+
+    from lapclip.systems.pointcloud.samples import sample_index, sample_paths
+
+    folder = Path(folder)
+    manifest = folder / "manifest.json"
+    if not manifest.is_file():
+        return
+    try:
+        m = json.loads(manifest.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{manifest}: unreadable manifest ({e})") from None
+    kind, seed = m.get("kind"), m.get("seed")
+    if kind not in ("synthetic", "phantom") or not isinstance(seed, int):
+        return   # (imported real data: no seeds to check)
+    phantoms = int(m.get("phantoms", PHANTOMS_PER_DATASET))
+    for path in sample_paths(folder):
+        i = sample_index(path)
+        with np.load(path) as d:
+            got_kind, got_seed, got_phantom = str(d["kind"]), int(d["seed"]), int(d["phantom_seed"])
+        want_seed = int(np.random.SeedSequence([int(seed), int(i)]).generate_state(1)[0])
+        if got_kind != kind:
+            raise ValueError(f"{path}: a {got_kind} sample in a {kind} dataset ({manifest}); evaluate one dataset "
+                             "per folder")
+        if got_seed != want_seed:
+            raise ValueError(f"{path}: not sample {i} of seed {seed} ({manifest}): it comes from another dataset")
+        if kind == "phantom" and m.get("phantom_dir") is None and got_phantom != seed * 1000 + i % phantoms:
+            raise ValueError(f"{path}: phantom seed {got_phantom}, but sample {i} of seed {seed} uses "
+                             f"{seed * 1000 + i % phantoms} ({manifest}): it comes from another dataset")
+
+
 def check_same_dataset(out: Path, identity: dict) -> None:
     """Refuse to add samples to a folder that holds another dataset (kind, seed, version, family ...).
 
@@ -333,8 +369,10 @@ def generate(kind: str, count: int, seed: int, out: Path | str, shard: tuple[int
         SampleError: ``out`` holds another dataset (never mixed) or is not writable.
     """
     check_family_recipe(kind, family, recipe)
-    if count < 0:
-        raise ValueError(f"--count must be >= 0, got {count}")
+    if count < 1:
+        raise ValueError(f"--count must be >= 1, got {count}")
+    if seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {seed}")
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     if phantoms < 1:

@@ -121,6 +121,14 @@ def label_recording(cloud_path: Path, labels_dir: Path, units: str, tolerance: f
     return pts, labels, info
 
 
+def recording_files(clouds: Path) -> list[Path]:
+    """The recordings of a folder: its PLY/PCD clouds, less the target segments kept beside them
+    (``<name>_target1`` / ``_target2``); a recording whose own name holds "_target" is one."""
+    suffixes = tuple(s for _, s in SEGMENTS)
+    return sorted(p for p in Path(clouds).iterdir()
+                  if p.suffix.lower() in CLOUD_SUFFIXES and not p.stem.endswith(suffixes))
+
+
 def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tolerance: float = 5e-4,
                 config: PreprocessConfig | None = None, X_WC: RigidTransform | None = None) -> dict:
     """Import every cloud of ``clouds`` (see the module docstring); returns the manifest."""
@@ -128,8 +136,7 @@ def import_real(clouds: Path, labels: Path, out: Path, units: str = "auto", tole
     for d, what in ((clouds, "--clouds"), (labels, "--labels")):
         if not d.is_dir():
             raise RealImportError(f"{d}: {what} folder does not exist")
-    files = sorted(p for p in clouds.iterdir()
-                   if p.suffix.lower() in CLOUD_SUFFIXES and "_target" not in p.stem)
+    files = recording_files(clouds)
     if not files:
         raise RealImportError(f"{clouds}: no .ply or .pcd clouds")
     if config is None:

@@ -1,4 +1,8 @@
-"""Clearance of the clip applier's shaft from the phantom, for plan verification.
+"""Clearance of the clip applier's shaft from the phantom's meshes: the simulator's truth.
+
+Plans are verified against the capture they were made from (systems/rcm/cloud_clearance.py); in simulation
+this figure is recorded beside that one as its check, and decides only with ``planner.clearance: truth``
+(docs/architecture.md, "Plan clearance from the capture").
 
 ``ShaftClearance(phantom, X_WP)(q)`` returns the smallest distance (m) between the shaft's surface and
 the phantom's mesh vertices (liver, gallbladder, fat, vessels, bench items), for joint positions q.

@@ -16,6 +16,7 @@ CONTROL_MODES = {"position": 1}
 CONTROL_MODE_POSITION = CONTROL_MODES["position"]
 # The robots whose joint range the driver knows (franka_commands.joint_range).
 ROBOT_MODELS = ("panda", "fr3")
+MAX_COMMAND_EXPIRY_S = 1.0
 
 
 @dataclass
@@ -26,6 +27,9 @@ class LcmContract:
     status_channel: str = "PANDA_STATUS"
     # The channel of lcmt_panda_command: the station publishes it, the driver obeys it.
     command_channel: str = "PANDA_COMMAND"
+    # The driver's own counters beside PANDA_STATUS (JSON, 10 Hz: commands accepted, refusals by reason,
+    # whether a key is required), which lcmt_panda_status has no field for.
+    driver_status_channel: str = "PANDA_DRIVER_STATUS"
     # drake-franka-driver's control mode: "position" (joint position commands, tracked by the robot's
     # own joint controller), the only one lapclip speaks.
     control_mode: str = "position"
@@ -41,6 +45,11 @@ class LcmContract:
     # One PANDA_COMMAND per this much diagram time: the station's publish period, and the period at
     # which the driver replays the stream (CommandPlayer), s.
     command_period_s: float = 0.001
+    # The key both ends share (a file of at least 32 bytes, mode 600, e.g. `openssl rand -hex 32`): the
+    # station tags every PANDA_COMMAND with an HMAC of it and the driver obeys only commands with a valid
+    # tag (command_auth.py). Required when the bus can leave the host (udpm ttl > 0); "" on a host-only
+    # bus: no tag, and any local process can command the arm. `~` is expanded.
+    key_file: str = ""
 
     @property
     def control_mode_bit(self) -> int:
@@ -49,11 +58,13 @@ class LcmContract:
 
     def validate(self) -> None:
         """Raises ValueError, naming the field first, for a contract neither end can keep."""
-        for name in ("status_channel", "command_channel"):
+        for name in ("status_channel", "command_channel", "driver_status_channel"):
             if not getattr(self, name):
                 raise ValueError(f"{name} must name an LCM channel, got ''")
-        if self.status_channel == self.command_channel:
-            raise ValueError(f"command_channel must differ from status_channel, both are '{self.status_channel}'")
+        channels = [self.status_channel, self.command_channel, self.driver_status_channel]
+        if len(set(channels)) < 3:
+            raise ValueError("command_channel must differ from status_channel and driver_status_channel, got "
+                             f"{' / '.join(channels)}")
         if self.control_mode not in CONTROL_MODES:
             raise ValueError(f"control_mode must be one of {', '.join(CONTROL_MODES)}, got '{self.control_mode}'")
         if self.model not in ROBOT_MODELS:
@@ -62,3 +73,10 @@ class LcmContract:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of seconds, got {value}")
+        # A command older than this still moves the arm: beyond a second, a delayed or replayed stream could.
+        if self.command_expiry_s > MAX_COMMAND_EXPIRY_S:
+            raise ValueError(f"command_expiry_s must be at most {MAX_COMMAND_EXPIRY_S:g} s, got "
+                             f"{self.command_expiry_s:g}")
+        if self.command_period_s >= self.command_expiry_s:
+            raise ValueError(f"command_period_s ({self.command_period_s:g}) must be shorter than command_expiry_s "
+                             f"({self.command_expiry_s:g})")

@@ -4,8 +4,12 @@
   the command's ``control_mode_expected`` must be the contract's mode, ``num_joint_position`` 7 (and the
   array that long), every value finite, and its ``utime`` within the contract's ``command_expiry_s`` of
   the driver's WALL clock (a simulation-time stamp is decades off and is dropped). Beyond the contract it
-  drops a command outside the model's joint range (``model: panda|fr3``). A dropped command changes
-  nothing: the robot keeps the last accepted target, i.e. holds.
+  drops, with a key (``command_auth``), a command without a valid tag ("untagged", "wrong tag"); a command
+  not newer than the last accepted one ("replayed"); one outside the model's joint range (``model:
+  panda|fr3``); and one farther than ``max_jump_rad`` from the measured position ("jump", whoever sent
+  it). A dropped command changes nothing: the robot keeps the last accepted target, i.e. holds.
+- ``RefusalLog``: the driver's log line for refusals (the first of each reason at once, then a count per
+  reason at most once a second).
 - ``status_message``: the lcmt_panda_status of one robot state (robot_mode with libfranka's numbering,
   4 = reflex; ``control_command_success_rate``; ``robot_utime`` from the robot's clock).
 - ``CommandPlayer``: the shaping of the accepted stream before franka-rs sees it, a 1 kHz ramp a fixed
@@ -18,6 +22,7 @@ The driver loop that uses them is ``franka_driver.FrankaDriver``; the contract i
 from __future__ import annotations
 
 from collections import Counter
+from struct import error as struct_error
 
 import numpy as np
 
@@ -45,41 +50,124 @@ def joint_range(model: str) -> tuple[np.ndarray, np.ndarray]:
     return lo + RANGE_MARGIN_RAD, hi - RANGE_MARGIN_RAD
 
 
+# Refusal reasons (the keys of CommandFilter.counts besides "ok"), in the order they are checked.
+REFUSALS = ("untagged", "wrong tag", "not a command", "wrong control mode", "wrong size", "expired",
+            "replayed", "not finite", "outside the joint range", "jump")
+MAX_JUMP_RAD = 0.15   # a command this far (any joint) from the measured position is refused, rad
+
+
 class CommandFilter:
     """Decides which PANDA_COMMAND messages the driver obeys (module docstring), by ``contract``
-    (default: ``LcmContract()``, the Panda in position mode)."""
+    (default: ``LcmContract()``, the Panda in position mode). ``key``: the shared key (command_auth); with
+    one, ``accept_data`` refuses wire bytes without a valid tag. ``max_jump_rad``: the bound on the distance
+    from the measured position (None: not checked)."""
 
-    def __init__(self, contract: LcmContract | None = None):
+    def __init__(self, contract: LcmContract | None = None, *, key: bytes | None = None,
+                 max_jump_rad: float | None = MAX_JUMP_RAD):
         contract = LcmContract() if contract is None else contract
         contract.validate()
+        if max_jump_rad is not None and not (np.isfinite(max_jump_rad) and max_jump_rad > 0):
+            raise ValueError(f"max_jump_rad must be a positive angle, got {max_jump_rad}")
         self.mode_bit = contract.control_mode_bit
+        self.channel = contract.command_channel
         self.q_lo, self.q_hi = joint_range(contract.model)
         self.expire_us = int(contract.command_expiry_s * 1e6)
+        self.key = key
+        self.max_jump = max_jump_rad
+        self.last_utime: int | None = None
         self.counts: Counter = Counter()
 
-    def accept(self, msg, now_us: int) -> tuple[np.ndarray | None, str]:
-        """(joint target or None, reason); counts every reason in ``counts``."""
-        q, why = self._check(msg, now_us)
+    def accept_data(self, data: bytes, now_us: int, q_measured=None) -> tuple[np.ndarray | None, str]:
+        """The wire bytes of one PANDA_COMMAND: the tag (with a key), then ``accept``."""
+        from drake import lcmt_panda_command
+
+        from lapclip.systems.hardware.command_auth import split, verify
+
+        body = bytes(data)   # (without a key, a tag is not looked for: LCM's decoder ignores a trailer)
+        if self.key is not None:
+            body, tag = split(body)
+            why = verify(self.key, self.channel, body, tag)
+            if why != "ok":
+                self.counts[why] += 1
+                return None, why
+        try:
+            msg = lcmt_panda_command.decode(body)
+        except (ValueError, OSError, EOFError, TypeError, struct_error):
+            self.counts["not a command"] += 1
+            return None, "not a command"
+        return self.accept(msg, now_us, q_measured)
+
+    def accept(self, msg, now_us: int, q_measured=None) -> tuple[np.ndarray | None, str]:
+        """(joint target or None, reason) of a decoded command; counts every reason in ``counts``.
+        ``q_measured``: the robot's measured position (the jump check; None: not checked)."""
+        q, why = self._check(msg, now_us, q_measured)
         self.counts[why] += 1
+        if q is not None:
+            self.last_utime = int(msg.utime)
         return q, why
 
-    def _check(self, msg, now_us: int):
+    def _check(self, msg, now_us: int, q_measured):
         if not msg.control_mode_expected & self.mode_bit:
             return None, "wrong control mode"
         if msg.num_joint_position != 7 or len(msg.joint_position) != 7:
             return None, "wrong size"
         if abs(int(msg.utime) - int(now_us)) > self.expire_us:
             return None, "expired"
+        if self.last_utime is not None and int(msg.utime) <= self.last_utime:
+            return None, "replayed"
         q = np.asarray(msg.joint_position, float)
         if not np.all(np.isfinite(q)):
             return None, "not finite"
         if np.any(q < self.q_lo) or np.any(q > self.q_hi):
             return None, "outside the joint range"
+        if self.max_jump is not None and q_measured is not None:
+            gap = np.abs(q - np.asarray(q_measured, float))
+            if not np.all(gap <= self.max_jump):   # (a NaN measurement refuses too)
+                return None, "jump"
         return q, "ok"
+
+    def refusals(self) -> dict:
+        """{reason: count} of the refused commands."""
+        return {k: v for k, v in self.counts.items() if k != "ok"}
 
     def success_rate(self) -> float:
         n = sum(self.counts.values())
         return 1.0 if n == 0 else self.counts["ok"] / n
+
+
+class RefusalLog:
+    """The driver's log lines about refused commands: the first of each reason at once, then at most one
+    line per ``period_s`` with the counts since the last line (a foreign publisher at 1 kHz must not flood
+    the log, nor go unmentioned)."""
+
+    def __init__(self, period_s: float = 1.0):
+        self.period = float(period_s)
+        self._seen: set[str] = set()
+        self._pending: Counter = Counter()
+        self._last = -np.inf
+
+    def note(self, why: str, now_s: float) -> str | None:
+        """The line to print for one refusal (``why``) at ``now_s``, or None for now."""
+        if why == "ok":
+            return None
+        self._pending[why] += 1
+        if why not in self._seen or now_s - self._last >= self.period:
+            self._seen.add(why)
+            counts = ", ".join(f"{k}: {v}" for k, v in sorted(self._pending.items()))
+            self._pending.clear()
+            self._last = now_s
+            return f"refused PANDA_COMMAND ({why}); refused since the last line: {counts}; the arm holds"
+        return None
+
+
+def driver_status(counts, now_us: int, keyed: bool) -> bytes:
+    """The driver's counters on ``LcmContract.driver_status_channel`` (JSON): accepted commands, refusals
+    by reason, whether commands need a tag."""
+    import json
+
+    refused = {k: int(v) for k, v in sorted(counts.items()) if k != "ok"}
+    return json.dumps({"utime": int(now_us), "accepted": int(counts.get("ok", 0)), "refused": refused,
+                       "refused_total": sum(refused.values()), "tag_required": bool(keyed)}).encode()
 
 
 def status_message(state, q_target, now_us: int, command_success_rate: float | None = None,

@@ -8,7 +8,12 @@ unreliable). The contract (channels, control mode, robot model, command expiry, 
 
 ``FrankaDriver`` reads the robot once, starts a franka-rs joint target loop whose target is the measured
 position (so the first motion is none), then every tick (``status_hz``, default 1 kHz) takes the newest
-command, passes it through the filter, hands an accepted one to franka-rs and publishes PANDA_STATUS.
+command, passes it through the filter (the tag with a shared key, replays, the contract, the joint range,
+a jump from the measured position; ``CommandFilter``), hands an accepted one to franka-rs and publishes
+PANDA_STATUS. A refused command is counted (``DriverStats.commands``) and logged (``RefusalLog``); the arm
+holds. The bus and its reach are checked first (``command_auth``): a bus that can leave the host without a
+key is refused, a host-only bus without one is served with a warning that any local process can command
+the arm.
 franka-rs shapes every target to ``fraction`` of the robot's velocity, acceleration and jerk limits, so an
 unsmooth command never reaches the robot as a step. By default the accepted commands are replayed to it as
 a 1 kHz ramp a fixed delay behind the newest (``CommandPlayer``, ``JointTargets.follow``), not as one new
@@ -26,6 +31,7 @@ line. Tests: tests/test_driver_commands.py (the filter and messages alone), test
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from collections import Counter
@@ -33,10 +39,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lapclip.systems.hardware.command_auth import bus_reach, describe_bus, key_or_refusal
 from lapclip.systems.hardware.contract import LcmContract
-from lapclip.systems.hardware.franka_commands import CommandFilter, CommandPlayer, status_message
+from lapclip.systems.hardware.franka_commands import (
+    MAX_JUMP_RAD,
+    CommandFilter,
+    CommandPlayer,
+    RefusalLog,
+    driver_status,
+    status_message,
+)
 
 BACKENDS = ("robot", "impedance")
+COUNTERS_PERIOD_US = 100_000   # the driver's counters (driver_status_channel) at 10 Hz
+INBOX_CAPACITY = 200   # commands kept between two ticks (a flood beyond it loses its oldest, uncounted)
 FEEDS = ("playback", "direct")
 
 
@@ -85,6 +101,9 @@ class DriverConfig:
     start_at: tuple | None = None
     # How long the move to start_at may take, s.
     start_timeout_s: float = 60.0
+    # A command farther than this from the measured position (any joint) is refused and the arm holds:
+    # the diagram's commands lead the arm by the shaping lag only (well under 0.05 rad), rad.
+    max_jump_rad: float = MAX_JUMP_RAD
 
     def validate(self) -> None:
         """Raises ValueError, naming the field first (``contract.`` for the contract's)."""
@@ -107,6 +126,12 @@ class DriverConfig:
             raise ValueError(f"realtime must be 'enforce', 'ignore' or '', got {self.realtime!r}")
         if not self.start_timeout_s > 0:
             raise ValueError(f"start_timeout_s must be > 0, got {self.start_timeout_s}")
+        if not (np.isfinite(self.max_jump_rad) and 0 < self.max_jump_rad <= 1.0):
+            raise ValueError(f"max_jump_rad must be in (0, 1] rad, got {self.max_jump_rad}")
+        try:
+            bus_reach(self.lcm_url)
+        except ValueError as e:
+            raise ValueError(f"lcm_url {e}") from None
 
 
 @dataclass
@@ -148,34 +173,47 @@ class FrankaDriver:
     diagram on the same memq://): then each command is obeyed, and a status published, inside that
     thread's command callback (see ``flush``); this loop only watches the robot."""
 
-    def __init__(self, config: DriverConfig, lcm, *, pump: bool = True, clock=time.time):
+    def __init__(self, config: DriverConfig, lcm, *, pump: bool = True, clock=time.time, log=None):
         self.cfg = config
         self.lcm = lcm
         self.pump = pump
         self.clock = clock
         config.validate()
-        self.filter = CommandFilter(config.contract)
+        try:   # a bus that can leave the host needs the key; a key file must be usable
+            key = key_or_refusal(config.lcm_url, config.contract.key_file, "--key-file")
+        except ValueError as e:
+            raise DriverError(str(e)) from None
+        self.filter = CommandFilter(config.contract, key=key, max_jump_rad=config.max_jump_rad)
+        self.log = log or (lambda line: print(f"lapclip driver: {line}", file=sys.stderr, flush=True))
+        self._refusal_log = RefusalLog()
+        self._counters_utime = 0
         self.stats = DriverStats()
         self._lock = threading.Lock()
-        self._newest = None
+        self._inbox: list[bytes] = []   # (pump) the commands received since the last tick, in order
         self._stop = threading.Event()
         self.started = threading.Event()
-        from drake import lcmt_panda_command
-
         self._arm = None          # the running franka-rs target loop
         self._target = None
         self._player = CommandPlayer(config.contract.command_period_s, config.playback_delay_s) \
             if config.feed == "playback" else None
 
         def on_command(data):
-            msg = lcmt_panda_command.decode(data)
             if self.pump:
                 with self._lock:
-                    self._newest = msg
+                    self._inbox.append(data)
+                    del self._inbox[:-INBOX_CAPACITY]
             else:
-                self._obey(msg)
+                self._obey(data)
                 self.flush()
         lcm.Subscribe(config.contract.command_channel, on_command)
+
+    def announce(self) -> str:
+        """What the driver listens on and who may command it (the start's log line)."""
+        bus = describe_bus(self.cfg.lcm_url)
+        if self.filter.key is not None:
+            return f"listening on {bus}; commands need a valid tag of the key {self.cfg.contract.key_file}"
+        return (f"listening on {bus}; WARNING: no key, so any process on this host can command the arm "
+                "(--key-file, docs/guide.md)")
 
     def stop(self) -> None:
         self._stop.set()
@@ -188,20 +226,25 @@ class FrankaDriver:
         except franka.FrankaError as e:
             raise DriverError(f"cannot connect to the robot at {self.cfg.robot_ip}: {e}") from None
 
-    def _obey(self, msg) -> None:
-        """One command through the filter to franka-rs (``move_to`` is one write into its loop's slot)."""
+    def _obey(self, data: bytes) -> None:
+        """One command's wire bytes through the filter to franka-rs (``move_to`` is one write into its
+        loop's slot). The jump check measures against the robot's state of this moment."""
         arm = self._arm
         if arm is None:
             return
         now = self.clock()
-        q, _ = self.filter.accept(msg, int(now * 1e6))
-        if q is not None:
-            with self._lock:
-                self._target = q
-            if self._player is None:
-                arm.move_to(q)
-            else:
-                arm.follow(self._player.push(q, time.monotonic()), dt=self.cfg.contract.command_period_s)
+        q, why = self.filter.accept_data(data, int(now * 1e6), q_measured=np.asarray(arm.state().q, float))
+        if q is None:
+            line = self._refusal_log.note(why, time.monotonic())
+            if line:
+                self.log(line)
+            return
+        with self._lock:
+            self._target = q
+        if self._player is None:
+            arm.move_to(q)
+        else:
+            arm.follow(self._player.push(q, time.monotonic()), dt=self.cfg.contract.command_period_s)
 
     def flush(self) -> None:
         """With ``pump=False`` (in-process, see the class doc): publish the robot's current status from the
@@ -220,6 +263,10 @@ class FrankaDriver:
         now = int(self.clock() * 1e6)
         msg = status_message(state, target, now, control_mode=self.cfg.contract.control_mode_bit)
         self.lcm.Publish(self.cfg.contract.status_channel, msg.encode())
+        if now - self._counters_utime >= COUNTERS_PERIOD_US:
+            self._counters_utime = now
+            self.lcm.Publish(self.cfg.contract.driver_status_channel,
+                             driver_status(self.filter.counts, now, self.filter.key is not None))
         s = self.stats
         s.modes[msg.robot_mode] += 1
         s.robot_success_rate_min = min(s.robot_success_rate_min, msg.control_command_success_rate)
@@ -233,6 +280,10 @@ class FrankaDriver:
         t0 = time.monotonic()
         while time.monotonic() - t0 < self.cfg.start_timeout_s:
             st = arm.state()
+            if self._stop.is_set():   # stopped on the way: hold where the arm is, not at the start pose
+                here = np.asarray(st.q, float).copy()
+                arm.move_to(here)
+                return here
             if not arm.running:
                 raise DriverFault(f"the robot ended the motion to the start pose (mode {st.robot_mode})")
             # At the goal and with franka-rs's generator at rest (its desired velocity; the measured one
@@ -276,10 +327,10 @@ class FrankaDriver:
                         break
                     if self.pump:
                         self.lcm.HandleSubscriptions(0)
-                        with self._lock:
-                            msg, self._newest = self._newest, None
-                        if msg is not None:
-                            self._obey(msg)
+                        with self._lock:   # every one is checked and counted; the newest accepted wins
+                            inbox, self._inbox = self._inbox, []
+                        for data in inbox:
+                            self._obey(data)
                     state = arm.state()
                     if not arm.running:
                         self._arm = None
@@ -354,14 +405,19 @@ def _after_start(policy, loop_priority: int | None) -> None:
             continue
 
 
-def run_in_thread(driver: FrankaDriver, timeout_s: float = 10.0) -> threading.Thread:
-    """Starts ``driver.run()`` in a daemon thread and waits until its target loop is running.
+def run_in_thread(driver: FrankaDriver, timeout_s: float = 10.0, give_up=None) -> threading.Thread:
+    """Starts ``driver.run()`` in a daemon thread and waits until its target loop is running (or
+    ``give_up()`` says to stop waiting: the driver is then stopped and KeyboardInterrupt raised).
     The thread's exception, if any, is kept in ``thread.error``."""
     th = threading.Thread(target=lambda: _run_catching(driver, th), name="franka-driver", daemon=True)
     th.error = None
     th.start()
     t0 = time.monotonic()
     while not driver.started.is_set() and th.is_alive() and time.monotonic() - t0 < timeout_s:
+        if give_up is not None and give_up():
+            driver.stop()
+            th.join(15)
+            raise KeyboardInterrupt("interrupted while the driver started")
         time.sleep(0.01)
     if th.error is not None:
         raise th.error

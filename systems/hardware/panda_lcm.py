@@ -11,6 +11,9 @@
   repeated (position mode holds it) and the status says why. The first command equals the measured
   position.
 
+- ``CommandPublisher``: publishes the guard's command on the command channel, tagged with the shared key
+  when there is one (``command_auth.sign``: an HMAC over the encoded command, its utime included).
+
 ``MakeHardwareStation`` (diagrams/hardware.py) wires them to LCM with the scenario's ``LcmContract``
 (systems/hardware/contract.py: channels, status timeout, command period, control mode).
 """
@@ -172,3 +175,34 @@ class CommandGuard(LeafSystem):
 
     def _calc_status(self, context, output):
         output.set_value(context.get_abstract_state(self._index).get_value()["why"])
+
+
+class CommandPublisher(LeafSystem):
+    """Publishes the guard's lcmt_panda_command every ``period_s`` on ``channel`` of ``lcm``: the encoded
+    message, followed by its tag when ``key`` is given (command_auth.py). Drake's LcmPublisherSystem
+    cannot append the tag; this is the same periodic publish with it.
+
+    .. pydrake_system::
+
+        name: CommandPublisher
+        input_ports:
+        - lcmt_panda_command
+    """
+
+    def __init__(self, lcm, channel: str, period_s: float, key: bytes | None = None):
+        super().__init__()
+        from drake import lcmt_panda_command
+
+        self._lcm, self._channel, self._key = lcm, channel, key
+        self._port = self.DeclareAbstractInputPort("lcmt_panda_command", Value[object](lcmt_panda_command()))
+        self.DeclarePeriodicPublishEvent(period_s, 0.0, self._publish)
+        self.DeclareForcedPublishEvent(self._publish)
+
+    def wire_bytes(self, msg) -> bytes:
+        from lapclip.systems.hardware.command_auth import sign
+
+        body = msg.encode()
+        return body if self._key is None else sign(self._key, self._channel, body)
+
+    def _publish(self, context):
+        self._lcm.Publish(self._channel, self.wire_bytes(self._port.Eval(context)))

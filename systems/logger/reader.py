@@ -87,6 +87,33 @@ def iter_log(path: str | Path, topics: Iterable[str] | None = None,
             log.warning("MCAP log %s ends early (interrupted run?): %s", path, result.error)
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def is_mcap(path: str | Path) -> bool:
+    """Whether ``path`` starts with the MCAP magic."""
+    with open(path, "rb") as f:
+        return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+
+
+def log_is_complete(path: str | Path) -> bool:
+    """Whether an MCAP file ends with its footer and magic and has a summary an indexed reader can use."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if path.stat().st_size < 2 * len(MCAP_MAGIC) or not is_mcap(path):
+        return False
+    with open(path, "rb") as f:
+        f.seek(-len(MCAP_MAGIC), 2)
+        if f.read() != MCAP_MAGIC:
+            return False
+        f.seek(0)
+        try:
+            return make_reader(f).get_summary() is not None
+        except Exception:  # noqa: BLE001 - any reader error: not complete
+            return False
+
+
 def repair_log(src: str | Path, dst: str | Path | None = None) -> dict:
     """Rewrite an interrupted (e.g. SIGKILLed) MCAP log as a complete, indexed file.
 
@@ -111,6 +138,14 @@ def repair_log(src: str | Path, dst: str | Path | None = None) -> dict:
     dst = Path(dst) if dst is not None else src
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file")
+    if not is_mcap(src):   # a file without the magic is not ours to replace, however short
+        raise ValueError(f"{src} is not an MCAP file (it does not start with the MCAP magic)")
+    if log_is_complete(src):   # nothing to repair: the file is left as it is
+        if dst != src:
+            import shutil
+
+            shutil.copyfile(src, dst)
+        return {"messages": None, "channels": None, "truncated": False, "error": "", "complete": True}
     tmp = dst.with_name(f".{dst.name}.repair-tmp")
     n, truncated, error = 0, False, ""
     schemas, channels = {}, {}
@@ -137,4 +172,4 @@ def repair_log(src: str | Path, dst: str | Path | None = None) -> dict:
             truncated, error = True, f"{type(e).__name__}: {e}"
         writer.finish()
     os.replace(tmp, dst)
-    return {"messages": n, "channels": len(channels), "truncated": truncated, "error": error}
+    return {"messages": n, "channels": len(channels), "truncated": truncated, "error": error, "complete": False}

@@ -36,3 +36,14 @@ class OperatorConfig:
     swap_identity: bool = False
     # Seconds the simulated operator takes to look at a plan before approving it (simulation time).
     review_time_s: float = 0.05
+
+    def validate(self) -> None:
+        """Raises ValueError, naming the field first, for a count or time no operator can keep."""
+        import math
+
+        if self.max_clips < 0:
+            raise ValueError(f"max_clips must be >= 0 (0: all six), got {self.max_clips}")
+        if self.max_reacquisitions < 0:
+            raise ValueError(f"max_reacquisitions must be >= 0, got {self.max_reacquisitions}")
+        if not (math.isfinite(self.review_time_s) and self.review_time_s >= 0):
+            raise ValueError(f"review_time_s must be a number of seconds >= 0, got {self.review_time_s}")

@@ -36,7 +36,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.operator.gate_core import DONE, GateInputs, GateState, initial_state, status_text, step
 from lapclip.systems.operator.planning import PlanningWorker
-from lapclip.systems.types import ClipRecord, ControllerStatus, Localization
+from lapclip.systems.types import ClipRecord, Cloud, ControllerStatus, Localization
 
 
 class OperatorGate(LeafSystem):
@@ -49,6 +49,8 @@ class OperatorGate(LeafSystem):
         - localization
         - controller_status
         - panda.state_estimated
+        - cloud
+        - tool_observation
         output_ports:
         - capture_request
         - plan
@@ -58,10 +60,11 @@ class OperatorGate(LeafSystem):
 
     ``localization`` carries lapclip.systems.types.Localization; ``controller_status`` the controller's
     types.ControllerStatus (``done_plan_id``: the last plan it finished; ``holding`` and ``reason``: why it
-    holds); ``panda.state_estimated`` (14,) measured [q rad; v rad/s]. ``capture_request`` is a counter:
-    the point-cloud source captures when it increases. ``plan`` is the approved Plan or None (hold).
-    ``events`` the tuple of types.GateEvent so far, ``records`` the tuple of types.ClipRecord (the report's
-    rows), ``status`` a line saying what the gate waits for.
+    holds); ``panda.state_estimated`` (14,) measured [q rad; v rad/s]; ``cloud`` the point-cloud source's
+    types.Cloud (optional: plans are verified against the capture their target came from).
+    ``capture_request`` is a counter: the point-cloud source captures when it increases. ``plan`` is the
+    approved Plan or None (hold). ``events`` the tuple of types.GateEvent so far, ``records`` the tuple of
+    types.ClipRecord (the report's rows), ``status`` a line saying what the gate waits for.
 
     When the procedure is done (all clips, operator finished or aborted, a fault), the gate's
     termination event ends the simulation (``EventStatus.ReachedTermination`` with the reason), so a
@@ -77,12 +80,15 @@ class OperatorGate(LeafSystem):
         scene_query: passed to the planner (clearance checks).
         wait_for_plans: collect each plan at the first update after its request, waiting for it
             (simulation: deterministic); False: poll and hold until it is ready (the real arm).
+        tool_check: systems/calibration/check.ToolCheck, fed by the ``tool_observation`` input (the
+            ToolRegistration's observation): target correction and the last-millimetre check; None: off.
     """
 
     def __init__(self, operator, planner, *, clips: list[tuple[str, int]], adjust_fn=None,
                  period_s: float = 0.01, execution_timeout_s: float = 60.0, scene_query=None,
-                 wait_for_plans: bool = True):
+                 wait_for_plans: bool = True, tool_check=None):
         super().__init__()
+        self._tool_check = tool_check
         self._operator = operator
         self._adjust_fn = adjust_fn
         self._timeout = execution_timeout_s
@@ -92,6 +98,8 @@ class OperatorGate(LeafSystem):
         self._loc_port = self.DeclareAbstractInputPort("localization", AbstractValue.Make(Localization()))
         self._ctrl_port = self.DeclareAbstractInputPort("controller_status", AbstractValue.Make(ControllerStatus()))
         self._state_port = self.DeclareVectorInputPort("panda.state_estimated", 14)
+        self._cloud_port = self.DeclareAbstractInputPort("cloud", AbstractValue.Make(Cloud()))
+        self._tool_port = self.DeclareAbstractInputPort("tool_observation", Value[object](None))
         self._state_index = self.DeclareAbstractState(Value[object](initial_state(clips)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
         self.DeclareAbstractOutputPort("capture_request", lambda: AbstractValue.Make(0),
@@ -136,10 +144,13 @@ class OperatorGate(LeafSystem):
         x = np.asarray(self._state_port.Eval(context), float)
         loc = self._loc_port.Eval(context) if self._loc_port.HasValue(context) else Localization()
         ctrl = self._ctrl_port.Eval(context) if self._ctrl_port.HasValue(context) else None
+        cloud = self._cloud_port.Eval(context) if self._cloud_port.HasValue(context) else None
         result = self.worker.result(s.pending, wait=self._wait) if s.pending is not None else None
         inputs = GateInputs(t=context.get_time(), q=x[:7], v=x[7:], localization=loc, controller=ctrl,
-                            plan_result=result)
-        new, out = step(s, inputs, self._operator, adjust_fn=self._adjust_fn, execution_timeout_s=self._timeout)
+                            plan_result=result, cloud=cloud,
+                            tool=self._tool_port.Eval(context) if self._tool_port.HasValue(context) else None)
+        new, out = step(s, inputs, self._operator, adjust_fn=self._adjust_fn, execution_timeout_s=self._timeout,
+                        tool_check=self._tool_check)
         if out.plan_request is not None:
             self.worker.submit(out.plan_request)  # planned while the diagram runs on
         state.get_mutable_abstract_state(self._state_index).set_value(new)

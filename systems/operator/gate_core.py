@@ -64,6 +64,7 @@ STATE_TIMEOUT_S = 1.0
 CAPTURE, WAIT_LOCALIZATION, REVIEW_TARGET, PLANNING, REVIEW_PLAN, EXECUTE, CLOSE = (
     "capture", "wait_localization", "review_target", "planning", "review_plan", "execute", "close")
 PLANNING_RETRACT, RETRACT_REVIEW, RETRACT, DONE = "planning_retract", "retract_review", "retract", "done"
+CHECK = "final_check"  # at the align waypoint, the last-millimetre check (systems/calibration/check.py)
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class PlanRequest(_Immutable):
         q: (7,) measured joint positions the motion starts from, rad.
         vessel, index: the clip it serves.
         X_WT: the approved clip pose (clip requests; None for retractions).
+        cloud: the capture (types.Cloud) the target was localized in, which the plan's shaft clearance is
+            verified against (None: none matched the localization).
     """
 
     request_id: int
@@ -84,6 +87,7 @@ class PlanRequest(_Immutable):
     vessel: str
     index: int
     X_WT: RigidTransform | None = None
+    cloud: object = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +109,7 @@ class GateInputs:
         localization: the latest types.Localization.
         controller: the controller's types.ControllerStatus (None: not connected).
         plan_result: the PlanResult of ``state.pending`` once it is ready, else None.
+        cloud: the latest capture (types.Cloud; None: not connected). tool: the latest ToolObservation.
     """
 
     t: float
@@ -113,6 +118,8 @@ class GateInputs:
     localization: Localization
     controller: ControllerStatus | None = None
     plan_result: PlanResult | None = None
+    cloud: object = None
+    tool: object = None
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,7 @@ class GateState(_Immutable):
         pending: the PlanRequest waiting for its result (None when none).
         requests: plan requests made so far (the last request_id).
         state_invalid_since: since when the gate has waited on a non-finite measured state, s (NaN: not).
+        check: the last-millimetre check of the clip ("", "waypoint", "measure", "final"); check_cloud: its capture.
     """
 
     mode: str = CAPTURE
@@ -156,6 +164,8 @@ class GateState(_Immutable):
     pending: PlanRequest | None = None
     requests: int = 0
     state_invalid_since: float = math.nan
+    check: str = ""
+    check_cloud: object = None
 
 
 @dataclass(frozen=True)
@@ -228,7 +238,7 @@ class _Draft:
 
 
 def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
-         execution_timeout_s: float = 60.0) -> tuple[GateState, GateOutputs]:
+         execution_timeout_s: float = 60.0, tool_check=None) -> tuple[GateState, GateOutputs]:
     """One update of the gate (see the module docstring).
 
     Args:
@@ -238,10 +248,12 @@ def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
             close_clip; an interactive one may answer None, "not yet").
         adjust_fn: ``adjust_fn(target, localization, shift_m) -> ClipTarget`` for the operator's "adjust".
         execution_timeout_s: how long past a plan's duration the gate waits for the controller, s.
+        tool_check: systems/calibration/check.ToolCheck (target correction, last-millimetre check) or None.
     Returns:
         (the next state, what this step produced).
     """
     s = _Draft(state, inputs.t)
+    s.tool_check = tool_check
     request = None
     if state.mode != DONE:
         try:
@@ -302,13 +314,14 @@ def _advance(s: _Draft, inputs: GateInputs, operator, adjust_fn, timeout_s: floa
         if result.error:
             s.fault(result.error)
             return None
-        s.plan = plan = result.plan
+        s.plan = plan = s.tool_check.annotate(result.plan, s.events) if s.check == "final" else result.plan
         if s.mode == PLANNING:
             s.event("plan", plan_id=plan.plan_id, ok=bool(plan.ok), reason=plan.reason,
-                    duration_s=float(plan.duration_s))
+                    duration_s=float(plan.duration_s), **_clearance_fields(plan))
             s.mode = REVIEW_PLAN
         else:
-            s.event("plan_retract", plan_id=plan.plan_id, ok=bool(plan.ok), reason=plan.reason)
+            s.event("plan_retract", plan_id=plan.plan_id, ok=bool(plan.ok), reason=plan.reason,
+                    **_clearance_fields(plan))
             if not plan.ok:
                 # The tool is in the body and cannot back out on a verified path: hold and say why; never
                 # go on to the next clip with the jaws at the vessel.
@@ -322,20 +335,39 @@ def _advance(s: _Draft, inputs: GateInputs, operator, adjust_fn, timeout_s: floa
         _watch_execution(s, t, inputs.controller, timeout_s)
     elif s.mode == CLOSE:
         return _close(s, inputs, operator)
+    elif s.mode == CHECK:  # the waypoint capture registered: plan the insertion, corrected
+        if getattr(inputs.tool, "request", 0) >= s.awaiting_capture and _state_ready(s, inputs):
+            X_WT = s.tool_check.at_waypoint(s.target.X_WT, s.plan.X_WT_target, inputs.tool, s.event)
+            s.check = "final"
+            return _request(s, "clip", inputs.q, X_WT, s.check_cloud)
     return None
 
 
-def _request(s: _Draft, kind: str, q, X_WT=None) -> PlanRequest:
+def _clearance_fields(plan: Plan) -> dict:
+    """The shaft clearance a plan was verified with, and the simulator's check beside it (m), as event fields."""
+    v = plan.verification or {}
+    return {k: float(v[name]) for k, name in (("clearance_m", "min_clearance_m"),
+                                              ("check_clearance_m", "check_clearance_m"))
+            if name in v and np.isfinite(v[name])}
+
+
+def _capture_of(inputs: GateInputs):
+    """The capture the localization came from (inputs.cloud when their capture ids match), else None."""
+    cloud = inputs.cloud
+    return cloud if cloud is not None and getattr(cloud, "capture_id", None) == inputs.localization.capture_id else None
+
+
+def _request(s: _Draft, kind: str, q, X_WT=None, cloud=None) -> PlanRequest:
     s.requests += 1
     s.pending = PlanRequest(request_id=s.requests, kind=kind, q=np.array(q, float), vessel=s.clip[0],
-                            index=int(s.clip[1]), X_WT=X_WT)
+                            index=int(s.clip[1]), X_WT=X_WT, cloud=cloud)
     s.mode = PLANNING if kind == "clip" else PLANNING_RETRACT
     return s.pending
 
 
 def _request_capture(s: _Draft) -> None:
     s.capture_request += 1
-    s.awaiting_capture = s.capture_request
+    s.awaiting_capture, s.check = s.capture_request, ""
     s.mode = WAIT_LOCALIZATION
     s.event("capture", capture_request=s.capture_request)
 
@@ -377,7 +409,10 @@ def _review_target(s: _Draft, inputs: GateInputs, operator, adjust_fn, loc) -> P
     if d.action != "approve":
         _handle_non_approval(s, d)
         return None
-    return _request(s, "clip", inputs.q, s.target.X_WT)
+    X_WT = (s.target.X_WT if s.tool_check is None
+            else s.tool_check.before_planning(s.target, inputs.tool, s.awaiting_capture, s.event))
+    s.check_cloud = _capture_of(inputs)
+    return _request(s, "clip", inputs.q, X_WT, s.check_cloud)
 
 
 def _review_plan(s: _Draft, operator, loc) -> None:
@@ -387,9 +422,11 @@ def _review_plan(s: _Draft, operator, loc) -> None:
     s.event(f"review_{'retract' if s.mode == RETRACT_REVIEW else 'plan'}", action=d.action,
             plan_id=s.plan.plan_id, approved_id=d.plan_id, note=d.note, plan_ok=bool(s.plan.ok))
     if d.action == "approve" and d.plan_id == s.plan.plan_id and s.plan.ok:
-        s.approved = s.plan
-        s.update_record(plan_ids=s.record().plan_ids + (s.plan.plan_id,))
-        s.event("approve", plan_id=s.plan.plan_id)
+        s.approved = (s.tool_check.waypoint_plan(s.plan) if s.mode == REVIEW_PLAN and not s.check and s.tool_check
+                      else None) or s.plan  # with the last-millimetre check: to the waypoint first
+        s.check = "waypoint" if s.approved is not s.plan else s.check
+        s.update_record(plan_ids=s.record().plan_ids + tuple(dict.fromkeys((s.plan.plan_id, s.approved.plan_id))))
+        s.event("approve", plan_id=s.approved.plan_id)
         s.mode = EXECUTE if s.mode == REVIEW_PLAN else RETRACT
     elif d.action == "approve":
         s.reason = (f"approval of '{d.plan_id}' does not match plan '{s.plan.plan_id}'" if d.plan_id != s.plan.plan_id
@@ -420,6 +457,9 @@ def _watch_execution(s: _Draft, t: float, ctrl: ControllerStatus | None, timeout
         s.approved = None
         s.event("executed", plan_id=plan.plan_id)
         s.mode = CLOSE if s.mode == EXECUTE else CAPTURE
+        if s.mode == CLOSE and s.check == "waypoint":  # at the waypoint: a capture for the last-millimetre check
+            _request_capture(s)
+            s.mode, s.check = CHECK, "measure"
     elif ctrl is not None and ctrl.holding and ctrl.plan_id == plan.plan_id:
         _fail_clip(s, f"controller holds: {ctrl.reason or ctrl.mode}")
     elif t - s.mode_since > plan.duration_s + timeout_s:
@@ -452,4 +492,5 @@ def _close(s: _Draft, inputs: GateInputs, operator) -> PlanRequest | None:
     else:
         s.update_record(status="skipped")
         s.event("close_declined")
-    return _request(s, "retract", inputs.q)
+    # After the last-millimetre check the newest capture shows the tool at the waypoint: verify against the clip's.
+    return _request(s, "retract", inputs.q, cloud=s.check_cloud if s.check else _capture_of(inputs))

@@ -25,6 +25,7 @@ import numpy as np
 
 from lapclip.systems.operator.config import OperatorConfig
 from lapclip.systems.operator.decision import Decision, clip_order, next_in_order
+from lapclip.systems.rcm.cloud_clearance import clearance_text
 from lapclip.systems.types import ClipTarget, Plan
 
 BUTTONS = {
@@ -123,6 +124,13 @@ class MeshcatOperator:
                 back = self._p_WR + 0.05 * d / max(np.linalg.norm(d), 1e-9)
             self.meshcat.SetLine("operator/plan_preview/shaft", np.stack([p[-1], back], 1), 6.0,
                                  Rgba(0.2, 0.6, 1.0, 1.0))
+        where = plan.verification.get("min_clearance_p_W")
+        if where is not None:  # where along the plan the shaft comes closest to what the camera saw
+            from pydrake.geometry import Sphere
+            from pydrake.math import RigidTransform
+
+            self.meshcat.SetObject("operator/plan_preview/closest", Sphere(0.002), Rgba(1.0, 0.2, 0.2, 0.9))
+            self.meshcat.SetTransform("operator/plan_preview/closest", RigidTransform(np.asarray(where, float)))
 
     # -- the gate's questions -----------------------------------------------------------------------
 
@@ -167,7 +175,9 @@ class MeshcatOperator:
             self.last_refusal = f"plan {plan.plan_id} failed verification: {plan.reason}"
             self._ask(("plan", plan.plan_id), f"the {verb} could not be verified: skip, re-acquire or abort")
         else:
-            self._ask(("plan", plan.plan_id), f"{verb} {plan.plan_id} ({plan.duration_s:.1f} s) previewed: "
+            clear = clearance_text(plan.verification)
+            self._ask(("plan", plan.plan_id), f"{verb} {plan.plan_id} ({plan.duration_s:.1f} s"
+                                              + (f", {clear}" if clear else "") + ") previewed: "
                                               "Approve plan, re-acquire, skip or abort")
         self._preview(plan)
         if self._clicked("abort"):

@@ -21,6 +21,7 @@ import numpy as np
 
 from lapclip.systems.operator.config import OperatorConfig
 from lapclip.systems.operator.decision import ACTIONS, Decision, clip_order, default_order, next_in_order, parse_order
+from lapclip.systems.rcm.cloud_clearance import clearance_text
 from lapclip.systems.types import ClipTarget, Localization, Plan
 
 # Decision and the order helpers live in decision.py (shared with the Meshcat operator); they are used from here.
@@ -142,8 +143,10 @@ class TerminalOperator:
             self._out.write(f"plan {plan.plan_id} failed verification: {plan.reason}\n")
             return Decision("skip")
         v = plan.verification
+        clear = clearance_text(v)
         text = (f"plan {plan.plan_id}: {plan.duration_s:.1f} s, max RCM error "
-                f"{v.get('max_rcm_error_m', math.nan) * 1e3:.2f} mm. approve / reacquire / skip / quit?")
+                f"{v.get('max_rcm_error_m', math.nan) * 1e3:.2f} mm" + (f", {clear}" if clear else "")
+                + (f", {v['final_check']}" if "final_check" in v else "") + ". approve / reacquire / skip / quit?")
         answer = self._ask(text, "arsq")
         if answer[0] == "a":
             return Decision("approve", plan_id=plan.plan_id)

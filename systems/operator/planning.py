@@ -33,8 +33,12 @@ from lapclip.systems.operator.gate_core import PlanRequest, PlanResult
 
 def run_request(planner, scene_query, request: PlanRequest) -> PlanResult:
     """Plans one request with ``planner`` (``plan_clip(q, X_WT, scene_query, vessel=, index=)`` and
-    ``plan_retract(q, scene_query, vessel=, index=)``, e.g. lapclip.systems.rcm.planner.ClipPlanner)."""
+    ``plan_retract(q, scene_query, vessel=, index=)``, e.g. lapclip.systems.rcm.planner.ClipPlanner).
+    A ``scene_query`` with ``for_request`` (systems/rcm/cloud_clearance.py) gives the query of this
+    request's capture."""
     try:
+        if hasattr(scene_query, "for_request"):
+            scene_query = scene_query.for_request(request)
         if request.kind == "clip":
             plan = planner.plan_clip(request.q, request.X_WT, scene_query, vessel=request.vessel,
                                      index=request.index)
@@ -52,7 +56,8 @@ class PlanningWorker:
 
     Args:
         planner: the planner object (run_request).
-        scene_query: passed to the planner (shaft clearance in simulation, None on hardware).
+        scene_query: passed to the planner: the shaft clearance (per request from its capture, or a fixed
+            q -> m callable), or None.
         keep: how many recent requests' results are kept.
     """
 

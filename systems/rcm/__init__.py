@@ -7,6 +7,8 @@ Modules:
     planner: ``ClipPlanner`` / ``plan_clip`` / ``plan_retract`` -> ``lapclip.systems.types.Plan``.
     paths: the ptsd lines of a plan's phases and their toppra time scaling.
     plan_checks: ``failed_plan`` and ``verify_plan`` (limits, RCM tolerance, clearance of a sampled plan).
+    occupancy: the occupancy of one capture and the shaft's clearance from it (pure functions, a KD-tree).
+    cloud_clearance: ``CloudClearance``, the planner's scene query per plan request, from its capture.
     controller: ``RcmController`` LeafSystem and its pure logic ``RcmTracker``.
     config: ``PlannerConfig`` (Scenario.planner) and ``ControllerConfig`` (Scenario.controller).
 """

@@ -41,6 +41,48 @@ class PtsdLimitsConfig:
 
 
 @dataclass
+class CloudClearanceConfig:
+    """Shaft clearance from the capture a plan was made from (systems/rcm/occupancy.py), m.
+
+    The occupancy is every preprocessed point of the capture except the tool's own (at the capture's
+    joint positions), the trocar's surroundings and the target vessel inside the open jaws, plus the
+    space behind each seen point along its camera ray (the camera sees only the front of the tissue).
+    """
+
+    # Depth behind each seen surface, along the camera ray, treated as occupied, and its sampling step.
+    behind_m: float = 0.01
+    behind_step_m: float = 0.002
+    # Subtracted from every distance: the camera's noise and the 3 mm voxel grid's spacing.
+    noise_margin_m: float = 0.0015
+    # Spacing of the query samples along the shaft axis.
+    sample_spacing_m: float = 0.002
+    # The target vessel's points inside the open jaws, dropped: within this distance of the line
+    # through T along T's y axis (the vessel's course) and within jaw_reach_m of T along it.
+    vessel_radius_m: float = 0.005
+    jaw_reach_m: float = 0.004
+    # The tool's own points, dropped: within this distance of its axis at the capture's pose.
+    tool_radius_m: float = 0.01
+    # Shaft samples closer than this to the trocar point (the shaft's pivot, in the body wall) are not
+    # checked.
+    trocar_clear_m: float = 0.02
+    # Distances beyond this are reported as this (the query stops searching there).
+    max_distance_m: float = 0.05
+
+    def validate(self) -> None:
+        for name in ("behind_step_m", "sample_spacing_m", "max_distance_m"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"cloud.{name} must be > 0 (got {getattr(self, name)})")
+        for name in ("behind_m", "noise_margin_m", "vessel_radius_m", "jaw_reach_m", "tool_radius_m",
+                     "trocar_clear_m"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"cloud.{name} must be >= 0 (got {getattr(self, name)})")
+
+
+# Which scene the planner verifies clearance against (PlannerConfig.clearance).
+CLEARANCE_SOURCES = ("cloud", "truth", "none")
+
+
+@dataclass
 class PlannerConfig:
     """Clip motion planning: phases, interpolation, time scaling and verification."""
 
@@ -81,6 +123,11 @@ class PlannerConfig:
     joint_limit_margin_rad: float = 0.01
     # Every n-th plan sample is checked with the (possibly slow) scene_query callback.
     clearance_every: int = 5
+    # What decides the clearance: "cloud" (the capture the plan was made from, the same on the bench
+    # and the arm; simulation records the phantom-mesh figure beside it), "truth" (the phantom's meshes,
+    # simulation only) or "none".
+    clearance: str = "cloud"
+    cloud: CloudClearanceConfig = field(default_factory=CloudClearanceConfig)
     # Retraction: depth (m) of the tip beyond the trocar at the end of a retraction. 12 cm (6-8 cm back
     # from the targets): clear of the tissue, and a path the wrist can follow without leaving its
     # configuration branch; at 5 cm the retraction of most bench clips jumps by 80+ deg in joint space,
@@ -97,6 +144,12 @@ class PlannerConfig:
     # ptsd limits.
     limits: PtsdLimitsConfig = field(default_factory=PtsdLimitsConfig)
     qp: QpConfig = field(default_factory=QpConfig)
+
+    def validate(self) -> None:
+        if self.clearance not in CLEARANCE_SOURCES:
+            raise ValueError(f"clearance must be one of {', '.join(CLEARANCE_SOURCES)} "
+                             f"(got '{self.clearance}')")
+        self.cloud.validate()
 
 
 @dataclass

@@ -50,7 +50,9 @@ def verify_plan(kin, limits, config: PlannerConfig, t_s, Q, Qd, Qdd, phase, X_re
         t_s: (K,) sample times, s. Q, Qd, Qdd: (K, 7) joint positions, velocities, accelerations.
         phase: (K,) phase name per sample. X_reached: the tip pose the plan ends at.
         p_tissue: (3,) the point near which the tip speed limit is lower, m (W).
-        scene_query: optional q -> shaft clearance (m). t_end: the plan's t_insert_end_s, s.
+        scene_query: optional q -> shaft clearance (m), or an object with ``plan_clearance(Q, R_WT, p_WT)``
+            (the capture's occupancy, cloud_clearance.py), which also says where. t_end: the plan's
+            t_insert_end_s, s.
     Returns:
         The Plan; ``ok`` False and ``reason`` the first check that failed (joint limit, velocity,
         acceleration, RCM error, collision), ``verification`` the figures.
@@ -106,17 +108,47 @@ def verify_plan(kin, limits, config: PlannerConfig, t_s, Q, Qd, Qdd, phase, X_re
                   f"t = {t_s[k]:.2f} s ({phase[k]})")
     if not reason and scene_query is not None:
         idx = sorted(set(range(0, K, max(1, c.clearance_every))) | {K - 1})
-        d_min, k_min = np.inf, 0
-        for k in idx:
-            d = float(scene_query(Q[k]))
-            if not np.isfinite(d):
-                d = -np.inf
-            if d < d_min:
-                d_min, k_min = d, k
-        ver["min_clearance_m"] = d_min
-        if d_min < c.min_clearance_m:
-            reason = (f"collision: shaft clearance {d_min * 1e3:.1f} mm < {c.min_clearance_m * 1e3:.1f} mm "
-                      f"at t = {t_s[k_min]:.2f} s ({phase[k_min]})")
+        if hasattr(scene_query, "plan_clearance"):
+            reason = _check_plan_clearance(scene_query, c, idx, t_s, Q, R_WT, p_WT, phase, ver)
+        else:
+            d_min, k_min = np.inf, 0
+            for k in idx:
+                d = float(scene_query(Q[k]))
+                if not np.isfinite(d):
+                    d = -np.inf
+                if d < d_min:
+                    d_min, k_min = d, k
+            ver["min_clearance_m"] = d_min
+            if d_min < c.min_clearance_m:
+                reason = (f"collision: shaft clearance {d_min * 1e3:.1f} mm < {c.min_clearance_m * 1e3:.1f} mm "
+                          f"at t = {t_s[k_min]:.2f} s ({phase[k_min]})")
     return Plan(plan_id=plan_id, vessel=vessel, index=index, X_WT_target=X_reached, t_s=t_s, q=Q,
                 p_WT=p_WT, R_WT=R_WT, phase=phase, t_insert_end_s=float(t_end),
                 duration_s=float(t_s[-1]), ok=not reason, reason=reason, verification=ver)
+
+
+def _check_plan_clearance(query, c: PlannerConfig, idx, t_s, Q, R_WT, p_WT, phase, ver: dict) -> str:
+    """Runs a scene query with ``plan_clearance(Q, R_WT, p_WT)`` (cloud_clearance.CaptureClearance) on the
+    samples ``idx``; records the figure, where it occurs and the check beside it in ``ver``; returns the
+    refusal ("" when clear)."""
+    idx = np.asarray(idx, int)
+    found = query.plan_clearance(Q[idx], R_WT[idx], p_WT[idx])
+    d, k = float(found["clearance_m"]), int(idx[int(found.get("k", 0))])
+    ver.update(min_clearance_m=d, clearance_source=found.get("source", ""), min_clearance_t_s=float(t_s[k]),
+               min_clearance_phase=str(phase[k]))
+    for key in ("p_W", "obstacle_W", "behind_tip_m"):
+        if found.get(key) is not None:
+            ver[f"min_clearance_{key}"] = found[key]
+    if "check_clearance_m" in found:
+        ver["check_clearance_m"] = float(found["check_clearance_m"])
+    if found.get("refusal"):
+        return f"clearance not verified: {found['refusal']}"
+    if d >= c.min_clearance_m:
+        return ""
+    where = ""
+    if found.get("p_W") is not None:
+        p = np.asarray(found["p_W"]) * 1e3
+        where = (f", {found['behind_tip_m'] * 1e3:.0f} mm behind the tip, at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) "
+                 "mm in W")
+    return (f"collision: shaft clearance {d * 1e3:.1f} mm < {c.min_clearance_m * 1e3:.1f} mm from the "
+            f"{found.get('source', 'scene')} at t = {t_s[k]:.2f} s ({phase[k]}){where}")

@@ -167,14 +167,15 @@ class ClipPlanner:
         # order of the rotation they need: each spin with the align phase at the waypoint (the paper's
         # order), then with the spin spread over the approach, then with the spin first; then the same
         # with the spin off by up to spin_tolerance_rad. The first verified plan wins; otherwise the
-        # first failure is reported.
+        # first motion that only the scene's clearance refused is reported (where the shaft would meet
+        # what was seen), else the first failure.
         bases = [ptsd_t[2]] + ([wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])] if jaw_symmetric else [])
         spins = sorted({round(b + k * 2 * np.pi, 12) for b in bases for k in (-1, 0, 1)},
                        key=lambda a: abs(a - ptsd0[2]))
         spins = [a for a in spins if abs(a - ptsd0[2]) <= 1.5 * np.pi] or spins[:1]
         tol = max(0.0, float(c.spin_tolerance_rad))
         offsets = [0.0] + [o for d in (0.5 * tol, tol) for o in (-d, d) if d > 0]
-        first_failure = None
+        first_failure = blocked = None
         candidates = [(order, spin, off) for off in offsets for order in ("paper", "spin_in_approach", "spin_first")
                       for spin in spins]
         for order, spin, off in candidates:
@@ -193,7 +194,9 @@ class ClipPlanner:
                 plan = failed_plan(f"no retraction from this clip pose: {back.reason}", X_WT_target, vessel,
                                    index, plan.plan_id)
             first_failure = first_failure or plan
-        return first_failure
+            if blocked is None and plan.reason.startswith(("collision:", "clearance not verified:")):
+                blocked = plan
+        return blocked or first_failure
 
     def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target, *,
                         order: str = "paper") -> Plan:

@@ -236,6 +236,28 @@ def validate(model, ds: CloudDataset, stage: str, merge_mode: str, weights, devi
     return {"val_loss": tot / n, "val_miou": float(np.nanmean(mi)), "val_target_miou": float(np.nanmean(tmi))}
 
 
+# What a training writes into its folder (the module docstring); any of them there means a run is.
+TRAIN_OUTPUTS = ("last.pt", "model.pt", "log.json", "log.csv", "loss.png", ".last.pt.tmp")
+
+
+def check_out_dir(out: Path, resume: bool) -> None:
+    """Before any work: a folder that holds a training run is continued (``resume``) or refused, never
+    restarted over; the folder must be writable (or creatable). Writes nothing."""
+    import os
+
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} is a file, not a folder")
+    found = [n for n in TRAIN_OUTPUTS if (out / n).exists()]
+    if found and not resume:
+        raise TrainError(f"--out {out} holds a training run ({', '.join(found)}): add --resume to continue it, "
+                         "or choose another folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise TrainError(f"cannot write to --out {out}: {parent} is not writable")
+
+
 def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = False, progress: bool = True,
           device: str = "auto") -> dict:
     """Run one training (see the module docstring). Returns a summary dict (rank 0's view)."""
@@ -255,7 +277,10 @@ def train(cfg: TrainConfig, data_dir, out_dir, *, init=None, resume: bool = Fals
     if cfg.tta < 0:
         raise TrainError(f"tta (test-time views) must be >= 1, or 0 for the stage's default; got {cfg.tta}")
     tta = cfg.tta or DEFAULT_TTA[cfg.stage]
+    if not 0 <= cfg.hold_out < 1:
+        raise TrainError(f"--hold-out must be a fraction in [0, 1), got {cfg.hold_out}")
     out = Path(out_dir)
+    check_out_dir(out, resume)
     paths = []
     for part in str(data_dir).split("+"):  # several folders: DIR1+DIR2
         found = sample_paths(part) if Path(part).is_dir() else []
