@@ -183,3 +183,14 @@ def test_the_text_rules_catch_what_they_are_for():
     assert not EXTERNAL_DOCS.search("(docs/reference/" + "panda-" + "limits.md)")
     assert BARE_ARCHITECTURE.search(" " + "architecture" + ".md") and not BARE_ARCHITECTURE.search("docs/arch" +
                                                                                                    "itecture.md")
+
+
+def test_every_package_folder_is_a_listed_package():
+    """Each folder of modules has an __init__.py and is in pyproject's package list (a plain install needs both)."""
+    listed = set(re.findall(r'"(lapclip\.[\w.]+)"', (ROOT / "pyproject.toml").read_text().split("packages = [")[1]
+                            .split("]")[0]))
+    folders = {p.parent for m, p in MODULES.items()}
+    missing = [str(f.relative_to(ROOT)) for f in sorted(folders) if not (f / "__init__.py").exists()]
+    assert not missing, f"folders without __init__.py: {missing}"
+    packages = {m for m, p in MODULES.items() if p.name == "__init__.py"}
+    assert packages == listed, (sorted(packages - listed), sorted(listed - packages))
