@@ -139,7 +139,9 @@ def test_operator_clicks_one_clip_through_the_meshcat_page(tmp_path):
 
     meshcat = StartMeshcat()
     STOP.clear()
-    scenario = LoadScenario(scenario_name="OneClip", data="{operator: {kind: meshcat}, simulation_duration: 400}")
+    scenario = LoadScenario(scenario_name="OneClip", data="{operator: {kind: meshcat}, simulation_duration: 400, "
+                                                        # the page's flow, one plan review per motion
+                                                        "calibration: {final_check: false}}")
     screenshot, log = tmp_path / "operator_ui.png", []
     person = threading.Thread(target=_operate, args=(meshcat.web_url(), screenshot, log), daemon=True)
     person.start()
