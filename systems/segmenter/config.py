@@ -138,3 +138,5 @@ class TrainConfig:
     decode: str = ""
     # Augmentations; empty default picks the stage's paper set.
     augment: AugmentConfig | None = None
+    # The named recipe (training/recipes.py) whose defaults filled the fields not set explicitly; "" = none.
+    recipe: str = ""
