@@ -44,6 +44,8 @@ COMMANDS = {
     "ablate": ("lapclip.diagrams.cli.ablate", "ablate",
                "re-run the seed paper's ablation tables (mean and 95 %% interval)"),
     "evaluate": ("lapclip.diagrams.cli.evaluate", "evaluate", "perception metrics on a dataset (JSON)"),
+    "lofo": ("lapclip.diagrams.cli.lofo", "lofo",
+             "leave-one-family-out: zero-shot and N-cloud fine-tuning figures on held-out phantom families (JSON)"),
     "bench": ("lapclip.diagrams.cli.bench", "bench", "measure the speed figures (JSON)"),
     "replay": ("lapclip.diagrams.cli.replay", "replay", "re-run perception on a recorded log and compare"),
     "repair-log": ("lapclip.diagrams.cli.repair_log", "repair_log",

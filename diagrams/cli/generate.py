@@ -23,8 +23,9 @@ def add_generate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="user phantom directory (phantom.json + meshes), --kind phantom only")
     parser.add_argument("--family", choices=FAMILIES, default="procedural",
                         help="phantom kind: procedural builder (default), the builder with the wide "
-                             "recipe's anatomy (wide), or the independent rodlet recipe (the transfer test "
-                             "family, never for training)")
+                             "recipe's anatomy (wide), the independent rodlet, tray or catenary recipes (test "
+                             "families, never for training), or the phantom grammar (a new structure per "
+                             "phantom, drawn 3D cameras anywhere on the hemisphere; use --phantoms COUNT)")
     parser.add_argument("--recipe", choices=RECIPES, default="wide",
                         help="synthetic kind: wide (default, generator version 4) or version 2's narrow set")
     parser.add_argument("--phantoms", type=int, default=PHANTOMS_PER_DATASET,

@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
+from lapclip.diagrams.experiments.families import FREE_VIEW_FAMILIES, OWN_FAMILIES, build_family_phantom, grammar_sample
 from lapclip.diagrams.experiments.views import (
     X_WP_BENCH,
     add_table,
@@ -146,9 +147,8 @@ class SampleGenerator:
         if self.scene == "test":
             from lapclip.systems.pointcloud.testscene import make_test_scene
             return make_test_scene(phantom_seed, radius=0.0025 if self.kind == "phantom" else None)
-        if self.family == "rodlet":
-            from lapclip.models.phantom.rodlet import build_rodlet_phantom
-            return build_rodlet_phantom(phantom_seed)
+        if self.family in OWN_FAMILIES:   # rodlet, tray, catenary, grammar (families.py)
+            return build_family_phantom(self.family, phantom_seed)
         from lapclip.models.phantom.builder import build_phantom, phantom_wide_config, synthetic_wide_config
         if self.family == "wide":
             return build_phantom(phantom_seed, self.kind, config=phantom_wide_config())
@@ -178,6 +178,8 @@ class SampleGenerator:
 
     def make(self, seed: int, index: int) -> dict:
         """The sample ``index`` of the dataset with seed ``seed`` (a dict in the sample format)."""
+        if self.family in FREE_VIEW_FAMILIES and self.scene == "procedural":  # drawn cameras (families.py)
+            return grammar_sample(self, seed, index)
         rng = sample_rng(seed, index)
         sample_seed = int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
         if self._user_phantom is not None:

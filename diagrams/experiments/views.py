@@ -20,8 +20,9 @@ from lapclip.systems.types import BACKGROUND, CLASS_RENDER_LABEL_OFFSET
 # Bench layout: the phantom frame P in W, m.
 X_WP_BENCH = RigidTransform([0.55, 0.0, 0.0])
 # Phantom families (kind phantom): the procedural builder, the same builder with the wide recipe's
-# anatomy at the bench (builder.phantom_wide_config), and the independent rodlet recipe.
-FAMILIES = ("procedural", "wide", "rodlet")
+# anatomy at the bench (builder.phantom_wide_config), the independent rodlet, tray and catenary recipes,
+# and the phantom grammar with its drawn cameras (families.py).
+FAMILIES = ("procedural", "wide", "rodlet", "tray", "catenary", "grammar")
 # Synthetic recipes: the wide one (version 3 default) and version 2's narrow one.
 RECIPES = ("wide", "narrow")
 
