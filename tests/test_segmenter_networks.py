@@ -73,7 +73,8 @@ def test_registry_and_finetune_modules():
 def test_ptnet_fast_formulations_equal_the_textbook_formulas():
     # _LocalBlock/_Down pool max_j(W_x x_j + W_r (p_j - p_i)/s + b) and the attention applies its first layer
     # to q, k and delta separately; both must equal the formula written out pair by pair.
-    from lapclip.systems.segmenter import networks, ops
+    from lapclip.systems.segmenter import ops
+    from lapclip.systems.segmenter import ptnet as networks
     torch.manual_seed(0)
     pos = _cloud(2, 300, 1)
     pos = (pos - pos.mean(1, keepdim=True)) / 0.1  # normalized units, as inside the network
@@ -126,3 +127,62 @@ def test_reference_eval_uses_the_clouds_own_batch_statistics():
     assert all(torch.equal(before[k], v) for k, v in m.state_dict().items())  # eval updated nothing
     with torch.no_grad():
         assert torch.equal(m(x), y_eval)  # deterministic
+
+
+def test_ptnet_forward_is_structure_then_apply_and_views_may_share_the_structure():
+    # forward = apply(structure): bitwise. forward_views: each view its own structure, view by view = the batch
+    # forward (to 1e-5: other batch shapes); shared: every view is apply(view, structure of view 0), view 0 is
+    # forward(cloud), and an unrotated copy equals view 0.
+    from lapclip.systems.segmenter.tta import test_time_copies
+    torch.manual_seed(0)
+    m = make_network("ptnet", 7).eval()
+    x = _cloud(1, 1500, 5)  # > approx_above: serialized neighbourhoods at full resolution
+    views = torch.from_numpy(test_time_copies(x[0].numpy(), 4, 20.0))
+    views[3] = views[0]
+    with torch.inference_mode():
+        pos = m.normalize(x)
+        s = m.structure(pos)
+        assert torch.equal(m(x), m.apply(pos, s))
+        own, batch = m.forward_views(views), m(views)
+        fv = m.forward_views(views, shared=True)
+        fv_all = m.forward_views(views, shared=True, chunk=0)
+        one = m(views[:1])
+        rot = m.apply(m.normalize(views[2:3]), m.structure(m.normalize(views[:1])))
+    assert own.shape == fv.shape == (4, 1500, 7) and torch.allclose(own, batch, atol=1e-5)
+    assert torch.allclose(fv[0], one[0], atol=1e-5) and torch.allclose(fv[3], fv[0], atol=1e-5)
+    assert torch.allclose(fv_all, fv, atol=1e-5) and torch.allclose(fv[2], rot[0], atol=1e-5)
+    assert not torch.allclose(fv[1], fv[0], atol=1e-3)  # a rotated view is another input
+    assert not torch.allclose(fv[1], own[1], atol=1e-3)  # and its own structure another structure
+    assert [n.shape[1] for n in s.nbrs] == [1500, 375, 94, 24] and s.pools[0].shape == (1, 375, 16)
+    assert all(torch.allclose(w.sum(-1), torch.ones(())) for _, w in s.interp)
+
+
+def test_ptnet_inference_kernels_equal_the_autograd_formulas():
+    # Without autograd the max-pool and the interpolation gather one neighbour column at a time.
+    from lapclip.systems.segmenter import ops
+    from lapclip.systems.segmenter.ptnet import _gather_max
+    torch.manual_seed(0)
+    y = torch.randn(2, 200, 16, requires_grad=True)
+    nbr = torch.randint(0, 200, (2, 50, 9))
+    w = torch.rand(2, 50, 3)
+    w = w / w.sum(-1, keepdim=True)
+    with torch.no_grad():
+        assert torch.equal(_gather_max(y, nbr), ops.index_points(y, nbr).amax(2))
+        fast = ops.interpolate(y, nbr[..., :3], w)
+    slow = ops.interpolate(y, nbr[..., :3], w)  # autograd path: the formula as written
+    assert slow.requires_grad and torch.allclose(fast, slow.detach(), atol=1e-6)
+    # one structure for several clouds: index rows (1, ...) broadcast over the batch
+    shared = ops.index_points(y.detach(), nbr[:1])
+    assert torch.equal(shared[1], ops.index_points(y.detach()[1:], nbr[:1])[0])
+    with pytest.raises(ValueError, match="index rows"):
+        ops.index_points(y.detach(), torch.zeros(3, 4, dtype=torch.long))
+
+
+def test_ptnet_training_gradients_flow_through_the_structure_split():
+    torch.manual_seed(0)
+    m = make_network("ptnet", 7).train()
+    x = _cloud(2, 700, 6)
+    m(x).square().mean().backward()
+    grads = [p.grad for p in m.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) > 0 for g in grads) >= len(grads) - 2

@@ -146,3 +146,36 @@ def test_serial_knn_small_k_path_agrees_with_topk_path():
     assert not (s[..., 1:] == s[..., :-1]).any()
     exact_d = ops.knn(q, r, 3)[1]
     assert (small_d >= exact_d - 1e-7).all()  # never nearer than the true neighbours
+
+
+def _serial_knn_as_written(query, ref, k, window):
+    """serial_knn's definition, step by step: each curve's 2 * window candidates around the query's place,
+    second-curve candidates already in the first window dropped, the k nearest kept."""
+    ser = ops.Serialization(ref, grid=ops._grid_for(query, ref))
+    qser = ops.Serialization(query, grid=(ser.lo, ser.span))
+    N, W2 = ref.shape[1], 2 * window
+    cands, starts = [], []
+    for c in range(len(ops.SERIAL_SHIFTS)):
+        sorted_r, order_r = ser.sorted(c)
+        start = (torch.searchsorted(sorted_r, qser.codes[c]) - window).clamp(0, N - W2)
+        cands.append(torch.gather(order_r, 1, (start.unsqueeze(-1) + torch.arange(W2)).reshape(1, -1))
+                     .reshape(1, -1, W2))
+        starts.append(start)
+    r = torch.gather(ser.rank(0), 1, cands[1].reshape(1, -1)).reshape(cands[1].shape) - starts[0].unsqueeze(-1)
+    cand = torch.cat(cands, -1)
+    d2 = ((ops.index_points(ref, cand) - query.unsqueeze(2)) ** 2).sum(-1)
+    d2[..., W2:][(r >= 0) & (r < W2)] = float("inf")
+    d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+    return torch.gather(cand, -1, j), d
+
+
+@pytest.mark.parametrize("k, window", [(16, 16), (9, 8), (3, 16)])
+def test_serial_knn_equals_its_definition(k, window):
+    # serial_knn computes distances on windows of the curves' sorted orders and maps back only the k chosen.
+    p = _cloud(1, 2500, 7)
+    q = p[:, ::4].contiguous()
+    for query in (q, p):
+        idx, d2 = ops.serial_knn(query, p, k, window=window)
+        want_i, want_d = _serial_knn_as_written(query, p, k, window)
+        assert torch.allclose(d2, want_d, atol=1e-9)
+        assert (torch.sort(idx, -1)[0] == torch.sort(want_i, -1)[0]).float().mean() > 0.999  # ties aside

@@ -102,8 +102,9 @@ def test_decoding_defaults_to_what_the_checkpoint_records(tmp_path):
 
 
 def test_test_time_views_average_the_network_over_fixed_rotations(tmp_path):
-    """tta > 1 averages the network's probabilities over the cloud and tta - 1 rotations of it (one batch);
-    a checkpoint records its views (ptnet_wide.pt: 8) and the config overrides them."""
+    """tta > 1 averages the network's probabilities over the cloud and tta - 1 rotations of it, which share the
+    cloud's neighbourhoods (tta_shared; False: each view its own); a checkpoint records its views (ptnet_wide.pt:
+    8) and the config overrides them."""
     from lapclip.systems.segmenter.merging import merged_scores
     from lapclip.systems.segmenter.tta import test_time_copies
 
@@ -117,10 +118,13 @@ def test_test_time_views_average_the_network_over_fixed_rotations(tmp_path):
     r = seg.segment(s["points"])
     views = torch.from_numpy(test_time_copies(np.asarray(s["points"], np.float32), 3, 20.0))
     with torch.inference_mode():
-        want = merged_scores(seg.model(views), "probability")[0].mean(0).numpy()
+        want = merged_scores(seg.model(views), "probability")[0].mean(0).numpy()  # each view its own structure
+        shared = merged_scores(seg.model.forward_views(views, shared=True), "probability")[0].mean(0).numpy()
         one = merged_scores(seg.model(views[:1]), "probability")[0][0].numpy()
     assert r.ok and np.allclose(r.scores, want, atol=1e-5) and np.array_equal(r.labels, want.argmax(1))
     assert not np.allclose(want, one, atol=1e-4)  # the views do change the answer
+    fast = Segmenter(SegmenterConfig(threads=1, tta_shared=True), weights=path).segment(s["points"])
+    assert np.allclose(fast.scores, shared, atol=1e-5) and not np.allclose(fast.scores, want, atol=1e-4)
     single = Segmenter(SegmenterConfig(threads=1, tta=1), weights=path)
     assert single.tta == 1 and np.allclose(single.segment(s["points"]).scores, one, atol=1e-5)
     old = tmp_path / "old.pt"
@@ -245,3 +249,34 @@ def test_wide_weights_find_the_vessels_of_a_family_they_never_saw(tmp_path):
     generate("phantom", 4, 31, tmp_path / "rod", workers=1, progress=False, family="rodlet")
     res = evaluate_dataset(tmp_path / "rod", segmenter=seg, spline_metrics=False)
     assert res["n_clouds"] == 4 and res["target_miou_any_identity"] > 0.70
+
+
+def test_inference_threads_follow_the_free_cpus(tmp_path, monkeypatch):
+    """One thread per CPU nobody else is running on, up to the config's threads (threads.py)."""
+    from lapclip.systems.segmenter import threads
+
+    fake = tmp_path / "loadavg"
+    tasks = tmp_path / "task"
+    for tid, state in ((11, "R"), (12, "S"), (13, "R")):  # this process: 2 threads runnable, one asleep
+        (tasks / str(tid)).mkdir(parents=True)
+        (tasks / str(tid) / "stat").write_text(f"{tid} (py thon) {state} 1 2 3\n")
+    assert threads.runnable_own(str(tasks)) == 2 and threads.runnable_own() >= 1
+    monkeypatch.setattr(threads, "usable_cpus", lambda: 4)
+    for running, free in (("2", 4), ("3", 3), ("5", 1), ("9", 1)):
+        fake.write_text(f"0.50 0.40 0.30 {running}/200 12345\n")
+        assert threads.runnable_others(str(fake), str(tasks)) == int(running) - 2
+        assert threads.free_cpus(samples=2, interval_s=0.0, path=str(fake), tasks=str(tasks)) == free
+    assert threads.runnable_others(str(tmp_path / "missing")) is None
+    assert threads.free_cpus(path=str(tmp_path / "missing")) == 4  # unknown load: every CPU counts
+    fake.write_text("garbage\n")
+    assert threads.runnable_others(str(fake)) is None
+    monkeypatch.setattr(threads, "free_cpus", lambda: 1)
+    assert threads.inference_threads(2) == 1 and threads.inference_threads(2, adapt=False) == 2
+    monkeypatch.setattr(threads, "free_cpus", lambda: 3)
+    assert threads.inference_threads(2) == 2
+    old = torch.get_num_threads()
+    try:
+        assert threads.set_inference_threads(1) == 1 and torch.get_num_threads() == 1
+        assert threads.inference_threads(0) == 1  # 0: torch's setting, left alone
+    finally:
+        torch.set_num_threads(old)

@@ -1,4 +1,5 @@
-"""``lapclip bench``: every speed figure, measured in one run on the same inputs (diagrams/experiments/bench.py)."""
+"""``lapclip bench``: every speed figure (p50 and p90), measured in one run on the same inputs
+(diagrams/experiments/bench.py)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ import time
 import traceback
 from pathlib import Path
 
-from lapclip.diagrams.experiments.bench import KEYS, _machine, bench_perception, bench_procedure
+from lapclip.diagrams.experiments.bench import KEYS, _machine, bench_perception, bench_procedure, load_now
 
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", required=True, help="write the figures here")
     parser.add_argument("--scenario", default="Sim", help="scenario for the pipeline figures (default Sim)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch threads, at most (default 2; the segmenter takes fewer while CPUs are busy)")
     parser.add_argument("--skip", default="", help="comma-separated stages to skip: "
                         "segmenter,localizer,rcm,reachability,generate,perception,procedure")
     parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke test)")
@@ -36,6 +38,7 @@ def run_bench(args) -> int:
     quick = args.quick
     result = {key: None for key in KEYS}
     errors = {}
+    load_start = load_now()
 
     def stage(name, fn):
         if name in skip:
@@ -82,9 +85,9 @@ def run_bench(args) -> int:
     stage("rcm", rcm)
     stage("reachability", reachability)
     stage("generate", generate)
-    stage("perception", lambda: bench_perception(scenario, repeats=2 if quick else 5))
+    stage("perception", lambda: bench_perception(scenario, repeats=2 if quick else 9))
     stage("procedure", lambda: bench_procedure(scenario))
-    result["machine"] = _machine()
+    result["machine"] = {**_machine(), "load_start": load_start, "load_end": load_now()}
     if errors:
         result["errors"] = errors
     text = json.dumps(result, indent=2, default=float)

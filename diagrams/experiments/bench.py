@@ -3,18 +3,23 @@
 Each stage provides its own ``bench_<stage>()`` beside its code; this module calls them, adds the
 whole-pipeline figures (perception on one Zivid-like capture of the Sim bench, and the real-time factor
 of the six-clip procedure, perception included) and writes one JSON. A figure whose stage is missing
-or fails is null, with the reason under "errors".
+or fails is null, with the reason under "errors". Timed figures come as p50 and p90 over their repeats
+(``_ms_p50``, ``_ms_p90``); ``machine`` says what else was running (load averages and runnable tasks at the
+start and the end).
 """
 
 from __future__ import annotations
 
 import os
-import statistics
 import time
 
-KEYS = ("segmenter_ms_p50", "segmenter_tta8_ms_p50", "segmenter_reference_ms_p50", "localizer_ms_p50",
-        "perception_ms_p50", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50", "clearance_ms_p50",
-        "registration_ms_p50", "sim_realtime_factor",
+import numpy as np
+
+KEYS = ("segmenter_ms_p50", "segmenter_ms_p90", "segmenter_tta8_ms_p50", "segmenter_tta8_ms_p90",
+        "segmenter_loaded_ms_p50", "segmenter_loaded_ms_p90", "segmenter_loaded_ratio",
+        "segmenter_reference_ms_p50", "localizer_ms_p50", "localizer_ms_p90",
+        "perception_ms_p50", "perception_ms_p90", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50",
+        "plan_ms_p90", "clearance_ms_p50", "registration_ms_p50", "sim_realtime_factor",
         "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms", "reachability_planned_of_ik")
 
 
@@ -27,8 +32,18 @@ def _machine() -> dict:
             "drake": version("drake")}
 
 
-def bench_perception(scenario, repeats: int = 5) -> dict:
-    """preprocess + segment + localize on one capture of the station's camera (ms, p50)."""
+def load_now() -> dict:
+    """What else is running: the 1-minute load average and the runnable tasks besides this thread."""
+    from lapclip.systems.segmenter.threads import runnable_others
+
+    return {"loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "runnable_others": runnable_others()}
+
+
+def bench_perception(scenario, repeats: int = 9) -> dict:
+    """preprocess + segment + decode + localize on one capture of the station's camera (ms, p50 and p90;
+    also each step's p50: ``perception_preprocess_ms_p50``, ``perception_segment_ms_p50``,
+    ``perception_localize_ms_p50``)."""
     from lapclip.diagrams.station import HoldStill, MakeStation
     from lapclip.systems.localizer.system import localize_segmentation
     from lapclip.systems.pointcloud.source import cloud_from_points
@@ -39,20 +54,29 @@ def bench_perception(scenario, repeats: int = 5) -> dict:
     raw = station.GetOutputPort("camera.point_cloud").Eval(context).xyzs().T.copy()
     X_WC = station.GetOutputPort("camera.X_WC").Eval(context)
     segmenter = make_segmenter(scenario.segmenter)
-    times, n_points = [], 0
-    for _ in range(repeats):
+    steps = {"total": [], "preprocess": [], "segment": [], "localize": []}
+    n_points = 0
+    for i in range(repeats + 1):  # the first is a warm-up
         t0 = time.perf_counter()
         cloud = cloud_from_points(raw, X_WC, scenario.preprocess, capture_id=0)
+        t1 = time.perf_counter()
         seg = segmenter.segment_cloud(cloud)
+        t2 = time.perf_counter()
         localize_segmentation(seg, scenario.localizer)
-        times.append(time.perf_counter() - t0)
+        t3 = time.perf_counter()
+        if i:
+            for key, dt in (("total", t3 - t0), ("preprocess", t1 - t0), ("segment", t2 - t1),
+                            ("localize", t3 - t2)):
+                steps[key].append(1e3 * dt)
         n_points = len(cloud.points)
     from lapclip.diagrams.experiments.bench_calibration import bench_registration
     from lapclip.diagrams.experiments.bench_rcm import bench_clearance
 
-    return {"perception_ms_p50": 1e3 * statistics.median(times), "perception_raw_points": int(len(raw)),
-            "perception_cloud_points": int(n_points), **bench_clearance(scenario, cloud),
-            **bench_registration(scenario, raw, X_WC)}
+    out = {"perception_ms_p50": float(np.percentile(steps["total"], 50)),
+           "perception_ms_p90": float(np.percentile(steps["total"], 90)),
+           **{f"perception_{k}_ms_p50": float(np.percentile(v, 50)) for k, v in steps.items() if k != "total"},
+           "perception_raw_points": int(len(raw)), "perception_cloud_points": int(n_points)}
+    return {**out, **bench_clearance(scenario, cloud), **bench_registration(scenario, raw, X_WC)}
 
 
 def bench_procedure(scenario) -> dict:

@@ -180,17 +180,17 @@ def sparse_voxel_mask(points: np.ndarray, weights: np.ndarray, size: float, max_
     cols = [c - c.min() + 1 for c in cols]                 # one empty layer on each side
     dims = [int(c.max()) + 2 for c in cols]
     key = (cols[0] * dims[1] + cols[1]) * dims[2] + cols[2]
+    offsets = [(dx * dims[1] + dy) * dims[2] + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+               if (dx, dy, dz) != (0, 0, 0)]
+    max_nb = np.zeros(len(points), w.dtype)
     order = np.argsort(key, kind="stable")
     skey, sw = key[order], w[order]
-    max_nb = np.zeros(len(points), w.dtype)
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                if dx == dy == dz == 0:
-                    continue
-                k2 = key + (dx * dims[1] + dy) * dims[2] + dz
-                i = np.minimum(np.searchsorted(skey, k2), len(skey) - 1)
-                np.maximum(max_nb, np.where(skey[i] == k2, sw[i], 0), out=max_nb)
+    nb_sorted = np.zeros(len(points), w.dtype)
+    for off in offsets:  # in key order: sorted needles make each binary search start where the last ended
+        k2 = skey + off
+        i = np.minimum(np.searchsorted(skey, k2), len(skey) - 1)
+        np.maximum(nb_sorted, np.where(skey[i] == k2, sw[i], 0), out=nb_sorted)
+    max_nb[order] = nb_sorted
     sparse = (w <= max_points) & ((max_nb == 0) | (w < ratio * max_nb))
     return ~sparse
 

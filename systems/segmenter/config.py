@@ -22,6 +22,10 @@ class SegmenterConfig:
     arch: str = ""
     # torch intra-op threads used for inference (0 leaves torch's setting alone).
     threads: int = 2
+    # Use at most as many threads as CPUs are free at each inference (threads.py: a thread that shares its CPU
+    # with a busy process stalls the others at every operator); False: always `threads` (bit-for-bit repeatable
+    # runs; the logits of 1 and 2 threads differ by < 1e-5).
+    adapt_threads: bool = True
     # How 7-class logits become the 3-way result: "logit" | "probability" (merged scores, as fine-tuning
     # trained them), "raw_argmax" (the reference code's behaviour), "" = the checkpoint's training mode.
     merge_mode: str = ""
@@ -40,10 +44,15 @@ class SegmenterConfig:
     # Test-time augmentation: average the network's probabilities over this many views of the cloud (the
     # cloud and tta - 1 fixed rotations about its centroid, each axis within +-tta_deg; augment.py
     # test_time_copies); 1 = one pass, 0 = what the checkpoint records (1 for files without). Costs tta
-    # forward passes (one batch). ptnet_wide.pt records 8: on clouds unlike its training it steadies the
+    # forward passes (view by view). ptnet_wide.pt records 8: on clouds unlike its training it steadies the
     # vessel regions (models/weights/ptnet_wide.md); the fine-tuned and default networks record none.
     tta: int = 0
     tta_deg: float = 20.0
+    # True: the test-time views share the cloud's own neighbourhoods (sub-sampling, kNN graphs, interpolation:
+    # computed once, ptnet.py forward_views; rotations keep distances): 2.3x faster through `evaluate`, but
+    # less accurate (ptnet_wide.pt, 72 rodlet test clouds: any-identity success 87.5 % against 92.4 %).
+    # False: each view finds its own along its rotated axes (what the checkpoints were measured with).
+    tta_shared: bool = False
     # Length of a target region along its vessel, m (docs/architecture.md: 30 mm either side of the middle),
     # and the linking distance of a vessel's points into one component, m.
     target_length_m: float = TARGET_LENGTH_M

@@ -27,11 +27,16 @@ def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
     Args:
         x: (B, N, C) values.
-        idx: (B, ...) int64 indices into N.
+        idx: (B, ...) int64 indices into N, or (1, ...): the same indices for every cloud of x (test-time
+            views sharing one structure).
     Returns:
         (B, ..., C) gathered values.
     """
     B, N, C = x.shape
+    if idx.shape[0] != B:
+        if idx.shape[0] != 1:
+            raise ValueError(f"index_points: {idx.shape[0]} index rows for {B} clouds")
+        return torch.index_select(x, 1, idx.reshape(-1)).reshape(B, *idx.shape[1:], C)
     off = (torch.arange(B, device=x.device) * N).view(B, *([1] * (idx.dim() - 1)))
     # index_select on the flattened batch is several times faster on CPU than gather with an expanded index.
     return torch.index_select(x.reshape(B * N, C), 0, (idx + off).reshape(-1)).reshape(*idx.shape, C)
@@ -191,6 +196,15 @@ def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tenso
     Returns:
         (B, N, C).
     """
+    idx, w = interpolation_weights(pos_sub, pos, k, approximate, window=window, serials=serials)
+    return interpolate(x_sub, idx, w)
+
+
+def interpolation_weights(pos_sub: torch.Tensor, pos: torch.Tensor, k: int = 3, approximate: bool = False, *,
+                          window: int = 16, serials: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The neighbours and weights of knn_interpolate (same arguments): idx (B, N, k') into pos_sub and
+    inverse-squared-distance weights (B, N, k') summing to 1, k' = min(k, M). They depend on distances only,
+    so they hold for every rotation of the points."""
     k = min(k, pos_sub.shape[1])
     if approximate:
         q_ser, r_ser = serials if serials is not None else (None, None)
@@ -198,8 +212,19 @@ def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tenso
     else:
         idx, d2 = knn(pos, pos_sub, k)
     w = 1.0 / d2.clamp_min(1e-16)
-    w = w / w.sum(-1, keepdim=True)
-    return (index_points(x_sub, idx) * w.unsqueeze(-1)).sum(-2)
+    return idx, w / w.sum(-1, keepdim=True)
+
+
+def interpolate(x_sub: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum_j w_ij x_sub[idx_ij]: (B, N, C) from x_sub (B, M, C), idx and w (B or 1, N, k)."""
+    if torch.is_grad_enabled() and x_sub.requires_grad:
+        return (index_points(x_sub, idx) * w.unsqueeze(-1)).sum(-2)
+    # Column by column: k gathers of (N, C) rows instead of one (N, k, C) tensor (the same sum, to rounding).
+    out = None
+    for j in range(idx.shape[-1]):
+        term = index_points(x_sub, idx[..., j]).mul_(w[..., j:j + 1])
+        out = term if out is None else out.add_(term)
+    return out
 
 
 def voxel_grid_sample(points: torch.Tensor, size: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -289,6 +314,7 @@ class Serialization:
         self.n = self.codes[0].shape[1]
         self._sorted: list = [None] * len(SERIAL_SHIFTS)
         self._rank: list = [None] * len(SERIAL_SHIFTS)
+        self._cross = None
 
     def sorted(self, curve: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(codes sorted, order) of one curve, (B, N) each; stable."""
@@ -305,6 +331,12 @@ class Serialization:
             self._rank[curve] = rank
         return self._rank[curve]
 
+    def second_in_first(self) -> torch.Tensor:
+        """(B, N) the rank on the first curve of each place of the second curve's order."""
+        if self._cross is None:
+            self._cross = torch.gather(self.rank(0), 1, self.sorted(1)[1])
+        return self._cross
+
     def subset(self, idx: torch.Tensor) -> Serialization:
         """The serialization of the points idx (B, M) on the same grids (codes gathered, not recomputed)."""
         return Serialization(None, grid=(self.lo, self.span), bits=self.bits,
@@ -317,20 +349,33 @@ def _grid_for(query: torch.Tensor, ref: torch.Tensor) -> tuple[torch.Tensor, tor
     return lo, (hi - lo).amax(-1, keepdim=True).clamp_min(1e-9)
 
 
-def _nearest_candidates(query: torch.Tensor, ref: torch.Tensor, cand: torch.Tensor, invalid: torch.Tensor,
+def _windows(t: torch.Tensor, start: torch.Tensor, width: int) -> torch.Tensor:
+    """Rows start .. start + width - 1 of each cloud of t (B, N, D): (B, M, width, D), for start (B, M) in
+    [0, N - width]. One copy of contiguous blocks (a strided view over the rows, then index_select)."""
+    B, N, D = t.shape
+    t = t.contiguous()
+    blocks = t.as_strided((B * N - width + 1, width * D), (D, 1))  # row s: the rows s .. s + width - 1
+    flat = (start + (torch.arange(B, device=t.device) * N).view(B, 1)).reshape(-1)
+    return torch.index_select(blocks, 0, flat).view(B, start.shape[1], width, D)
+
+
+def _nearest_in_windows(query: torch.Tensor, ref_sorted: list, dup: torch.Tensor, starts: list, width: int,
                         k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The k nearest of each query's candidate reference points (B, M, C), invalid ones excluded."""
-    B, M, C = cand.shape
-    N = ref.shape[1]
-    flat = (cand + (torch.arange(B, device=ref.device) * N).view(B, 1, 1)).reshape(-1)
-    # One coordinate plane at a time: three flat gathers of (B*M*C) floats are cheaper on CPU than one gather
-    # of (B*M*C, 3) rows followed by a reduction over a 3-wide last axis.
-    ref_t = ref.permute(2, 0, 1).reshape(3, B * N)
-    d2 = None
-    for a in range(3):
-        da = torch.take(ref_t[a], flat).view(B, M, C).sub_(query[..., a:a + 1]).square_()
-        d2 = da if d2 is None else d2.add_(da)
-    d2.masked_fill_(invalid, float("inf"))
+    """The k nearest of each query's candidates: ``width`` consecutive points of each curve's sorted order
+    from ``starts[c]`` (B, M), duplicates (B, M, 2 width) of the second curve excluded. Returns the chosen
+    columns j (B, M, k) (column c * width + o: curve c, sorted place starts[c] + o) and their squared distances."""
+    B, M, _ = query.shape
+    d2 = torch.empty(B, M, len(ref_sorted) * width, dtype=query.dtype, device=query.device)
+    for c, (pts, start) in enumerate(zip(ref_sorted, starts)):
+        win = _windows(pts, start, width)  # (B, M, width, 3)
+        out = d2[..., c * width:(c + 1) * width]
+        for a in range(3):  # one coordinate at a time, summed in axis order
+            da = (win[..., a] - query[..., a:a + 1]).square_()
+            if a == 0:
+                out.copy_(da)
+            else:
+                out.add_(da)
+    d2[..., width:].masked_fill_(dup, float("inf"))
     if k <= _MIN_LOOP_MAX_K:
         idx, dist = [], []
         for t in range(k):
@@ -339,10 +384,9 @@ def _nearest_candidates(query: torch.Tensor, ref: torch.Tensor, cand: torch.Tens
             dist.append(v)
             if t + 1 < k:
                 d2.scatter_(-1, j, float("inf"))
-        d, j = torch.cat(dist, -1), torch.cat(idx, -1)
-    else:
-        d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
-    return torch.gather(cand, -1, j), d
+        return torch.cat(idx, -1), torch.cat(dist, -1)
+    d, j = torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+    return j, d
 
 
 def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 16, bits: int = 10,
@@ -381,21 +425,24 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
                                                                      bits=bits)
     if ref_serial.n != N or query_serial.n != M:
         raise ValueError("serial_knn: a serialization does not match its points")
-    offs = torch.arange(2 * window, device=ref.device)
-    cands, starts = [], []
+    width = 2 * window
+    starts, ref_sorted = [], []
     for curve in range(len(SERIAL_SHIFTS)):
         sorted_r, order_r = ref_serial.sorted(curve)
         place = torch.searchsorted(sorted_r, query_serial.codes[curve])  # (B, M)
-        start = (place - window).clamp(0, N - 2 * window)
-        pos_idx = start.unsqueeze(-1) + offs  # (B, M, 2W) positions in the sorted order
-        cands.append(torch.gather(order_r, 1, pos_idx.reshape(B, -1)).reshape(B, M, 2 * window))
-        starts.append(start)
+        starts.append((place - window).clamp(0, N - width))
+        ref_sorted.append(index_points(ref, order_r))  # (B, N, 3) in the curve's order
     # A candidate of the second curve is a duplicate when its rank on the first curve lies in the query's
     # first window.
-    r = torch.gather(ref_serial.rank(0), 1, cands[1].reshape(B, -1)).reshape(B, M, 2 * window)
+    r = _windows(ref_serial.second_in_first().unsqueeze(-1), starts[1], width)[..., 0]
     r = r - starts[0].unsqueeze(-1)
-    dup = torch.cat([torch.zeros_like(r, dtype=torch.bool), (r >= 0) & (r < 2 * window)], -1)
-    return _nearest_candidates(query, ref, torch.cat(cands, -1), dup, k)
+    j, d = _nearest_in_windows(query, ref_sorted, (r >= 0) & (r < width), starts, width, k)
+    # Back from (curve, place in its order) to point indices, for the k chosen only.
+    first = j < width
+    place = torch.where(first, starts[0].unsqueeze(-1) + j, starts[1].unsqueeze(-1) + j - width).reshape(B, -1)
+    idx = torch.where(first, torch.gather(ref_serial.sorted(0)[1], 1, place).view(B, M, k),
+                      torch.gather(ref_serial.sorted(1)[1], 1, place).view(B, M, k))
+    return idx, d
 
 
 def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16, serial: Serialization | None = None
@@ -406,7 +453,9 @@ def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16, serial: Ser
         return knn_graph(pos, k)
     idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window, query_serial=serial, ref_serial=serial)
     self_idx = torch.arange(N, device=pos.device).view(1, N, 1).expand(pos.shape[0], N, 1)
-    order = torch.argsort((idx == self_idx).to(torch.int8), dim=-1, descending=True, stable=True)
+    is_self = idx == self_idx
+    if bool(is_self[..., 0].all()):  # nearest first: the point itself (distance 0) leads unless it has twins
+        return idx
+    order = torch.argsort(is_self.to(torch.int8), dim=-1, descending=True, stable=True)
     idx = torch.gather(idx, -1, order)  # the point itself (always a candidate at distance 0) first
-    idx = torch.cat([self_idx, idx[..., 1:]], -1)
-    return idx
+    return torch.cat([self_idx, idx[..., 1:]], -1)

@@ -1,9 +1,10 @@
 """The segmenter: network inference on one cloud, and its Drake LeafSystem.
 
 - ``Segmenter``: loads a checkpoint once; ``segment(points_C) -> Segmentation`` with the merged 3-way
-  scores (eval mode, torch.inference_mode, deterministic). Bad input (wrong shape/dtype, NaN/inf, fewer
-  points than the network needs) gives a Segmentation whose reason starts with "not segmented: ";
-  nothing raises inside torch.
+  scores (eval mode, torch.inference_mode, deterministic for a thread count), on as many torch threads as CPUs
+  are free, up to ``SegmenterConfig.threads`` (threads.py; 1 and 2 threads give logits within 1e-5).
+  Bad input (wrong shape/dtype, NaN/inf, fewer points than the network needs) gives a Segmentation whose
+  reason starts with "not segmented: "; nothing raises inside torch.
 - ``OracleSegmenter``: returns the cloud's ground-truth labels (3-label view); for tests and ablations.
 - ``SegmenterSystem``: input ``cloud`` (types.Cloud), outputs ``segmentation`` (types.Segmentation) and
   ``status`` (str). A periodic unrestricted update (SegmenterConfig.check_period_s) runs inference when a
@@ -21,6 +22,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from lapclip.systems.segmenter.config import DECODINGS, SegmenterConfig
+from lapclip.systems.segmenter.threads import set_inference_threads
 from lapclip.systems.segmenter.tta import test_time_copies
 from lapclip.systems.types import Cloud, Segmentation, to_three_labels
 
@@ -124,6 +126,7 @@ class Segmenter:
         self.model_id = f"{ckpt['arch']}:{path.name}" + ("" if self.decode == "argmax" else f"+{self.decode}") + \
             ("" if self.tta == 1 else f"+tta{self.tta}")
         self.min_points = int(getattr(self.model, "min_points", 64))
+        self.last_threads = None  # torch threads of the last inference (threads.py)
 
     def segment(self, points_C, *, capture_id: int = -1, X_WC=None) -> Segmentation:
         """Segment one cloud.
@@ -143,14 +146,17 @@ class Segmenter:
         if reason:
             return _not_segmented(points_C, reason, capture_id, X_WC, self.model_id)
         t0 = time.perf_counter()
-        if self.config.threads > 0 and torch.get_num_threads() != self.config.threads:
-            torch.set_num_threads(self.config.threads)
+        self.last_threads = set_inference_threads(self.config.threads, self.config.adapt_threads)
         pts = np.ascontiguousarray(points_C, np.float32)
         try:
             with torch.inference_mode():
-                # One view, or the test-time views in one batch (their probabilities averaged).
+                # One view, or the test-time views (their probabilities averaged).
                 views = pts[None] if self.tta == 1 else test_time_copies(pts, self.tta, self.config.tta_deg)
-                logits = self.model(torch.from_numpy(views).to(self.config.device)).float()
+                views = torch.from_numpy(views).to(self.config.device)
+                if self.tta > 1 and hasattr(self.model, "forward_views"):  # view by view (ptnet.py)
+                    logits = self.model.forward_views(views, shared=self.config.tta_shared).float()
+                else:
+                    logits = self.model(views).float()
                 scores, labels = merged_scores(logits, self.merge_mode)
                 if self.tta > 1:
                     scores = scores.mean(0)
@@ -282,8 +288,10 @@ class SegmenterSystem(LeafSystem):
         if seg.ok:
             n1 = int((seg.labels == 1).sum())
             n2 = int((seg.labels == 2).sum())
+            threads = getattr(self._segmenter, "last_threads", None)
             status = (f"capture {cloud.capture_id}: {len(seg.labels)} points, duct {n1}, artery {n2}, "
-                      f"{seg.elapsed_s * 1e3:.0f} ms ({seg.model_id})")
+                      f"{seg.elapsed_s * 1e3:.0f} ms" + (f" on {threads} threads" if threads else "") +
+                      f" ({seg.model_id})")
         else:
             status = f"capture {cloud.capture_id}: {seg.reason}"
         state.get_mutable_abstract_state(self._seg_index).set_value(seg)
