@@ -1,8 +1,11 @@
-"""bench_rcm returns the architecture's keys with measured (positive, finite) figures."""
+"""bench_rcm returns the architecture's keys with measured (positive, finite) figures; plan_sweep plans the
+reachability sweep's targets and refuses the unreachable ones."""
 
 import math
 
-from lapclip.diagrams.experiments.bench_rcm import bench_rcm
+import pytest
+
+from lapclip.diagrams.experiments.bench_rcm import bench_rcm, plan_sweep
 
 
 def test_bench_rcm_keys_and_values():
@@ -11,3 +14,13 @@ def test_bench_rcm_keys_and_values():
         assert out[key] is not None and math.isfinite(out[key]) and out[key] > 0.0, key
     assert out["qp_solve_ms_p50"] < out["controller_step_ms_p50"]   # the step includes the QP
     assert out["plans_ok"] >= 6
+
+
+@pytest.mark.slow
+def test_plan_sweep_plans_every_target_and_refuses_the_unreachable():
+    out = plan_sweep()
+    assert out["targets"] == 72 and out["planned"] == 72, out["failures"]
+    assert 0.5 <= out["exact_spin_fraction"] <= 1.0
+    assert out["max_spin_offset_deg"] <= 10.0 + 1e-6
+    assert all(not r["ok"] and r["reason"].startswith("unreachable") for r in out["refusals"])
+    assert 0.0 < out["plan_ms_p50"] <= out["plan_ms_p90"] <= out["plan_ms_max"]

@@ -1,5 +1,6 @@
-"""RCM configs load from YAML with yaml_load_typed (every field parsed at least once)."""
+"""RCM configs load from YAML with yaml_load_typed (every field parsed at least once) and validate."""
 
+import pytest
 from pydrake.common.yaml import yaml_load_typed
 
 from lapclip.systems.rcm.config import ControllerConfig, PlannerConfig
@@ -33,3 +34,11 @@ qp: {centring_weight: 0.01}
 """)
     assert ctrl.period_s == 0.002 and ctrl.kp_position == 10.0 and ctrl.max_rcm_error_m == 0.002
     assert ctrl.stale_steps == 50 and ctrl.qp.centring_weight == 0.01
+
+
+def test_planner_search_settings_validate():
+    PlannerConfig().validate()
+    for bad, needle in ((dict(time_scaling="fast"), "time_scaling"), (dict(search_lane_joint=7), "search_lane_joint"),
+                        (dict(search_step_m=0.0), "search_step_m"), (dict(search_lane_step_rad=-0.1), "lane_step")):
+        with pytest.raises(ValueError, match=needle):
+            PlannerConfig(**bad).validate()

@@ -21,7 +21,9 @@ def run_reach(args) -> int:
     rows = reachability_report()
     for r in rows:
         mark = "ok  " if r["ok"] else "FAIL"
-        print(f"{mark} {r['name']:<36} {r['plan_ms']:6.1f} ms  {r['duration_s']:5.2f} s  {r['reason']}")
+        off = r["spin_offset_deg"]
+        spin = f"  jaws {off:.1f} deg off the vessel" if off is not None and off >= 0.05 else ""
+        print(f"{mark} {r['name']:<36} {r['plan_ms']:6.1f} ms  {r['duration_s']:5.2f} s{spin}  {r['reason']}")
     if args.json:
         try:
             with open(args.json, "w") as f:

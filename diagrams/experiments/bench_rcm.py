@@ -58,7 +58,8 @@ def typical_targets(X_WR: RigidTransform | None = None):
 
 
 def reachability_report(planner=None, q_start=None, X_WR: RigidTransform | None = None) -> list[dict]:
-    """Plans each typical target from q_start (default Q_HOME); returns [{name, ok, reason, plan_ms}]."""
+    """Plans each typical target from q_start (default Q_HOME); returns [{name, ok, reason, plan_ms,
+    duration_s, spin_offset_deg (the jaws' angle from the requested spin; None when refused)}]."""
     X_WR = bench_trocar() if X_WR is None else X_WR
     from lapclip.models.robot import Q_HOME, MakePandaPlant
     from lapclip.systems.rcm.planner import ClipPlanner
@@ -73,7 +74,9 @@ def reachability_report(planner=None, q_start=None, X_WR: RigidTransform | None 
         plan = planner.plan_clip(q_start, X)
         rows.append({"name": name, "ok": plan.ok, "reason": plan.reason,
                      "plan_ms": (time.perf_counter() - t0) * 1e3,
-                     "duration_s": plan.duration_s})
+                     "duration_s": plan.duration_s,
+                     "spin_offset_deg": float(np.degrees(spin_offset_rad(plan.X_WT_target.rotation().matrix(),
+                                                                         X.rotation().matrix()))) if plan.ok else None})
     return rows
 
 
@@ -228,7 +231,8 @@ def reachability_sweep(X_WR: RigidTransform | None = None, ik_seeds: int = 3) ->
     """The planner against an independent IK (``lapclip bench``: reachability). For every sweep target the
     clip pose is X_WT with T_z along the line from the trocar and T_y the vessel direction made
     perpendicular to it (the localizer's clip_rotation); the planner plans it from Q_HOME. Returns
-    {"targets", "ik_reachable", "planned", "planned_of_ik_reachable" (goal >= 0.99), "failures": [...]}."""
+    {"targets", "ik_reachable", "planned", "planned_of_ik_reachable" (goal >= 0.99), "exact_spin" (plans
+    with the jaw normal within 1 mrad of the vessel's), "plan_ms_p50", "plan_ms_p90", "failures": [...]}."""
     from lapclip.models.robot import Q_HOME, MakePandaPlant
     from lapclip.systems.localizer.targets import clip_rotation
     from lapclip.systems.rcm.planner import ClipPlanner
@@ -239,11 +243,14 @@ def reachability_sweep(X_WR: RigidTransform | None = None, ik_seeds: int = 3) ->
     rng = np.random.default_rng(0)
     seeds = [np.asarray(Q_HOME, float)] + [np.asarray(Q_HOME, float) + rng.normal(0, 0.3, 7)
                                            for _ in range(ik_seeds - 1)]
-    n = n_ik = n_plan = n_plan_ik = 0
-    failures = []
+    n = n_ik = n_plan = n_plan_ik = n_exact = 0
+    failures, ms = [], []
     for name, p, t in sweep_targets(X_WR):
         R, _ = clip_rotation(t, p - X_WR.translation())
+        t0 = time.perf_counter()
         plan = planner.plan_clip(Q_HOME, RigidTransform(RotationMatrix(R), p))
+        ms.append((time.perf_counter() - t0) * 1e3)
+        n_exact += plan.ok and spin_offset_rad(plan.X_WT_target.rotation().matrix(), R) < 1e-3
         reachable = plan.ok or _ik_clip_pose(plant, X_WR, p, t, seeds)
         n += 1
         n_ik += reachable
@@ -252,4 +259,80 @@ def reachability_sweep(X_WR: RigidTransform | None = None, ik_seeds: int = 3) ->
         if reachable and not plan.ok:
             failures.append({"target": name, "reason": plan.reason})
     return {"targets": n, "ik_reachable": n_ik, "planned": n_plan,
-            "planned_of_ik_reachable": (n_plan_ik / n_ik) if n_ik else None, "failures": failures}
+            "planned_of_ik_reachable": (n_plan_ik / n_ik) if n_ik else None, "exact_spin": n_exact,
+            "plan_ms_p50": float(np.percentile(ms, 50)), "plan_ms_p90": float(np.percentile(ms, 90)),
+            "failures": failures}
+
+
+# Clip poses no joint configuration reaches with the shaft through the trocar at any spin within the
+# planner's tolerance (jaws either way round), as (pan, tilt, spin, depth) in the trocar frame R: inside
+# the ptsd limits, the shaft tilted towards the arm's base, shallow.
+UNREACHABLE_PTSD = np.array([
+    [-1.0, 0.0, 0.0, 0.08], [-1.0, 0.5, 0.0, 0.05], [-0.9, 0.0, -np.pi / 2, 0.12], [-0.8, 0.0, -2.44, 0.05],
+])
+
+
+def unreachable_targets(X_WR: RigidTransform | None = None) -> list[RigidTransform]:
+    """X_WT of UNREACHABLE_PTSD through the trocar X_WR (default bench_trocar())."""
+    from lapclip.systems.rcm.ptsd import ptsd_to_pose
+
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    out = []
+    for x in UNREACHABLE_PTSD:
+        R_RT, p_RT = ptsd_to_pose(x)
+        out.append(X_WR @ RigidTransform(RotationMatrix(R_RT), p_RT))
+    return out
+
+
+def spin_offset_rad(R_WT_reached: np.ndarray, R_WT_target: np.ndarray) -> float:
+    """Angle (rad) between the reached and the requested jaw normal T_y, either sign (symmetric jaws)."""
+    c = abs(float(np.asarray(R_WT_reached)[:, 1] @ np.asarray(R_WT_target)[:, 1]))
+    return float(np.arccos(min(1.0, c)))
+
+
+def plan_sweep(X_WR: RigidTransform | None = None, planner=None) -> dict:
+    """The planner's speed and exactness over the reachability sweep's targets, from Q_HOME.
+
+    Returns {"targets", "planned", "exact_spin" (plans whose jaw normal is within 1 mrad of the vessel's),
+    "exact_spin_fraction", "plan_ms_p50", "plan_ms_p90", "plan_ms_max", "plan_cpu_ms_p50", "plan_cpu_ms_p90",
+    "max_spin_offset_deg", "off_spin_offset_deg_p50" (median over the plans not at the exact spin),
+    "refusal_ms_max" (the targets of UNREACHABLE_PTSD, each must be refused),
+    "refusals": [{target, ok, reason, plan_ms}], "failures": [{target, reason}]} (wall-clock ms)."""
+    from lapclip.models.robot import Q_HOME, MakePandaPlant
+    from lapclip.systems.localizer.targets import clip_rotation
+    from lapclip.systems.rcm.planner import ClipPlanner
+
+    X_WR = bench_trocar() if X_WR is None else X_WR
+    if planner is None:
+        plant, _, _ = MakePandaPlant()
+        planner = ClipPlanner(plant, X_WR)
+    ms, cpu_ms, offsets, failures = [], [], [], []
+    n = 0
+    for name, p, t in sweep_targets(X_WR):
+        R, _ = clip_rotation(t, p - X_WR.translation())
+        t0, c0 = time.perf_counter(), time.thread_time()
+        plan = planner.plan_clip(Q_HOME, RigidTransform(RotationMatrix(R), p))
+        ms.append((time.perf_counter() - t0) * 1e3)
+        cpu_ms.append((time.thread_time() - c0) * 1e3)
+        n += 1
+        if plan.ok:
+            offsets.append(spin_offset_rad(plan.X_WT_target.rotation().matrix(), R))
+        else:
+            failures.append({"target": name, "reason": plan.reason})
+    refusals = []
+    for x, X in zip(UNREACHABLE_PTSD, unreachable_targets(X_WR)):
+        t0 = time.perf_counter()
+        plan = planner.plan_clip(Q_HOME, X)
+        refusals.append({"target_ptsd": np.round(x, 3).tolist(), "ok": plan.ok, "reason": plan.reason,
+                         "plan_ms": (time.perf_counter() - t0) * 1e3})
+    exact = int(sum(o < 1e-3 for o in offsets))
+    return {"targets": n, "planned": len(offsets), "exact_spin": exact,
+            "exact_spin_fraction": exact / n if n else None,
+            "plan_ms_p50": float(np.percentile(ms, 50)), "plan_ms_p90": float(np.percentile(ms, 90)),
+            "plan_ms_max": float(np.max(ms)), "plan_cpu_ms_p50": float(np.percentile(cpu_ms, 50)),
+            "plan_cpu_ms_p90": float(np.percentile(cpu_ms, 90)),
+            "max_spin_offset_deg": float(np.degrees(max(offsets))) if offsets else None,
+            "off_spin_offset_deg_p50": (float(np.degrees(np.median([o for o in offsets if o >= 1e-3])))
+                                        if any(o >= 1e-3 for o in offsets) else None),
+            "refusal_ms_max": max(r["plan_ms"] for r in refusals),
+            "refusals": refusals, "failures": failures}

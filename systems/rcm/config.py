@@ -92,6 +92,8 @@ class PlannerConfig:
     # Path sampling: at most this tip travel (m) and this rotation (rad) between joint waypoints.
     path_step_m: float = 0.01
     path_step_rad: float = 0.1
+    # ... and (the search's paths) at most this change of any joint (rad), more samples where needed.
+    path_step_joint_rad: float = 0.1
     # Iterations of diff-IK per path sample, and the convergence tolerances (m, rad).
     ik_iterations: int = 30
     ik_tol_m: float = 2e-5
@@ -111,7 +113,9 @@ class PlannerConfig:
     near_tissue_m: float = 0.03
     # Angular speed limit (rad/s) of the ptsd rotations (pan, tilt, spin), largest of the three.
     tip_angular_speed_max: float = 0.25
-    # toppra grid points per phase.
+    # Time scaling of each phase: "topp" (the planner's own, systems/rcm/paths.py) or "toppra" (the
+    # toppra package, slower), on this many grid points per phase.
+    time_scaling: str = "topp"
     toppra_gridpoints: int = 40
     # Sample period (s) of the stored plan (the controller interpolates between samples).
     sample_dt: float = 0.02
@@ -141,11 +145,33 @@ class PlannerConfig:
     # joint path: the clip still succeeds within 20 deg of the vessel, and the independent IK of the
     # reachability sweep allows 10 deg. Tried after every exact candidate failed, smallest first.
     spin_tolerance_rad: float = 0.1745
+    # The joint-path search (systems/rcm/search.py): coarse layers at most this tip travel (m) and
+    # rotation (rad) apart; the joint that parameterizes the redundancy (0-based) and its lane spacing
+    # (rad); the largest joint change between layers (rad).
+    search_step_m: float = 0.08
+    search_step_rad: float = 0.5
+    search_lane_joint: int = 2
+    search_lane_step_rad: float = 0.1
+    search_max_step_rad: float = 0.6
+    # Lanes a chain may move between consecutive layers (and by which new lanes open from live ones).
+    search_lane_spread: int = 3
+    # Try q0's own lane alone first (no lane changes; cheaper), then the whole search.
+    search_single_lane_first: bool = False
+    # After the search (and only for a target the certificate finds reachable): the diff-IK tracking
+    # of the same candidates (slower, local).
+    diff_ik_fallback: bool = True
     # ptsd limits.
     limits: PtsdLimitsConfig = field(default_factory=PtsdLimitsConfig)
     qp: QpConfig = field(default_factory=QpConfig)
 
     def validate(self) -> None:
+        if self.time_scaling not in ("topp", "toppra"):
+            raise ValueError(f"time_scaling must be topp or toppra (got '{self.time_scaling}')")
+        if self.search_lane_joint not in range(7):
+            raise ValueError(f"search_lane_joint must be a joint index 0-6 (got {self.search_lane_joint})")
+        for name in ("search_step_m", "search_step_rad", "search_lane_step_rad", "search_max_step_rad"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0 (got {getattr(self, name)})")
         if self.clearance not in CLEARANCE_SOURCES:
             raise ValueError(f"clearance must be one of {', '.join(CLEARANCE_SOURCES)} "
                              f"(got '{self.clearance}')")

@@ -44,7 +44,7 @@ def verify_plan(kin, limits, config: PlannerConfig, t_s, Q, Qd, Qdd, phase, X_re
     """The Plan of a sampled joint path, verified against the true limits, the RCM tolerance and the scene.
 
     Args:
-        kin: RcmKinematics of the arm (tip pose and RCM error per sample).
+        kin: RcmKinematics of the arm (tip pose and RCM error per sample), or BatchKinematics (all at once).
         limits: q_min, q_max (rad), v_max (rad/s), a_max (rad/s^2), (7,) each.
         config: PlannerConfig (RCM tolerance, near-tissue distance, clearances).
         t_s: (K,) sample times, s. Q, Qd, Qdd: (K, 7) joint positions, velocities, accelerations.
@@ -63,8 +63,11 @@ def verify_plan(kin, limits, config: PlannerConfig, t_s, Q, Qd, Qdd, phase, X_re
     p_WT = np.zeros((K, 3))
     R_WT = np.zeros((K, 3, 3))
     rcm = np.zeros(K)
-    for k in range(K):
-        R_WT[k], p_WT[k], rcm[k] = kin.tip_and_rcm(Q[k])
+    if hasattr(kin, "tip_poses"):          # BatchKinematics: all samples in one call
+        R_WT[:], p_WT[:], rcm[:] = kin.tip_poses(Q)
+    else:
+        for k in range(K):
+            R_WT[k], p_WT[k], rcm[k] = kin.tip_and_rcm(Q[k])
     # The last sample is the exact clip pose (its joint solution is within ik_tol of it).
     p_WT[-1] = X_reached.translation()
     R_WT[-1] = X_reached.rotation().matrix()

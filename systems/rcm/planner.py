@@ -1,13 +1,15 @@
-"""Clip motion planning through the trocar: ptsd path -> joint path (RCM diff-IK) -> toppra -> verification.
+"""Clip motion planning through the trocar: ptsd path -> joint path (search) -> time scaling -> verification.
 
 A clip motion has three phases (seed paper): approach (pan/tilt onto the target's line through the
 trocar, depth to the waypoint ``standoff_m`` = 2.3 cm short of the target), align (spin about the shaft
 at the waypoint, so the jaws straddle the vessel before insertion), insert (along the shaft to the
-target). Each phase is a straight line in ptsd space, so every intermediate pose respects the RCM; it is
-mapped to joint space by iterating the same QP as the controller, time-parameterized with toppra (start
+target). Each phase is a straight line in ptsd space, so every intermediate pose respects the RCM; the
+joint path along it is found by the lane search over the arm's redundancy (searchplan.py, search.py;
+the controller's QP iterated along the path, tracking.py, is the last resort), time-parameterized (start
 and end at rest, joint velocity/acceleration limits with a margin, a tip speed limit that is lower near
-tissue), and then verified by sampling against the true limits, the RCM tolerance and the scene
-clearance. A plan that fails has ``ok=False`` and the reason; the controller refuses it.
+tissue; paths.py), and then verified by sampling against the true limits, the RCM tolerance and the scene
+clearance. A plan that fails has ``ok=False`` and the reason; the controller refuses it. The order of the
+candidates (spins, orders of motions, the certificate, the spin tolerance): ``_plan_clip``.
 
 Bad input never raises: it gives a Plan with ``ok=False`` and a one-line reason.
 """
@@ -23,17 +25,21 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 from lapclip.systems.geometry import rot_z
 from lapclip.systems.rcm.config import PlannerConfig
-from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error
-from lapclip.systems.rcm.paths import joint_limit_constraints, sample_ptsd_line, time_scale_phase
+from lapclip.systems.rcm.fastkin import BatchKinematics
+from lapclip.systems.rcm.kinematics import RcmKinematics
+from lapclip.systems.rcm.paths import joint_limit_constraints, time_scale_phase
 from lapclip.systems.rcm.plan_checks import SceneQuery, failed_plan, ptsd_limits_from_config, verify_plan
 from lapclip.systems.rcm.ptsd import pose_to_ptsd, ptsd_to_pose, wrap_angle
 from lapclip.systems.rcm.qp import RcmQp
+from lapclip.systems.rcm.search import LaneSearch
+from lapclip.systems.rcm.searchplan import ORDERS, IkCache, SearchPlanning, cert_seeds
+from lapclip.systems.rcm.tracking import DiffIkTracking
 from lapclip.systems.types import Plan
 
 log = logging.getLogger(__name__)
 
 
-class ClipPlanner:
+class ClipPlanner(SearchPlanning, DiffIkTracking):
     """Plans clip and retraction motions for one arm + trocar.
 
     Args:
@@ -59,6 +65,16 @@ class ClipPlanner:
         self._toppra_limits = None
         self._count = 0
         self._clip_plans: list[Plan] = []   # recent verified clip plans: a retraction may go back their way
+        # The search (searchplan.py): batched kinematics, the lanes inside the IK's joint box, the IK cache.
+        c = self.config
+        self.bkin = BatchKinematics(plant, X_WR.translation())
+        self.lanes = LaneSearch(self.bkin, self.ik_qp.q_min, self.ik_qp.q_max, lane_joint=c.search_lane_joint,
+                                lane_step_rad=c.search_lane_step_rad, max_step_rad=c.search_max_step_rad,
+                                spread=c.search_lane_spread)
+        self.ik_cache = IkCache()
+        self.last_reached, self.last_retraction_path = None, False
+        self._cert_seeds = cert_seeds(limits.q_min, limits.q_max)
+        self.search_seeds = np.zeros((0, 7))     # where this plan's searches got to (certificate seeds)
 
     def _make_ik_qp(self) -> RcmQp:
         # Planning QP: unit step (dt = 1), a trust region of 0.3 rad per iteration, full RCM correction.
@@ -86,31 +102,6 @@ class ClipPlanner:
         """(R_WT (3, 3), p_WT (3,)) of a ptsd."""
         R_RT, p_RT = ptsd_to_pose(ptsd)
         return self.R_WR @ R_RT, self.p_WR + self.R_WR @ p_RT
-
-    def ik_to_pose(self, q: np.ndarray, R_WTd: np.ndarray, p_WTd: np.ndarray, *, q_nominal=None,
-                   centring_iterations: int = 2, iterations: int | None = None):
-        """Iterated RCM diff-IK from q to a tip pose; returns (q, position error m, rotation error rad,
-        RCM error m). The redundancy is pulled towards ``q_nominal`` (default: the middle of the joint
-        ranges) on the first ``centring_iterations`` steps."""
-        c = self.config
-        q_mid = self._q_centre if q_nominal is None else q_nominal
-        for it in range(c.ik_iterations if iterations is None else iterations):
-            st = self.kin.evaluate(q)
-            e_R = rotation_error(st.R_WT, R_WTd)
-            e_p = p_WTd - st.p_WT
-            if (np.linalg.norm(e_p) < c.ik_tol_m and np.linalg.norm(e_R) < c.ik_tol_rad
-                    and st.rcm_error < 0.1 * c.ik_tol_m):
-                return q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_R)), st.rcm_error
-            # Centring (null-space use of the redundant DoF) on the first steps, then polish without it.
-            w_c = None if it < centring_iterations else 0.0
-            v, _ = self.ik_qp.solve(st.J_T, np.concatenate((e_R, e_p)), st.J_P, st.B, st.e_W, q,
-                                    q_nominal=q_mid, centring_weight=w_c)
-            if v is None:
-                break
-            q = q + v
-        st = self.kin.evaluate(q)
-        return (q, float(np.linalg.norm(p_WTd - st.p_WT)),
-                float(np.linalg.norm(rotation_error(st.R_WT, R_WTd))), st.rcm_error)
 
     # ----------------------------------------------------------------------------------------- planning
     def _validate_start(self, q_start):
@@ -162,69 +153,134 @@ class ClipPlanner:
             return failed_plan(f"target shaft direction {math.degrees(mis):.1f} deg off the line through "
                                f"the trocar (max {math.degrees(c.max_target_misalignment_rad):.1f} deg)",
                                X_WT_target, vessel, index)
-        # The jaws are symmetric: the pose turned by pi about T_z places the same clip. Spins that
-        # differ by 2 pi are the same pose reached by a different winding of the wrist. Candidates, in
-        # order of the rotation they need: each spin with the align phase at the waypoint (the paper's
-        # order), then with the spin spread over the approach, then with the spin first; then the same
-        # with the spin off by up to spin_tolerance_rad. The first verified plan wins; otherwise the
-        # first motion that only the scene's clearance refused is reported (where the shaft would meet
-        # what was seen), else the first failure.
+        # The jaws are symmetric: the pose turned by pi about T_z places the same clip; spins that differ
+        # by 2 pi are the same pose reached by another winding of the wrist. In order (searchplan.py):
+        # 1. each exact spin by the search, those the quick certificate finds joint solutions for first,
+        #    nearest first, in each order of motions (an order after the paper's only where the paper's
+        #    did not stop in the spin itself: there the spin's range at that pose ends, for every order);
+        # 2. after the paper's order at the nearest spin of each jaw orientation, the certificate: no joint
+        #    solution at the target at any spin within the tolerance means a refusal now;
+        # 3. the spin nearest the exact one that has a path, within spin_tolerance_rad: the tolerance's
+        #    end first (towards where the search got to), then bisected twice;
+        # 4. the diff-IK tracking (tracking.py) over the same candidates.
+        # The first verified plan wins; otherwise the first motion that only the scene's clearance refused
+        # is reported (where the shaft would meet what was seen), else the first failure.
         bases = [ptsd_t[2]] + ([wrap_angle(ptsd_t[2] + np.pi, ptsd0[2])] if jaw_symmetric else [])
         spins = sorted({round(b + k * 2 * np.pi, 12) for b in bases for k in (-1, 0, 1)},
                        key=lambda a: abs(a - ptsd0[2]))
         spins = [a for a in spins if abs(a - ptsd0[2]) <= 1.5 * np.pi] or spins[:1]
         tol = max(0.0, float(c.spin_tolerance_rad))
-        offsets = [0.0] + [o for d in (0.5 * tol, tol) for o in (-d, d) if d > 0]
-        first_failure = blocked = None
-        candidates = [(order, spin, off) for off in offsets for order in ("paper", "spin_in_approach", "spin_first")
-                      for spin in spins]
-        for order, spin, off in candidates:
-            spin = spin + off
+        failures: list[Plan] = []
+
+        def attempt(spin, off, order, search=True):
             ptsd_s = ptsd_t.copy()
-            ptsd_s[2] = spin
-            plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
-                                        order=order)
+            ptsd_s[2] = spin + off
+            if search:
+                plan = self.clip_candidate(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target, order)
+            else:
+                plan = self._plan_with_spin(q0, ptsd0, ptsd_s, scene_query, vessel, index, X_WT_target,
+                                            order=order)
+            plan.verification["spin_offset_rad"] = float(off)
             if plan.ok:
-                # The tool must also be able to back out from where this plan ends: a clip plan
-                # whose retraction is infeasible would leave the jaws at the vessel.
-                self._clip_plans = (self._clip_plans + [plan])[-8:]
+                # The tool must also be able to back out from where this plan ends: a clip plan whose
+                # retraction is infeasible would leave the jaws at the vessel. The search's path already
+                # continues along the shaft to the retraction depth (a joint path within the limits)
+                # where ``retraction_path``; otherwise the retraction is planned and verified now.
+                if plan.verification.get("retraction_path"):
+                    return plan
+                self._clip_plans = (self._clip_plans + [plan])[-8:]     # a retraction may go back its way
                 back = self.plan_retract(plan.q[-1], scene_query, vessel=vessel, index=index)
                 if back.ok:
                     return plan
                 plan = failed_plan(f"no retraction from this clip pose: {back.reason}", X_WT_target, vessel,
                                    index, plan.plan_id)
-            first_failure = first_failure or plan
-            if blocked is None and plan.reason.startswith(("collision:", "clearance not verified:")):
-                blocked = plan
-        return blocked or first_failure
+            failures.append(plan)
+            return None
 
-    def _plan_with_spin(self, q0, ptsd0, ptsd_t, scene_query, vessel, index, X_WT_target, *,
-                        order: str = "paper") -> Plan:
-        c = self.config
-        ptsd_w = ptsd_t.copy()
-        ptsd_w[3] -= c.standoff_m
-        for name, x in (("target", ptsd_t), ("waypoint", ptsd_w)):
-            why = self.ptsd_limits.violation(x)
-            if why:
-                return failed_plan(f"{name} beyond the ptsd limits: {why}", X_WT_target, vessel, index)
-        # The order of the motions: "paper": pan/tilt to the waypoint (approach), then the spin there
-        # (align), then the insertion; "spin_in_approach": the spin spread over the approach;
-        # "spin_first": the spin where the tool is (shallower, where the arm has more room), then the
-        # pan/tilt and depth to the waypoint, then the insertion.
-        if order == "spin_first":
-            ptsd_s = ptsd0.copy()
-            ptsd_s[2] = ptsd_w[2]
-            phases = [("align", ptsd0, ptsd_s), ("approach", ptsd_s, ptsd_w), ("insert", ptsd_w, ptsd_t)]
-        else:
-            ptsd_a = ptsd_w.copy()
-            if order == "paper":
-                ptsd_a[2] = ptsd0[2]
-            phases = [("approach", ptsd0, ptsd_a), ("align", ptsd_a, ptsd_w), ("insert", ptsd_w, ptsd_t)]
-        R_reached, p_reached = self.pose_of(ptsd_t)
-        X_reached = RigidTransform(RotationMatrix(R_reached), p_reached)
-        plan_id = self._plan_id("clip", vessel, index, q0, ptsd_t)
-        return self._plan_phases(q0, phases, p_reached, X_reached, scene_query, vessel, index, plan_id,
-                                 insert_end=True)
+        def accept(plan):
+            if not any(p is plan for p in self._clip_plans):
+                self._clip_plans = (self._clip_plans + [plan])[-8:]
+            return plan
+
+        self.search_seeds = np.zeros((0, 7))
+        quick = dict(zip(spins, self.certificate(ptsd_t, spins, q0, quick=True)[0]))
+        certified = None
+        offs = (0.0, -tol, -0.5 * tol, 0.5 * tol, tol)
+
+        def certify():
+            # The certificate: any joint solution at all, at any spin within the tolerance?
+            per, _ = self.certificate(ptsd_t, [s + o for s in spins for o in offs], q0)
+            if not per.any():
+                return None
+            return dict(zip(spins, per.reshape(len(spins), len(offs))[:, 0]))
+
+        def refusal(first):
+            return failed_plan("unreachable: no joint configuration within the joint limits puts the jaws at the "
+                               f"target through the trocar at any spin within {math.degrees(tol):.0f} deg"
+                               + (f" (first refusal: {first})" if first else ""), X_WT_target, vessel, index)
+
+        reached: dict[float, float] = {}                 # spin -> the spin the paper order's search got to
+        # The paper's order at the nearest spin of each jaw orientation first (those the quick certificate
+        # finds a solution for first), then the certificate (seeded also where those searches got to: no
+        # solution at all is a refusal now), then the other spins and orders.
+        order_s = sorted(spins, key=lambda s: not quick[s])
+        firsts = [order_s[0]] + [s for s in order_s[1:] if abs(np.mod(s - order_s[0], 2 * np.pi) - np.pi) < 1e-6][:1]
+        queue = [(s, ORDERS[0]) for s in firsts] + [None]
+        queue += [(s, o) for s in order_s for o in ORDERS if (s, o) not in queue]
+        stopped: set = set()
+        while queue:
+            item = queue.pop(0)
+            if item is None:
+                certified = certify()
+                if certified is None:
+                    return refusal(failures[0].reason if failures else "")
+                continue
+            spin, order = item
+            if spin in stopped:
+                continue
+            done = attempt(spin, 0.0, order)
+            if done is not None:
+                return accept(done)
+            got = self.last_reached
+            if order == ORDERS[0] and got is not None:
+                reached[spin] = float(got[2])
+                # Stopped in the spin itself: that pose's range of spins ends there, for every order.
+                if abs(got[2] - spin) > 1e-6 and abs(got[2] - ptsd0[2]) > 1e-6:
+                    stopped.add(spin)
+        if tol > 0.0:
+            # Nearest first: the spins whose search got closest to them, then the others both ways.
+            # (Where that is not known: towards the start's spin first, then away. A winding more than
+            # half a turn away, last.)
+            known = sorted((abs(g - s), float(np.sign(g - s)), s) for s, g in reached.items()
+                           if 1e-6 < abs(g - s) <= tol)
+            back = {s: float(np.sign(ptsd0[2] - s)) or 1.0 for s in spins}      # towards the start's spin
+            tries = known + [(0.0, sg * back[s], s) for s in spins if all(s != k[2] for k in known)
+                             for sg in (1.0, -1.0)]
+            tries.sort(key=lambda x: abs(x[2] - ptsd0[2]) > np.pi)
+            for gap, sign, spin in tries:
+                lo = min(gap, tol)
+                for order in ORDERS:
+                    best = attempt(spin, sign * tol, order)
+                    if best is None:
+                        continue
+                    hi = tol
+                    for _ in range(2):
+                        mid = 0.5 * (lo + hi)
+                        plan = attempt(spin, sign * mid, order)
+                        if plan is not None:
+                            best, hi = plan, mid
+                        else:
+                            lo = mid
+                    return accept(best)
+        if c.diff_ik_fallback:
+            for off in [0.0] + [o for d in (0.5 * tol, tol) for o in (-d, d) if d > 0]:
+                for order in ORDERS:
+                    for spin in spins:
+                        done = attempt(spin, off, order, search=False)
+                        if done is not None:
+                            return accept(done)
+        blocked = [f for f in failures if f.reason.startswith(("collision:", "clearance not verified:"))]
+        return blocked[0] if blocked else failures[0]
 
     def plan_retract(self, q_start, scene_query: SceneQuery | None = None, *, vessel: str = "",
                      index: int = -1, depth_m: float | None = None) -> Plan:
@@ -248,9 +304,13 @@ class ClipPlanner:
             R_e, p_e = self.pose_of(ptsd_e)
             _, p_tissue = self.pose_of(ptsd0)
             plan_id = self._plan_id("retract", vessel, index, q0, ptsd_e)
-            plan = self._plan_phases(q0, [("retract", ptsd0, ptsd_e)], p_tissue,
-                                     RigidTransform(RotationMatrix(R_e), p_e), scene_query, vessel, index,
-                                     plan_id, insert_end=False)
+            X_e = RigidTransform(RotationMatrix(R_e), p_e)
+            phases = [("retract", ptsd0, ptsd_e)]
+            plan = self._search_plan(q0, phases, p_tissue, X_e, scene_query, vessel, index, plan_id,
+                                     insert_end=False, retract_to=None)
+            if not plan.ok and c.diff_ik_fallback:
+                plan = self._plan_phases(q0, phases, p_tissue, X_e, scene_query, vessel, index, plan_id,
+                                         insert_end=False)
             if not plan.ok:
                 # Straight out along the shaft runs into a joint limit from here: go back the way a clip
                 # plan that ended here came (its verified path, reversed), to where it started, shallower.
@@ -280,6 +340,15 @@ class ClipPlanner:
         plan.verification["reversed_clip_plan"] = clip_plan.plan_id
         return plan
 
+    def _time_scale(self, qs, p_path, a, b, p_tissue, s_line=None):
+        """One phase's time scaling (paths.py): the planner's own TOPP, or toppra (``time_scaling``)."""
+        c = self.config
+        if c.time_scaling == "topp":
+            return time_scale_phase(qs, p_path, a, b, p_tissue, c, [], limits=self.limits, s_line=s_line)
+        if self._toppra_limits is None:     # built once: their constructors format long strings
+            self._toppra_limits = joint_limit_constraints(self.limits, c)
+        return time_scale_phase(qs, p_path, a, b, p_tissue, c, self._toppra_limits)
+
     def _plan_id(self, kind, vessel, index, q0, ptsd_end) -> str:
         """Unique per planning call (a counter), plus a hash of the inputs: re-planning the same motion
         gives a new id, so a controller that refused or finished the old one accepts it."""
@@ -287,123 +356,9 @@ class ClipPlanner:
         h = hashlib.sha1(np.concatenate((q0, ptsd_end)).round(7).tobytes()).hexdigest()[:8]
         return f"{kind}-{vessel or 'target'}-{index}-{self._count}-{h}"
 
-    def _track(self, q, samples, name, goal=None):
-        """Joint path along ptsd samples by diff-IK from q. With ``goal`` (a joint solution of the last
-        sample's pose) the redundancy is pulled, at every sample, towards the straight joint-space line
-        from q to goal. Returns (qs (N, 7), tip positions (N, 3), failure reason or '', max tip error)."""
-        c = self.config
-        q_start = np.asarray(q, float)
-        qs = [q_start]
-        p_path = [self.pose_of(samples[0])[1]]
-        max_err = 0.0
-        n = len(samples) - 1
-        for i, x in enumerate(samples[1:], start=1):
-            R_d, p_d = self.pose_of(x)
-            q_prev = q
-            if goal is None:
-                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d)
-            else:
-                nominal = q_start + (i / n) * (goal - q_start)
-                q, e_p, e_R, e_rcm = self.ik_to_pose(q, R_d, p_d, q_nominal=nominal,
-                                                     centring_iterations=c.ik_iterations // 2)
-            jump = float(np.max(np.abs(q - q_prev)))
-            if jump > c.max_joint_step_rad:
-                return None, None, (f"unreachable: the joint path jumps {math.degrees(jump):.0f} deg in the "
-                                    f"{name} phase at depth {x[3] * 1e3:.1f} mm (joint limits force a "
-                                    "configuration change)"), max_err
-            max_err = max(max_err, e_p)
-            if e_p > c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.2 * c.max_rcm_error_m:
-                return None, None, (f"unreachable: {name} pose at depth {x[3] * 1e3:.1f} mm has no joint "
-                                    f"solution through the trocar (tip error {e_p * 1e3:.2f} mm, "
-                                    f"RCM {e_rcm * 1e3:.2f} mm)"), max_err
-            qs.append(q)
-            p_path.append(p_d)
-        return np.array(qs), np.array(p_path), "", max_err
-
-    def _goal_configurations(self, q, ptsd_end, n_seeds: int = 12) -> list[np.ndarray]:
-        """Distinct joint solutions of a ptsd pose (diff-IK from seeds around q and the joint-range
-        middle; deterministic), nearest to q first."""
-        c = self.config
-        lim = self.limits
-        R_d, p_d = self.pose_of(ptsd_end)
-        rng = np.random.default_rng(12345)
-        seeds = [np.asarray(q, float), self._q_centre.copy()]
-        seeds += [np.clip(q + rng.normal(0.0, 0.6, 7), lim.q_min, lim.q_max) for _ in range(n_seeds - 2)]
-        found: list[np.ndarray] = []
-        for seed in seeds:
-            g, e_p, e_R, e_rcm = self.ik_to_pose(seed, R_d, p_d, q_nominal=seed, centring_iterations=5,
-                                                 iterations=3 * c.ik_iterations)
-            if e_p > 0.5 * c.max_path_error_m or e_R > 10 * c.ik_tol_rad or e_rcm > 0.1 * c.max_rcm_error_m:
-                continue
-            if np.any(g < lim.q_min) or np.any(g > lim.q_max):
-                continue
-            if all(np.max(np.abs(g - f)) > 0.05 for f in found):
-                found.append(g)
-        return sorted(found, key=lambda g: float(np.max(np.abs(g - q))))
-
-    def _plan_phases(self, q0, phases, p_tissue, X_reached, scene_query, vessel, index, plan_id,
-                     insert_end: bool) -> Plan:
-        c = self.config
-        self._reset_ik()
-        if self._toppra_limits is None:     # built once: their constructors format long strings
-            self._toppra_limits = joint_limit_constraints(self.limits, c)
-        q = q0
-        t_all, q_all, qd_all, qdd_all, ph_all = [], [], [], [], []
-        t_offset = 0.0
-        t_insert_end = float("nan")
-        max_ik_err = 0.0
-        for name, a, b in phases:
-            samples = sample_ptsd_line(a, b, c)
-            if np.max(np.abs(b - a)) < 1e-9:
-                continue
-            qs, p_path, why, err = self._track(q, samples, name)
-            if why:
-                # The redundancy followed from the start ran into a joint limit (a jump) or lost the
-                # pose: steer it instead towards each other joint solution of the phase's end pose.
-                for goal in self._goal_configurations(q, samples[-1]):
-                    qs, p_path, why2, err = self._track(q, samples, name, goal=goal)
-                    if not why2:
-                        why = ""
-                        break
-            if why:
-                return failed_plan(why, X_reached, vessel, index, plan_id)
-            max_ik_err = max(max_ik_err, err)
-            q = qs[-1]
-            traj = time_scale_phase(qs, p_path, a, b, p_tissue, c, self._toppra_limits)
-            if traj is None:
-                return failed_plan(f"toppra found no time scaling for the {name} phase", X_reached,
-                                   vessel, index, plan_id)
-            dur = float(traj.duration)
-            n_t = max(2, int(math.ceil(dur / c.sample_dt)) + 1)
-            ts = np.linspace(0.0, dur, n_t)
-            first = 0 if not t_all else 1
-            t_all.append(ts[first:] + t_offset)
-            q_all.append(traj(ts)[first:])
-            qd_all.append(traj(ts, 1)[first:])
-            qdd_all.append(traj(ts, 2)[first:])
-            ph_all.append(np.full(n_t - first, name, dtype=object))
-            t_offset += dur
-            q = qs[-1]
-            if name == "insert":
-                t_insert_end = t_offset
-        if not t_all:
-            return failed_plan("already at the target: nothing to plan", X_reached, vessel, index, plan_id)
-        t_s = np.concatenate(t_all)
-        Q = np.concatenate(q_all)
-        Qd = np.concatenate(qd_all)
-        Qdd = np.concatenate(qdd_all)
-        phase = np.concatenate(ph_all)
-        # Pin the first and last samples to the exact joint waypoints (toppra's spline ends there).
-        Q[0] = q0
-        Q[-1] = q
-        plan = self._verify(t_s, Q, Qd, Qdd, phase, X_reached, p_tissue, scene_query, vessel, index,
-                            plan_id, t_insert_end if insert_end else t_offset)
-        plan.verification["ik_max_error_m"] = max_ik_err
-        return plan
-
     def _verify(self, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue, scene_query, vessel, index, plan_id,
                 t_end) -> Plan:
-        return verify_plan(self.kin, self.limits, self.config, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue,
+        return verify_plan(self.bkin, self.limits, self.config, t_s, Q, Qd, Qdd, phase, X_reached, p_tissue,
                            scene_query, vessel, index, plan_id, t_end)
 
 
