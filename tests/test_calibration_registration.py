@@ -9,11 +9,11 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from lapclip.systems.calibration.check import ToolCheck, waypoint_plan
 from lapclip.systems.calibration.config import CalibrationConfig
+from lapclip.systems.calibration.estimate import estimate_camera_correction
 from lapclip.systems.calibration.registration import (
     ShaftFit,
     ToolObservation,
     correct_target,
-    estimate_camera_correction,
     fit_shaft,
     observe_tool,
     offset_at,
@@ -179,3 +179,92 @@ def test_config_validation_names_the_field():
         CalibrationConfig(shaft_stretch_m=[0.0, -0.1]).validate()
     with pytest.raises(ValueError, match="calibration.max_final_correction_m"):
         CalibrationConfig(max_final_correction_m=0.0).validate()
+
+
+TROCAR_W = np.array([0.64, 0.0, 0.24])
+
+
+def through_trocar(pitch_deg, yaw_deg, depth=0.17) -> RigidTransform:
+    """A shaft frame whose axis passes through the trocar, its end ``depth`` m beyond it (a procedure's pose)."""
+    X = shaft_pose([0, 0, 0], pitch_deg, yaw_deg)
+    return RigidTransform(X.rotation(), TROCAR_W + depth * X.rotation().matrix()[:, 2])
+
+
+def across_error(X_WC_est: RigidTransform, X_WS: RigidTransform, reach=0.0345) -> float:
+    """How far the estimate places a point ``reach`` beyond the shaft frame (a clip target) from the truth,
+    across that shaft, m (what the clip's lateral error sees)."""
+    u = X_WS.rotation().matrix()[:, 2]
+    p = X_WS.translation() + reach * u
+    e = X_WC_est.multiply(X_WC_TRUE.inverse().multiply(p)) - p
+    return float(np.linalg.norm(e - (e @ u) * u))
+
+
+def component_errors(est, X_WC_believed):
+    """(6,) the estimate's error per component of xi (rotation rad about C's axes, translation m at the centre
+    of the seen stretches along them), against the truth."""
+    R_err = X_WC_TRUE.rotation().inverse().multiply(est.X_WC.rotation())
+    aa = R_err.ToAngleAxis()
+    c = np.asarray(est.centre_C)
+    t = X_WC_TRUE.rotation().inverse().multiply(est.X_WC.multiply(c) - X_WC_TRUE.multiply(c))
+    return np.concatenate((aa.angle() * aa.axis(), t))
+
+
+# The shaft's directions through the trocar over a procedure: the home pose, then towards the targets on the
+# duct and the artery (a cone of about 8 deg).
+PROCEDURE = [(12.7, 0), (15, 20), (14, 25), (16, -15), (10, -20), (18, 5)]
+
+
+def test_successive_procedure_views_correct_targets_in_other_directions():
+    """Views of a procedure (all through the trocar, directions within ~8 deg) with 2 mm + 0.5 deg of error:
+    the joint estimate places targets of shaft directions it has not seen to < 0.2 mm across the shaft; the
+    directions it reports as observed are within 0.2 mm / 0.05 deg; the first view alone already corrects
+    its own target (the tilt, not only the offset)."""
+    cfg = CalibrationConfig()
+    D = small_motion([0.5, 0, 0], [0, 0, 0])
+    X_b = RigidTransform(X_WC_TRUE.rotation().multiply(D.rotation()), X_WC_TRUE.translation() + [0, 0.002, 0])
+    views = [view(through_trocar(p, y), X_b, cfg, seed=k) for k, (p, y) in enumerate(PROCEDURE)]
+    assert all(v.ok for v in views), [v.reason for v in views]
+    first = estimate_camera_correction(views[:1], X_b, cfg)
+    assert not first.ok and first.n_observed == 4
+    assert across_error(X_b, through_trocar(*PROCEDURE[0])) > 5e-3  # what there was to correct
+    assert across_error(first.X_WC, through_trocar(*PROCEDURE[0])) < 2e-4
+    est = estimate_camera_correction(views, X_b, cfg)
+    assert est.n_views == len(PROCEDURE) and est.n_rejected == 0 and est.residual_m < 1e-4
+    for pitch, yaw in [(13, 10), (17, -5), (11, 15), (15, -25)]:  # directions not among the views
+        assert across_error(est.X_WC, through_trocar(pitch, yaw)) < 2e-4, (pitch, yaw)
+    err = component_errors(est, X_b)
+    limits = np.array([math.radians(0.05)] * 3 + [2e-4] * 3)
+    observed = np.asarray(est.observed)
+    assert observed.any()
+    assert np.all(np.abs(err[observed]) <= limits[observed]), (err, est.observed)
+    d = est.to_dict(X_b)
+    assert d["n_views"] == len(PROCEDURE) and d["move_at_tool_mm"] > 5 and 0.3 < d["angle_deg"] < 0.7
+
+
+def test_a_view_of_something_else_is_left_out():
+    """A view whose measured axis is 2 mm off the others' consensus (a fit to tissue beside the shaft) is left
+    out; the estimate from the others holds."""
+    cfg = CalibrationConfig()
+    X_b = X_WC_TRUE.multiply(small_motion([0.2, -0.1, 0.1], [0.001, 0.0, -0.001]))
+    views = [view(through_trocar(p, y), X_b, cfg, seed=k) for k, (p, y) in enumerate(PROCEDURE)]
+    bad = views[2]
+    shifted = dataclasses.replace(bad.fit, point_C=tuple(np.asarray(bad.fit.point_C) + [0.002, 0.0, 0.0]))
+    views[2] = dataclasses.replace(bad, fit=shifted)
+    est = estimate_camera_correction(views, X_b, cfg)
+    assert est.n_rejected == 1 and est.n_views == len(PROCEDURE) - 1
+    assert est.max_view_residual_m < cfg.max_view_residual_m
+    assert across_error(est.X_WC, through_trocar(13, 10)) < 2e-4
+
+
+def test_parallel_views_cannot_observe_along_the_shaft_and_say_so():
+    cfg = CalibrationConfig()
+    X_b = X_WC_TRUE.multiply(small_motion([0.1, 0, 0], [0.001, 0, 0]))
+    views = [view(shaft_pose(p, 12.7, 0), X_b, cfg, seed=k)
+             for k, p in enumerate(([0.62, 0, 0.12], [0.62, 0.03, 0.12], [0.60, -0.03, 0.13]))]
+    est = estimate_camera_correction(views, X_b, cfg)
+    # Along the shaft is never observed; the roll about it only through the lines' 30 mm spread.
+    assert not est.ok and est.n_observed < 6 and not all(est.observed[3:])
+    assert f"observe {est.n_observed} of 6 directions (not: " in est.reason
+    assert "views with the shaft in other directions are needed" in est.reason
+    # Where the lines are, the estimate still holds: a target beyond the middle shaft's end.
+    assert across_error(est.X_WC, shaft_pose([0.62, 0, 0.12], 12.7, 0)) < 2e-4

@@ -10,7 +10,8 @@ from lapclip.diagrams.scenario import X_WR, LoadScenario
 from lapclip.diagrams.station import MakeStation
 from lapclip.models.robot import MakePandaPlant
 from lapclip.systems.calibration.config import CalibrationConfig
-from lapclip.systems.calibration.registration import correct_target, estimate_camera_correction, observe_tool
+from lapclip.systems.calibration.estimate import estimate_camera_correction
+from lapclip.systems.calibration.registration import correct_target, observe_tool
 
 ERROR = {"position_m": [0.001, -0.0005, 0.0008], "rpy_deg": [0.15, -0.1, 0.05]}
 

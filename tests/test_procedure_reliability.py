@@ -78,9 +78,7 @@ def test_adjusted_target_is_planned_without_a_crash():
     from lapclip.diagrams.procedure import MakeClipPositioningDiagram
 
     scenario = LoadScenario(scenario_name="OneOfEverything",
-                            data='{operator: {order: ["cystic_duct:2"], max_clips: 1}, '
-                                 # this test is about the adjustment; the camera correction is tested on its own
-                                 'calibration: {correct_camera: false}}')
+                            data='{operator: {order: ["cystic_duct:2"], max_clips: 1}}')
     built = MakeClipPositioningDiagram(scenario)
     sim = Simulator(built.diagram)
     ctx = built.gate.GetMyContextFromRoot(sim.get_mutable_context())

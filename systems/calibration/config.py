@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 class CalibrationConfig:
     """The tool registration (systems/calibration/registration.py) and the two corrections it feeds."""
 
-    # Correct the camera pose the perception uses: at each capture the shaft's offset from where the current
-    # X_WC puts it moves X_WC (across the shaft, at the seen stretch; the joint estimate of all views once it
-    # observes all six directions), and the point-cloud source captures with the corrected pose. The
-    # cloud, the targets and the plans' clearance then all use it.
+    # Correct the camera pose the perception uses: at each capture the shaft seen in the cloud joins the views
+    # of the captures before (each with the shaft in another direction), their joint estimate corrects X_WC,
+    # and the point-cloud source captures with the corrected pose. The cloud, the targets and the plans'
+    # clearance then all use it.
     correct_camera: bool = True
     # Without correct_camera: correct each approved clip target by the tool seen in the capture the target
     # came from (the shaft's offset evaluated near the target), before planning.
@@ -46,11 +46,19 @@ class CalibrationConfig:
     max_rms_m: float = 0.0006
     # Evaluating the offset at a point beyond the fitted stretch extrapolates at most this far, m.
     max_extrapolation_m: float = 0.06
-    # Combining views (estimate_camera_correction): a direction counts as observed where its standard
-    # deviation is below these (m for translation, rad for rotation); below min_views lines: refused.
+    # Combining views (estimate.estimate_camera_correction): a direction counts as observed where its standard
+    # deviation is below these (m for translation, rad for rotation); each line's equations carry at least
+    # line_sigma_m (what the kinematics and the fit leave, m).
     observed_sigma_m: float = 0.0002
     observed_sigma_rad: float = 0.0008
     line_sigma_m: float = 0.0001
+    # The prior on the camera's pose error, about the centre of the seen shaft stretches (a Gaussian of these
+    # standard deviations, m and rad): it holds the directions the views do not observe at the believed pose
+    # and lets the well-observed ones decide. Wider than any error the shaft search can find (search_radius_m).
+    prior_sigma_m: float = 0.015
+    prior_sigma_rad: float = 0.035
+    # A view whose RMS distance from the joint estimate stays above this is left out (the worst first), m.
+    max_view_residual_m: float = 0.0005
 
     def validate(self) -> None:
         """Raises ValueError naming the field that is out of range."""
@@ -59,7 +67,8 @@ class CalibrationConfig:
             raise ValueError("calibration.shaft_stretch_m must be [from, to] with from < to <= 0")
         for name in ("max_final_correction_m", "max_target_correction_m", "shaft_radius_m", "search_radius_m",
                      "vote_step_m", "vote_band_m", "inlier_band_m", "min_span_m", "max_rms_m",
-                     "observed_sigma_m", "observed_sigma_rad", "line_sigma_m"):
+                     "observed_sigma_m", "observed_sigma_rad", "line_sigma_m", "prior_sigma_m", "prior_sigma_rad",
+                     "max_view_residual_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"calibration.{name} must be > 0")
         if self.min_points < 10:

@@ -13,9 +13,9 @@ the motion along it or the roll about it. Two uses:
   the tool are measured in the one camera frame, so the camera's pose error cancels but for its rotation
   times the distance between them (0.5 deg over 30 mm: 0.26 mm); the motion along the shaft is not observed
   (and matters least: the jaws are 23 mm long).
-- :func:`estimate_camera_correction`: the correction of X_WC (6 directions) from several views with the shaft
-  in different directions, with its uncertainty and the directions observed; refused when the views do not
-  observe all six.
+- the correction of X_WC (6 directions) from the views of successive captures, with the shaft in different
+  directions (systems/calibration/estimate.py; :func:`rebase` makes views predicted with different
+  corrections combine).
 
 Frames and units: docs/architecture.md, "Frames and units" (m, rad; C is Drake's camera optical frame).
 """
@@ -28,21 +28,14 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 
 from lapclip.systems.calibration.config import CalibrationConfig
+from lapclip.systems.calibration.estimate import _basis
 from lapclip.systems.types import _Immutable
 
 _NAN3 = (math.nan, math.nan, math.nan)
 MAX_FIT_POINTS = 4000
-
-
-def _basis(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (3,) orthogonal to the unit vector u (3,) and to each other."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, a)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(u, e1)
 
 
 @dataclass(frozen=True)
@@ -201,6 +194,8 @@ class ToolObservation(_Immutable):
         time_s: capture time, s. X_WC: the believed camera pose the prediction used.
         pred_point_C, pred_dir_C: (3,) the predicted axis in C: the shaft frame's origin (jaws' base) and S_z.
         fit: the ShaftFit. elapsed_s: the registration's wall time, s.
+        camera: the estimate.CameraCorrection after this view joined the views before (None: none made).
+        X_WC_used: the camera pose the capture's cloud and targets are placed with (None: ``X_WC``).
     """
 
     request: int = 0
@@ -210,6 +205,8 @@ class ToolObservation(_Immutable):
     pred_dir_C: tuple = _NAN3
     fit: ShaftFit = field(default_factory=ShaftFit)
     elapsed_s: float = 0.0
+    camera: object = None
+    X_WC_used: RigidTransform | None = None
 
     @property
     def ok(self) -> bool:
@@ -255,7 +252,7 @@ def observe_tool(points_C: np.ndarray, X_WS: RigidTransform, X_WC: RigidTransfor
 def rebase(obs: ToolObservation, X_WC: RigidTransform) -> ToolObservation:
     """The observation as if predicted with the camera pose X_WC instead of ``obs.X_WC`` (the fit, measured
     in C, is unchanged; the predicted axis moves by X_WC^-1 obs.X_WC), so views predicted with different
-    corrections combine (:func:`estimate_camera_correction`)."""
+    corrections combine (estimate.estimate_camera_correction)."""
     X = X_WC.inverse().multiply(obs.X_WC)
     return dataclasses.replace(obs, X_WC=X_WC, pred_point_C=tuple(X.multiply(np.asarray(obs.pred_point_C))),
                                pred_dir_C=tuple(X.rotation().matrix() @ np.asarray(obs.pred_dir_C)))
@@ -319,107 +316,3 @@ def correct_target(X_WT: RigidTransform, obs: ToolObservation | None, config: Ca
         return base, dict(applied=False, reason=f"correction {change * 1e3:.2f} mm > {max_m * 1e3:.1f} mm refused",
                           **fields)
     return RigidTransform(X_WT.rotation(), p_new), dict(applied=True, reason="", **fields)
-
-
-@dataclass(frozen=True)
-class CameraCorrection(_Immutable):
-    """The correction of X_WC from several shaft views (:func:`estimate_camera_correction`).
-
-    Attributes:
-        ok: all six directions observed; reason: why not.
-        X_WC: the corrected camera pose (the unobserved directions left as believed).
-        xi: (6,) the correction D of C (rotation w rad about C's x, y, z; translation t m along them), about
-            the centre c of the seen shaft stretches: the true camera sees the point the believed one predicts
-            at p at D p = R(w) (p - c) + c + t.
-        sigma: (6,) standard deviations of xi (NaN where not observed).
-        observed: (6,) bool per component. n_views: views used. residual_m: RMS distance of the corrected
-            predicted axes from the measured ones at the ends of the seen stretches, m.
-    """
-
-    ok: bool = False
-    reason: str = "no views"
-    X_WC: RigidTransform = field(default_factory=RigidTransform)
-    xi: tuple = (0.0,) * 6
-    sigma: tuple = (math.nan,) * 6
-    observed: tuple = (False,) * 6
-    n_views: int = 0
-    residual_m: float = math.nan
-
-
-AXES = ("rot_x", "rot_y", "rot_z", "x", "y", "z")
-
-
-def estimate_camera_correction(observations, X_WC: RigidTransform, config: CalibrationConfig) -> CameraCorrection:
-    """Joint least-squares correction of X_WC from shaft views (lines) with the shaft in different directions.
-
-    Each view asks that the predicted axis, moved by the small motion D (xi: rotation w about the centre of
-    the seen stretches, translation t, in C), lie on the measured axis: two equations across the shaft at
-    each end of the seen stretch, weighted by the fit's own uncertainty. One line observes 4 of 6 directions;
-    lines in different directions observe all.
-
-    Args:
-        observations: ToolObservations (those without a fit are skipped). X_WC: the believed camera pose.
-        config: CalibrationConfig (observed_sigma_m / _rad: the observability thresholds).
-    Returns:
-        CameraCorrection; ``ok`` False, with the unobserved directions named, when the views cannot observe
-        all six (X_WC then corrected in the observed directions only).
-    """
-    views = [o for o in observations if o is not None and o.ok]
-    if not views:
-        return CameraCorrection(X_WC=X_WC, reason="no view of the shaft")
-    samples = []  # (x on the predicted axis, a_m, e) per equation, with its sigma
-    for o in views:
-        f = o.fit
-        a_m, u_m = np.asarray(f.point_C), np.asarray(f.dir_C)
-        a_p, u_p = np.asarray(o.pred_point_C), np.asarray(o.pred_dir_C)
-        half = 0.5 * (f.span_m[1] - f.span_m[0])
-        sig_t = float(np.max(f.sigma_tilt_rad)) if np.all(np.isfinite(f.sigma_tilt_rad)) else 0.0
-        sig_c = float(np.max(f.sigma_offset_m)) if np.all(np.isfinite(f.sigma_offset_m)) else 0.0
-        sigma = math.hypot(config.line_sigma_m, math.hypot(sig_c, half * sig_t))
-        for s in f.span_m:
-            x = a_p + (float((a_m - a_p) @ u_p) + s) * u_p
-            samples += [(x, a_m, e, sigma) for e in _basis(u_m)]
-    # About the centre c of the seen stretches, rotation and translation decouple: D(x) = R (x - c) + c + t'.
-    c = np.mean([x for x, *_ in samples], axis=0)
-    k = config.observed_sigma_m / config.observed_sigma_rad  # rotation scaled so both thresholds are one
-    rows, rhs, scale = [], [], []
-    for x, a_m, e, sigma in samples:
-        d = x - c
-        skew = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
-        rows.append(np.concatenate((-(e @ skew) / k, e)) / sigma)
-        rhs.append(-float(e @ (x - a_m)) / sigma)
-        scale.append(sigma)
-    A, b = np.asarray(rows), np.asarray(rhs)
-    ws, Vs = np.linalg.eigh(A.T @ A)
-    good = ws > 1.0 / config.observed_sigma_m ** 2
-    Hp = (Vs[:, good] / ws[good]) @ Vs[:, good].T           # pseudo-inverse on the observed subspace
-    xs = Hp @ (A.T @ b)
-    unobs = Vs[:, ~good]
-    leak = np.linalg.norm(unobs, axis=1) if unobs.size else np.zeros(6)
-    sig = np.sqrt(np.maximum(np.diag(Hp), 0.0)) * np.array([k, k, k, 1.0, 1.0, 1.0])
-    xi = xs * np.array([1 / k, 1 / k, 1 / k, 1.0, 1.0, 1.0])
-    limits = np.array([config.observed_sigma_rad] * 3 + [config.observed_sigma_m] * 3)
-    observed = (leak < 0.1) & (sig <= limits * (1 + 1e-9))
-    sigma = tuple(float(v) if o else math.nan for v, o in zip(sig, observed, strict=True))
-    res = float(np.sqrt(np.mean(((A @ xs - b) * np.asarray(scale)) ** 2)))
-    R_D = RotationMatrix(_rotvec_matrix(xi[:3]))
-    D = RigidTransform(R_D, c + xi[3:] - R_D.matrix() @ c)
-    X_new = X_WC.multiply(D.inverse())
-    n_obs = int(np.count_nonzero(good))
-    ok = bool(np.all(observed))
-    reason = "" if ok else (f"the views observe {n_obs} of 6 directions (not: "
-                            f"{', '.join(a for a, o in zip(AXES, observed, strict=True) if not o)}); "
-                            "views with the shaft in other directions are needed")
-    return CameraCorrection(ok=ok, reason=reason, X_WC=X_new, xi=tuple(float(v) for v in xi), sigma=sigma,
-                            observed=tuple(bool(o) for o in observed), n_views=len(views),
-                            residual_m=res)
-
-
-def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of the rotation vector w (3,), rad."""
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = np.asarray(w) / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * (K @ K)
