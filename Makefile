@@ -14,7 +14,8 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 # System packages: open3d needs libusb-1.0-0; `lapclip diagram --svg` needs graphviz's dot; the
-# operator-screen test drives Debian's chromium through chromium-driver.
+# operator-screen tests drive Debian's chromium through chromium-driver; the operator page's network test
+# uses iproute2 (ip netns, ss).
 system-packages:
 	@missing=""; \
 	dpkg -s libusb-1.0-0 >/dev/null 2>&1 || missing="$$missing libusb-1.0-0"; \
@@ -22,13 +23,14 @@ system-packages:
 	optional=""; \
 	command -v chromium >/dev/null 2>&1 || optional="$$optional chromium"; \
 	command -v chromedriver >/dev/null 2>&1 || optional="$$optional chromium-driver"; \
+	command -v ip >/dev/null 2>&1 || optional="$$optional iproute2"; \
 	if [ -n "$$missing$$optional" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "installing system packages:$$missing$$optional"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing $$optional >/dev/null; \
 	  elif [ -n "$$missing" ]; then \
 	    echo "error: missing system packages:$$missing (install them: sudo apt-get install$$missing)"; exit 1; \
-	  else echo "note: without$$optional the operator-screen browser test is skipped (sudo apt-get install$$optional)"; fi; \
+	  else echo "note: without$$optional the operator-screen browser and network tests skip (sudo apt-get install$$optional)"; fi; \
 	fi
 
 $(STAMP): $(PY) pyproject.toml constraints.txt

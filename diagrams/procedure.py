@@ -7,7 +7,9 @@
                                            │ approved plan (or None = hold); termination event when done
                                       RcmController ─ panda.position ─▶ station
     sim only: ClipEvaluator (gate events + arm state) ─ placed_clips ─▶ station clips.placed
-    with Meshcat: MeshcatPerception (cloud, splines, targets, plans)
+    with Meshcat: MeshcatPerception (cloud, splines, targets, the current target, the running plan); on
+        hardware also the arm at its measured pose (procedure_parts.AddLiveScene)
+    StopSource (the run's StopSwitch) ─ hold ─▶ RcmController; the same switch to the gate and the operator
     McapLogger taps every stage's output (placed clips included).
 
 ``RunProcedure(scenario, out_dir=...)`` builds it and calls ``Simulator.AdvanceTo``; the loop is the
@@ -24,17 +26,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from lapclip.diagrams.calibration import AddToolRegistration, MakeToolCheck, clip_corrections_mm
+from lapclip.diagrams.calibration import AddToolRegistration, MakeToolCheck
+from lapclip.diagrams.procedure_parts import (  # noqa: F401 (look_at_phantom, check_phantom_in_view: used from here)
+    AddLiveScene,
+    centrelines_W,
+    check_phantom_in_view,
+    look_at_phantom,
+    make_scene_query,
+)
+from lapclip.diagrams.procedure_report import make_report, print_table
 from lapclip.diagrams.scenario import X_WP, X_WR, DumpScenario, Scenario
 from lapclip.diagrams.station import MakeStation
 from lapclip.models.robot import MakePandaPlant
@@ -47,8 +54,8 @@ from lapclip.systems.clips.evaluate import (  # noqa: E402,F401
     MAX_LATERAL_ERROR_M,
     evaluate_clip,
 )
-from lapclip.systems.rcm.cloud_clearance import clearance_summary, plan_clearances_mm
-from lapclip.systems.types import VESSELS, ClipRecord, PlacedClip
+from lapclip.systems.rcm.cloud_clearance import clearance_summary
+from lapclip.systems.types import PlacedClip
 
 
 @dataclass
@@ -66,20 +73,12 @@ class ProcedureDiagram:
     logger: object | None
     planner: object
     evaluator: object | None = None   # ClipEvaluator (simulation only)
-
-
-def _make_scene_query(parts, scenario, hardware: bool):
-    """The shaft clearance check scenario.planner.clearance names; simulation: the phantom meshes beside it."""
-    from lapclip.systems.clips.clearance import ShaftClearance
-    from lapclip.systems.rcm.cloud_clearance import scene_query_for
-
-    truth = None if hardware or scenario.planner.clearance == "none" else ShaftClearance(parts.phantom, X_WP(scenario))
-    return scene_query_for(scenario.planner, X_WR(scenario), truth=truth, hardware=hardware)
+    stop: object | None = None        # the run's StopSwitch: press(by) holds the arm within one control period
 
 
 def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bool = False, phantom=None,
                                log_path: str | Path | None = None, operator=None, on_clip=None,
-                               lcm=None) -> ProcedureDiagram:
+                               lcm=None, stop=None) -> ProcedureDiagram:
     """Builds the whole-procedure diagram (see the module docstring).
 
     Args:
@@ -91,11 +90,15 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         operator: an operator object (default: the one the scenario names).
         on_clip: callback(types.PlacedClip) when the simulation scores a closed clip (progress output).
         lcm: the hardware station's DrakeLcm (default: from scenario.hardware).
+        stop: the run's StopSwitch (systems/operator/stop.py; default: a new one), wired to the controller's
+            ``hold`` input (through a StopSource), the gate and the operator's ``attach_stop``; on the result.
     """
     from lapclip.systems.localizer.adjust import move_target
     from lapclip.systems.localizer.system import SplineLocalizer
     from lapclip.systems.operator.gate import OperatorGate
     from lapclip.systems.operator.operators import MakeOperator
+    from lapclip.systems.operator.stop import StopSwitch
+    from lapclip.systems.operator.stop_source import StopSource
     from lapclip.systems.pointcloud.source import PointCloudSource
     from lapclip.systems.rcm.controller import RcmController
     from lapclip.systems.rcm.planner import ClipPlanner
@@ -107,7 +110,6 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     builder.AddNamedSystem("station", station)
 
     source = builder.AddNamedSystem("point_cloud_source", PointCloudSource(scenario.preprocess))
-    builder.Connect(station.GetOutputPort("camera.point_cloud"), source.GetInputPort("point_cloud"))
     oracle = None
     if scenario.segmenter.use_ground_truth and hardware:
         raise ValueError("segmenter.use_ground_truth needs the simulated station (ground truth)")
@@ -129,20 +131,24 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
     planner_plant, _, _ = MakePandaPlant()
     planner = ClipPlanner(planner_plant, X_WR(scenario), scenario.planner)
     # Clearance is checked against the capture each plan was made from, on the bench and on the arm alike.
-    scene_query = _make_scene_query(parts, scenario, hardware)
+    scene_query = make_scene_query(parts, scenario, hardware)
 
     def adjust(target, localization, shift_m):
         spline = localization.splines_W.get(target.vessel)
         return move_target(target, spline, shift_m, p_WR, loc_config.min_clip_angle_rad)
 
+    stop = StopSwitch() if stop is None else stop
     if operator is None:
-        operator = MakeOperator(scenario.operator, meshcat=meshcat, p_WR=p_WR)
+        operator = MakeOperator(scenario.operator, meshcat=meshcat, p_WR=p_WR, stop=stop)
+    elif hasattr(operator, "attach_stop"):
+        operator.attach_stop(stop)
     # In simulation each plan enters the diagram at the update after its request (deterministic runs); on
     # the real arm the gate polls, and the diagram runs on while the planner works.
     gate = builder.AddNamedSystem("operator_gate", OperatorGate(
         operator, planner, clips=operator.order, adjust_fn=adjust,
-        scene_query=scene_query, wait_for_plans=not hardware, tool_check=MakeToolCheck(scenario)))
-    # The source's camera pose and capture trigger: the station's and the gate's, or through the tool registration.
+        scene_query=scene_query, wait_for_plans=not hardware, tool_check=MakeToolCheck(scenario), stop=stop))
+    # The source's cloud, camera pose and capture trigger: the station's and the gate's, or through the tool
+    # registration.
     AddToolRegistration(builder, station, gate, scenario, source)
     builder.Connect(localizer.GetOutputPort("localization"), gate.GetInputPort("localization"))
     builder.Connect(station.GetOutputPort("panda.state_estimated"), gate.GetInputPort("panda.state_estimated"))
@@ -152,6 +158,9 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
         controller_plant, p_WR, scenario.controller))
     builder.Connect(station.GetOutputPort("panda.state_estimated"), controller.GetInputPort("panda.state_estimated"))
     builder.Connect(gate.GetOutputPort("plan"), controller.GetInputPort("plan"))
+    stop_source = builder.AddNamedSystem("stop_source", StopSource(stop))  # STOP: obeyed before any plan
+    builder.Connect(stop_source.GetOutputPort("hold"), controller.GetInputPort("hold"))
+    builder.Connect(stop_source.GetOutputPort("by"), controller.GetInputPort("hold_by"))
     builder.Connect(controller.GetOutputPort("panda.position"), station.GetInputPort("panda.position"))
     builder.Connect(controller.GetOutputPort("status"), gate.GetInputPort("controller_status"))
 
@@ -163,20 +172,16 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
 
         eval_plant, _, _ = MakePandaPlant()
         evaluator = builder.AddNamedSystem("clip_evaluator", ClipEvaluator(
-            eval_plant, _centrelines_W(parts.phantom, scenario), on_clip=on_clip))
+            eval_plant, centrelines_W(parts.phantom, scenario), on_clip=on_clip))
         builder.Connect(gate.GetOutputPort("events"), evaluator.GetInputPort("events"))
         builder.Connect(gate.GetOutputPort("records"), evaluator.GetInputPort("records"))
         builder.Connect(controller.GetOutputPort("status"), evaluator.GetInputPort("controller_status"))
         builder.Connect(station.GetOutputPort("panda.state_estimated"),
                         evaluator.GetInputPort("panda.state_estimated"))
         builder.Connect(evaluator.GetOutputPort("placed_clips"), station.GetInputPort("clips.placed"))
-    if meshcat is not None:
-        from lapclip.systems.viz.system import MeshcatPerception
-
-        drawing = builder.AddNamedSystem("meshcat_perception", MeshcatPerception(meshcat))
-        builder.Connect(segmenter.GetOutputPort("segmentation"), drawing.GetInputPort("segmentation"))
-        builder.Connect(localizer.GetOutputPort("localization"), drawing.GetInputPort("localization"))
-        builder.Connect(gate.GetOutputPort("plan"), drawing.GetInputPort("plan"))
+    if meshcat is not None:  # the live scene: perception, the current target, the running plan, the arm
+        AddLiveScene(builder, meshcat, scenario, station=station, segmenter=segmenter, localizer=localizer,
+                     gate=gate, hardware=hardware)
 
     logger = None
     if log_path is not None:
@@ -206,70 +211,7 @@ def MakeClipPositioningDiagram(scenario: Scenario, *, meshcat=None, hardware: bo
                 builder.Connect(port, logger.GetInputPort(name))
     diagram = builder.Build()
     return ProcedureDiagram(diagram, station, parts, source, segmenter, localizer, gate, controller, logger,
-                            planner, evaluator)
-
-
-def check_phantom_in_view(phantom, scenario) -> None:
-    """Raises ValueError when neither vessel's target region is in the simulated camera's view
-    (in front of the camera, within its depth range and its image): such a run could only end in
-    captures with "no spline"."""
-    from lapclip.systems.pointcloud.camera import camera_pose, render_intrinsics
-
-    X_CW = camera_pose(scenario.camera).inverse()
-    w, h, fx, fy, cx, cy = render_intrinsics(scenario.camera, 1.0)
-    X = X_WP(scenario)
-    for vessel in VESSELS:
-        line = phantom.vessels[vessel].centreline
-        p_C = X_CW.multiply(X.multiply(np.asarray(line, float).T)).T
-        z = p_C[:, 2]
-        ok = (z > scenario.camera.depth_min) & (z < scenario.camera.depth_max)
-        u = fx * p_C[:, 0] / np.where(ok, z, 1.0) + cx
-        v = fy * p_C[:, 1] / np.where(ok, z, 1.0) + cy
-        if np.any(ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)):
-            return
-    raise ValueError("nothing of the phantom is in view of the camera (neither vessel projects into its "
-                     f"image from camera.position {list(scenario.camera.position)}): check camera and "
-                     "phantom.position")
-
-
-def look_at_phantom(meshcat, phantom, scenario) -> None:
-    """Points the Meshcat camera at the target regions (they fill the view), from the bench camera's side."""
-    from lapclip.systems.pointcloud.camera import camera_pose
-
-    X = X_WP(scenario)
-    if phantom is not None:
-        target = np.mean([X.multiply(np.asarray(c, float)) for c in phantom.target_centres.values()], axis=0)
-    else:
-        target = X.translation() + [0.05, 0.0, 0.04]
-    eye = camera_pose(scenario.camera).translation()
-    d = eye - target
-    meshcat.SetCameraPose(target + 0.22 * d / np.linalg.norm(d), target)
-
-
-def _centrelines_W(phantom, scenario) -> dict:
-    X = X_WP(scenario)
-    return {name: X.multiply(np.asarray(v.centreline, float).T).T for name, v in phantom.vessels.items()}
-
-
-def _print_table(report: dict, stream=sys.stdout) -> None:
-    print(f"{'vessel':<14} {'clip':>4} {'result':>8} {'lateral mm':>10} {'angle deg':>9} {'RCM max mm':>10} "
-          f"{'re-acq':>6}  note", file=stream)
-    for c in report["clips"]:
-        lat = "-" if c["lateral_error_mm"] is None else f"{c['lateral_error_mm']:.3f}"
-        ang = "-" if c["angle_error_deg"] is None else f"{c['angle_error_deg']:.1f}"
-        rcm = "-" if c["rcm_max_error_mm"] is None else f"{c['rcm_max_error_mm']:.3f}"
-        truth = report["ground_truth"]
-        result = ("ok" if c["success"] else "FAIL") if truth else ("closed" if c["status"] == "closed" else "FAIL")
-        print(f"{c['vessel']:<14} {c['index']:>4} {result:>8} {lat:>10} {ang:>9} "
-              f"{rcm:>10} {c['reacquisitions']:>6}  {c['note']}", file=stream)
-    counted = (f"clips succeeded: {report['success_count']} / {report['clip_count']}"
-               if report["ground_truth"] else
-               f"clips closed: {report['closed_count']} / {report['clip_count']} (no ground truth on this station)")
-    print(f"{counted}   sim {report['sim_s']:.1f} s in {report['wall_s']:.1f} s wall", file=stream)
-
-
-def _num(x, scale=1.0):
-    return None if x is None or not np.isfinite(x) else float(x) * scale
+                            planner, evaluator, stop)
 
 
 class _Terminated(KeyboardInterrupt):
@@ -319,7 +261,7 @@ def _never_catch_up(simulator, rate: float, slack_s: float = 0.02) -> None:
 
 def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshcat=None, phantom=None,
                  operator=None, quiet: bool = False, hardware: bool = False, lcm=None,
-                 realtime_rate: float | None = None, before_start=None) -> dict:
+                 realtime_rate: float | None = None, before_start=None, stop=None) -> dict:
     """Builds the diagram, runs it until the gate ends it (or simulation_duration), and reports.
 
     The whole run loop is the diagram's: the gate requests captures and ends the simulation through its
@@ -332,6 +274,8 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     Args:
         before_start: callback(built, simulator) after Initialize, before time advances (hardware: wait
             for the robot's status).
+        stop: the run's StopSwitch (default: a new one, on ``built.stop`` for ``before_start``): its press holds
+            the arm within one control period and stops the gate (docs/architecture.md, "The operator's station").
     Returns:
         the report dict (docs/architecture.md keys, plus per-clip diagnostics).
     """
@@ -342,14 +286,14 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
         out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log.mcap" if out is not None else None
     record_html = out is not None and not hardware
-    interactive = operator is None and scenario.operator.kind == "meshcat"
+    interactive = operator is None and scenario.operator.kind in ("meshcat", "page")
     realtime_rate = realtime_rate or scenario.simulator_config.target_realtime_rate or None  # 0: as fast as it can
     if interactive and realtime_rate is None:
         realtime_rate = 1.0  # the operator clicks in wall-clock time; sim time must not run away
     if meshcat is None and (record_html or interactive):
-        from pydrake.geometry import StartMeshcat
+        from lapclip.systems.operator.station.access import meshcat_host, start_meshcat
 
-        meshcat = StartMeshcat()
+        meshcat = start_meshcat(meshcat_host(scenario.operator))  # loopback unless the page's opt-in
     wall_start = time.perf_counter()
 
     def on_clip(c: PlacedClip):
@@ -358,7 +302,7 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
                   f"{c.lateral_error_m * 1e3:.3f} mm, {'ok' if c.success else 'FAIL ' + c.reason}", flush=True)
 
     built = MakeClipPositioningDiagram(scenario, meshcat=meshcat, phantom=phantom, log_path=log_path,
-                                       operator=operator, on_clip=on_clip, hardware=hardware, lcm=lcm)
+                                       operator=operator, on_clip=on_clip, hardware=hardware, lcm=lcm, stop=stop)
     simulator = Simulator(built.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     if realtime_rate is not None:
@@ -369,11 +313,12 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     gate_context = built.gate.GetMyContextFromRoot(root)
     if meshcat is not None:
         look_at_phantom(meshcat, built.parts.phantom if built.parts else None, scenario)
-    if interactive and not quiet:
+    if interactive and not quiet and scenario.operator.kind == "meshcat":  # (the operator's page prints its own)
         print(f"operator: open {meshcat.web_url()} and answer in the page (Ctrl-C ends the run, arm holding)",
               flush=True)
     if meshcat is not None and record_html:
-        meshcat.StartRecording(set_visualizations_while_recording=False)
+        # The live page shows the arm where it is while the run records it for replay.html.
+        meshcat.StartRecording(set_visualizations_while_recording=True)
     restore = _sigterm_as_interrupt()
     status = "running"
     try:
@@ -403,7 +348,7 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
             except Exception:
                 pass
             built.logger.close()
-    report = _make_report(built, root, scenario, status, sim_s=root.get_time(),
+    report = make_report(built, root, scenario, status, sim_s=root.get_time(),
                           wall_s=time.perf_counter() - wall_start)
     if out is not None:
         _write_atomic(out / "report.json", json.dumps(report, indent=2))
@@ -412,60 +357,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
             meshcat.PublishRecording()
             _write_atomic(out / "replay.html", meshcat.StaticHtml())
     if not quiet:
-        _print_table(report)
+        print_table(report)
         if status != "completed":
             print(f"procedure ended early: {status}")
     return report
-
-
-def _make_report(built, root, scenario, status, *, sim_s, wall_s) -> dict:
-    """report.json (docs/architecture.md, "Outputs") from the gate's ClipRecords, the evaluator's
-    PlacedClips (matched by vessel and index) and its per-plan RCM maxima (matched by the record's plan ids)."""
-    gate_context = built.gate.GetMyContextFromRoot(root)
-    placed: tuple[PlacedClip, ...] = ()
-    rcm_max: dict[str, float] = {}
-    if built.evaluator is not None:
-        ev_context = built.evaluator.GetMyContextFromRoot(root)
-        placed = built.evaluator.GetOutputPort("placed_clips").Eval(ev_context)
-        rcm_max = built.evaluator.GetOutputPort("rcm_max").Eval(ev_context)
-    clips = []
-    record: ClipRecord
-    for record in built.gate.records(gate_context):
-        ev = next((c for c in placed if (c.vessel, c.index) == (record.vessel, record.index)), None)
-        # Over every motion of this clip: its approach/insert plan and its retraction.
-        rcm_values = [rcm_max[pid] for pid in record.plan_ids if pid in rcm_max]
-        rcm = max(rcm_values) if rcm_values else None
-        if record.reason:
-            note = record.reason
-        elif ev is not None:
-            note = ev.reason or "clip placed"
-        elif record.status == "closed":
-            note = "clip closed (no ground truth on this station)"
-        elif record.status == "pending":
-            note = f"not finished: the procedure ended ({status})"
-        else:
-            note = record.status
-        clips.append({
-            "vessel": record.vessel, "index": int(record.index),
-            "success": bool(ev is not None and ev.success),
-            "lateral_error_mm": _num(ev.lateral_error_m, 1e3) if ev else None,
-            "angle_error_deg": _num(math.degrees(ev.angle_error_rad)) if ev else None,
-            "rcm_max_error_mm": _num(rcm, 1e3),
-            "reacquisitions": int(record.reacquisitions),
-            "target_error_mm": _num(ev.target_error_m, 1e3) if ev else None,
-            "tip_error_mm": _num(ev.tip_error_m, 1e3) if ev else None,
-            "tracking_error_mm": _num(ev.tracking_error_m, 1e3) if ev else None,
-            **plan_clearances_mm(built.gate.GetOutputPort("events").Eval(gate_context), record.plan_ids),
-            **clip_corrections_mm(built.gate.GetOutputPort("events").Eval(gate_context), record),
-            "status": record.status,
-            "note": note,
-        })
-    return {"clips": clips, "success_count": int(sum(c["success"] for c in clips)),
-            "closed_count": int(sum(c["status"] == "closed" for c in clips)),
-            "ground_truth": built.evaluator is not None, "clip_count": len(clips), "wall_s": float(wall_s),
-            "sim_s": float(sim_s),
-            "phantom_seed": None if scenario.phantom.directory else int(scenario.phantom.seed),
-            "status": status}
 
 
 def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, meshcat=None) -> dict:

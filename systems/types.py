@@ -236,13 +236,14 @@ class ControllerStatus(_Immutable):
     """The RcmController's ``status`` output: what it executes and why it holds.
 
     Attributes:
-        mode: "idle", "executing", "done", "hold" or "fault".
+        mode: "idle", "executing", "done", "hold", "fault" or "stopped" (its ``hold`` input: STOP pressed).
         phase: the phase of the plan being executed ("approach", "align", "insert", "retract"), else the mode.
         plan_id: the plan being (or last) executed or refused; "" when none.
         progress: fraction of the plan's duration elapsed, 0..1.
         done: mode is "done" (the plan ``done_plan_id`` finished).
         done_plan_id: id of the last plan that finished; "" when none.
-        holding: mode is "hold" or "fault": the arm holds its last command.
+        holding: mode is "hold", "fault" or "stopped": the arm holds its last command (stopped: the
+            measured position latched at the press).
         refused_plan_id: id of the last plan refused (not verified, wrong start, ...); "" when none.
         rcm_error_m: distance of the trocar point from the shaft axis in the commanded configuration at the
             last step, m (NaN before the first tracking step).
@@ -285,7 +286,8 @@ class GateEvent(_Immutable):
         t: simulation time of the event, s.
         type: what happened: "next_clip", "capture", "review_target", "swap_identity", "plan", "review_plan",
             "approve", "approval_mismatch", "executed", "close", "close_declined", "plan_retract",
-            "review_retract", "clip_failed", "fault", "done".
+            "review_retract", "clip_failed", "stopped" (STOP pressed: the arm holds), "after_stop" (the
+            operator's answer: retract or end), "fault", "done".
         vessel, index: the clip being worked on (None before the first clip).
         action: the operator's answer (an operators.Decision action: "approve", "adjust", ...).
         plan_id: the plan the event is about.
@@ -304,6 +306,7 @@ class GateEvent(_Immutable):
         check_clearance_m: the simulator's phantom-mesh clearance at the same samples, m (a check, never deciding).
         correction_mm: (3,) the tool registration's correction of the target in W, mm; change_mm: how far it
             moves the pose planned before, mm ("tool_correction", "final_check"; ``ok``: applied).
+        by: who made the decision or pressed STOP ("scripted", "terminal", "meshcat", "page:<n>@<address>").
     """
 
     t: float
@@ -327,6 +330,7 @@ class GateEvent(_Immutable):
     check_clearance_m: float | None = None
     correction_mm: tuple | None = None
     change_mm: float | None = None
+    by: str | None = None
 
     def to_dict(self) -> dict:
         """The fields that belong to this event (not None), in declaration order (the logged message)."""
@@ -374,7 +378,8 @@ class ClipRecord(_Immutable):
 
     Attributes:
         vessel, index: which clip.
-        status: "pending", "closed", "skipped", "failed" or "aborted".
+        status: "pending", "closed", "skipped", "failed", "aborted" or "stopped" (STOP, then retracted
+            without closing).
         reacquisitions: captures requested again for this clip.
         target: the clip target it was closed at (None until closed).
         plan_id: the executed clip plan (approach, align, insert) at closing; "" until closed.

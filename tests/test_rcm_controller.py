@@ -176,6 +176,8 @@ def test_holds_on_failure(tracker, plan, plant, fault):
         tracker.step(m, 0.3, x, plan)
         assert "jumped: panda_joint3" in m.reason
     elif fault == "stale":
+        # Few stale steps, so the frozen measurement is caught before the moving command is 0.05 rad from it.
+        tracker.config = dataclasses.replace(tracker.config, stale_steps=20)
         for k in range(tracker.config.stale_steps + 2):
             tracker.step(m, 0.3 + k * DT, x, plan)      # measured state frozen while commanding
             if m.mode != EXECUTING:

@@ -8,7 +8,7 @@ from pydrake.geometry import Meshcat
 from pydrake.math import RigidTransform
 
 from lapclip.systems.logger.fixtures import fake_localize, fake_segment, make_cloud, make_plan
-from lapclip.systems.types import NUM_CLASSES
+from lapclip.systems.types import NUM_CLASSES, ClipTarget
 from lapclip.systems.viz.common import CLASS_COLORS_HEX, CLASS_COLORS_RGB, UNKNOWN_COLOR_RGB, class_colors, sample_curve
 from lapclip.systems.viz.meshcat_draw import (
     draw_clip,
@@ -73,7 +73,16 @@ def test_draw_splines_targets_plan_clip(meshcat):
 
 def test_palette_is_fixed_distinct_and_marks_unknown_labels():
     assert CLASS_COLORS_RGB.shape == (NUM_CLASSES, 3) and len(set(CLASS_COLORS_HEX)) == NUM_CLASSES
-    assert CLASS_COLORS_HEX[2] == "#e61a1a"
+    assert CLASS_COLORS_HEX[1] == "#00bfff" and CLASS_COLORS_HEX[2] == "#f226d9"
+    # The targets stand apart from each other, from the background and from the phantom's red-brown liver and
+    # artery meshes (models/phantom/scene.py): at least 0.5 apart in RGB.
+    from lapclip.models.phantom.scene import MESH_KEY_COLOUR
+
+    scene = [np.array(MESH_KEY_COLOUR[k][:3]) for k in ("liver", "cystic_artery", "gallbladder", "cystic_duct")]
+    for target in CLASS_COLORS_RGB[[1, 2]]:
+        for other in [CLASS_COLORS_RGB[0], *scene]:
+            assert np.linalg.norm(target - other) > 0.5, (target, other)
+    assert np.linalg.norm(CLASS_COLORS_RGB[1] - CLASS_COLORS_RGB[2]) > 0.5
     colors = class_colors(np.array([0, 2, 6, 255, -1]))
     np.testing.assert_array_equal(colors[:3], CLASS_COLORS_RGB[[0, 2, 6]])
     np.testing.assert_array_equal(colors[3], UNKNOWN_COLOR_RGB)
@@ -141,3 +150,57 @@ def test_meshcat_perception_system_draws_each_capture_and_hides_the_previous(mes
         sim.AdvanceTo(0.06 * (k + 1))
         assert _drawn(meshcat, f"/test/perception/capture_{k}/cloud")
     assert _drawn(meshcat, "/test/perception/capture_0/cloud")     # kept for the replay, hidden live
+
+
+def test_curves_are_tubes_and_the_current_target_is_marked(meshcat):
+    from lapclip.systems.viz.meshcat_draw import draw_current_target, draw_tube, tube_mesh
+
+    line = np.c_[np.linspace(0.0, 0.1, 11), np.zeros(11), np.zeros(11)]
+    vertices, faces = tube_mesh(line, 0.002, sides=8)
+    assert vertices.shape == (3, 11 * 8 + 2) and faces.shape == (3, 10 * 8 * 2 + 2 * 8)
+    radial = np.hypot(vertices[1, :-2], vertices[2, :-2])
+    np.testing.assert_allclose(radial, 0.002, rtol=1e-9)                    # every ring at the radius
+    assert tube_mesh(line[:1], 0.002)[1].shape == (3, 0)                     # one point: nothing to draw
+    draw_tube(meshcat, "/test/tube", line)
+    assert meshcat.HasPath("/test/tube")
+    draw_tube(meshcat, "/test/tube", line[:1])
+    assert not meshcat.HasPath("/test/tube")
+    target = ClipTarget(vessel="cystic_duct", index=1, fraction=0.5, p_W=np.array([0.6, 0.0, 0.04]),
+                        X_WT=RigidTransform([0.6, 0.0, 0.04]), found=True)
+    draw_current_target(meshcat, "/test/current", target)
+    for part in ("halo", "ring", "pin"):
+        assert meshcat.HasPath(f"/test/current/{part}")
+    draw_current_target(meshcat, "/test/current", target.replace(found=False))
+    assert not meshcat.HasPath("/test/current")
+
+
+def test_meshcat_perception_shows_only_the_running_plan_and_the_current_target():
+    from pydrake.systems.analysis import Simulator
+
+    from lapclip.systems.viz.system import MeshcatPerception
+
+    m = Meshcat()
+    system = MeshcatPerception(m, prefix="/test/perception")
+    sim = Simulator(system)
+    ctx = sim.get_mutable_context()
+    cloud = make_cloud(0)
+    seg = fake_segment(cloud.points, 0)
+    system.GetInputPort("segmentation").FixValue(ctx, seg)
+    system.GetInputPort("localization").FixValue(ctx, fake_localize(seg))
+    system.GetInputPort("plan").FixValue(ctx, make_plan("p1"))
+    target = fake_localize(seg).targets[0]
+    system.GetInputPort("target").FixValue(ctx, target)
+    sim.AdvanceTo(0.06)
+    assert m.HasPath("/drake/plans/p1/tip_path") and m.HasPath("/drake/current_target/pin")
+
+    def visible(path):  # the packed set_property message ends with msgpack's True (c3) or False (c2)
+        return m._GetPackedProperty(path, "visible").endswith(b"\xc3")
+
+    assert visible("/drake/plans/p1")
+    system.GetInputPort("plan").FixValue(ctx, None)       # done or withdrawn: its drawing is hidden
+    system.GetInputPort("target").FixValue(ctx, None)
+    sim.AdvanceTo(0.12)
+    assert not visible("/drake/plans/p1") and not m.HasPath("/drake/current_target")
+    system.GetInputPort("plan").FixValue(ctx, make_plan("p2"))
+    sim.AdvanceTo(0.18)
+    assert visible("/drake/plans/p2") and not visible("/drake/plans/p1")

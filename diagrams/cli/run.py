@@ -1,4 +1,4 @@
-"""``lapclip run --scenario Hardware [--operator terminal|meshcat|scripted] [--out DIR]``: the real arm.
+"""``lapclip run --scenario Hardware [--operator terminal|page|meshcat|scripted] [--listen IF] [--out DIR]``: the arm.
 
 The same diagram as ``simulate`` with the hardware station (drake-franka-driver's LCM contract,
 diagrams/hardware.py), run in wall-clock time (the scenario's ``simulator_config``, Drake's SimulatorConfig:
@@ -11,7 +11,9 @@ Ctrl-C or SIGTERM, or at ``simulation_duration``; the driver then holds the last
 mode), so the arm holds. Writes report.json and log.mcap as ``simulate`` does; same exit codes.
 
 The operator defaults to the terminal: on the real arm every target and every plan is approved by a
-person. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
+person. ``--operator page`` serves the operator's page (on this machine only; ``--listen IFACE_OR_ADDRESS``
+opens it on that interface, with a token), whose STOP is a software stop beside the robot's own emergency
+stop. ``--operator scripted`` (approves by itself) is for runs against a robot simulator only.
 
 ``--with-driver franka --robot-ip IP`` runs the robot-side driver (``lapclip driver franka``) in this
 process, on the same DrakeLcm (use ``hardware: {lcm_bus: default}``, memq://, and no LCM traffic leaves the
@@ -60,11 +62,13 @@ def wait_for_status(lcm, channel: str, timeout_s: float, before_handle=None) -> 
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    from lapclip.diagrams.cli.simulate import add_common_scenario_arguments
+    from lapclip.diagrams.cli.simulate import add_common_scenario_arguments, add_listen_argument
 
     add_common_scenario_arguments(parser, default="Hardware")
-    parser.add_argument("--operator", choices=("terminal", "meshcat", "scripted"), default="terminal",
-                        help="who approves every target and plan (default terminal; scripted: robot simulators only)")
+    parser.add_argument("--operator", choices=("terminal", "page", "meshcat", "scripted"), default="terminal",
+                        help="who approves every target and plan (default terminal; page: the operator's page; "
+                             "scripted: robot simulators only)")
+    add_listen_argument(parser)
     parser.add_argument("--out", default="out/run", help="output directory (default out/run); must be empty "
                         "unless --overwrite")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
@@ -91,10 +95,12 @@ def run_run(args) -> int:
     from lapclip.diagrams.cli.outputs import OutputPlan
     from lapclip.diagrams.cli.signals import INTERRUPTS
     from lapclip.diagrams.cli.simulate import (
+        apply_listen,
         check_run_inputs,
         run_files,
         run_inputs,
         scenario_from_args,
+        start_page,
         write_interrupted,
     )
     from lapclip.systems.hardware.command_auth import bus_reach, describe_bus, key_or_refusal
@@ -106,6 +112,7 @@ def run_run(args) -> int:
         raise UserError(f"scenario '{args.scenario}' is simulated (station: {scenario.station}): use "
                         "`lapclip simulate`, or a scenario with station: hardware")
     scenario.operator.kind = args.operator
+    apply_listen(args, scenario)
     if args.with_driver and not args.robot_ip:
         raise UserError("--with-driver needs --robot-ip")
     if (args.robot_ip or args.driver_start_home) and not args.with_driver:
@@ -127,7 +134,7 @@ def run_run(args) -> int:
     lcm = DrakeLcm(url)
     print(f"LCM {describe_bus(url)}", flush=True)
     status_channel = scenario.hardware.contract.status_channel
-    driver = thread = None
+    driver = thread = page = None
     out = None
     wall0 = time.monotonic()
     report = None
@@ -151,7 +158,8 @@ def run_run(args) -> int:
         # At the scenario's simulator_config (LoadScenario holds a hardware scenario to target_realtime_rate 1).
         from lapclip.diagrams.procedure import RunProcedure
 
-        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm)
+        page, meshcat = start_page(scenario)
+        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm, operator=page, meshcat=meshcat)
     except KeyboardInterrupt:
         if out is None and plan.removes_nothing:
             out = plan.commit()
@@ -160,6 +168,8 @@ def run_run(args) -> int:
         print("lapclip run: interrupted" + (" (report.json: interrupted)" if out is not None else ""), flush=True)
         return EXIT_NOT_COMPLETED
     finally:
+        if page is not None:
+            page.close(report["status"] if report else "interrupted")
         fault = _stop_driver(driver, thread, out)
     if fault:
         print(f"lapclip run: the driver faulted: {fault}", flush=True)

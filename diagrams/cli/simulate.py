@@ -148,10 +148,42 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/simulate", help="output directory (default out/simulate); "
                         "must be empty unless --overwrite")
     parser.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
-    parser.add_argument("--operator", choices=("scripted", "terminal", "meshcat"), default=None,
-                        help="who approves: the scenario's (default), the terminal, or buttons in the "
-                             "Meshcat page (prints its URL and waits, at wall-clock rate)")
-    parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view")
+    parser.add_argument("--operator", choices=("scripted", "terminal", "page", "meshcat"), default=None,
+                        help="who approves: the scenario's (default), the terminal, the operator's page (prints "
+                             "its URL and waits, at wall-clock rate), or the minimal buttons in the Meshcat page")
+    add_listen_argument(parser)
+    parser.add_argument("--meshcat", action="store_true", help="serve the live Meshcat view (on this machine only)")
+
+
+def add_listen_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", default=None, metavar="IFACE_OR_ADDRESS",
+                        help="with --operator page: open the page (and the Meshcat view) on this interface or "
+                             "address, not only this machine's loopback; the page then requires the token "
+                             "printed in its URL")
+
+
+def apply_listen(args, scenario: Scenario) -> None:
+    """--listen: the page's opt-in beyond loopback (operator.listen, allow_remote); only with the page."""
+    if args.listen is None:
+        return
+    if scenario.operator.kind != "page":
+        raise ValueError("--listen opens the operator's page beyond this machine: use it with --operator page "
+                         "(the Meshcat page has no access control)")
+    from lapclip.systems.operator.station.access import resolve_listen
+
+    resolve_listen(args.listen)  # a bad name ends here, before anything is written
+    scenario.operator.listen, scenario.operator.allow_remote = str(args.listen), True
+
+
+def start_page(scenario: Scenario, meshcat=None):
+    """With operator kind "page": the served page's operator and its Meshcat, else (None, meshcat)."""
+    if scenario.operator.kind != "page":
+        return None, meshcat
+    from lapclip.diagrams.scenario import X_WR
+    from lapclip.systems.operator.station.web_operator import serve_page
+
+    return serve_page(scenario.operator, meshcat=meshcat, p_WR=X_WR(scenario).translation(),
+                      limit_s=scenario.simulation_duration)
 
 
 @user_errors("simulate", ValueError, OSError)
@@ -171,32 +203,41 @@ def run_simulate(args) -> int:
         raise ValueError(f"--phantoms must be >= 1, got {args.phantoms}")
     if args.operator:
         scenario.operator.kind = args.operator
+    apply_listen(args, scenario)
+    if scenario.operator.kind == "page" and args.phantoms > 1:
+        raise ValueError("--operator page runs one phantom at a time (leave out --phantoms)")
     check_run_inputs(scenario)
     # Only now, the run validated, does --overwrite remove the earlier run (its manifest's files only).
-    out = OutputPlan(args.out, run_files(scenario, args.phantoms), command="simulate", overwrite=args.overwrite,
-                     inputs=run_inputs(scenario)).check().commit()
+    plan = OutputPlan(args.out, run_files(scenario, args.phantoms), command="simulate", overwrite=args.overwrite,
+                      inputs=run_inputs(scenario)).check()
+    meshcat = None
+    if args.meshcat:
+        from lapclip.systems.operator.station.access import meshcat_host, start_meshcat
+
+        meshcat = start_meshcat(meshcat_host(scenario.operator))
+        print(f"Meshcat: {meshcat.web_url()}")
+    page, meshcat = start_page(scenario, meshcat)  # (a port in use is refused here, before --out is touched)
+    out = plan.commit()
     wall0 = time.perf_counter()
+    report = None
     try:
         INTERRUPTS.arm()   # a signal during the set-up above ends the run here, with its report
         from lapclip.diagrams.procedure import RunProcedure, RunProcedures
-
-        meshcat = None
-        if args.meshcat:
-            from pydrake.geometry import StartMeshcat
-
-            meshcat = StartMeshcat()
-            print(f"Meshcat: {meshcat.web_url()}")
         if args.phantoms > 1:
             summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
             codes = [procedure_exit_code(s, 1, 1) for s in summary["statuses"]]
             if any(codes):
                 return EXIT_NOT_COMPLETED
             return procedure_exit_code("completed", summary["success_count"], summary["clip_count"])
-        report = RunProcedure(scenario, out_dir=out, meshcat=meshcat)
+        report = RunProcedure(scenario, out_dir=out, meshcat=meshcat, operator=page,
+                              realtime_rate=1.0 if page is not None else None)
     except KeyboardInterrupt:
         write_interrupted(out, scenario, wall_s=time.perf_counter() - wall0, n_phantoms=args.phantoms)
         print("lapclip simulate: interrupted (report.json: interrupted)", flush=True)
         return EXIT_NOT_COMPLETED
+    finally:
+        if page is not None:
+            page.close(report["status"] if report else "interrupted")
     return procedure_exit_code(report["status"], report["success_count"], report["clip_count"])
 
 

@@ -7,9 +7,11 @@
   clock; simulation time would be rejected). Before a command leaves, it checks the Panda's limits
   (docs/reference/panda-limits.md, with margin): positions inside the joint range, the step from the last
   sent command within v_max * dt and the change of that step within a_max * dt^2. A violating command is
-  clamped to the limits and reported. Without a fresh status nothing new is sent: the last command is
-  repeated (position mode holds it) and the status says why. The first command equals the measured
-  position.
+  clamped to the limits and reported. A command that stays the same (the controller holds: STOP, a
+  withdrawn plan) is approached so that the sent command stops there at a_max, without overshoot, even
+  when it lies behind the moving command (STOP latches the measured position, which lags it). Without a
+  fresh status nothing new is sent: the last command is repeated (position mode holds it) and the status
+  says why. The first command equals the measured position.
 
 - ``CommandPublisher``: publishes the guard's command on the command channel, tagged with the shared key
   when there is one (``command_auth.sign``: an HMAC over the encoded command, its utime included).
@@ -134,8 +136,9 @@ class CommandGuard(LeafSystem):
                                        self._calc_command)
         self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(""), self._calc_status)
 
-    def guard(self, last, step, q_cmd, q_meas, fresh: str):
-        """Pure logic: (q to send or None, step, reason). Exposed for tests."""
+    def guard(self, last, step, q_cmd, q_meas, fresh: str, still: bool = False):
+        """Pure logic: (q to send or None, step, reason). Exposed for tests. ``still``: the command is the
+        same as the period before (a hold): brake to stop on it rather than overshoot it."""
         if fresh:
             return last, np.zeros(7), f"holding: {fresh}"
         if last is None:  # the first command equals the measured position
@@ -150,6 +153,9 @@ class CommandGuard(LeafSystem):
         if np.any(target != q_cmd):
             why.append("position limit")
         d = target - last
+        if still:  # the largest step from which the command still stops on the target at a_max
+            dist = np.abs(d)
+            d = np.sign(d) * np.minimum(dist, self._ddq_max * (np.sqrt(2.0 * dist / self._ddq_max + 0.25) - 0.5))
         d_lim = np.clip(d, np.maximum(-self._dq_max, step - self._ddq_max),
                         np.minimum(self._dq_max, step + self._ddq_max))
         if np.any(np.abs(d_lim - d) > 1e-12):
@@ -159,9 +165,11 @@ class CommandGuard(LeafSystem):
 
     def _update(self, context, state):
         mem = context.get_abstract_state(self._index).get_value()
-        q, step, why = self.guard(mem["last"], mem["step"], self._cmd_port.Eval(context),
-                                  self._meas_port.Eval(context), self._fresh_port.Eval(context))
-        state.get_mutable_abstract_state(self._index).set_value({"last": q, "step": step, "why": why})
+        q_cmd = np.array(self._cmd_port.Eval(context), float)
+        still = mem.get("cmd") is not None and np.array_equal(q_cmd, mem["cmd"])
+        q, step, why = self.guard(mem["last"], mem["step"], q_cmd, self._meas_port.Eval(context),
+                                  self._fresh_port.Eval(context), still)
+        state.get_mutable_abstract_state(self._index).set_value({"last": q, "step": step, "why": why, "cmd": q_cmd})
 
     def _calc_command(self, context, output):
         q = context.get_abstract_state(self._index).get_value()["last"]

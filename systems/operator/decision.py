@@ -6,12 +6,12 @@ none of them imports another.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from lapclip.systems.operator.config import OperatorConfig
 from lapclip.systems.types import TARGETS_PER_VESSEL, VESSELS
 
-ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort", "swap")
+ACTIONS = ("approve", "adjust", "reacquire", "skip", "abort", "swap", "retract")
 
 
 @dataclass(frozen=True)
@@ -23,12 +23,18 @@ class Decision:
         plan_id: for "approve" of a plan: the exact plan id approved.
         shift_m: for "adjust": signed move of the target along its spline, m.
         note: free text for the log.
+        by: the client that made it ("scripted", "terminal", "meshcat", "page:<n>@<address>"); the gate
+            copies it into every event it logs for this decision.
+
+    "retract" answers only ``after_stop`` (the arm held by STOP backs out along the approach, after its
+    plan review); "abort" ends the procedure at any question.
     """
 
     action: str
     plan_id: str = ""
     shift_m: float = 0.0
     note: str = ""
+    by: str = field(default="", compare=False)  # who answered, not what: equal decisions compare equal
 
     def __post_init__(self):
         if self.action not in ACTIONS:

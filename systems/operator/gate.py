@@ -26,17 +26,36 @@ e.g. lapclip.systems.rcm.planner.ClipPlanner), and so is the target adjustment
 
 Every decision is appended to the ``events`` output (types.GateEvent), which the logger writes and the
 tests check ("no motion without approval" over a whole run).
+
+STOP (``stop``: the run's :class:`~lapclip.systems.operator.stop.StopSwitch`, also wired to the controller's
+``hold`` input through a StopSource): each update reads the switch into ``GateInputs.stop``; the core goes
+to mode "stopped" and asks ``operator.after_stop``; when the operator chose to retract, the gate releases
+the switch (only if nobody pressed it again meanwhile). An operator with ``observe(state, t)`` is called
+after every update with the new GateState (exceptions from it are logged and ignored).
 """
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from lapclip.systems.operator.gate_core import DONE, GateInputs, GateState, initial_state, status_text, step
+from lapclip.systems.operator.gate_core import (
+    CAPTURE,
+    DONE,
+    WAIT_LOCALIZATION,
+    GateInputs,
+    GateState,
+    initial_state,
+    status_text,
+    step,
+)
 from lapclip.systems.operator.planning import PlanningWorker
 from lapclip.systems.types import ClipRecord, Cloud, ControllerStatus, Localization
+
+log = logging.getLogger(__name__)
 
 
 class OperatorGate(LeafSystem):
@@ -57,6 +76,7 @@ class OperatorGate(LeafSystem):
         - events
         - status
         - records
+        - target
 
     ``localization`` carries lapclip.systems.types.Localization; ``controller_status`` the controller's
     types.ControllerStatus (``done_plan_id``: the last plan it finished; ``holding`` and ``reason``: why it
@@ -64,7 +84,8 @@ class OperatorGate(LeafSystem):
     types.Cloud (optional: plans are verified against the capture their target came from).
     ``capture_request`` is a counter: the point-cloud source captures when it increases. ``plan`` is the
     approved Plan or None (hold). ``events`` the tuple of types.GateEvent so far, ``records`` the tuple of
-    types.ClipRecord (the report's rows), ``status`` a line saying what the gate waits for.
+    types.ClipRecord (the report's rows), ``status`` a line saying what the gate waits for, ``target`` the
+    types.ClipTarget of the clip being worked on (None between clips and once done; the live scene marks it).
 
     When the procedure is done (all clips, operator finished or aborted, a fault), the gate's
     termination event ends the simulation (``EventStatus.ReachedTermination`` with the reason), so a
@@ -82,12 +103,15 @@ class OperatorGate(LeafSystem):
             (simulation: deterministic); False: poll and hold until it is ready (the real arm).
         tool_check: systems/calibration/check.ToolCheck, fed by the ``tool_observation`` input (the
             ToolRegistration's observation): target correction and the last-millimetre check; None: off.
+        stop: the run's StopSwitch (None: no STOP; the gate never stops).
     """
 
     def __init__(self, operator, planner, *, clips: list[tuple[str, int]], adjust_fn=None,
                  period_s: float = 0.01, execution_timeout_s: float = 60.0, scene_query=None,
-                 wait_for_plans: bool = True, tool_check=None):
+                 wait_for_plans: bool = True, tool_check=None, stop=None):
         super().__init__()
+        self.stop = stop
+        self._observe = getattr(operator, "observe", None)
         self._tool_check = tool_check
         self._operator = operator
         self._adjust_fn = adjust_fn
@@ -112,12 +136,18 @@ class OperatorGate(LeafSystem):
                                        lambda c, o: o.set_value(status_text(self._gs(c))))
         self.DeclareAbstractOutputPort("records", lambda: Value[object](()),
                                        lambda c, o: o.set_value(self._gs(c).records))
+        self.DeclareAbstractOutputPort("target", lambda: Value[object](None),
+                                       lambda c, o: o.set_value(self._current_target(self._gs(c))))
         # Ends the simulation once done; offset by half a period so the final update has landed.
         self.DeclarePeriodicPublishEvent(period_s, 0.5 * period_s, self._check_done)
 
     # ---- outputs and queries only read state ----
     def _gs(self, context) -> GateState:
         return context.get_abstract_state(self._state_index).get_value()
+
+    @staticmethod
+    def _current_target(s: GateState):
+        return s.target if s.clip is not None and s.mode not in (DONE, CAPTURE, WAIT_LOCALIZATION) else None
 
     def _check_done(self, context):
         s = self._gs(context)
@@ -145,12 +175,25 @@ class OperatorGate(LeafSystem):
         loc = self._loc_port.Eval(context) if self._loc_port.HasValue(context) else Localization()
         ctrl = self._ctrl_port.Eval(context) if self._ctrl_port.HasValue(context) else None
         cloud = self._cloud_port.Eval(context) if self._cloud_port.HasValue(context) else None
-        result = self.worker.result(s.pending, wait=self._wait) if s.pending is not None else None
+        presses, stop = 0, None
+        if self.stop is not None:
+            presses = len(self.stop.presses())
+            stop = self.stop.pressed_by() if self.stop.pressed() else None
+        result = (self.worker.result(s.pending, wait=self._wait)
+                  if s.pending is not None and stop is None else None)
         inputs = GateInputs(t=context.get_time(), q=x[:7], v=x[7:], localization=loc, controller=ctrl,
                             plan_result=result, cloud=cloud,
-                            tool=self._tool_port.Eval(context) if self._tool_port.HasValue(context) else None)
+                            tool=self._tool_port.Eval(context) if self._tool_port.HasValue(context) else None,
+                            stop=stop)
         new, out = step(s, inputs, self._operator, adjust_fn=self._adjust_fn, execution_timeout_s=self._timeout,
                         tool_check=self._tool_check)
+        if out.release_stop and self.stop is not None:
+            self.stop.release(if_presses=presses)
         if out.plan_request is not None:
             self.worker.submit(out.plan_request)  # planned while the diagram runs on
         state.get_mutable_abstract_state(self._state_index).set_value(new)
+        if self._observe is not None:
+            try:
+                self._observe(new, inputs.t)
+            except Exception as e:  # the operator's display must never stop the gate
+                log.debug("operator.observe raised %s: %s", type(e).__name__, e)

@@ -9,6 +9,8 @@ The procedure, clip by clip (modes in brackets)::
 
     [capture] -> [wait_localization] -> [review_target] -> [planning] -> [review_plan] -> [execute]
         -> [close] -> [planning_retract] -> [retract_review] -> [retract] -> (next clip: [capture]) ... [done]
+    STOP pressed, from any mode: [stopped] -> after_stop "retract" -> [planning_retract] -> ... (with the
+        jaws clear of the vessels: the clip again from [capture]) | after_stop "abort" -> [done] (aborted)
 
 Planning is never done here: approving a target (or closing a clip) puts a :class:`PlanRequest` in
 ``state.pending`` and in ``outputs.plan_request``; the shell has it planned outside the update and hands
@@ -25,6 +27,9 @@ What the gate does on each input:
   the plan's duration plus ``execution_timeout_s`` does the same.
 - ``q``, ``v``: the measured arm state. Not 7 + 7 finite numbers where the gate acts on it (planning from
   it, closing the clip), the gate holds and says why; held for STATE_TIMEOUT_S, it ends with a fault.
+- ``stop``: STOP is pressed (who pressed it): before anything else the gate withdraws the plan and drops a
+  pending request (the controller's own ``hold`` input already holds the arm) and goes to "stopped"
+  (gate_steps.stop, after_stop); "abort" at any question ends at once, the jaws holding where they are.
 - an input of the wrong type, or an exception from the operator or the adjustment: the gate withdraws
   the plan (the arm holds) and ends with a fault whose reason names it.
 
@@ -34,13 +39,34 @@ check; ``state.records`` holds one types.ClipRecord per clip started (the report
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.math import RigidTransform
 
+from lapclip.systems.operator import gate_steps as st
+from lapclip.systems.operator.gate_steps import (  # noqa: F401 (the gate's names, used by its callers and tests)
+    CAPTURE,
+    CHECK,
+    CLOSE,
+    DONE,
+    EXECUTE,
+    PLANNING,
+    PLANNING_RETRACT,
+    RETRACT,
+    RETRACT_REVIEW,
+    REVIEW_PLAN,
+    REVIEW_TARGET,
+    SETTLE_MIN_S,
+    SETTLE_TIMEOUT_S,
+    SETTLED_JOINT_SPEED,
+    STATE_TIMEOUT_S,
+    STOPPED,
+    WAIT_LOCALIZATION,
+    Draft,
+    PlanRequest,
+    PlanResult,
+)
 from lapclip.systems.types import (
     ClipRecord,
     ClipTarget,
@@ -51,52 +77,6 @@ from lapclip.systems.types import (
     _Immutable,
     swap_localization,
 )
-
-# Closing waits until every joint moves slower than this (rad/s), at least SETTLE_MIN_S after the motion
-# ended and at most SETTLE_TIMEOUT_S.
-SETTLED_JOINT_SPEED = 5e-4
-SETTLE_MIN_S = 0.3
-SETTLE_TIMEOUT_S = 2.0
-# How long the gate waits on a measured state that is not finite, where it needs one, before a fault (s).
-STATE_TIMEOUT_S = 1.0
-
-# Gate modes.
-CAPTURE, WAIT_LOCALIZATION, REVIEW_TARGET, PLANNING, REVIEW_PLAN, EXECUTE, CLOSE = (
-    "capture", "wait_localization", "review_target", "planning", "review_plan", "execute", "close")
-PLANNING_RETRACT, RETRACT_REVIEW, RETRACT, DONE = "planning_retract", "retract_review", "retract", "done"
-CHECK = "final_check"  # at the align waypoint, the last-millimetre check (systems/calibration/check.py)
-
-
-@dataclass(frozen=True)
-class PlanRequest(_Immutable):
-    """A motion the gate needs planned.
-
-    Attributes:
-        request_id: counts the gate's requests from 1 (a result answers exactly one id).
-        kind: "clip" (approach, align, insert to ``X_WT``) or "retract" (back out along the shaft).
-        q: (7,) measured joint positions the motion starts from, rad.
-        vessel, index: the clip it serves.
-        X_WT: the approved clip pose (clip requests; None for retractions).
-        cloud: the capture (types.Cloud) the target was localized in, which the plan's shaft clearance is
-            verified against (None: none matched the localization).
-    """
-
-    request_id: int
-    kind: str
-    q: np.ndarray
-    vessel: str
-    index: int
-    X_WT: RigidTransform | None = None
-    cloud: object = None
-
-
-@dataclass(frozen=True)
-class PlanResult(_Immutable):
-    """The answer to a PlanRequest: the plan (verified or not), or why planning raised."""
-
-    request_id: int
-    plan: Plan | None = None
-    error: str = ""
 
 
 @dataclass(frozen=True)
@@ -110,6 +90,7 @@ class GateInputs:
         controller: the controller's types.ControllerStatus (None: not connected).
         plan_result: the PlanResult of ``state.pending`` once it is ready, else None.
         cloud: the latest capture (types.Cloud; None: not connected). tool: the latest ToolObservation.
+        stop: who pressed STOP (the StopSwitch's ``pressed_by``) while it is pressed, else None.
     """
 
     t: float
@@ -120,6 +101,7 @@ class GateInputs:
     plan_result: PlanResult | None = None
     cloud: object = None
     tool: object = None
+    stop: str | None = None
 
 
 @dataclass(frozen=True)
@@ -145,6 +127,8 @@ class GateState(_Immutable):
         requests: plan requests made so far (the last request_id).
         state_invalid_since: since when the gate has waited on a non-finite measured state, s (NaN: not).
         check: the last-millimetre check of the clip ("", "waypoint", "measure", "final"); check_cloud: its capture.
+        stop_by, stopped_from, stop_where: after a STOP (until its retraction is over): who pressed it, the
+            mode it interrupted, where the jaws were ("" otherwise).
     """
 
     mode: str = CAPTURE
@@ -166,6 +150,9 @@ class GateState(_Immutable):
     state_invalid_since: float = math.nan
     check: str = ""
     check_cloud: object = None
+    stop_by: str = ""
+    stopped_from: str = ""
+    stop_where: str = ""
 
 
 @dataclass(frozen=True)
@@ -176,6 +163,7 @@ class GateOutputs:
         plan: the plan for the controller (None: hold). capture_request: the capture counter.
         events: the events this step added. plan_request: a request to have planned now (None: none).
         status: the status line. done: the procedure has ended.
+        release_stop: the operator answered after a STOP ("retract"): the shell releases the StopSwitch.
     """
 
     plan: Plan | None
@@ -184,6 +172,7 @@ class GateOutputs:
     plan_request: PlanRequest | None
     status: str
     done: bool
+    release_stop: bool = False
 
 
 def initial_state(clips) -> GateState:
@@ -192,49 +181,12 @@ def initial_state(clips) -> GateState:
 
 
 def status_text(s: GateState) -> str:
-    """The ``status`` line: mode, clip and why it holds (e.g. "review_plan clip=cystic_duct:0")."""
+    """The ``status`` line: mode, clip and why it holds (e.g. "review_plan clip=cystic_duct:0"); while stopped
+    "STOPPED, holding, jaws at cystic_duct clip 0 (stopped by page:1@127.0.0.1): retract ... or end"."""
+    if s.mode == STOPPED:
+        return st.stopped_text(s)
     clip = f"{s.clip[0]}:{s.clip[1]}" if s.clip else "-"
     return f"{s.mode} clip={clip}" + (f" ({s.reason})" if s.reason else "")
-
-
-class _Draft:
-    """A mutable working copy of a GateState for one step (the input state is never changed)."""
-
-    def __init__(self, state: GateState, t: float):
-        self.__dict__.update({f.name: getattr(state, f.name) for f in dataclasses.fields(GateState)})
-        self.records = list(state.records)
-        self.t = t
-        self.new_events: list[GateEvent] = []
-
-    def freeze(self) -> GateState:
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(GateState)}
-        values.update(records=tuple(self.records), events=self.events + tuple(self.new_events))
-        return GateState(**values)
-
-    def event(self, kind: str, **fields) -> None:
-        where = dict(vessel=self.clip[0], index=int(self.clip[1])) if self.clip else {}
-        self.new_events.append(GateEvent(t=float(self.t), type=kind, **where, **fields))
-
-    def record(self) -> ClipRecord:
-        for r in self.records:
-            if (r.vessel, r.index) == tuple(self.clip):
-                return r
-        r = ClipRecord(vessel=self.clip[0], index=int(self.clip[1]))
-        self.records.append(r)
-        return r
-
-    def update_record(self, **changes) -> None:
-        old = self.record()
-        self.records[self.records.index(old)] = old.replace(**changes)
-
-    def finish(self, reason: str = "", outcome: str = "completed") -> None:
-        self.mode, self.approved, self.pending, self.reason, self.outcome = DONE, None, None, reason, outcome
-        self.event("done", reason=reason, outcome=outcome)
-
-    def fault(self, why: str) -> None:
-        self.approved = None
-        self.event("fault", reason=why)
-        self.finish(why, "fault")
 
 
 def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
@@ -252,11 +204,13 @@ def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
     Returns:
         (the next state, what this step produced).
     """
-    s = _Draft(state, inputs.t)
+    s = Draft(state, inputs.t)
     s.tool_check = tool_check
     request = None
     if state.mode != DONE:
         try:
+            if inputs.stop is not None and state.mode != STOPPED:  # STOP first, whatever the gate was doing
+                st.stop(s, str(inputs.stop))
             request = _advance(s, inputs, operator, adjust_fn, execution_timeout_s)
         except Exception as e:  # A stage failed: hold and end with a report that says why.
             request = None
@@ -265,7 +219,8 @@ def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
         s.mode_since = inputs.t
     new = s.freeze()
     return new, GateOutputs(plan=new.approved, capture_request=new.capture_request, events=tuple(s.new_events),
-                            plan_request=request, status=status_text(new), done=new.mode == DONE)
+                            plan_request=request, status=status_text(new), done=new.mode == DONE,
+                            release_stop=s.release_stop)
 
 
 def _check_inputs(inputs: GateInputs) -> None:
@@ -276,36 +231,21 @@ def _check_inputs(inputs: GateInputs) -> None:
                         "not a ControllerStatus")
 
 
-def _state_ready(s: _Draft, inputs: GateInputs) -> bool:
-    """True when the measured state is 7 + 7 finite numbers; else hold (and fault after STATE_TIMEOUT_S)."""
-    q, v = np.asarray(inputs.q, float), np.asarray(inputs.v, float)
-    if q.shape == (7,) and v.shape == (7,) and np.all(np.isfinite(q)) and np.all(np.isfinite(v)):
-        if not math.isnan(s.state_invalid_since):
-            s.state_invalid_since, s.reason = math.nan, ""
-        return True
-    if math.isnan(s.state_invalid_since):
-        s.state_invalid_since = inputs.t
-    if inputs.t - s.state_invalid_since >= STATE_TIMEOUT_S - 1e-9:
-        raise RuntimeError(f"the measured arm state has not been 14 finite numbers for {STATE_TIMEOUT_S:.1f} s")
-    s.reason = "waiting for a finite measured arm state"
-    return False
-
-
-def _advance(s: _Draft, inputs: GateInputs, operator, adjust_fn, timeout_s: float) -> PlanRequest | None:
+def _advance(s: Draft, inputs: GateInputs, operator, adjust_fn, timeout_s: float) -> PlanRequest | None:
     _check_inputs(inputs)
     t = inputs.t
     loc = swap_localization(inputs.localization) if s.identity_swapped else inputs.localization
     if s.mode == CAPTURE:
         s.approved = None
-        _next_clip(s, operator, loc)
+        st.next_clip(s, operator, loc)
     elif s.mode == WAIT_LOCALIZATION:
         # The localizer tags each result with the capture id it came from (0-based = request - 1).
         if loc.capture_id >= s.awaiting_capture - 1 and loc.capture_id >= 0:
-            s.target = _target(loc, s.clip)
+            s.target = st.target_of(loc, s.clip)
             s.mode = REVIEW_TARGET
     elif s.mode == REVIEW_TARGET:
-        if _state_ready(s, inputs):
-            return _review_target(s, inputs, operator, adjust_fn, loc)
+        if st.state_ready(s, inputs):
+            return st.review_target(s, inputs, operator, adjust_fn, loc)
     elif s.mode in (PLANNING, PLANNING_RETRACT):
         result = inputs.plan_result
         if result is None or s.pending is None or result.request_id != s.pending.request_id:
@@ -317,180 +257,32 @@ def _advance(s: _Draft, inputs: GateInputs, operator, adjust_fn, timeout_s: floa
         s.plan = plan = s.tool_check.annotate(result.plan, s.events) if s.check == "final" else result.plan
         if s.mode == PLANNING:
             s.event("plan", plan_id=plan.plan_id, ok=bool(plan.ok), reason=plan.reason,
-                    duration_s=float(plan.duration_s), **_clearance_fields(plan))
+                    duration_s=float(plan.duration_s), **st.clearance_fields(plan))
             s.mode = REVIEW_PLAN
         else:
             s.event("plan_retract", plan_id=plan.plan_id, ok=bool(plan.ok), reason=plan.reason,
-                    **_clearance_fields(plan))
+                    **st.clearance_fields(plan))
+            if not plan.ok and s.stop_by:  # after a STOP: hold, say why, ask again (retract or end)
+                s.mode, s.reason = STOPPED, f"stopped by {s.stop_by}; the retraction was refused: {plan.reason}"
+                return None
             if not plan.ok:
                 # The tool is in the body and cannot back out on a verified path: hold and say why; never
                 # go on to the next clip with the jaws at the vessel.
                 s.finish(f"retraction failed, holding: {plan.reason}", "fault")
                 return None
             s.mode = RETRACT_REVIEW
-        _review_plan(s, operator, loc)  # the plan is there: the operator is asked at once
+        st.review_plan(s, operator, loc)  # the plan is there: the operator is asked at once
     elif s.mode in (REVIEW_PLAN, RETRACT_REVIEW):
-        _review_plan(s, operator, loc)
+        st.review_plan(s, operator, loc)
     elif s.mode in (EXECUTE, RETRACT):
-        _watch_execution(s, t, inputs.controller, timeout_s)
+        st.watch_execution(s, t, inputs.controller, timeout_s)
     elif s.mode == CLOSE:
-        return _close(s, inputs, operator)
+        return st.close_clip(s, inputs, operator)
+    elif s.mode == STOPPED:
+        return st.after_stop(s, inputs, operator)
     elif s.mode == CHECK:  # the waypoint capture registered: plan the insertion, corrected
-        if getattr(inputs.tool, "request", 0) >= s.awaiting_capture and _state_ready(s, inputs):
+        if getattr(inputs.tool, "request", 0) >= s.awaiting_capture and st.state_ready(s, inputs):
             X_WT = s.tool_check.at_waypoint(s.target.X_WT, s.plan.X_WT_target, inputs.tool, s.event)
             s.check = "final"
-            return _request(s, "clip", inputs.q, X_WT, s.check_cloud)
+            return st.request_plan(s, "clip", inputs.q, X_WT, s.check_cloud)
     return None
-
-
-def _clearance_fields(plan: Plan) -> dict:
-    """The shaft clearance a plan was verified with, and the simulator's check beside it (m), as event fields."""
-    v = plan.verification or {}
-    return {k: float(v[name]) for k, name in (("clearance_m", "min_clearance_m"),
-                                              ("check_clearance_m", "check_clearance_m"))
-            if name in v and np.isfinite(v[name])}
-
-
-def _capture_of(inputs: GateInputs):
-    """The capture the localization came from (inputs.cloud when their capture ids match), else None."""
-    cloud = inputs.cloud
-    return cloud if cloud is not None and getattr(cloud, "capture_id", None) == inputs.localization.capture_id else None
-
-
-def _request(s: _Draft, kind: str, q, X_WT=None, cloud=None) -> PlanRequest:
-    s.requests += 1
-    s.pending = PlanRequest(request_id=s.requests, kind=kind, q=np.array(q, float), vessel=s.clip[0],
-                            index=int(s.clip[1]), X_WT=X_WT, cloud=cloud)
-    s.mode = PLANNING if kind == "clip" else PLANNING_RETRACT
-    return s.pending
-
-
-def _request_capture(s: _Draft) -> None:
-    s.capture_request += 1
-    s.awaiting_capture, s.check = s.capture_request, ""
-    s.mode = WAIT_LOCALIZATION
-    s.event("capture", capture_request=s.capture_request)
-
-
-def _next_clip(s: _Draft, operator, loc) -> None:
-    s.clip = operator.choose_next(list(s.remaining), loc)
-    if s.clip is None:
-        s.finish("all clips done" if not s.remaining else "operator finished")
-        return
-    s.clip = (s.clip[0], int(s.clip[1]))
-    s.remaining = tuple(c for c in s.remaining if c != s.clip)
-    s.record()
-    s.event("next_clip")
-    _request_capture(s)
-
-
-def _target(loc: Localization, clip) -> ClipTarget:
-    for target in loc.targets:
-        if (target.vessel, target.index) == tuple(clip):
-            return target
-    return ClipTarget(vessel=clip[0], index=int(clip[1]), fraction=float("nan"))
-
-
-def _review_target(s: _Draft, inputs: GateInputs, operator, adjust_fn, loc) -> PlanRequest | None:
-    d = operator.review_target(s.target, loc)
-    if d is None:  # an interactive operator has not answered yet: hold and ask again
-        return None
-    s.event("review_target", action=d.action, shift_m=d.shift_m, note=d.note, found=bool(s.target.found))
-    if d.action == "swap":
-        s.identity_swapped = not s.identity_swapped
-        s.target = _target(swap_localization(loc), s.clip)
-        s.event("swap_identity", swapped=s.identity_swapped)
-        return None  # Review the target of the other vessel's spline.
-    if d.action == "adjust":
-        if adjust_fn is None:
-            raise RuntimeError("the operator adjusted a target but the gate has no adjust function")
-        s.target = adjust_fn(s.target, loc, d.shift_m)
-        return None  # Review the adjusted target again.
-    if d.action != "approve":
-        _handle_non_approval(s, d)
-        return None
-    X_WT = (s.target.X_WT if s.tool_check is None
-            else s.tool_check.before_planning(s.target, inputs.tool, s.awaiting_capture, s.event))
-    s.check_cloud = _capture_of(inputs)
-    return _request(s, "clip", inputs.q, X_WT, s.check_cloud)
-
-
-def _review_plan(s: _Draft, operator, loc) -> None:
-    d = operator.review_plan(s.plan)
-    if d is None:  # an interactive operator has not answered yet: hold and ask again
-        return
-    s.event(f"review_{'retract' if s.mode == RETRACT_REVIEW else 'plan'}", action=d.action,
-            plan_id=s.plan.plan_id, approved_id=d.plan_id, note=d.note, plan_ok=bool(s.plan.ok))
-    if d.action == "approve" and d.plan_id == s.plan.plan_id and s.plan.ok:
-        s.approved = (s.tool_check.waypoint_plan(s.plan) if s.mode == REVIEW_PLAN and not s.check and s.tool_check
-                      else None) or s.plan  # with the last-millimetre check: to the waypoint first
-        s.check = "waypoint" if s.approved is not s.plan else s.check
-        s.update_record(plan_ids=s.record().plan_ids + tuple(dict.fromkeys((s.plan.plan_id, s.approved.plan_id))))
-        s.event("approve", plan_id=s.approved.plan_id)
-        s.mode = EXECUTE if s.mode == REVIEW_PLAN else RETRACT
-    elif d.action == "approve":
-        s.reason = (f"approval of '{d.plan_id}' does not match plan '{s.plan.plan_id}'" if d.plan_id != s.plan.plan_id
-                    else f"plan '{s.plan.plan_id}' failed verification and cannot be approved: {s.plan.reason}")
-        s.event("approval_mismatch", reason=s.reason)
-    else:
-        _handle_non_approval(s, d)
-
-
-def _handle_non_approval(s: _Draft, d) -> None:
-    s.approved = None
-    if d.action == "reacquire":
-        s.update_record(reacquisitions=s.record().reacquisitions + 1)
-        _request_capture(s)
-    elif d.action == "skip":
-        if s.record().status == "pending":
-            s.update_record(status="skipped", reason=d.note)
-        s.mode = CAPTURE
-    elif d.action == "abort":
-        if s.record().status == "pending":
-            s.update_record(status="aborted", reason=d.note or "operator aborted")
-        s.finish("operator aborted", "aborted")
-
-
-def _watch_execution(s: _Draft, t: float, ctrl: ControllerStatus | None, timeout_s: float) -> None:
-    plan = s.approved
-    if ctrl is not None and ctrl.done_plan_id == plan.plan_id:
-        s.approved = None
-        s.event("executed", plan_id=plan.plan_id)
-        s.mode = CLOSE if s.mode == EXECUTE else CAPTURE
-        if s.mode == CLOSE and s.check == "waypoint":  # at the waypoint: a capture for the last-millimetre check
-            _request_capture(s)
-            s.mode, s.check = CHECK, "measure"
-    elif ctrl is not None and ctrl.holding and ctrl.plan_id == plan.plan_id:
-        _fail_clip(s, f"controller holds: {ctrl.reason or ctrl.mode}")
-    elif t - s.mode_since > plan.duration_s + timeout_s:
-        _fail_clip(s, "execution timed out")
-
-
-def _fail_clip(s: _Draft, reason: str) -> None:
-    s.update_record(status="failed", reason=reason)
-    s.approved = None
-    s.event("clip_failed", reason=reason)
-    s.finish(reason, "fault")
-
-
-def _close(s: _Draft, inputs: GateInputs, operator) -> PlanRequest | None:
-    if not _state_ready(s, inputs):
-        return None
-    t = inputs.t
-    # Close only once the arm has come to rest at the target (the motion's last millimetres lag the
-    # command by the joint controller's tracking delay), or after SETTLE_TIMEOUT_S.
-    settled = float(np.max(np.abs(inputs.v))) < SETTLED_JOINT_SPEED and t - s.mode_since >= SETTLE_MIN_S
-    if not settled and t - s.mode_since < SETTLE_TIMEOUT_S:
-        return None
-    close = operator.close_clip(s.target)
-    if close is None:  # not answered yet
-        return None
-    if close:
-        s.update_record(status="closed", t_close_s=float(t), q_close=np.array(inputs.q, float), target=s.target,
-                        plan_id=s.plan.plan_id, X_WT_planned=s.plan.X_WT_target)
-        s.event("close", plan_id=s.plan.plan_id)
-    else:
-        s.update_record(status="skipped")
-        s.event("close_declined")
-    # After the last-millimetre check the newest capture shows the tool at the waypoint: verify against the clip's.
-    return _request(s, "retract", inputs.q, cloud=s.check_cloud if s.check else _capture_of(inputs))

@@ -25,7 +25,7 @@ from lapclip.systems.types import ControllerStatus, Plan
 
 log = logging.getLogger(__name__)
 
-IDLE, EXECUTING, DONE, HOLD, FAULT = "idle", "executing", "done", "hold", "fault"
+IDLE, EXECUTING, DONE, HOLD, FAULT, STOPPED = "idle", "executing", "done", "hold", "fault", "stopped"
 
 
 @dataclass
@@ -35,7 +35,7 @@ class ControllerMemory:
     Attributes:
         initialized: q_cmd has been latched from the measured state.
         q_cmd: (7,) commanded joint positions (rad).
-        mode: idle | executing | done | hold | fault.
+        mode: idle | executing | done | hold | fault | stopped (the ``hold`` input: STOP pressed).
         plan: the plan being (or last) executed; shared, never modified (plans are immutable).
         plan_id: its id ("" when none).
         t_start: simulation time at which it started (s).
@@ -85,7 +85,7 @@ class ControllerMemory:
         """The value published on the ``status`` port."""
         return ControllerStatus(
             mode=self.mode, phase=self.phase or self.mode, plan_id=self.plan_id, progress=self.progress,
-            done=self.mode == DONE, done_plan_id=self.done_plan_id, holding=self.mode in (HOLD, FAULT),
+            done=self.mode == DONE, done_plan_id=self.done_plan_id, holding=self.mode in (HOLD, FAULT, STOPPED),
             refused_plan_id=self.refused_plan_id, rcm_error_m=self.rcm_error_m,
             rcm_error_measured_m=self.rcm_error_measured_m, max_rcm_error_m=self.max_rcm_error_m,
             tracking_error_m=self.tracking_error_m, tracking_error_rad=self.tracking_error_rad,
@@ -261,7 +261,8 @@ class RcmTracker:
         m.max_rcm_error_m = 0.0
         return m
 
-    def step(self, m: ControllerMemory, t: float, x: np.ndarray, plan) -> ControllerMemory:
+    def step(self, m: ControllerMemory, t: float, x: np.ndarray, plan, hold: bool = False,
+             hold_by: str = "") -> ControllerMemory:
         """Advance the memory ``m`` (modified in place and returned) by one period.
 
         Args:
@@ -269,9 +270,19 @@ class RcmTracker:
             t: time (s).
             x: (14,) measured state [q; v].
             plan: the plan input's value: an approved Plan, or None (hold / abort).
+            hold: STOP is pressed: obeyed before anything else. At the first step with it the command
+                becomes the measured position (the last command if the state is not finite) and stays
+                there while it holds; any running plan ends and is never resumed (a new plan id, planned
+                from where the arm stopped, is needed to move again).
+            hold_by: who pressed STOP (for the status reason "stopped by <by>").
         """
         c = self.config
         x = np.asarray(x, float)
+        if hold:
+            return self._stop(m, x, hold_by)
+        if m.mode == STOPPED:  # released: an ordinary hold until a new plan comes
+            m.mode = HOLD
+            m.reason = f"{m.reason}; released: holding until a new plan"
         if x.shape != (14,) or not np.isfinite(x).all():
             return self._hold(m, FAULT if m.mode == EXECUTING else HOLD,
                               "measured state is not 14 finite numbers: holding")
@@ -312,6 +323,21 @@ class RcmTracker:
         elif plan_id != m.plan_id:
             m.reason = f"plan {plan_id} waits: {m.plan_id} is executing"
         return self._track(m, t, q_meas)
+
+    def _stop(self, m: ControllerMemory, x: np.ndarray, by: str) -> ControllerMemory:
+        """The ``hold`` input: latch the measured position once, then keep it (see :meth:`step`)."""
+        if m.mode == STOPPED:
+            return m
+        if x.shape == (14,) and np.isfinite(x[:7]).all():
+            m.q_cmd = x[:7].copy()  # a new array: the shell mirrors q_cmd when it is replaced
+            m.initialized = True
+        log.warning("RcmController stopped by %s%s", by or "?",
+                    f" during plan {m.plan_id}" if m.mode == EXECUTING else "")
+        m.mode = STOPPED
+        m.plan = None
+        m.phase = ""
+        m.reason = f"stopped by {by or '?'}"
+        return m
 
     def _table(self, plan: Plan) -> PlanTable:
         """The plan's interpolation table (built on first use; a few recent plans are kept)."""
@@ -369,6 +395,8 @@ class RcmController(LeafSystem):
         input_ports:
         - panda.state_estimated
         - plan
+        - hold
+        - hold_by
         output_ports:
         - panda.position
         - status
@@ -377,6 +405,10 @@ class RcmController(LeafSystem):
     - ``plan``: abstract; a :class:`lapclip.systems.types.Plan` approved by the operator gate, or None
       (hold; a running plan is aborted). A plan is executed once per plan_id, only when ``ok`` is True
       and its first sample matches the measured configuration.
+    - ``hold``: abstract bool, the software STOP (systems/operator/stop_source.StopSource); obeyed before
+      anything else: within one period the command is the measured position, held while it is True (mode
+      "stopped", reason "stopped by <by>"); a plan interrupted by it never resumes. Unconnected: False.
+    - ``hold_by``: abstract str, who pressed STOP (read only while ``hold`` is True; unconnected: "").
     - ``panda.position``: (7,) commanded joint positions (rad), latched from the measured state at
       initialization, then ``q_cmd += v dt`` with |v| <= v_max.
     - ``status``: abstract :class:`lapclip.systems.types.ControllerStatus` (mode, phase, plan_id, progress,
@@ -400,6 +432,8 @@ class RcmController(LeafSystem):
         c = self.tracker.config
         self._state_port = self.DeclareVectorInputPort(name="panda.state_estimated", size=14)
         self._plan_port = self.DeclareAbstractInputPort(name="plan", model_value=AbstractValue.Make(None))
+        self._hold_port = self.DeclareAbstractInputPort(name="hold", model_value=AbstractValue.Make(False))
+        self._hold_by_port = self.DeclareAbstractInputPort(name="hold_by", model_value=AbstractValue.Make(""))
         self._mem_index = self.DeclareAbstractState(AbstractValue.Make(ControllerMemory()))
         # q_cmd is mirrored into a discrete state so that panda.position (read by the station every
         # step) is a C++ state output port rather than a Python callback; the memory stays the truth.
@@ -421,6 +455,18 @@ class RcmController(LeafSystem):
                 raise
             return None
 
+    def _hold_value(self, context) -> tuple[bool, str]:
+        try:  # one Eval when connected (every step); unconnected (a controller alone): no STOP
+            hold = self._hold_port.Eval(context)
+        except RuntimeError:
+            if self._hold_port.HasValue(context):
+                raise
+            return False, ""
+        if not hold:
+            return False, ""
+        by = self._hold_by_port.Eval(context) if self._hold_by_port.HasValue(context) else ""
+        return True, str(by)
+
     def _initialize(self, context, state):
         m = copy.deepcopy(context.get_abstract_state(self._mem_index).get_value())
         x = self._state_port.Eval(context)
@@ -434,7 +480,9 @@ class RcmController(LeafSystem):
     def _update(self, context, state):
         m = state.get_mutable_abstract_state(self._mem_index).get_mutable_value()
         q_before = m.q_cmd
-        self.tracker.step(m, context.get_time(), self._state_port.Eval(context), self._plan_value(context))
+        hold, by = self._hold_value(context)
+        self.tracker.step(m, context.get_time(), self._state_port.Eval(context), self._plan_value(context),
+                          hold, by)
         if m.q_cmd is not q_before:       # the tracker replaces q_cmd (never edits it in place)
             state.get_mutable_discrete_state(self._q_index).set_value(m.q_cmd)
 

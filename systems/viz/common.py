@@ -6,15 +6,18 @@ The palette (RGB in [0, 1], one row per class id of docs/architecture.md "Classe
 id  class           colour             hex
 ==  ==============  =================  =========
 0   background      grey               #999999
-1   target duct     green              #00cc4d
-2   target artery   red                #e61a1a
-3   gallbladder     blue               #3373e6
-4   fatty tissue    yellow             #ffd94d
-5   duct, other     pale green         #8cd999
-6   artery, other   pale red           #f28c8c
+1   target duct     cyan               #00bfff
+2   target artery   magenta            #f226d9
+3   gallbladder     dark blue          #4040cc
+4   fatty tissue    yellow             #ffd94c
+5   duct, other     pale cyan          #99e6ff
+6   artery, other   pale magenta       #f2a6e6
 ==  ==============  =================  =========
 
-Any other label (e.g. 255, "unknown") is drawn magenta (``UNKNOWN_COLOR_RGB``).
+The two targets are drawn in colours the scene has nowhere else (the phantom's liver and artery meshes
+are red-brown, its gallbladder olive, its duct cream, its fat yellow), so duct, artery and the rest stay
+apart in the live view and the figures. Any other label (e.g. 255, "unknown") is drawn white
+(``UNKNOWN_COLOR_RGB``).
 """
 
 from __future__ import annotations
@@ -26,15 +29,15 @@ from lapclip.systems.types import NUM_CLASSES
 # (7, 3) float RGB in [0, 1], indexed by class id.
 CLASS_COLORS_RGB = np.array([
     [0.60, 0.60, 0.60],   # 0 background
-    [0.00, 0.80, 0.30],   # 1 target duct
-    [0.90, 0.10, 0.10],   # 2 target artery
-    [0.20, 0.45, 0.90],   # 3 gallbladder
+    [0.00, 0.75, 1.00],   # 1 target duct
+    [0.95, 0.15, 0.85],   # 2 target artery
+    [0.25, 0.25, 0.80],   # 3 gallbladder
     [1.00, 0.85, 0.30],   # 4 fatty tissue
-    [0.55, 0.85, 0.60],   # 5 cystic duct outside the target region
-    [0.95, 0.55, 0.55],   # 6 cystic artery outside the target region
+    [0.60, 0.90, 1.00],   # 5 cystic duct outside the target region
+    [0.95, 0.65, 0.90],   # 6 cystic artery outside the target region
 ], dtype=np.float64)
 assert CLASS_COLORS_RGB.shape == (NUM_CLASSES, 3)
-UNKNOWN_COLOR_RGB = np.array([1.0, 0.0, 1.0])
+UNKNOWN_COLOR_RGB = np.array([1.0, 1.0, 1.0])
 # Label written for points whose class is not known (e.g. a real cloud without ground truth).
 UNKNOWN_LABEL = 255
 CLASS_COLORS_HEX = tuple("#{:02x}{:02x}{:02x}".format(*(int(round(255 * c)) for c in rgb)) for rgb in CLASS_COLORS_RGB)

@@ -5,6 +5,9 @@ it is given and replaces what was there, so calling it again with a new result u
 colours are the class palette of ``lapclip.systems.viz.common`` (also used by the MCAP log and figures).
 Works headless: a Meshcat created without a browser records everything, and ``meshcat.StaticHtml()``
 exports it.
+
+Curves (splines, plan paths, the shaft) are tubes of triangles (:func:`draw_tube`), not Meshcat lines: browsers
+draw WebGL lines one pixel wide whatever width is asked, which is too thin to see at the bench's scale.
 """
 
 from __future__ import annotations
@@ -48,8 +51,67 @@ def draw_cloud(meshcat: Meshcat, path: str, points_W: np.ndarray, labels: np.nda
     meshcat.SetObject(path, cloud, point_size=point_size)
 
 
-def draw_splines(meshcat: Meshcat, path: str, splines_W: dict, *, n: int = 100, line_width: float = 4.0) -> None:
-    """Draw vessel splines as polylines at ``path/<vessel>``, in the vessel's target-class colour.
+def tube_mesh(points: np.ndarray, radius: float, sides: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """A closed-ended tube of ``radius`` (m) along a polyline: (vertices (3, V) float, faces (3, F) int).
+
+    Args:
+        points: (K, 3) polyline, K >= 2 (repeated points are dropped; fewer than 2 distinct ones give an
+            empty mesh).
+    """
+    p = np.asarray(points, float).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p):
+        keep = np.r_[True, np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-9]
+        p = p[keep]
+    if len(p) < 2:
+        return np.zeros((3, 0)), np.zeros((3, 0), int)
+    t = np.gradient(p, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    # A normal that turns smoothly along the curve: start from the axis least aligned with the first tangent.
+    a = np.eye(3)[int(np.argmin(np.abs(t[0])))]
+    n0 = np.cross(t[0], a)
+    normals = np.empty_like(p)
+    n = n0 / np.linalg.norm(n0)
+    for k in range(len(p)):
+        n = n - t[k] * float(n @ t[k])
+        n /= max(np.linalg.norm(n), 1e-12)
+        normals[k] = n
+    binormals = np.cross(t, normals)
+    ang = 2 * np.pi * np.arange(sides) / sides
+    ring = (np.cos(ang)[None, :, None] * normals[:, None, :] + np.sin(ang)[None, :, None] * binormals[:, None, :])
+    verts = (p[:, None, :] + radius * ring).reshape(-1, 3)
+    K = len(p)
+    faces = []
+    for k in range(K - 1):
+        for j in range(sides):
+            a0, a1 = k * sides + j, k * sides + (j + 1) % sides
+            b0, b1 = a0 + sides, a1 + sides
+            faces += [(a0, a1, b0), (a1, b1, b0)]  # counter-clockwise seen from outside
+    caps = np.array([p[0], p[-1]])
+    c0, c1 = len(verts), len(verts) + 1
+    for j in range(sides):
+        faces += [(c0, (j + 1) % sides, j), (c1, (K - 1) * sides + j, (K - 1) * sides + (j + 1) % sides)]
+    verts = np.vstack([verts, caps])
+    return np.asfortranarray(verts.T), np.asfortranarray(np.array(faces, dtype=np.int32).T)
+
+
+def draw_tube(meshcat: Meshcat, path: str, points: np.ndarray, *, radius: float = 0.001, rgba: Rgba | None = None,
+              max_points: int = 200) -> None:
+    """Draw a polyline (K, 3) in W as a tube of ``radius`` (m) at ``path`` (deleted when it has < 2 points).
+    Long polylines are thinned to ``max_points`` evenly spaced samples (the first and last kept)."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) > max_points:
+        p = p[np.unique(np.linspace(0, len(p) - 1, max_points).round().astype(int))]
+    vertices, faces = tube_mesh(p, radius)
+    if faces.shape[1] == 0:
+        meshcat.Delete(path)
+        return
+    meshcat.SetTriangleMesh(path, vertices, faces, rgba or Rgba(1.0, 1.0, 1.0, 1.0))
+
+
+def draw_splines(meshcat: Meshcat, path: str, splines_W: dict, *, n: int = 100, radius: float = 0.0008) -> None:
+    """Draw vessel splines as tubes of ``radius`` (m) at ``path/<vessel>``, in the vessel's target-class colour.
 
     Args:
         splines_W: vessel name -> spline in W (anything ``viz.common.sample_curve`` accepts: a VesselSpline,
@@ -64,7 +126,7 @@ def draw_splines(meshcat: Meshcat, path: str, splines_W: dict, *, n: int = 100, 
             meshcat.Delete(sub)
             continue
         rgb = CLASS_COLORS_RGB[VESSEL_TARGET_LABEL.get(vessel, 0)]
-        meshcat.SetLine(sub, np.asfortranarray(pts.T), line_width, _rgba(rgb))
+        draw_tube(meshcat, sub, pts, radius=radius, rgba=_rgba(rgb))
 
 
 def draw_triad(meshcat: Meshcat, path: str, X_WF: RigidTransform, *, length: float = 0.015,
@@ -93,18 +155,39 @@ def draw_targets(meshcat: Meshcat, path: str, targets: list, *, length: float = 
         meshcat.SetTransform(f"{sub}/point", RigidTransform(p))
 
 
-def draw_plan(meshcat: Meshcat, path: str, plan, *, line_width: float = 3.0) -> None:
-    """Draw a types.Plan: the tip path p_WT as a polyline (green when verified ok, red otherwise) at
-    ``path/tip_path`` and the target pose X_WT_target as a triad at ``path/X_WT_target`` (the argument
-    order of the other drawing functions)."""
+# Plan paths: verified (light green: apart from the targets' cyan and magenta), refused (orange-red).
+PLAN_OK_RGB, PLAN_REFUSED_RGB = (0.55, 1.0, 0.35), (1.0, 0.35, 0.0)
+
+
+def draw_plan(meshcat: Meshcat, path: str, plan, *, radius: float = 0.0012) -> None:
+    """Draw a types.Plan: the tip path p_WT as a tube of ``radius`` (m; light green when verified ok,
+    orange-red otherwise) at ``path/tip_path``, a sphere where it starts (``path/start``) and the target
+    pose X_WT_target as a triad at ``path/X_WT_target`` (the argument order of the other drawing functions)."""
     pts = np.asarray(plan.p_WT, dtype=float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) >= 2:
-        rgb = (0.1, 0.9, 0.2) if plan.ok else (1.0, 0.1, 0.1)
-        meshcat.SetLine(f"{path}/tip_path", np.asfortranarray(pts.T), line_width, _rgba(rgb))
-    else:
-        meshcat.Delete(f"{path}/tip_path")
+    rgba = _rgba(PLAN_OK_RGB if plan.ok else PLAN_REFUSED_RGB)
+    draw_tube(meshcat, f"{path}/tip_path", pts, radius=radius, rgba=rgba)
+    if len(pts):
+        meshcat.SetObject(f"{path}/start", Sphere(2.5 * radius), rgba)
+        meshcat.SetTransform(f"{path}/start", RigidTransform(pts[0]))
     draw_triad(meshcat, f"{path}/X_WT_target", plan.X_WT_target, length=0.02)
+
+
+def draw_current_target(meshcat: Meshcat, path: str, target) -> None:
+    """The target the operator works on, unmistakable: a yellow sphere (6 mm) around it, a ring across the
+    vessel in T's x-z plane and a 40 mm pin from above pointing at it; deleted for a target without a spline."""
+    if target is None or not target.found or not np.all(np.isfinite(np.asarray(target.p_W, float))):
+        meshcat.Delete(path)
+        return
+    p = np.asarray(target.p_W, float)
+    yellow = Rgba(1.0, 0.92, 0.0, 1.0)
+    meshcat.SetObject(f"{path}/halo", Sphere(0.006), Rgba(1.0, 0.92, 0.0, 0.35))
+    meshcat.SetTransform(f"{path}/halo", RigidTransform(p))
+    R = target.X_WT.rotation().matrix()
+    ang = np.linspace(0, 2 * np.pi, 33)
+    ring = p + 0.0075 * (np.cos(ang)[:, None] * R[:, 0] + np.sin(ang)[:, None] * R[:, 2])
+    draw_tube(meshcat, f"{path}/ring", ring, radius=0.0007, rgba=yellow)
+    draw_tube(meshcat, f"{path}/pin", np.array([p + [0, 0, 0.047], p + [0, 0, 0.008]]), radius=0.0012, rgba=yellow)
 
 
 def draw_clip(meshcat: Meshcat, path: str, X_WT: RigidTransform, *, size=(0.009, 0.0015, 0.002)) -> None:
