@@ -58,6 +58,20 @@ class PhantomError(ValueError):
     """A phantom directory or phantom data that cannot be used; the message names the file."""
 
 
+def first_valid_attempt(family: str, seed, attempt_fn, retry: type[Exception], max_attempts: int):
+    """``attempt_fn(seed, attempt)`` for attempt 0, 1, ... until one does not raise ``retry``: a family's
+    seeded rejection sampling. Raises PhantomError for a bad seed or when every attempt was rejected."""
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise PhantomError(f"seed must be a non-negative integer, got {seed!r}")
+    last = ""
+    for attempt in range(max_attempts):
+        try:
+            return attempt_fn(int(seed), attempt)
+        except retry as e:
+            last = str(e)
+    raise PhantomError(f"no valid {family} phantom for seed {seed} in {max_attempts} attempts (last: {last})")
+
+
 @dataclass
 class Vessel:
     """A vessel's true centreline and radius.

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from lapclip.models.phantom.mesh import DECIMALS, TriMesh, check_meshes, hidden_from, icosphere, points_inside, tube
-from lapclip.models.phantom.phantom import Phantom, PhantomError, Vessel
+from lapclip.models.phantom.phantom import Phantom, Vessel, first_valid_attempt
 from lapclip.systems.geometry import (
     TARGET_HALF_LENGTH_M,
     arc_length_middle,
@@ -301,17 +301,7 @@ def build_rodlet_phantom(seed: int, *, n_clips: int | None = None) -> Phantom:
         PhantomError: bad seed, or no valid geometry in MAX_ATTEMPTS attempts.
     """
     from lapclip.models.phantom.builder import add_bench_items
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise PhantomError(f"seed must be a non-negative integer, got {seed!r}")
-    last = ""
-    for attempt in range(MAX_ATTEMPTS):
-        try:
-            ph = _attempt(int(seed), attempt)
-            break
-        except _Retry as e:
-            last = str(e)
-    else:
-        raise PhantomError(f"no valid rodlet phantom for seed {seed} in {MAX_ATTEMPTS} attempts (last: {last})")
+    ph = first_valid_attempt("rodlet", seed, _attempt, _Retry, MAX_ATTEMPTS)
     if n_clips is None:
         n_clips = int(np.random.default_rng([int(seed), 0xC11F]).integers(0, 6))
     return add_bench_items(ph, seed=int(seed), n_clips=n_clips)

@@ -35,7 +35,7 @@ from lapclip.models.phantom.mesh import (
     points_inside,
     tube,
 )
-from lapclip.models.phantom.phantom import Phantom, PhantomError, Vessel
+from lapclip.models.phantom.phantom import Phantom, Vessel, first_valid_attempt
 from lapclip.systems.geometry import (
     arc_length_middle,
     arc_lengths,
@@ -243,17 +243,7 @@ def build_tray_phantom(seed: int, *, n_clips: int | None = None) -> Phantom:
         PhantomError: bad seed, or no valid geometry in MAX_ATTEMPTS attempts.
     """
     from lapclip.models.phantom.builder import add_bench_items
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise PhantomError(f"seed must be a non-negative integer, got {seed!r}")
-    last = ""
-    for attempt in range(MAX_ATTEMPTS):
-        try:
-            ph = _attempt(int(seed), attempt)
-            break
-        except _Retry as e:
-            last = str(e)
-    else:
-        raise PhantomError(f"no valid tray phantom for seed {seed} in {MAX_ATTEMPTS} attempts (last: {last})")
+    ph = first_valid_attempt("tray", seed, _attempt, _Retry, MAX_ATTEMPTS)
     if n_clips is None:
         n_clips = int(np.random.default_rng([int(seed), TRAY_STREAM, 0xC1]).integers(0, 4))
     return add_bench_items(ph, seed=int(seed), ring=False, grasper=False, n_clips=n_clips)
