@@ -8,41 +8,17 @@ Set LAPCLIP_UPDATE_FIGURES=1 to write the screenshot to docs/figures/operator_ui
 
 import os
 import shutil
-import tempfile
 import threading
 import time
 from pathlib import Path
 
-import pytest
+from browser_support import BROWSER_MARKS, headless_chrome
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = shutil.which("chromedriver")
-try:
-    import selenium  # noqa: F401
-    HAVE_SELENIUM = True
-except ImportError:
-    HAVE_SELENIUM = False
-
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="Debian chromium / chromium-driver not installed "
-                       "(make test installs them as root: apt-get install chromium chromium-driver)"),
-    pytest.mark.skipif(not HAVE_SELENIUM, reason="selenium not installed (pip install -e '.[test]')"),
-]
+pytestmark = BROWSER_MARKS
 
 
 def _browser():
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
-
-    options = Options()
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-              "--no-first-run", f"--user-data-dir={tempfile.mkdtemp()}", "--window-size=1000,650"):
-        options.add_argument(a)
-    options.binary_location = CHROMIUM
-    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    return headless_chrome("1000,650")
 
 
 _LABELS = "return [...document.querySelectorAll('span.property-name')]"

@@ -15,45 +15,21 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_support import BROWSER_MARKS, headless_chrome
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = shutil.which("chromedriver")
-try:
-    import selenium  # noqa: F401
-    HAVE_SELENIUM = True
-except ImportError:
-    HAVE_SELENIUM = False
-
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="Debian chromium / chromium-driver not installed "
-                       "(make test installs them as root: apt-get install chromium chromium-driver)"),
-    pytest.mark.skipif(not HAVE_SELENIUM, reason="selenium not installed (pip install -e '.[test]')"),
-]
+pytestmark = BROWSER_MARKS
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
 ENDED = ("done", "aborted", "fault", "ended")
 
 
 def _browser(size="1280,800"):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
-
-    options = Options()
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-              "--no-first-run", "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
-              f"--user-data-dir={tempfile.mkdtemp()}", f"--window-size={size}"):
-        options.add_argument(a)
-    options.binary_location = CHROMIUM
-    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    return headless_chrome(size)
 
 
 class Person:
