@@ -52,6 +52,8 @@ class Person:
             # Every state word the page showed (the page keeps them: a short motion is not missed between polls).
             self.seen = driver.execute_script("return window.lapclipSeen.slice()")
             if predicate():
+                # (again: the state may have changed between the read above and the predicate's)
+                self.seen = driver.execute_script("return window.lapclipSeen.slice()")
                 return
             if (self.run_over.is_set() and self.seen[-1] in ENDED) or "FAILED verification" in self.text(
                     driver, "question"):

@@ -3,8 +3,9 @@
 Planning a clip motion takes from a fraction of a second to seconds; done inside the gate's update event it
 would stall the whole diagram (on the real arm: the 1 kHz command stream) that long. So the gate's core
 (gate_core.py) only makes a :class:`~lapclip.systems.operator.gate_core.PlanRequest`, and
-:class:`PlanningWorker` runs the planner on it in a worker thread (``concurrent.futures``, one thread, so
-requests are planned one at a time in the order made, as the planner's own state expects). The gate
+:class:`PlanningWorker` runs the planner on it in one daemon worker thread of its own (results as
+``concurrent.futures.Future``; requests planned one at a time in the order made, as the planner's own state
+expects). The gate
 collects the :class:`~lapclip.systems.operator.gate_core.PlanResult` at a later update, in one of two ways:
 
 - ``wait=True`` (simulation, the default): at the first update after the request, waiting there for the
@@ -25,8 +26,10 @@ restored Context) is submitted when first asked for.
 
 from __future__ import annotations
 
+import queue
+import threading
 import weakref
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 
 from lapclip.systems.operator.gate_core import PlanRequest, PlanResult
 
@@ -51,8 +54,27 @@ def run_request(planner, scene_query, request: PlanRequest) -> PlanResult:
     return PlanResult(request.request_id, plan=plan)
 
 
+def _serve(requests: queue.SimpleQueue) -> None:
+    """The worker thread: runs (future, function, args) items in order until it gets None."""
+    while True:
+        item = requests.get()
+        if item is None:
+            return
+        future, function, args = item
+        if not future.set_running_or_notify_cancel():
+            continue
+        try:
+            future.set_result(function(*args))
+        except BaseException as e:  # (run_request catches the planner's own errors)
+            future.set_exception(e)
+
+
 class PlanningWorker:
     """Runs plan requests in one worker thread (see the module docstring).
+
+    The thread is a daemon of its own, not a ``concurrent.futures`` pool's: a Ctrl-C that lands while a pool
+    starts its thread leaves that thread unregistered, and the interpreter then waits for it forever at
+    exit. A daemon thread never keeps the process alive.
 
     Args:
         planner: the planner object (run_request).
@@ -65,17 +87,21 @@ class PlanningWorker:
         self.planner = planner
         self.scene_query = scene_query
         self._keep = keep
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lapclip-planner")
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=_serve, args=(self._requests,), name="lapclip-planner",
+                                        daemon=True)
+        self._thread.start()
         self._futures: dict[int, tuple[PlanRequest, Future]] = {}
-        weakref.finalize(self, self._executor.shutdown, wait=False, cancel_futures=True)
+        weakref.finalize(self, self._requests.put, None)
 
     def submit(self, request: PlanRequest) -> None:
         """Start planning ``request`` (once: a request already submitted is not planned again)."""
         entry = self._futures.get(id(request))
         if entry is not None and entry[0] is request:
             return
-        future = self._executor.submit(run_request, self.planner, self.scene_query, request)
+        future: Future = Future()
         self._futures[id(request)] = (request, future)
+        self._requests.put((future, run_request, (self.planner, self.scene_query, request)))
         while len(self._futures) > self._keep:
             self._futures.pop(next(iter(self._futures)))
 
@@ -89,4 +115,6 @@ class PlanningWorker:
 
     def close(self) -> None:
         """Stops the worker thread once the running request is done (queued ones are dropped)."""
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        for _, future in self._futures.values():
+            future.cancel()
+        self._requests.put(None)
