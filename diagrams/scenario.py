@@ -65,10 +65,12 @@ class RobotConfig:
 
     # Initial joint positions, rad (default: shaft through the default trocar, tip 5 cm inside).
     q_home: list[float] = field(default_factory=lambda: [float(v) for v in Q_HOME])
-    # Gains of the InverseDynamicsController that stands in for the robot's own joint controller.
-    kp: float = 100.0
-    ki: float = 1.0
-    kd: float = 20.0
+    # Gains of the InverseDynamicsController that stands in for the robot's own joint position loop (1/s^2,
+    # 1/s^3, 1/s: it multiplies them by the mass matrix). Critically damped at 150 rad/s, with the command's
+    # acceleration fed forward: the arm follows the command to a few microradians and stops when it stops.
+    kp: float = 22500.0
+    ki: float = 0.0
+    kd: float = 300.0
 
     def validate(self) -> None:
         _finite_vector("q_home", self.q_home, 7)

@@ -18,8 +18,11 @@ The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Dra
 1 ms, lagged contact approximation) with the Panda (identified inertias), the clip applier welded to the
 flange, the table, the trocar marker at the scenario's ``X_WR`` and the phantom (anchored
 SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
-bench's Zivid One+ M class intrinsics; and a joint-impedance stand-in for the robot's controller
-(InverseDynamicsController on a plant of only the robot and tool, fed by a StateInterpolator).
+bench's Zivid One+ M class intrinsics; and a stand-in for the robot's own joint position loop
+(InverseDynamicsController on a plant of only the robot and tool, with the command's velocity and
+acceleration by discrete derivatives; ``scenario.robot`` gains: stiff, critically damped at 150 rad/s; the
+references within the Panda's velocity and acceleration limits and the position error within
+``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps is followed at a bounded speed).
 Contact is switched off (all collision pairs filtered): the clip applier meets soft tissue, which this
 rigid model cannot represent; clearance is checked geometrically by the planner instead. With a Meshcat,
 the scene is drawn as ``scenario.visualization`` (Drake's VisualizationConfig) says.
@@ -50,9 +53,14 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import (
+    Adder,
     ConstantValueSource,
     ConstantVectorSource,
     Demultiplexer,
+    DiscreteDerivative,
+    Gain,
+    Multiplexer,
+    Saturation,
     StateInterpolatorWithDiscreteDerivative,
 )
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
@@ -78,6 +86,9 @@ class StationParts:
     phantom: object
     clip_source_id: object  # SceneGraph source for clips placed during a run (see procedure.PlaceClip)
 
+
+# The stand-in's largest position error (rad): 150 rad/s critically damped, it asks at most 45 rad/s^2.
+STAND_IN_MAX_ERROR_RAD = 0.002
 
 def CameraInfoFromConfig(camera) -> CameraInfo:
     """CameraInfo at the camera's render resolution (render_scale scales the intrinsics)."""
@@ -201,22 +212,55 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     _filter_all_collisions(scene_graph)
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
 
-    # The robot's joint controller stand-in: q command -> (q, v) desired -> inverse dynamics.
+    # The robot's joint controller stand-in: q command -> (q, v, a) desired -> inverse dynamics (stiff, like the
+    # Panda's own 1 kHz joint position loop: the arm is where the command says, a STOP's brake included).
     controller_plant, _, _ = MakePandaPlant()
-    interpolator = builder.AddNamedSystem("panda.interpolator", StateInterpolatorWithDiscreteDerivative(
-        7, scenario.plant_config.time_step, suppress_initial_transient=True))
     n = 7
+    dt = scenario.plant_config.time_step
+    interpolator = builder.AddNamedSystem("panda.interpolator", StateInterpolatorWithDiscreteDerivative(
+        n, dt, suppress_initial_transient=True))
     robot = scenario.robot
     controller = builder.AddNamedSystem("panda.controller", InverseDynamicsController(
         controller_plant, kp=[robot.kp] * n, ki=[robot.ki] * n, kd=[robot.kd] * n,
-        has_reference_acceleration=False))
-    builder.Connect(interpolator.get_output_port(), controller.get_input_port_desired_state())
+        has_reference_acceleration=True))
+    # The reference velocity and acceleration within the Panda's limits and the position error within
+    # STAND_IN_MAX_ERROR_RAD: a command that jumps (which the real arm's rate limiting would smooth or refuse)
+    # then brings the arm there at a bounded speed instead of torques the joints do not have.
+    from lapclip.models.robot import PandaLimits
+    lim = PandaLimits()
+    desired = builder.AddNamedSystem("panda.desired_split", Demultiplexer([n, n]))
+    builder.Connect(interpolator.get_output_port(), desired.get_input_port())
+    measured = builder.AddNamedSystem("panda.measured_split", Demultiplexer([n, n]))
+    builder.Connect(plant.get_state_output_port(panda), measured.get_input_port())
+    minus_q = builder.AddNamedSystem("panda.minus_measured", Gain(-1.0, n))
+    builder.Connect(measured.get_output_port(0), minus_q.get_input_port())
+    error = builder.AddNamedSystem("panda.error", Adder(2, n))
+    builder.Connect(desired.get_output_port(0), error.get_input_port(0))
+    builder.Connect(minus_q.get_output_port(), error.get_input_port(1))
+    error_limit = builder.AddNamedSystem("panda.error_limit", Saturation(
+        np.full(n, -STAND_IN_MAX_ERROR_RAD), np.full(n, STAND_IN_MAX_ERROR_RAD)))
+    builder.Connect(error.get_output_port(), error_limit.get_input_port())
+    q_ref = builder.AddNamedSystem("panda.position_reference", Adder(2, n))
+    builder.Connect(measured.get_output_port(0), q_ref.get_input_port(0))
+    builder.Connect(error_limit.get_output_port(), q_ref.get_input_port(1))
+    v_ref = builder.AddNamedSystem("panda.velocity_limit", Saturation(-lim.v_max, lim.v_max))
+    builder.Connect(desired.get_output_port(1), v_ref.get_input_port())
+    acceleration = builder.AddNamedSystem("panda.desired_acceleration", DiscreteDerivative(
+        n, dt, suppress_initial_transient=True))
+    builder.Connect(v_ref.get_output_port(), acceleration.get_input_port())
+    a_ref = builder.AddNamedSystem("panda.acceleration_limit", Saturation(-lim.a_max, lim.a_max))
+    builder.Connect(acceleration.get_output_port(), a_ref.get_input_port())
+    builder.Connect(a_ref.get_output_port(), controller.get_input_port_desired_acceleration())
+    state_ref = builder.AddNamedSystem("panda.desired_state", Multiplexer([n, n]))
+    builder.Connect(q_ref.get_output_port(), state_ref.get_input_port(0))
+    builder.Connect(v_ref.get_output_port(), state_ref.get_input_port(1))
+    builder.Connect(state_ref.get_output_port(), controller.get_input_port_desired_state())
     builder.Connect(plant.get_state_output_port(panda), controller.get_input_port_estimated_state())
     builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(panda))
-    builder.ExportInput(interpolator.get_input_port(), "panda.position")
-
     demux = builder.AddNamedSystem("panda.demux", Demultiplexer([n, n]))
     builder.Connect(plant.get_state_output_port(panda), demux.get_input_port())
+    builder.ExportInput(interpolator.get_input_port(), "panda.position")
+
     builder.ExportOutput(demux.get_output_port(0), "panda.position_measured")
     builder.ExportOutput(demux.get_output_port(1), "panda.velocity_estimated")
     builder.ExportOutput(plant.get_state_output_port(panda), "panda.state_estimated")

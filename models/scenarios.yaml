@@ -103,9 +103,9 @@ OneOfEverything:
     enable_meshcat_creation: false
   robot:
     q_home: [-0.50565, 0.61187, 0.36214, -1.27421, 1.31734, 1.43095, 1.51158]
-    kp: 100.0
-    ki: 1.0
-    kd: 20.0
+    kp: 22500.0
+    ki: 0.0
+    kd: 300.0
   phantom:
     kind: synthetic
     seed: 3

@@ -284,6 +284,11 @@ def test_the_clip_closes_once_the_arm_is_at_rest_then_the_retraction_is_requeste
     assert types_of(out.events) == ["close"]
     s4, _ = step(s, inputs(t=12.1, v=np.full(7, 0.01)), Answers(close=[True]))   # settle time over: closes
     assert s4.records[0].status == "closed"
+    # The close event says who answered (a plain yes from the page: the client of its last click).
+    page = Answers(close=[True])
+    page.decided_by = "page:1@127.0.0.1"
+    _, out = step(s, inputs(t=10.4), page)
+    assert out.events[0].by == "page:1@127.0.0.1"
 
 
 def test_a_declined_close_skips_the_clip_and_still_retracts():

@@ -271,11 +271,8 @@ def test_stop_during_the_motion_holds_the_arm(tmp_path):
     assert held and max(np.max(np.abs(x - held[0])) for x in held) < 2e-5, "a command moved the arm after STOP"
     after = [(round(t, 3), float(np.max(np.abs(x)))) for t, x in v if t >= t_stop + 0.05]
     assert after
-    if max(s for _, s in after) >= 2e-3:
-        # Measured: from 0.19 rad/s the simulated arm is at 0.05 rad/s 50 ms after the press, 0.003 at 100 ms,
-        # then rings up to 0.026 rad/s about the latched position (the station's joint-impedance stand-in);
-        # the command itself never moves.
-        pytest.xfail(f"joint speed after the press + 50 ms is not yet about zero: {after[:8]}")
+    # The command brakes to rest at the acceleration limits (under 30 ms from 0.2 rad/s) and the arm stops with it.
+    assert max(s for _, s in after) < 2e-3, f"joint speed after the press + 50 ms is not about zero: {after[:8]}"
 
 
 def test_two_pages_one_controls_the_other_is_refused(tmp_path):

@@ -6,11 +6,13 @@ import pytest
 
 from lapclip.diagrams.scenario import LoadScenario
 
-# The command holds from the first control step after the press. The simulated arm is the joint-impedance
-# stand-in (kp 100, kd 20: critically damped at 10 rad/s), so from speed v0 its error to the held command is
-# v0 t exp(-10 t): 50 ms after the press it moves at 0.30 v0 (asserted: < 0.4 v0), it swings back at most
-# 0.037 v0 rad past the hold (asserted: < 0.05 v0) and is under HOLD_SPEED (rad/s) from 0.8 s on.
-HOLD_SPEED = 1e-3
+# From the first control step after the press the command brakes to rest at the joints' acceleration limits
+# (systems/rcm/brake.py: from about 0.19 rad/s, within 30 ms) and holds there. The simulated arm is the stand-in
+# for the Panda's own joint position loop (stiff, with the command's acceleration fed forward), so it stops with
+# the command: 50 ms after the press it moves at under 1 % of its speed at the press and under 2e-3 rad/s (the
+# operator's station's goal: about zero), and it stays within 0.5 v^2 / a of where it was.
+HOLD_SPEED = 1e-4
+BRAKE_S = 0.03
 HOLD_S = 1.0  # the scripted operator looks this long (sim time) before it answers "retract"
 
 
@@ -62,21 +64,24 @@ def test_stop_mid_motion_holds_the_arm_until_the_retraction_is_approved(stopped_
     q = np.array([s[1] for s in states])
     before = speed[(t > t_pressed - 0.005) & (t <= t_pressed)].max()
     assert before > 0.01                                               # it was moving when STOP came
-    at_50ms = speed[(t >= t_pressed + 0.049) & (t <= t_pressed + 0.051)].max()
-    assert at_50ms < 0.4 * before, (at_50ms, before)
-    held = (t >= t_pressed + 0.8) & (t < approve_retract)
+    after_50ms = speed[(t >= t_pressed + 0.05) & (t < approve_retract)].max()
+    assert after_50ms < min(0.01 * before, 2e-3), (after_50ms, before)
+    held = (t >= t_pressed + 0.2) & (t < approve_retract)
     assert held.sum() > 150 and speed[held].max() < HOLD_SPEED, speed[held].max()
     i0 = np.searchsorted(t, t_pressed)
-    assert np.max(np.abs(q[(t >= t_pressed) & (t < approve_retract)] - q[i0])) < 0.05 * before
+    assert np.max(np.abs(q[(t >= t_pressed) & (t < approve_retract)] - q[i0])) < 0.02 * before
 
-    # The command is the measured position of the first control step after the press, and no later command
-    # moves it until the retraction is approved.
+    # The command slows down from the press on (never faster than at the press), is at rest within BRAKE_S
+    # and no later command moves it until the retraction is approved.
     tc = np.array([c[0] for c in commands])
     qc = np.array([c[1] for c in commands])
-    hold = (tc >= t_pressed + 0.002) & (tc < approve_retract)
+    braking = (tc >= t_pressed) & (tc < t_pressed + BRAKE_S)
+    step = np.abs(np.diff(qc[braking], axis=0)).max(axis=1)
+    assert np.all(np.diff(step) <= 2e-5), step       # (the log keeps positions to 1e-5 rad)
+    hold = (tc >= t_pressed + BRAKE_S) & (tc < approve_retract)
     assert hold.sum() > 400
     np.testing.assert_array_equal(qc[hold], np.repeat(qc[hold][:1], hold.sum(), axis=0))
-    assert np.max(np.abs(qc[hold][0] - q[i0])) < 1e-3                  # where the arm was at the press
+    assert np.max(np.abs(qc[hold][0] - q[i0])) < 0.02 * before         # near where the arm was at the press
 
     clip = report["clips"][0]
     assert clip["status"] == "stopped" and clip["note"].startswith("stopped by scripted")

@@ -11,6 +11,7 @@ from pydrake.systems.primitives import ConstantValueSource
 
 from lapclip.diagrams.experiments.bench_rcm import bench_trocar, clip_pose_through_trocar
 from lapclip.models.robot import Q_HOME, MakePandaPlant, PandaLimits
+from lapclip.systems.rcm.brake import BRAKE_ACCELERATION_FRACTION
 from lapclip.systems.rcm.controller import (
     DONE,
     EXECUTING,
@@ -20,9 +21,9 @@ from lapclip.systems.rcm.controller import (
     ControllerMemory,
     RcmController,
     RcmTracker,
-    plan_reference,
 )
 from lapclip.systems.rcm.kinematics import RcmKinematics
+from lapclip.systems.rcm.plan_table import plan_reference
 from lapclip.systems.rcm.planner import ClipPlanner
 from lapclip.systems.types import ControllerStatus
 
@@ -136,11 +137,25 @@ def test_executes_with_bounded_steps_and_holds_when_withdrawn(tracker, plan):
     assert m.rcm_error_m < 1e-5 and m.tracking_error_m < 1e-4
     assert m.max_rcm_error_m < 1e-4 and not m.status().holding
     assert np.max(np.abs(m.q_cmd - Q_HOME)) > 0.01    # it moved
-    # Withdrawn (plan None): hold the last command, forever.
-    q_hold = m.q_cmd.copy()
-    for k in range(5):
+    # Withdrawn (plan None): brake to rest at the acceleration limits, then hold there, forever.
+    v0 = m.v_cmd.copy()
+    t_rest = float(np.max(np.abs(v0) / (BRAKE_ACCELERATION_FRACTION * LIM.a_max)))
+    n_brake = int(np.ceil(t_rest / DT)) + 1
+    steps = []
+    for k in range(n_brake + 20):
+        q_before = m.q_cmd.copy()
         tracker.step(m, (1500 + k) * DT, _x(m.q_cmd), None)
+        steps.append((m.q_cmd - q_before) / DT)
     assert m.mode == HOLD and "withdrawn" in m.reason
+    speed = np.array([np.max(np.abs(v)) for v in steps])
+    assert speed[0] <= np.max(np.abs(v0)) and np.all(np.diff(speed) <= 1e-12)      # it only slows down
+    accel = np.abs(np.diff(np.array([v0] + steps), axis=0)) / DT
+    assert np.all(accel <= LIM.a_max * (1 + 1e-9))                                  # within the limits
+    assert np.all(speed[n_brake:] == 0.0) and speed[0] > 0.0                        # at rest within v / a
+    for v in steps[:n_brake - 1]:                                                   # along its own direction
+        np.testing.assert_allclose(v * np.max(np.abs(v0)), v0 * np.max(np.abs(v)), atol=1e-12)
+    q_hold = m.q_cmd.copy()
+    tracker.step(m, 1.6 - DT, _x(m.q_cmd), None)
     np.testing.assert_array_equal(m.q_cmd, q_hold)
     # The same plan id is not resumed (a new plan id is needed).
     tracker.step(m, 1.6, _x(m.q_cmd), plan)
@@ -169,7 +184,7 @@ def test_holds_on_failure(tracker, plan, plant, fault):
     m = ControllerMemory()
     _run(tracker, m, plan, 300)
     assert m.mode == EXECUTING
-    q_hold = m.q_cmd.copy()
+    q_hold, v_plan = m.q_cmd.copy(), m.v_cmd.copy()
     x = _x(m.q_cmd)
     if fault == "jump":
         x[2] += 0.1
@@ -198,9 +213,15 @@ def test_holds_on_failure(tracker, plan, plant, fault):
         tracker.step(m, 0.3, x, plan)
         assert "finite" in m.reason
     assert m.mode == FAULT
-    np.testing.assert_array_equal(m.q_cmd, q_hold)
-    tracker.step(m, 0.4, _x(m.q_cmd), plan)          # stays held with the same plan
-    np.testing.assert_array_equal(m.q_cmd, q_hold)
+    # The hold brakes the command to rest at the acceleration limits, near where it was: v t_rest / 2.
+    t_rest = float(np.max(np.abs(v_plan) / (BRAKE_ACCELERATION_FRACTION * LIM.a_max)))
+    for k in range(200):
+        tracker.step(m, 0.3 + (k + 1) * DT, _x(m.q_cmd), plan)      # stays held with the same plan
+    assert m.mode == FAULT and not m.v_cmd.any()
+    assert np.all(np.abs(m.q_cmd - q_hold) <= 1.5 * np.abs(v_plan) * (0.5 * t_rest + DT) + 1e-12)
+    q_rest = m.q_cmd.copy()
+    tracker.step(m, 0.6, _x(m.q_cmd), plan)
+    np.testing.assert_array_equal(m.q_cmd, q_rest)
 
 
 class _Follower(LeafSystem):
@@ -273,7 +294,7 @@ def test_simulated_approach_align_insert(plan, plant, target):
 
 
 def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
-    """Same motion on a dynamic Panda (MultibodyPlant at 1 ms, InverseDynamicsController kp 100, ki 1,
+    """Same motion on a dynamic Panda (MultibodyPlant at 1 ms, a soft InverseDynamicsController kp 100, ki 1,
     kd 20, desired velocity by discrete derivative of the command): the figures hold with tracking lag."""
     from pydrake.multibody.plant import MultibodyPlant
     from pydrake.systems.controllers import InverseDynamicsController
@@ -326,7 +347,7 @@ def test_simulated_insert_with_inverse_dynamics_arm(plan, plant, target):
 def test_plan_table_matches_plan_reference(plan):
     """The controller's per-plan table (cursor-free bisect, precomputed segment twists) gives the same
     reference as plan_reference at sample times, between them, before the start and past the end."""
-    from lapclip.systems.rcm.controller import PlanTable
+    from lapclip.systems.rcm.plan_table import PlanTable
 
     table = PlanTable(plan)
     rng = np.random.default_rng(0)
@@ -371,8 +392,8 @@ def test_leaf_system_position_mirrors_memory(plan):
 def test_rotation_error_branches_and_float_variant():
     """rotation_error (and the controller's float variant) inverts exp on generic, small and near-pi
     rotations."""
-    from lapclip.systems.rcm.controller import _exp_so3
     from lapclip.systems.rcm.kinematics import rotation_error, rotation_error_floats
+    from lapclip.systems.rcm.plan_table import _exp_so3
 
     rng = np.random.default_rng(5)
     R_A = _exp_so3(np.array([0.3, -1.1, 0.4]))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from lapclip.systems.rcm.controller import _exp_so3
 from lapclip.systems.rcm.kinematics import rotation_error
+from lapclip.systems.rcm.plan_table import _exp_so3
 from lapclip.systems.rcm.ptsd import (
     PtsdLimits,
     pose_to_ptsd,

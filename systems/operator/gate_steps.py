@@ -283,8 +283,11 @@ def close_clip(s: Draft, inputs, operator) -> PlanRequest | None:
     close = operator.close_clip(s.target)
     if close is None:  # not answered yet
         return None
+    # Who answered: a Decision says so; a plain yes / no comes from the operator's page (its last click's
+    # client) or the operator itself.
+    s.by = getattr(operator, "decided_by", None) or getattr(operator, "by", None) or None
     if hasattr(close, "action"):  # a Decision: "abort" ends here (the jaws stay, holding); anything else declines
-        s.by = close.by or None
+        s.by = close.by or s.by
         if close.action == "abort":
             s.event("close_declined", action="abort", note=close.note)
             handle_non_approval(s, close)

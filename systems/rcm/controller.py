@@ -11,21 +11,24 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from lapclip.systems.rcm.brake import BRAKE_ACCELERATION_FRACTION, brake_step
 from lapclip.systems.rcm.config import ControllerConfig
-from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error, rotation_error_floats
+from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error_floats
+from lapclip.systems.rcm.plan_table import PlanTable
 from lapclip.systems.rcm.qp import RcmQp
 from lapclip.systems.types import ControllerStatus, Plan
 
 log = logging.getLogger(__name__)
 
 IDLE, EXECUTING, DONE, HOLD, FAULT, STOPPED = "idle", "executing", "done", "hold", "fault", "stopped"
+# STOP brakes from the last command when the measured position is this close to it (rad, each joint).
+STOP_LATCH_TOLERANCE_RAD = 0.01
 
 
 @dataclass
@@ -34,7 +37,7 @@ class ControllerMemory:
 
     Attributes:
         initialized: q_cmd has been latched from the measured state.
-        q_cmd: (7,) commanded joint positions (rad).
+        q_cmd: (7,) commanded joint positions (rad); v_cmd: (7,) its velocity (rad/s; STOP brakes it).
         mode: idle | executing | done | hold | fault | stopped (the ``hold`` input: STOP pressed).
         plan: the plan being (or last) executed; shared, never modified (plans are immutable).
         plan_id: its id ("" when none).
@@ -53,6 +56,7 @@ class ControllerMemory:
 
     initialized: bool = False
     q_cmd: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    v_cmd: np.ndarray = field(default_factory=lambda: np.zeros(7))
     mode: str = IDLE
     plan: Plan | None = None
     plan_id: str = ""
@@ -79,6 +83,7 @@ class ControllerMemory:
         d.update(self.__dict__)
         d["q_cmd"] = self.q_cmd.copy()
         d["q_meas_last"] = self.q_meas_last.copy()
+        d["v_cmd"] = self.v_cmd.copy()
         return new
 
     def status(self) -> ControllerStatus:
@@ -90,98 +95,6 @@ class ControllerMemory:
             rcm_error_measured_m=self.rcm_error_measured_m, max_rcm_error_m=self.max_rcm_error_m,
             tracking_error_m=self.tracking_error_m, tracking_error_rad=self.tracking_error_rad,
             solver=self.solver, reason=self.reason)
-
-
-def plan_reference(plan: Plan, tau: float):
-    """Reference at plan time tau (s): (q_ref (7,), p_ref (3,), R_ref (3, 3), V_ff (6,) [w; v] in W,
-    phase). Linear interpolation between samples; the feed-forward twist is the sample-to-sample
-    twist; beyond the end the last sample with zero twist."""
-    t_s = plan.t_s
-    K = len(t_s)
-    if tau >= t_s[-1]:
-        return plan.q[-1], plan.p_WT[-1], plan.R_WT[-1], np.zeros(6), plan.phase[-1]
-    k = max(0, min(int(np.searchsorted(t_s, tau, side="right")) - 1, K - 2))
-    h = t_s[k + 1] - t_s[k]
-    a = (tau - t_s[k]) / h if h > 0 else 0.0
-    w = rotation_error(plan.R_WT[k], plan.R_WT[k + 1])
-    q_ref = plan.q[k] + a * (plan.q[k + 1] - plan.q[k])
-    p_ref = plan.p_WT[k] + a * (plan.p_WT[k + 1] - plan.p_WT[k])
-    R_ref = _exp_so3(a * w) @ plan.R_WT[k]
-    V_ff = np.concatenate((w / h, (plan.p_WT[k + 1] - plan.p_WT[k]) / h)) if h > 0 else np.zeros(6)
-    return q_ref, p_ref, R_ref, V_ff, plan.phase[k]
-
-
-class PlanTable:
-    """Interpolation data of one (immutable) plan, computed once: per segment k the joint and tip
-    increments, the rotation vector w_k taking R_WT[k] to R_WT[k + 1] and the feed-forward twist
-    [w_k; dp_k] / h_k. :meth:`at` gives what :func:`plan_reference` gives (the controller's 1 kHz
-    path; tests/test_rcm_controller.py compares the two) without the per-call searchsorted, rotation
-    log and most array allocations."""
-
-    __slots__ = ("plan", "t", "K", "q", "dq", "p", "dp", "R", "w", "V_ff", "phase", "end")
-
-    def __init__(self, plan: Plan):
-        self.plan = plan
-        t_s = np.asarray(plan.t_s, float)
-        self.t = t_s.tolist()
-        self.K = K = len(self.t)
-        self.q = np.asarray(plan.q, float)
-        self.dq = self.q[1:] - self.q[:-1]
-        p = np.asarray(plan.p_WT, float)
-        self.p = p.tolist()
-        self.dp = (p[1:] - p[:-1]).tolist()
-        self.R = np.asarray(plan.R_WT, float)
-        self.w = [rotation_error(self.R[k], self.R[k + 1]).tolist() for k in range(K - 1)]
-        self.V_ff = []
-        for k in range(K - 1):
-            h = self.t[k + 1] - self.t[k]
-            if h > 0:
-                w, dp = self.w[k], self.dp[k]
-                self.V_ff.append([w[0] / h, w[1] / h, w[2] / h, dp[0] / h, dp[1] / h, dp[2] / h])
-            else:
-                self.V_ff.append([0.0] * 6)
-        self.phase = list(plan.phase)
-        self.end = (plan.q[-1], self.p[-1], plan.R_WT[-1], [0.0] * 6, plan.phase[-1])
-
-    def at(self, tau: float):
-        """(q_ref (7,) array, p_ref [3 floats], R_ref (3, 3), V_ff [6 floats] [w; v] in W, phase) at
-        plan time tau (s); do not modify the returned lists."""
-        t = self.t
-        if tau >= t[-1]:
-            return self.end
-        k = bisect_right(t, tau) - 1
-        if k < 0:
-            k = 0
-        elif k > self.K - 2:
-            k = self.K - 2
-        h = t[k + 1] - t[k]
-        a = (tau - t[k]) / h if h > 0 else 0.0
-        q_ref = self.q[k] + a * self.dq[k]
-        pk, dpk = self.p[k], self.dp[k]
-        p_ref = [pk[0] + a * dpk[0], pk[1] + a * dpk[1], pk[2] + a * dpk[2]]
-        w = self.w[k]
-        E = _exp_so3_of(a * w[0], a * w[1], a * w[2])
-        R_ref = self.R[k].copy() if E is None else E @ self.R[k]
-        return q_ref, p_ref, R_ref, self.V_ff[k], self.phase[k]
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    E = _exp_so3_of(float(w[0]), float(w[1]), float(w[2]))
-    return np.eye(3) if E is None else E
-
-
-def _exp_so3_of(wx: float, wy: float, wz: float):
-    """Rodrigues' formula exp(skew(w)) (3, 3) on floats; None for |w| < 1e-12 (the identity)."""
-    th = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if th < 1e-12:
-        return None
-    x, y, z = wx / th, wy / th, wz / th
-    s = math.sin(th)
-    c1 = 1.0 - math.cos(th)
-    xy, xz, yz = c1 * (x * y), c1 * (x * z), c1 * (y * z)
-    return np.array(((1.0 - c1 * (y * y + z * z), xy - s * z, xz + s * y),
-                     (xy + s * z, 1.0 - c1 * (x * x + z * z), yz - s * x),
-                     (xz - s * y, yz + s * x, 1.0 - c1 * (x * x + y * y))))
 
 
 class RcmTracker:
@@ -203,6 +116,7 @@ class RcmTracker:
         self.kin = RcmKinematics(plant, p_WR)
         self.v_max = np.asarray(limits.v_max, float)
         self._neg_v_max = -self.v_max
+        self._a_brake = BRAKE_ACCELERATION_FRACTION * np.asarray(limits.a_max, float)
         self._tables: dict[int, PlanTable] = {}
         q = c.qp
         self.qp = RcmQp(limits.q_min, limits.q_max, limits.v_max, dt=c.period_s, task_weight=q.task_weight,
@@ -210,9 +124,16 @@ class RcmTracker:
                         rcm_gain=q.rcm_gain, eps_abs=q.eps_abs, eps_rel=q.eps_rel, max_iter=q.max_iter)
 
     # -------------------------------------------------------------------------------------------------
+    def _brake(self, m: ControllerMemory) -> None:
+        """Every hold starts as a brake: the command comes to rest at the acceleration limits (brake.py)."""
+        if m.v_cmd.any():
+            m.q_cmd, m.v_cmd = brake_step(m.q_cmd, m.v_cmd, self._a_brake, self.config.period_s)
+
     def _hold(self, m: ControllerMemory, mode: str, reason: str) -> ControllerMemory:
         if m.mode == EXECUTING or mode == FAULT:
             log.warning("RcmController holds: %s", reason)
+        if m.mode == EXECUTING:
+            self._brake(m)
         m.mode = mode
         m.reason = reason
         return m
@@ -270,10 +191,11 @@ class RcmTracker:
             t: time (s).
             x: (14,) measured state [q; v].
             plan: the plan input's value: an approved Plan, or None (hold / abort).
-            hold: STOP is pressed: obeyed before anything else. At the first step with it the command
-                becomes the measured position (the last command if the state is not finite) and stays
-                there while it holds; any running plan ends and is never resumed (a new plan id, planned
-                from where the arm stopped, is needed to move again).
+            hold: STOP is pressed: obeyed before anything else. From the first step with it the command
+                brakes to rest at the joints' acceleration limits (brake.py; from the last command when
+                the arm follows it, else from the measured position) and stays there while it holds; any
+                running plan ends and is never resumed (a new plan id, planned from where the arm
+                stopped, is needed to move again).
             hold_by: who pressed STOP (for the status reason "stopped by <by>").
         """
         c = self.config
@@ -283,6 +205,8 @@ class RcmTracker:
         if m.mode == STOPPED:  # released: an ordinary hold until a new plan comes
             m.mode = HOLD
             m.reason = f"{m.reason}; released: holding until a new plan"
+        if m.mode in (HOLD, FAULT):
+            self._brake(m)
         if x.shape != (14,) or not np.isfinite(x).all():
             return self._hold(m, FAULT if m.mode == EXECUTING else HOLD,
                               "measured state is not 14 finite numbers: holding")
@@ -325,12 +249,20 @@ class RcmTracker:
         return self._track(m, t, q_meas)
 
     def _stop(self, m: ControllerMemory, x: np.ndarray, by: str) -> ControllerMemory:
-        """The ``hold`` input: latch the measured position once, then keep it (see :meth:`step`)."""
+        """The ``hold`` input: brake the command to rest, then keep it (see :meth:`step`)."""
+        if m.mode in (IDLE, DONE):
+            m.v_cmd = np.zeros(7)   # (at rest)
         if m.mode == STOPPED:
+            self._brake(m)
             return m
         if x.shape == (14,) and np.isfinite(x[:7]).all():
-            m.q_cmd = x[:7].copy()  # a new array: the shell mirrors q_cmd when it is replaced
+            q_meas = x[:7]
+            # The last command where the arm follows it (a step back to the measured position, which lags
+            # the command by a period or two, would kick the arm backwards); the measured one otherwise.
+            if not (m.initialized and np.max(np.abs(q_meas - m.q_cmd)) <= STOP_LATCH_TOLERANCE_RAD):
+                m.q_cmd, m.v_cmd = q_meas.copy(), np.zeros(7)  # new arrays: the shell mirrors a new q_cmd
             m.initialized = True
+        self._brake(m)
         log.warning("RcmController stopped by %s%s", by or "?",
                     f" during plan {m.plan_id}" if m.mode == EXECUTING else "")
         m.mode = STOPPED
@@ -376,6 +308,7 @@ class RcmTracker:
             return self._hold(m, FAULT, f"QP failed ({status}): holding")
         v = np.minimum(np.maximum(v, self._neg_v_max), self.v_max)   # never a jump beyond v_max * dt
         m.q_cmd = m.q_cmd + v * c.period_s
+        m.v_cmd = v
         if tau >= plan.duration_s:
             settled = m.tracking_error_m <= c.done_tol_m and m.tracking_error_rad <= c.done_tol_rad
             if settled or tau >= plan.duration_s + c.settle_time_s:
@@ -406,7 +339,8 @@ class RcmController(LeafSystem):
       (hold; a running plan is aborted). A plan is executed once per plan_id, only when ``ok`` is True
       and its first sample matches the measured configuration.
     - ``hold``: abstract bool, the software STOP (systems/operator/stop_source.StopSource); obeyed before
-      anything else: within one period the command is the measured position, held while it is True (mode
+      anything else: from the first period the command brakes to rest at the acceleration limits (brake.py;
+      under 30 ms from 0.19 rad/s) and is held there while it is True (mode
       "stopped", reason "stopped by <by>"); a plan interrupted by it never resumes. Unconnected: False.
     - ``hold_by``: abstract str, who pressed STOP (read only while ``hold`` is True; unconnected: "").
     - ``panda.position``: (7,) commanded joint positions (rad), latched from the measured state at
@@ -416,8 +350,9 @@ class RcmController(LeafSystem):
       max_rcm_error_m (measured, since the plan started), tracking_error_m, tracking_error_rad, solver,
       reason). A refused plan shows as ``plan_id`` = its id with ``holding`` True and the reason.
 
-    On a QP failure, a stale or jumping measured state or an RCM error above the threshold it holds the
-    last command and reports why (mode "fault"); a new plan id is needed to move again.
+    On a QP failure, a stale or jumping measured state or an RCM error above the threshold it brakes the
+    command to rest (brake.py, as for every hold) and reports why (mode "fault"); a new plan id is needed to
+    move again.
 
     Args:
         plant: the controller's own finalized Panda + tool MultibodyPlant (not the simulation plant).
