@@ -338,8 +338,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     except KeyboardInterrupt:
         status = "interrupted"
     except Exception as e:  # A fault anywhere: the simulation stops (the arm holds), the report says why.
+        from lapclip.systems.operator.gate_core import caused_by_interrupt
+
         text = str(e).strip().splitlines()
-        status = f"fault: {type(e).__name__}: {text[0] if text else ''}"
+        status = "interrupted" if caused_by_interrupt(e) else f"fault: {type(e).__name__}: {text[0] if text else ''}"
     finally:
         restore()
         if built.logger is not None:

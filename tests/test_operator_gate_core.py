@@ -380,3 +380,24 @@ def test_a_whole_clip_through_step_alone():
     assert types_of(s.events) == ["next_clip", "capture", "review_target", "plan", "review_plan", "approve",
                                   "executed", "close", "plan_retract", "review_retract", "approve", "executed",
                                   "done"]
+
+
+def test_an_interrupt_inside_a_stage_is_the_signal_not_a_fault():
+    class Importing(Answers):
+        def close_clip(self, target):  # a compiled module's import cut by Ctrl-C comes out like this
+            try:
+                raise KeyboardInterrupt("SIGINT")
+            except KeyboardInterrupt as e:
+                raise ImportError("initialization failed") from e
+
+    s = at(core.CLOSE, plan=make_plan("p"), mode_since=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        step(s, inputs(t=1.0), Importing())
+    assert core.caused_by_interrupt(ImportError("x")) is False
+
+    class Failing(Answers):
+        def close_clip(self, target):
+            raise ImportError("no module named nothing")
+
+    s2, out = step(s, inputs(t=1.0), Failing())                        # a real failure is still a fault
+    assert out.done and s2.outcome == "fault" and "ImportError" in s2.reason

@@ -175,6 +175,19 @@ class GateOutputs:
     release_stop: bool = False
 
 
+def caused_by_interrupt(e: BaseException) -> bool:
+    """Whether a Ctrl-C / SIGTERM (KeyboardInterrupt) is behind ``e``: one that lands inside a compiled
+    module's import comes out as ``ImportError: initialization failed`` with the interrupt as its cause. Such
+    an error is the signal, not a fault of the stage."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def initial_state(clips) -> GateState:
     """The state before the first step: every clip of ``clips`` ("vessel", index) still to do."""
     return GateState(remaining=tuple(tuple(c) for c in clips))
@@ -213,6 +226,8 @@ def step(state: GateState, inputs: GateInputs, operator, *, adjust_fn=None,
                 st.stop(s, str(inputs.stop))
             request = _advance(s, inputs, operator, adjust_fn, execution_timeout_s)
         except Exception as e:  # A stage failed: hold and end with a report that says why.
+            if caused_by_interrupt(e):
+                raise KeyboardInterrupt(str(e)) from e
             request = None
             s.fault(f"{type(e).__name__}: {e}")
     if s.mode != state.mode:
