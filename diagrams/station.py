@@ -23,9 +23,10 @@ bench's Zivid One+ M class intrinsics; and a stand-in for the robot's own joint 
 acceleration by discrete derivatives; ``scenario.robot`` gains: stiff, critically damped at 150 rad/s; the
 references within the Panda's velocity and acceleration limits and the position error within
 ``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps is followed at a bounded speed).
-Contact is switched off (all collision pairs filtered): the clip applier meets soft tissue, which this
-rigid model cannot represent; clearance is checked geometrically by the planner instead. With a Meshcat,
-the scene is drawn as ``scenario.visualization`` (Drake's VisualizationConfig) says.
+Contact is switched off (the robot, tool and table load without collision geometry, so the plant runs no
+contact query at its steps; the phantom's proximity geometry is filtered): the clip applier meets soft
+tissue, which this rigid model cannot represent; clearance is checked geometrically by the planner instead.
+With a Meshcat, the scene is drawn as ``scenario.visualization`` (Drake's VisualizationConfig) says.
 """
 
 from __future__ import annotations
@@ -66,7 +67,14 @@ from pydrake.systems.primitives import (
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from lapclip.diagrams.scenario import X_WP, X_WR, Scenario
-from lapclip.models.robot import TABLE_URL, TROCAR_URL, AddPandaWithTool, ConfigurePackageMap, MakePandaPlant
+from lapclip.models.robot import (
+    TABLE_URL,
+    TROCAR_URL,
+    AddModelsFromUrl,
+    AddPandaWithTool,
+    ConfigurePackageMap,
+    MakePandaPlant,
+)
 from lapclip.systems.pointcloud.camera import camera_pose, render_intrinsics
 from lapclip.systems.pointcloud.depth_cloud import NoisyDepthToCloud
 
@@ -196,10 +204,12 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
     parser = Parser(plant)
     ConfigurePackageMap(parser)
-    panda, tool = AddPandaWithTool(plant, parser)
-    (table,) = parser.AddModels(url=TABLE_URL)
+    # Without collision geometry: contact is off (below), and a plant that has none runs no contact query
+    # at its 1 ms steps (a third of the station's step time before).
+    panda, tool = AddPandaWithTool(plant, parser, collision=False)
+    (table,) = AddModelsFromUrl(parser, TABLE_URL, collision=False)
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("table", table))
-    (trocar,) = parser.AddModels(url=TROCAR_URL)
+    (trocar,) = AddModelsFromUrl(parser, TROCAR_URL, collision=False)
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("trocar", trocar), X_WR(scenario))
     plant.Finalize()
     plant.SetDefaultPositions(panda, np.asarray(scenario.robot.q_home, float))

@@ -97,3 +97,24 @@ def test_placed_clips_become_bodies_the_camera_sees(station):
     far = 1e3  # no return (inf) counts as far away
     changed = np.abs(np.nan_to_num(depth1, posinf=far) - np.nan_to_num(depth0, posinf=far)) > 0.05
     assert changed.sum() > 20
+
+
+def test_the_plant_has_no_collision_geometry_but_every_visual(station):
+    # Contact is off: without collision geometry the plant asks SceneGraph for no contact query at its steps.
+    from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+    from pydrake.multibody.tree import BodyIndex
+    from pydrake.systems.framework import DiagramBuilder
+
+    from lapclip.models.robot import AddPandaWithTool
+
+    _, _, parts, _, _ = station
+    assert parts.plant.num_collision_geometries() == 0
+    builder = DiagramBuilder()
+    full, _ = AddMultibodyPlantSceneGraph(builder, 0.0)
+    AddPandaWithTool(full)
+    assert full.num_collision_geometries() > 0
+    for i in range(1, full.num_bodies()):  # the same visuals on every body of the robot and the tool
+        body = full.get_body(BodyIndex(i))
+        instance = parts.plant.GetModelInstanceByName(full.GetModelInstanceName(body.model_instance()))
+        mine = parts.plant.GetBodyByName(body.name(), instance)
+        assert len(full.GetVisualGeometriesForBody(body)) == len(parts.plant.GetVisualGeometriesForBody(mine))

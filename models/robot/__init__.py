@@ -7,6 +7,7 @@ MultibodyPlant, welds panda_link0 to the world (W = Panda base) and the clip app
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,8 +52,22 @@ def ConfigurePackageMap(parser) -> None:
         package_map.AddPackageXml(str(MODELS_DIR / "package.xml"))
 
 
-def AddPandaWithTool(plant, parser=None, *, with_tool: bool = True):
+def AddModelsFromUrl(parser, url: str, *, collision: bool = True) -> list:
+    """``parser.AddModels(url=url)``; with ``collision=False`` the model's <collision> elements are left out
+    (a plant without collision geometry asks SceneGraph for no contact query at its steps). The models here
+    use primitive shapes only, so the file's text loads the same from a string."""
+    if collision:
+        return parser.AddModels(url=url)
+    path = Path(parser.package_map().ResolveUrl(url))
+    text = re.sub(r"<collision\b.*?</collision>", "", path.read_text(), flags=re.S)
+    return parser.AddModelsFromString(text, path.suffix[1:])
+
+
+def AddPandaWithTool(plant, parser=None, *, with_tool: bool = True, collision: bool = True):
     """Adds the Panda (welded to the world at W) and the clip applier (welded to the flange).
+
+    Args:
+        collision: with their collision geometry (AddModelsFromUrl).
 
     Returns:
         (panda, tool) model instance indices; tool is None when with_tool is False.
@@ -62,11 +77,11 @@ def AddPandaWithTool(plant, parser=None, *, with_tool: bool = True):
     if parser is None:
         parser = Parser(plant)
     ConfigurePackageMap(parser)
-    (panda,) = parser.AddModels(url=PANDA_URL)
+    (panda,) = AddModelsFromUrl(parser, PANDA_URL, collision=collision)
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("panda_link0", panda))
     tool = None
     if with_tool:
-        (tool,) = parser.AddModels(url=TOOL_URL)
+        (tool,) = AddModelsFromUrl(parser, TOOL_URL, collision=collision)
         plant.WeldFrames(plant.GetFrameByName("panda_link8", panda),
                          plant.GetFrameByName("clip_applier", tool))
     return panda, tool

@@ -47,17 +47,23 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
     def one_sided(axis):
         """Per interior pixel, the forward or backward difference along ``axis``, whichever is shorter
-        (so a pixel next to a depth discontinuity takes its tangent from its own surface)."""
+        (so a pixel next to a depth discontinuity takes its tangent from its own surface). The backward
+        difference at a pixel is the forward one of its neighbour: each is computed once."""
         if axis == 1:
-            fwd = [q[1:-1, 2:] - q[1:-1, 1:-1] for q in P]
-            bwd = [q[1:-1, 1:-1] - q[1:-1, :-2] for q in P]
+            d = [q[1:-1, 1:] - q[1:-1, :-1] for q in P]
         else:
-            fwd = [q[2:, 1:-1] - q[1:-1, 1:-1] for q in P]
-            bwd = [q[1:-1, 1:-1] - q[:-2, 1:-1] for q in P]
+            d = [q[1:, 1:-1] - q[:-1, 1:-1] for q in P]
         with np.errstate(invalid="ignore"):
-            f2 = fwd[0] ** 2 + fwd[1] ** 2 + fwd[2] ** 2
-            b2 = bwd[0] ** 2 + bwd[1] ** 2 + bwd[2] ** 2
-            use_f = (f2 < b2) | ~np.isfinite(b2)
+            n2 = d[0] * d[0]
+            n2 += d[1] * d[1]
+            n2 += d[2] * d[2]
+        if axis == 1:
+            f2, b2, fwd, bwd = n2[:, 1:], n2[:, :-1], [x[:, 1:] for x in d], [x[:, :-1] for x in d]
+        else:
+            f2, b2, fwd, bwd = n2[1:], n2[:-1], [x[1:] for x in d], [x[:-1] for x in d]
+        with np.errstate(invalid="ignore"):
+            use_f = f2 < b2
+            use_f |= ~np.isfinite(b2)
         return [np.where(use_f, f, bk) for f, bk in zip(fwd, bwd)]
 
     ax, ay, az = one_sided(1)
@@ -104,10 +110,10 @@ def apply_depth_noise(depth: np.ndarray, K: np.ndarray, config: NoiseConfig,
     # 3. range noise along the ray: z' = z (1 + delta / range), range = z |ray|
     idx = np.flatnonzero(keep.ravel())
     flat = out.reshape(-1)
-    vv, uu = np.divmod(idx, w)
-    ru = (uu.astype(np.float32) + 0.5 - K[0, 2]) / K[0, 0]
-    rv = (vv.astype(np.float32) + 0.5 - K[1, 2]) / K[1, 1]
-    ray_norm = np.sqrt(ru * ru + rv * rv + 1.0).astype(np.float32)
+    # |ray| per pixel from the separable pixel directions (one image-wide pass, then the kept pixels')
+    ru = ((np.arange(w).astype(np.float32) + 0.5 - K[0, 2]) / K[0, 0])[None, :]
+    rv = ((np.arange(h).astype(np.float32) + 0.5 - K[1, 2]) / K[1, 1])[:, None]
+    ray_norm = np.sqrt(ru * ru + rv * rv + 1.0).astype(np.float32).reshape(-1)[idx]
     z = flat[idx]
     delta = rng.normal(0.0, config.depth_sigma, len(idx)).astype(np.float32)
     # 4. outliers
