@@ -98,11 +98,21 @@ def grammar_sample(gen, seed: int, index: int) -> dict:
     key = (phantom_seed, tuple(np.round(X_WP.GetAsMatrix4().ravel(), 12)))
     centres_W = {v: X_WP @ np.asarray(phantom.target_centres[v], float) for v in VESSELS}
     p_Wcentre = 0.5 * (centres_W[VESSELS[0]] + centres_W[VESSELS[1]])
-    best = None
-    for _ in range(GRAMMAR_CAMERA_RETRIES):
+
+    def one_view():
         view = draw_view(rng, p_Wcentre)
         renderer = _RENDERERS.get(view, phantom, X_WP, key)
-        sample = capture(rng, renderer, view, phantom, X_WP, sample_seed, phantom_seed, gen.preprocess_config)
+        return capture(rng, renderer, view, phantom, X_WP, sample_seed, phantom_seed, gen.preprocess_config)
+
+    return best_of_views(GRAMMAR_CAMERA_RETRIES, one_view)
+
+
+def best_of_views(tries: int, capture_one) -> dict:
+    """``capture_one()`` up to ``tries`` times: the first sample that shows both vessels' target regions,
+    else the one that shows the most of them (the earliest among equals)."""
+    best = None
+    for _ in range(tries):
+        sample = capture_one()
         counts = class_counts(sample["labels"])
         n_targets = sum(counts[VESSEL_TARGET_LABEL[v]] > 0 for v in VESSELS)
         if best is None or n_targets > best[0]:

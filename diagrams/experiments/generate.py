@@ -53,7 +53,13 @@ from pathlib import Path
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
-from lapclip.diagrams.experiments.families import FREE_VIEW_FAMILIES, OWN_FAMILIES, build_family_phantom, grammar_sample
+from lapclip.diagrams.experiments.families import (
+    FREE_VIEW_FAMILIES,
+    OWN_FAMILIES,
+    best_of_views,
+    build_family_phantom,
+    grammar_sample,
+)
 from lapclip.diagrams.experiments.views import (
     X_WP_BENCH,
     add_table,
@@ -84,7 +90,6 @@ from lapclip.systems.pointcloud.samples import (
 from lapclip.systems.types import (
     CLASS_NAMES,
     NUM_CLASSES,
-    VESSEL_TARGET_LABEL,
     VESSELS,
 )
 
@@ -208,23 +213,18 @@ class SampleGenerator:
                         renderer)
         centres_W = {v: X_WP @ np.asarray(phantom.target_centres[v], float) for v in VESSELS}
         p_Wcentre = 0.5 * (centres_W[VESSELS[0]] + centres_W[VESSELS[1]])
-        best = None
-        for attempt in range(CAMERA_RETRIES):
+
+        def one_view():
             if far:
                 X_WC = bench_like_camera_pose(rng, p_Wcentre)
             elif self.kind == "synthetic":
                 X_WC = synthetic_camera_pose(rng, p_Wcentre)
             else:
                 X_WC = bench_camera_pose(rng, self.camera)
-            sample = self._capture(rng, phantom, X_WP, X_WC, seed=sample_seed,
-                                   phantom_seed=phantom_seed, renderer=renderer)
-            counts = class_counts(sample["labels"])
-            n_targets = sum(counts[VESSEL_TARGET_LABEL[v]] > 0 for v in VESSELS)
-            if best is None or n_targets > best[0]:
-                best = (n_targets, sample)
-            if n_targets == len(VESSELS):
-                break
-        return best[1]
+            return self._capture(rng, phantom, X_WP, X_WC, seed=sample_seed, phantom_seed=phantom_seed,
+                                 renderer=renderer)
+
+        return best_of_views(CAMERA_RETRIES, one_view)
 
     def _capture(self, rng, phantom, X_WP, X_WC, seed, phantom_seed, renderer=None) -> dict:
         renderer = renderer or self.renderer

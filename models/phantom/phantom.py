@@ -72,6 +72,22 @@ def first_valid_attempt(family: str, seed, attempt_fn, retry: type[Exception], m
     raise PhantomError(f"no valid {family} phantom for seed {seed} in {max_attempts} attempts (last: {last})")
 
 
+def family_phantom(family: str, version: str, seed: int, attempt: int, *, liver, gallbladder, fat: list,
+                   vessels: dict, radii: dict, other: list, reject: type[Exception]) -> Phantom:
+    """The end of a family's attempt: the class meshes (vessel tubes from their centrelines), checked closed
+    (``reject`` otherwise), and the Phantom with the vessels' arc-length middles as its target centres."""
+    from lapclip.models.phantom.mesh import check_meshes, tube
+
+    meshes = {"liver": [liver], "gallbladder": [gallbladder], "fat": list(fat),
+              "cystic_duct": [tube(vessels["cystic_duct"].centreline, radii["cystic_duct"], 16, "duct")],
+              "cystic_artery": [tube(vessels["cystic_artery"].centreline, radii["cystic_artery"], 16, "artery")],
+              "other": list(other)}
+    meshes = check_meshes(meshes, reject)
+    targets = {n: np.round(arc_length_middle(v.centreline), DECIMALS) for n, v in vessels.items()}
+    return Phantom(meshes=meshes, vessels=vessels, target_centres=targets, seed=int(seed), kind="phantom",
+                   generator_version=version, info={"attempts": attempt + 1, "family": family})
+
+
 @dataclass
 class Vessel:
     """A vessel's true centreline and radius.

@@ -29,15 +29,13 @@ from lapclip.models.phantom.mesh import (
     DECIMALS,
     TriMesh,
     box,
-    check_meshes,
     hidden_from,
     icosphere,
     points_inside,
     tube,
 )
-from lapclip.models.phantom.phantom import Phantom, Vessel, first_valid_attempt
+from lapclip.models.phantom.phantom import Phantom, Vessel, family_phantom, first_valid_attempt
 from lapclip.systems.geometry import (
-    arc_length_middle,
     arc_lengths,
     min_curvature_radius,
     point_at_arc_length,
@@ -226,14 +224,8 @@ def _attempt(seed: int, attempt: int) -> Phantom:
         occ = [gb, cbd] + fat + tray + staples
         if hidden_from(o, occ, None) or hidden_from(o, occ, BENCH_CAMERA_P):
             raise _Retry(f"{name} target region hidden")
-    meshes = {"liver": [liver], "gallbladder": [gb], "fat": fat,
-              "cystic_duct": [tube(vessels["cystic_duct"].centreline, radii["cystic_duct"], 16, "duct")],
-              "cystic_artery": [tube(vessels["cystic_artery"].centreline, radii["cystic_artery"], 16, "artery")],
-              "other": [cbd] + tray + staples}
-    meshes = check_meshes(meshes, _Retry)
-    targets = {n: np.round(arc_length_middle(v.centreline), DECIMALS) for n, v in vessels.items()}
-    return Phantom(meshes=meshes, vessels=vessels, target_centres=targets, seed=int(seed), kind="phantom",
-                   generator_version=GENERATOR_VERSION, info={"attempts": attempt + 1, "family": "tray"})
+    return family_phantom("tray", GENERATOR_VERSION, seed, attempt, liver=liver, gallbladder=gb, fat=fat,
+                          vessels=vessels, radii=radii, other=[cbd] + tray + staples, reject=_Retry)
 
 
 def build_tray_phantom(seed: int, *, n_clips: int | None = None) -> Phantom:
