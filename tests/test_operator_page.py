@@ -328,3 +328,43 @@ def test_the_served_page_binds_loopback_and_stops():
         op.close(linger_s=0.0)
     with pytest.raises(OSError):
         urllib.request.urlopen(url, timeout=2)
+
+
+def test_the_plan_preview_draws_the_shaft_as_a_tube_through_the_trocar_and_clears_it():
+    from lapclip.systems.operator.station.web_operator import WebOperator
+
+    class Recorder:
+        def __init__(self):
+            self.meshes, self.lines, self.deleted = {}, [], []
+
+        def SetTriangleMesh(self, path, vertices, faces, rgba, *a, **k):
+            self.meshes[path] = np.asarray(vertices).T      # (3, N) in Meshcat
+
+        def SetLine(self, path, *a, **k):
+            self.lines.append(path)
+
+        def SetObject(self, path, *a, **k):
+            pass
+
+        def SetTransform(self, *a, **k):
+            pass
+
+        def Delete(self, path):
+            self.deleted.append(path)
+
+    m = Recorder()
+    p_WR = np.array([0.4, 0.0, 0.3])
+    op = WebOperator(OperatorConfig(), meshcat=m, p_WR=p_WR)
+    plan = _plan("clip-7")
+    plan = Plan(**{**plan.__dict__, "p_WT": np.array([[0.5, 0.0, 0.1], [0.5, 0.0, 0.05]])})
+    op._preview(plan)
+    shaft = m.meshes["operator/plan_preview/shaft"]
+    assert not [p for p in m.lines if p.endswith("shaft")]
+    # the tube runs from the jaws through the trocar, as thick as the shaft (5 mm radius)
+    axis = (p_WR - plan.p_WT[-1]) / np.linalg.norm(p_WR - plan.p_WT[-1])
+    rel = shaft - plan.p_WT[-1]
+    radial = rel - np.outer(rel @ axis, axis)
+    np.testing.assert_allclose(np.linalg.norm(radial[:-2], axis=1), 0.005, rtol=1e-6)   # (then the caps' centres)
+    assert (rel @ axis).max() > np.linalg.norm(p_WR - plan.p_WT[-1])
+    op._clear_preview()
+    assert "operator/plan_preview" in m.deleted

@@ -210,7 +210,7 @@ class WebOperator:
             return
         from pydrake.geometry import Rgba
 
-        from lapclip.systems.viz.meshcat_draw import draw_plan
+        from lapclip.systems.viz.meshcat_draw import draw_plan, draw_tube
 
         self._previewed = plan.plan_id
         draw_plan(self.meshcat, "operator/plan_preview", plan)
@@ -218,8 +218,9 @@ class WebOperator:
         if len(p) and np.all(np.isfinite(p[-1])) and self._p_WR is not None:  # the shaft, through the trocar
             d = self._p_WR - p[-1]
             back = self._p_WR + 0.05 * d / max(np.linalg.norm(d), 1e-9)
-            self.meshcat.SetLine("operator/plan_preview/shaft", np.stack([p[-1], back], 1), 6.0,
-                                 Rgba(0.2, 0.6, 1.0, 1.0))
+            # a tube of the shaft's own radius (a line is one pixel wide in most browsers)
+            draw_tube(self.meshcat, "operator/plan_preview/shaft", np.stack([p[-1], back]), radius=0.005,
+                      rgba=Rgba(0.2, 0.6, 1.0, 0.6))
 
     def _clear_preview(self) -> None:
         self._previewed = ""
