@@ -61,7 +61,7 @@ def _finite_vector(name: str, value, n: int) -> None:
 
 @dataclass
 class RobotConfig:
-    """The Panda and its simulated joint-impedance stand-in."""
+    """The Panda and the simulated stand-in for its joint position loop."""
 
     # Initial joint positions, rad (default: shaft through the default trocar, tip 5 cm inside).
     q_home: list[float] = field(default_factory=lambda: [float(v) for v in Q_HOME])
