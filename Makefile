@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.lapclip-installed
 export DRAKE_DEPRECATION_RUNTIME_SEVERITY := error
 
-.PHONY: demo test test-fast bench train-data system-packages clean-venv franka-sim
+.PHONY: demo test test-fast bench kernels train-data system-packages clean-venv franka-sim
 
 $(PY):
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (lapclip needs Python 3.11)"; exit 1; }
@@ -38,6 +38,11 @@ $(STAMP): $(PY) pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e '.[test,franka]'
 	touch $(STAMP)
 
+# ptnet's native CPU kernels, built once per machine and source (about a minute; a no-op when built; without a
+# compiler the segmenter uses torch's operators, which compute the same).
+kernels: $(STAMP)
+	-@$(PY) -m lapclip.systems.segmenter.native
+
 # franka-sim (the FCI server the driver is tested against) pins numpy 1.26.4 and mujoco < 3.3, so it
 # gets its own venv. If it cannot be installed, the franka-sim tests skip and say why (pytest -rs).
 SIMVENV := .venv-franka-sim
@@ -48,17 +53,17 @@ $(SIMSTAMP): tests/franka_sim/requirements.txt
 	$(SIMVENV)/bin/python -m pip install -q -r tests/franka_sim/requirements.txt && touch $(SIMSTAMP) || \
 	echo "note: franka-sim could not be installed into $(SIMVENV): its tests will be skipped"
 
-demo: system-packages $(STAMP)
+demo: system-packages $(STAMP) kernels
 	$(VENV)/bin/lapclip simulate --scenario Sim --out out/demo --overwrite
 
-test: system-packages $(STAMP) $(SIMSTAMP)
+test: system-packages $(STAMP) $(SIMSTAMP) kernels
 	$(VENV)/bin/ruff check systems diagrams models tests
 	$(PY) -m pytest -q -rs --durations=15
 
-test-fast: system-packages $(STAMP)
+test-fast: system-packages $(STAMP) kernels
 	$(PY) -m pytest -q -m "not slow"
 
-bench: system-packages $(STAMP)
+bench: system-packages $(STAMP) kernels
 	$(VENV)/bin/lapclip bench --json out/bench.json
 
 clean-venv:

@@ -19,6 +19,7 @@ import sys
 from lapclip.diagrams.cli.errors import UserError, report
 from lapclip.diagrams.cli.exitcodes import EXIT_NOT_COMPLETED, EXIT_USER_ERROR
 from lapclip.diagrams.cli.signals import INTERRUPTS
+from lapclip.systems.allocator import keep_freed_memory
 
 # numpy's OpenBLAS threads spin after each call and steal the cores from torch's threads: with them,
 # perception (preprocess + segment + localize) measured 208-217 ms, single-threaded 164-171 ms on the
@@ -112,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 0
         module, suffix, _ = COMMANDS[args.command]
+        keep_freed_memory()  # before the command's first big allocation (systems/allocator.py)
         return int(getattr(importlib.import_module(module), f"run_{suffix}")(args) or 0)
     except KeyboardInterrupt:
         print("lapclip: interrupted", file=sys.stderr)

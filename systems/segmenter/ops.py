@@ -201,14 +201,15 @@ def knn_interpolate(x_sub: torch.Tensor, pos_sub: torch.Tensor, pos: torch.Tenso
 
 
 def interpolation_weights(pos_sub: torch.Tensor, pos: torch.Tensor, k: int = 3, approximate: bool = False, *,
-                          window: int = 16, serials: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                          window: int = 16, serials: tuple | None = None, kernels=None
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
     """The neighbours and weights of knn_interpolate (same arguments): idx (B, N, k') into pos_sub and
     inverse-squared-distance weights (B, N, k') summing to 1, k' = min(k, M). They depend on distances only,
     so they hold for every rotation of the points."""
     k = min(k, pos_sub.shape[1])
     if approximate:
         q_ser, r_ser = serials if serials is not None else (None, None)
-        idx, d2 = serial_knn(pos, pos_sub, k, window=window, query_serial=q_ser, ref_serial=r_ser)
+        idx, d2 = serial_knn(pos, pos_sub, k, window=window, query_serial=q_ser, ref_serial=r_ser, kernels=kernels)
     else:
         idx, d2 = knn(pos, pos_sub, k)
     w = 1.0 / d2.clamp_min(1e-16)
@@ -390,8 +391,8 @@ def _nearest_in_windows(query: torch.Tensor, ref_sorted: list, dup: torch.Tensor
 
 
 def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 16, bits: int = 10,
-               query_serial: Serialization | None = None, ref_serial: Serialization | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+               query_serial: Serialization | None = None, ref_serial: Serialization | None = None,
+               kernels=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Approximate kNN through space-filling-curve serialization (the idea behind PTv3's serialized neighbours).
 
     The reference points are sorted along Z-order curves of two shifted grids; each query takes the
@@ -408,6 +409,8 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         bits: Morton bits per axis.
         query_serial, ref_serial: precomputed serializations of query and ref on one common grid (both or
             neither; see Serialization). Default: computed here on the bounding cube of query and ref.
+        kernels: the native kernels' module (segmenter/native), used for the candidate search of one cloud
+            (B = 1): the same neighbours (ties aside) without the (M, 4 window) distance tensors.
     Returns:
         idx (B, M, k) int64 nearest first, dist2 (B, M, k).
     """
@@ -432,6 +435,11 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         place = torch.searchsorted(sorted_r, query_serial.codes[curve])  # (B, M)
         starts.append((place - window).clamp(0, N - width))
         ref_sorted.append(index_points(ref, order_r))  # (B, N, 3) in the curve's order
+    if kernels is not None and B == 1:
+        idx, d = kernels.serial_window_knn(
+            query[0].contiguous(), ref_sorted[0][0], ref_sorted[1][0], ref_serial.sorted(0)[1][0],
+            ref_serial.sorted(1)[1][0], ref_serial.second_in_first()[0], starts[0][0], starts[1][0], width, k)
+        return idx.unsqueeze(0), d.unsqueeze(0)
     # A candidate of the second curve is a duplicate when its rank on the first curve lies in the query's
     # first window.
     r = _windows(ref_serial.second_in_first().unsqueeze(-1), starts[1], width)[..., 0]
@@ -445,13 +453,14 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
     return idx, d
 
 
-def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16, serial: Serialization | None = None
-                     ) -> torch.Tensor:
+def serial_knn_graph(pos: torch.Tensor, k: int, *, window: int = 16, serial: Serialization | None = None,
+                     kernels=None) -> torch.Tensor:
     """Approximate kNN graph with self loop first: (B, N, k + 1) int64 (see serial_knn)."""
     N = pos.shape[1]
     if N <= 2 * window:
         return knn_graph(pos, k)
-    idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window, query_serial=serial, ref_serial=serial)
+    idx, _ = serial_knn(pos, pos, min(k + 1, N), window=window, query_serial=serial, ref_serial=serial,
+                        kernels=kernels)
     self_idx = torch.arange(N, device=pos.device).view(1, N, 1).expand(pos.shape[0], N, 1)
     is_self = idx == self_idx
     if bool(is_self[..., 0].all()):  # nearest first: the point itself (distance 0) leads unless it has twins

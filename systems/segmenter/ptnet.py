@@ -45,11 +45,12 @@ class _LinLN(nn.Module):
 
 class _Graph:
     """One level's neighbourhoods: points (B, N, 3) in normalized units, nbr (B or 1, N, K) with the point itself
-    first, and the level's scale (normalized units per relative-position unit). ``rel`` (B, N, K, 3), the
-    scaled relative positions, is made on first use (the full-resolution level never needs it)."""
+    first, the level's scale (normalized units per relative-position unit) and the native kernels to use (or
+    None). ``rel`` (B, N, K, 3), the scaled relative positions, is made on first use (the full-resolution level
+    never needs it)."""
 
-    def __init__(self, pos: torch.Tensor, nbr: torch.Tensor, scale: float):
-        self.pos, self.nbr, self.scale = pos, nbr, scale
+    def __init__(self, pos: torch.Tensor, nbr: torch.Tensor, scale: float, kernels=None):
+        self.pos, self.nbr, self.scale, self.kernels = pos, nbr, scale, kernels
         self._rel = None
 
     @property
@@ -59,17 +60,19 @@ class _Graph:
         return self._rel
 
 
-def _gather_max(y: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
+def _gather_max(y: torch.Tensor, nbr: torch.Tensor, kernels=None) -> torch.Tensor:
     """index_points(y, nbr).amax(2): (B, M, C), the max over each row's neighbours (nbr (B or 1, M, K))."""
     if torch.is_grad_enabled() and y.requires_grad:
         return ops.index_points(y, nbr).amax(2)
+    if kernels is not None and y.shape[0] == 1 and nbr.shape[0] == 1:
+        return kernels.gather_max(y[0].contiguous(), nbr[0].contiguous()).unsqueeze(0)
     out = ops.index_points(y, nbr[..., 0])
     for j in range(1, nbr.shape[-1]):
         torch.maximum(out, ops.index_points(y, nbr[..., j]), out=out)
     return out
 
 
-def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres, scale: float):
+def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres, scale: float, kernels=None):
     """max_j (lin_x(x_j) + lin_rel((p_j - p_i) / scale)) over each centre i's neighbours j, computed as
     max_j (lin_x(x_j) + W p_j / s) - W p_i / s + b: exact (lin_rel is affine and the max commutes with a
     per-centre shift) and it gathers one tensor instead of building relative positions for every pair.
@@ -77,7 +80,7 @@ def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres,
     centres: (B or 1, M) indices into pos of the centres i, or None when every point is its own centre.
     """
     p = nn.functional.linear(pos, lin_rel.weight / scale)
-    y = _gather_max(lin_x(x) + p, nbr)
+    y = _gather_max(lin_x(x) + p, nbr, kernels)
     p_i = p if centres is None else ops.index_points(p, centres)
     return y - p_i + lin_rel.bias
 
@@ -105,6 +108,9 @@ class _VectorAttention(nn.Module):
         q, k, v = self.qkv(x).chunk(3, dim=-1)
         lin_a, lin_p1, lin_p2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2]
         G, C = self.groups, self.c
+        if g.kernels is not None and x.shape[0] == 1 and g.nbr.shape[0] == 1 and not (
+                torch.is_grad_enabled() and x.requires_grad):
+            return self._fused(g.kernels, q[0], k[0], v[0], g).unsqueeze(0)
         h = torch.relu(lin_p1(g.rel))  # (B, N, K, C)
         a = nn.functional.linear(h, lin_a.weight @ lin_p2.weight, lin_a.weight @ lin_p2.bias + lin_a.bias)
         a = a + nn.functional.linear(q, lin_a.weight).unsqueeze(2)
@@ -119,6 +125,20 @@ class _VectorAttention(nn.Module):
         hw = torch.matmul(w_t, h)  # (B, N, G, C): sum_j w_ijg h_ij
         out_d = torch.einsum("bngc,gdc->bngd", hw, lin_p2.weight.view(G, C // G, C))
         return (out_v + out_d + lin_p2.bias.view(G, C // G)).reshape(B, N, C)
+
+    def _fused(self, kernels, q, k, v, g: _Graph):
+        """forward for one cloud by the native kernel: the same function, with lin_p1's product moved onto
+        the points (W1 (p_j - p_i) / s = P_j - P_i, P = W1 p / s) and no (N, K, C) tensor."""
+        lin_a, lin_p1, lin_p2, lin_a2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2], self.attn_nn[2]
+        G, C = self.groups, self.c
+        P = nn.functional.linear(g.pos[0], lin_p1.weight / g.scale)
+        w_a = lin_a.weight
+        return kernels.vector_attention(
+            P.contiguous(), v.contiguous(), nn.functional.linear(q, w_a).contiguous(),
+            nn.functional.linear(k, w_a).contiguous(), g.nbr[0].contiguous(), lin_p1.bias.contiguous(),
+            (w_a @ lin_p2.weight).t().contiguous(), (w_a @ lin_p2.bias + lin_a.bias).contiguous(),
+            lin_a2.weight.t().contiguous(), lin_a2.bias.contiguous(),
+            lin_p2.weight.view(G, C // G, C).transpose(1, 2).contiguous(), lin_p2.bias.contiguous())
 
 
 class _ResBlock(nn.Module):
@@ -148,7 +168,7 @@ class _LocalBlock(nn.Module):
         self.norm = nn.LayerNorm(c)
 
     def forward(self, x, g: _Graph):
-        y = _max_pool_linear(self.lin_x, self.lin_rel, x, g.pos, g.nbr, None, g.scale)
+        y = _max_pool_linear(self.lin_x, self.lin_rel, x, g.pos, g.nbr, None, g.scale, g.kernels)
         return torch.relu(x + self.norm(y))
 
 
@@ -162,7 +182,7 @@ class _Down(nn.Module):
         self.lin_rel = nn.Linear(3, c_out)
         self.norm = nn.LayerNorm(c_out)
 
-    def neighbours(self, pos, serial: ops.Serialization | None = None):
+    def neighbours(self, pos, serial: ops.Serialization | None = None, kernels=None):
         """The centres (B, M) sub-sampled from pos, each centre's k neighbours (B, M, k) in pos, and the centres'
         Serialization on pos's grid (None when serial, pos's own, is None: exact kNN)."""
         m = ops.subsample_count(pos.shape[1], self.ratio)
@@ -175,12 +195,12 @@ class _Down(nn.Module):
         if serial is None:
             return centres, ops.knn(pos_sub, pos, k)[0], None
         sub_serial = serial.subset(centres)
-        nbr = ops.serial_knn(pos_sub, pos, k, query_serial=sub_serial, ref_serial=serial)[0]
+        nbr = ops.serial_knn(pos_sub, pos, k, query_serial=sub_serial, ref_serial=serial, kernels=kernels)[0]
         return centres, nbr, sub_serial
 
-    def pool(self, x, pos, centres, nbr):
+    def pool(self, x, pos, centres, nbr, kernels=None):
         """Features (B, M, c_out) of the centres from x (B, N, c_in) at pos (B, N, 3)."""
-        y = _max_pool_linear(self.lin_x, self.lin_rel, x, pos, nbr, centres, self.scale)
+        y = _max_pool_linear(self.lin_x, self.lin_rel, x, pos, nbr, centres, self.scale, kernels)
         return torch.relu(self.norm(y))
 
     def forward(self, x, pos, serial: ops.Serialization | None = None):
@@ -229,6 +249,9 @@ class PointTransformerNet(nn.Module):
 
     arch = "ptnet"
     min_points = 64
+    # Inference on one CPU cloud by the native kernels where they are built (segmenter/native); False: torch's
+    # operators always (SegmenterConfig.native_kernels).
+    use_native = True
 
     def __init__(self, num_classes: int = 7, widths=(32, 64, 128, 256), ks=(8, 8, 16, 16),
                  input_scale_m: float = 0.1, approx_above: int = 600):
@@ -254,37 +277,50 @@ class PointTransformerNet(nn.Module):
         # Levels with many points share one serialization between their graph, pooling and interpolation.
         return ops.Serialization(pos) if pos.shape[1] > self.approx_above else None
 
-    def _graph_nbr(self, pos, level, serial):
+    def _graph_nbr(self, pos, level, serial, kernels=None):
         k = min(self.ks[level], pos.shape[1] - 1)
         if serial is not None:
-            return ops.serial_knn_graph(pos, k, window=8 if k <= 8 else 16, serial=serial)
+            return ops.serial_knn_graph(pos, k, window=8 if k <= 8 else 16, serial=serial, kernels=kernels)
         return ops.knn_graph(pos, k)
+
+    def kernels(self, pos: torch.Tensor):
+        """The native kernels' module for this pass, or None: only for inference (no autograd) on one float32
+        CPU cloud, where use_native and they are built."""
+        if not self.use_native or torch.is_grad_enabled() or pos.shape[0] != 1 or pos.device.type != "cpu" \
+                or pos.dtype != torch.float32:
+            return None
+        from lapclip.systems.segmenter.native import kernels
+
+        return kernels()
 
     def structure(self, pos: torch.Tensor) -> Structure:
         """The Structure of normalized positions pos (B, N, 3) (see the module docstring)."""
+        kern = self.kernels(pos)
         ser = self._serialize(pos)
-        s = Structure([self._graph_nbr(pos, 0, ser)], [], [], [])
+        s = Structure([self._graph_nbr(pos, 0, ser, kern)], [], [], [])
         for i, down in enumerate(self.transition_down):
-            centres, nbr, sub_ser = down.neighbours(pos, ser)
+            centres, nbr, sub_ser = down.neighbours(pos, ser, kern)
             pos_sub = ops.index_points(pos, centres)
             s.interp.append(ops.interpolation_weights(pos_sub, pos, 3, approximate=ser is not None,
-                                                      serials=None if ser is None else (ser, sub_ser)))
+                                                      serials=None if ser is None else (ser, sub_ser),
+                                                      kernels=kern))
             pos, ser = pos_sub, self._serialize(pos_sub)
-            s.nbrs.append(self._graph_nbr(pos, i + 1, ser))
+            s.nbrs.append(self._graph_nbr(pos, i + 1, ser, kern))
             s.centres.append(centres)
             s.pools.append(nbr)
         return s
 
     def apply(self, pos: torch.Tensor, s: Structure) -> torch.Tensor:
         """Logits (B, N, num_classes) of normalized positions pos (B, N, 3) on the Structure s (batch B or 1)."""
+        kern = self.kernels(pos)
         x = self.mlp_input(pos)
-        g = _Graph(pos, s.nbrs[0], 0.1)
+        g = _Graph(pos, s.nbrs[0], 0.1, kern)
         x = self.transformer_input(x, g)
         xs, gs = [x], [g]
         for i, (down, block) in enumerate(zip(self.transition_down, self.transformers_down)):
-            x = down.pool(x, pos, s.centres[i], s.pools[i])
+            x = down.pool(x, pos, s.centres[i], s.pools[i], kern)
             pos = ops.index_points(pos, s.centres[i])
-            g = _Graph(pos, s.nbrs[i + 1], 0.1 * 2 ** (i + 1))
+            g = _Graph(pos, s.nbrs[i + 1], 0.1 * 2 ** (i + 1), kern)
             x = block(x, g)
             xs.append(x)
             gs.append(g)

@@ -90,8 +90,10 @@ class Segmenter:
     def __init__(self, config: SegmenterConfig | None = None, *, weights: str | Path | None = None):
         import torch
 
+        from lapclip.systems.allocator import keep_freed_memory
         from lapclip.systems.segmenter.checkpoint import CheckpointError, load_checkpoint
 
+        keep_freed_memory()
         self.config = config or SegmenterConfig()
         path = resolve_weights(weights if weights is not None else self.config.weights)
         if self.config.device not in ("cpu", "cuda"):
@@ -99,6 +101,8 @@ class Segmenter:
         if self.config.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("segmenter device 'cuda' asked for, but torch sees no CUDA device")
         self.model, ckpt = load_checkpoint(path, arch=self.config.arch or None, device=self.config.device)
+        if hasattr(self.model, "use_native"):
+            self.model.use_native = bool(self.config.native_kernels)
         self.num_classes = ckpt["num_classes"]
         mode = self.config.merge_mode or ckpt.get("merge_mode", "logit")
         if self.num_classes == 3:
