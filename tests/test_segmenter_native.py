@@ -1,5 +1,5 @@
 """ptnet's native CPU kernels (systems/segmenter/native) against torch's operators: the same neighbours, the same
-logits to rounding; used only where they may be (inference on one CPU cloud), off when told."""
+logits to rounding; used only where they may be (inference on float32 CPU clouds), off when told."""
 
 import numpy as np
 import pytest
@@ -80,12 +80,11 @@ def test_forward_matches_torch_operators(kernels, n, seed):
     assert (got.argmax(-1) == expected.argmax(-1)).float().mean() > 0.999
 
 
-def test_kernels_only_for_inference_on_one_cpu_cloud(kernels):
+def test_kernels_only_for_inference_on_cpu_float32(kernels):
     net = make_network("ptnet", 7)
-    one, two = torch.zeros(1, 100, 3), torch.zeros(2, 100, 3)
+    one = torch.zeros(1, 100, 3)
     with torch.inference_mode():
         assert net.kernels(one) is kernels
-        assert net.kernels(two) is None  # a batch: torch's operators
         assert net.kernels(one.double()) is None
         net.use_native = False
         assert net.kernels(one) is None
@@ -102,3 +101,19 @@ def test_turned_off_or_not_built_means_torch(monkeypatch, tmp_path, kernels):
     monkeypatch.setenv("LAPCLIP_KERNELS_DIR", str(tmp_path))  # nothing built there
     assert native.kernels() is None
     assert native.build_dir().parent == tmp_path
+
+
+def test_a_batch_and_shared_views_match_torch_operators(kernels):
+    torch.manual_seed(5)
+    net = make_network("ptnet", 7).eval()
+    views = torch.cat([_cloud(1500, 1), _cloud(1500, 2), _cloud(1500, 3)])
+    with torch.inference_mode():
+        net.use_native = False
+        expected, expected_shared = net(views), net.forward_views(views, shared=True, chunk=0)
+        net.use_native = True
+        got, got_shared = net(views), net.forward_views(views, shared=True, chunk=0)
+    assert (got - expected).abs().max() < 1e-3 * max(1.0, float(expected.abs().max()))
+    assert (got_shared - expected_shared).abs().max() < 1e-3 * max(1.0, float(expected_shared.abs().max()))
+    with torch.inference_mode():
+        assert torch.equal(ops.serial_knn(views[1:], views[:2], 5, kernels=kernels)[0],
+                           ops.serial_knn(views[1:], views[:2], 5)[0])

@@ -71,9 +71,11 @@ def bench_segmenter(threads: int = 2, repeats: int = 15, train_repeats: int = 3,
     """Inference and training-step times (p50, p90), both networks, on one 4,650-point cloud.
 
     Returns (ms): ``segmenter_ms_*`` (ptnet, one view, with the Segmenter's thread policy, threads.py, up to
-    ``threads``), ``segmenter_tta8_ms_*`` (8 test-time views, each with its own structure, view by view, as the
-    Segmenter runs them: ptnet.forward_views), ``segmenter_tta8_shared_ms_*`` (the 8 views on one structure,
-    SegmenterConfig.tta_shared), ``segmenter_tta8_batch_ms_*`` (the 8 views in one batch, ``threads`` threads),
+    ``threads``), ``segmenter_tta8_ms_*`` (8 test-time views, each with its own structure, as the Segmenter runs them:
+    ptnet.forward_views, one batch on the native kernels, view by view on torch's operators),
+    ``segmenter_tta8_shared_ms_*`` (the 8 views on one structure, SegmenterConfig.tta_shared),
+    ``segmenter_tta8_batch_ms_*`` (the 8 views in one batch, ``threads`` threads),
+    ``segmenter_torch_ms_*`` (one view on torch's operators, no native kernels: the comparison),
     ``segmenter_loaded_ms_*`` (one view with one busy process beside it, spawned here and killed after) and
     ``segmenter_loaded_ratio`` (its p50 over the alone p50), ``segmenter_loaded_fixed_ms_*`` (the same with
     ``threads`` threads whatever the load), ``segmenter_reference_ms_*``, ``train_step_ms`` and
@@ -103,6 +105,10 @@ def bench_segmenter(threads: int = 2, repeats: int = 15, train_repeats: int = 3,
                                times_ms(lambda: (policy(), net.forward_views(views, shared=True)), few))
             torch.set_num_threads(threads)
             out |= percentiles("segmenter_tta8_batch_ms", times_ms(lambda: net(views), few))
+            net.use_native = False
+            out |= percentiles("segmenter_torch_ms", times_ms(lambda: (policy(), net(x)), few))
+            net.use_native = True
+            out["segmenter_native"] = net.kernels(x) is not None
             if loaded:
                 used.clear()
                 with busy_process():

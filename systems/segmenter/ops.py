@@ -409,8 +409,8 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         bits: Morton bits per axis.
         query_serial, ref_serial: precomputed serializations of query and ref on one common grid (both or
             neither; see Serialization). Default: computed here on the bounding cube of query and ref.
-        kernels: the native kernels' module (segmenter/native), used for the candidate search of one cloud
-            (B = 1): the same neighbours (ties aside) without the (M, 4 window) distance tensors.
+        kernels: the native kernels' module (segmenter/native) for the candidate search: the same neighbours
+            (ties aside) without the (B, M, 4 window) distance tensors.
     Returns:
         idx (B, M, k) int64 nearest first, dist2 (B, M, k).
     """
@@ -435,11 +435,15 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         place = torch.searchsorted(sorted_r, query_serial.codes[curve])  # (B, M)
         starts.append((place - window).clamp(0, N - width))
         ref_sorted.append(index_points(ref, order_r))  # (B, N, 3) in the curve's order
-    if kernels is not None and B == 1:
+    if kernels is not None:
+        # The batch as one flat cloud: each cloud's places, points and starts offset by its first row.
+        off = (torch.arange(B, device=query.device) * N).view(B, 1)
+        flat = lambda t: (t + off).reshape(-1)  # noqa: E731
         idx, d = kernels.serial_window_knn(
-            query[0].contiguous(), ref_sorted[0][0], ref_sorted[1][0], ref_serial.sorted(0)[1][0],
-            ref_serial.sorted(1)[1][0], ref_serial.second_in_first()[0], starts[0][0], starts[1][0], width, k)
-        return idx.unsqueeze(0), d.unsqueeze(0)
+            query.reshape(B * M, 3).contiguous(), ref_sorted[0].reshape(B * N, 3), ref_sorted[1].reshape(B * N, 3),
+            flat(ref_serial.sorted(0)[1]), flat(ref_serial.sorted(1)[1]), flat(ref_serial.second_in_first()),
+            flat(starts[0]), flat(starts[1]), width, k)
+        return idx.view(B, M, k) - off.unsqueeze(-1), d.view(B, M, k)
     # A candidate of the second curve is a duplicate when its rank on the first curve lies in the query's
     # first window.
     r = _windows(ref_serial.second_in_first().unsqueeze(-1), starts[1], width)[..., 0]

@@ -60,12 +60,19 @@ class _Graph:
         return self._rel
 
 
+def _flat_rows(nbr: torch.Tensor, B: int, N: int) -> torch.Tensor:
+    """Neighbour indices (B or 1, M, K) into each cloud's N rows as (B M, K) indices into the batch's B N rows."""
+    off = (torch.arange(B, device=nbr.device) * N).view(B, 1, 1)
+    return (nbr.expand(B, -1, -1) + off).reshape(-1, nbr.shape[-1])
+
+
 def _gather_max(y: torch.Tensor, nbr: torch.Tensor, kernels=None) -> torch.Tensor:
     """index_points(y, nbr).amax(2): (B, M, C), the max over each row's neighbours (nbr (B or 1, M, K))."""
     if torch.is_grad_enabled() and y.requires_grad:
         return ops.index_points(y, nbr).amax(2)
-    if kernels is not None and y.shape[0] == 1 and nbr.shape[0] == 1:
-        return kernels.gather_max(y[0].contiguous(), nbr[0].contiguous()).unsqueeze(0)
+    if kernels is not None:
+        B, N, C = y.shape
+        return kernels.gather_max(y.reshape(B * N, C).contiguous(), _flat_rows(nbr, B, N)).view(B, nbr.shape[1], C)
     out = ops.index_points(y, nbr[..., 0])
     for j in range(1, nbr.shape[-1]):
         torch.maximum(out, ops.index_points(y, nbr[..., j]), out=out)
@@ -108,9 +115,10 @@ class _VectorAttention(nn.Module):
         q, k, v = self.qkv(x).chunk(3, dim=-1)
         lin_a, lin_p1, lin_p2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2]
         G, C = self.groups, self.c
-        if g.kernels is not None and x.shape[0] == 1 and g.nbr.shape[0] == 1 and not (
-                torch.is_grad_enabled() and x.requires_grad):
-            return self._fused(g.kernels, q[0], k[0], v[0], g).unsqueeze(0)
+        if g.kernels is not None and not (torch.is_grad_enabled() and x.requires_grad):
+            B, N, _ = x.shape
+            return self._fused(g.kernels, q.reshape(B * N, C), k.reshape(B * N, C), v.reshape(B * N, C),
+                               g.pos.reshape(B * N, 3), _flat_rows(g.nbr, B, N), g.scale).view(B, N, C)
         h = torch.relu(lin_p1(g.rel))  # (B, N, K, C)
         a = nn.functional.linear(h, lin_a.weight @ lin_p2.weight, lin_a.weight @ lin_p2.bias + lin_a.bias)
         a = a + nn.functional.linear(q, lin_a.weight).unsqueeze(2)
@@ -126,16 +134,17 @@ class _VectorAttention(nn.Module):
         out_d = torch.einsum("bngc,gdc->bngd", hw, lin_p2.weight.view(G, C // G, C))
         return (out_v + out_d + lin_p2.bias.view(G, C // G)).reshape(B, N, C)
 
-    def _fused(self, kernels, q, k, v, g: _Graph):
-        """forward for one cloud by the native kernel: the same function, with lin_p1's product moved onto
-        the points (W1 (p_j - p_i) / s = P_j - P_i, P = W1 p / s) and no (N, K, C) tensor."""
+    def _fused(self, kernels, q, k, v, pos, nbr, scale: float):
+        """forward by the native kernel on flat rows (q, k, v (R, C), pos (R, 3), nbr (R, K) into the rows):
+        the same function, with lin_p1's product moved onto the points (W1 (p_j - p_i) / s = P_j - P_i,
+        P = W1 p / s) and no (R, K, C) tensor."""
         lin_a, lin_p1, lin_p2, lin_a2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2], self.attn_nn[2]
         G, C = self.groups, self.c
-        P = nn.functional.linear(g.pos[0], lin_p1.weight / g.scale)
+        P = nn.functional.linear(pos, lin_p1.weight / scale)
         w_a = lin_a.weight
         return kernels.vector_attention(
             P.contiguous(), v.contiguous(), nn.functional.linear(q, w_a).contiguous(),
-            nn.functional.linear(k, w_a).contiguous(), g.nbr[0].contiguous(), lin_p1.bias.contiguous(),
+            nn.functional.linear(k, w_a).contiguous(), nbr.contiguous(), lin_p1.bias.contiguous(),
             (w_a @ lin_p2.weight).t().contiguous(), (w_a @ lin_p2.bias + lin_a.bias).contiguous(),
             lin_a2.weight.t().contiguous(), lin_a2.bias.contiguous(),
             lin_p2.weight.view(G, C // G, C).transpose(1, 2).contiguous(), lin_p2.bias.contiguous())
@@ -284,10 +293,9 @@ class PointTransformerNet(nn.Module):
         return ops.knn_graph(pos, k)
 
     def kernels(self, pos: torch.Tensor):
-        """The native kernels' module for this pass, or None: only for inference (no autograd) on one float32
-        CPU cloud, where use_native and they are built."""
-        if not self.use_native or torch.is_grad_enabled() or pos.shape[0] != 1 or pos.device.type != "cpu" \
-                or pos.dtype != torch.float32:
+        """The native kernels' module for this pass, or None: only for inference (no autograd) on float32 CPU
+        clouds, where use_native and they are built."""
+        if not self.use_native or torch.is_grad_enabled() or pos.device.type != "cpu" or pos.dtype != torch.float32:
             return None
         from lapclip.systems.segmenter.native import kernels
 
@@ -334,14 +342,19 @@ class PointTransformerNet(nn.Module):
         pos = self.normalize(pos)
         return self.apply(pos, self.structure(pos))
 
-    def forward_views(self, views: torch.Tensor, shared: bool = False, chunk: int = 1) -> torch.Tensor:
+    def forward_views(self, views: torch.Tensor, shared: bool = False, chunk: int | None = None) -> torch.Tensor:
         """Logits (V, N, num_classes) of V test-time views (V, N, 3) of one cloud (views[0] the cloud itself,
-        the others rotations of it about its centroid), ``chunk`` views per pass (<= 0: all in one).
+        the others rotations of it about its centroid), ``chunk`` views per pass (<= 0: all in one; None: all
+        in one where the native kernels run, else one at a time).
 
         shared: every view on the structure of views[0] (computed once); False: each view its own, as
-        forward(views) (the same logits; one view per pass keeps the neighbourhood tensors in cache, where a
-        batch of 8 took 1.5-2x longer than 8 single passes).
+        forward(views) (the same logits whatever the chunk). On torch's operators one view per pass keeps the
+        neighbourhood tensors in cache (a batch of 8 took 1.5-2x longer than 8 single passes); the native
+        kernels have no such tensors, and one batch of 8 views of 4,650 points took 144-152 ms where 8 single
+        passes took 232-241 ms (the linear layers on 8x the rows).
         """
+        if chunk is None:
+            chunk = 0 if self.kernels(views[:1]) is not None else 1
         step = chunk if chunk > 0 else len(views)
         if not shared:
             return torch.cat([self(views[i:i + step]) for i in range(0, len(views), step)])

@@ -157,7 +157,7 @@ class Segmenter:
                 # One view, or the test-time views (their probabilities averaged).
                 views = pts[None] if self.tta == 1 else test_time_copies(pts, self.tta, self.config.tta_deg)
                 views = torch.from_numpy(views).to(self.config.device)
-                if self.tta > 1 and hasattr(self.model, "forward_views"):  # view by view (ptnet.py)
+                if self.tta > 1 and hasattr(self.model, "forward_views"):  # the views batched or one by one (ptnet.py)
                     logits = self.model.forward_views(views, shared=self.config.tta_shared).float()
                 else:
                     logits = self.model(views).float()

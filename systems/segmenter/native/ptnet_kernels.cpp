@@ -74,6 +74,7 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
   at::parallel_for(0, M, 64, [&](int64_t begin, int64_t end) {
     std::vector<float> d(2 * width);
     std::vector<int64_t> pick(k);
+    std::vector<float> best_d(k);
     for (int64_t i = begin; i < end; ++i) {
       const float qx = q[3 * i], qy = q[3 * i + 1], qz = q[3 * i + 2];
       const int64_t a0 = st0[i], a1 = st1[i];
@@ -93,22 +94,24 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
         const int64_t r = cr[a1 + o] - a0;
         if (r >= 0 && r < width) d[width + o] = inf;
       }
-      // k passes of a first-minimum search (k is small: 3 to 17).
-      for (int64_t t = 0; t < k; ++t) {
-        int64_t best = 0;
-        float bv = d[0];
-        for (int64_t j = 1; j < 2 * width; ++j) {
-          if (d[j] < bv) {
-            bv = d[j];
-            best = j;
-          }
+      // The k nearest by insertion into a sorted list (strictly-less shifts: of equal distances the earlier
+      // candidate stays first, as a first-minimum search would choose).
+      int64_t filled = 0;
+      for (int64_t j = 0; j < 2 * width; ++j) {
+        const float v = d[j];
+        if (filled == k && !(v < best_d[k - 1])) continue;
+        int64_t pos = filled < k ? filled++ : k - 1;
+        while (pos > 0 && best_d[pos - 1] > v) {
+          best_d[pos] = best_d[pos - 1];
+          pick[pos] = pick[pos - 1];
+          --pos;
         }
-        pick[t] = best;
-        out_d[i * k + t] = bv;
-        d[best] = inf;
+        best_d[pos] = v;
+        pick[pos] = j;
       }
       for (int64_t t = 0; t < k; ++t) {
         const int64_t j = pick[t];
+        out_d[i * k + t] = best_d[t];
         out_i[i * k + t] = j < width ? o0[a0 + j] : o1[a1 + j - width];
       }
     }
