@@ -51,23 +51,23 @@ class BatchKinematics:
         o_i in W, (N, 7, 3) each."""
         Q = np.atleast_2d(np.asarray(Q, float))
         N = len(Q)
-        c, s = np.cos(Q), np.sin(Q)
+        c, s = np.cos(Q)[:, :, None], np.sin(Q)[:, :, None]
+        # M_k = A_k Rz(q_k) for every joint at once: Rz mixes A_k's first two columns and keeps the others
+        # (the joint's axis and origin), so X_k = X_k-1 M_k is one product per joint.
+        A = self._A
+        M = np.empty((N, 7, 4, 4))
+        M[..., 0] = c * A[:, :, 0] + s * A[:, :, 1]
+        M[..., 1] = c * A[:, :, 1] - s * A[:, :, 0]
+        M[..., 2:] = A[:, :, 2:]
+        X = M[:, 0]
         if axes:
             z = np.empty((N, 7, 3))
             o = np.empty((N, 7, 3))
-        X = np.empty((N, 4, 4))
-        X[:] = self._A[0]                              # joint 1's frame: fixed in W
-        for k in range(7):
-            if k:
-                X = X @ self._A[k]                     # the joint's frame on the parent
+            z[:, 0], o[:, 0] = X[:, :3, 2], X[:, :3, 3]
+        for k in range(1, 7):
+            X = X @ M[:, k]
             if axes:
-                z[:, k] = X[:, :3, 2]
-                o[:, k] = X[:, :3, 3]
-            c0 = X[:, :, 0].copy()                     # X Rz(q): mix the first two columns
-            c1 = X[:, :, 1]
-            ck, sk = c[:, k, None], s[:, k, None]
-            X[:, :, 0] = ck * c0 + sk * c1
-            X[:, :, 1] = ck * c1 - sk * c0
+                z[:, k], o[:, k] = X[:, :3, 2], X[:, :3, 3]
         return (X, z, o) if axes else X
 
     def tip_poses(self, Q: np.ndarray):
