@@ -15,7 +15,7 @@ $(PY):
 
 # System packages: open3d needs libusb-1.0-0; `lapclip diagram --svg` needs graphviz's dot; the
 # operator-screen tests drive Debian's chromium through chromium-driver; the operator page's network test
-# uses iproute2 (ip netns, ss).
+# uses iproute2 (ip netns, ss); ptnet's native kernels build with g++ and ninja.
 system-packages:
 	@missing=""; \
 	dpkg -s libusb-1.0-0 >/dev/null 2>&1 || missing="$$missing libusb-1.0-0"; \
@@ -24,13 +24,15 @@ system-packages:
 	command -v chromium >/dev/null 2>&1 || optional="$$optional chromium"; \
 	command -v chromedriver >/dev/null 2>&1 || optional="$$optional chromium-driver"; \
 	command -v ip >/dev/null 2>&1 || optional="$$optional iproute2"; \
+	command -v g++ >/dev/null 2>&1 || optional="$$optional g++"; \
+	command -v ninja >/dev/null 2>&1 || optional="$$optional ninja-build"; \
 	if [ -n "$$missing$$optional" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "installing system packages:$$missing$$optional"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing $$optional >/dev/null; \
 	  elif [ -n "$$missing" ]; then \
 	    echo "error: missing system packages:$$missing (install them: sudo apt-get install$$missing)"; exit 1; \
-	  else echo "note: without$$optional the operator-screen browser and network tests skip (sudo apt-get install$$optional)"; fi; \
+	  else echo "note: without$$optional some operator-screen, network or native-kernel tests skip (sudo apt-get install$$optional)"; fi; \
 	fi
 
 $(STAMP): $(PY) pyproject.toml constraints.txt

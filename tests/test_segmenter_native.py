@@ -1,6 +1,8 @@
 """ptnet's native CPU kernels (systems/segmenter/native) against torch's operators: the same neighbours, the same
 logits to rounding; used only where they may be (inference on float32 CPU clouds), off when told."""
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -12,9 +14,12 @@ from lapclip.systems.segmenter.networks import make_network
 
 @pytest.fixture(scope="module")
 def kernels():
-    """The built kernels (built here when `make` has not: about a minute)."""
+    """The built kernels (built here when `make` has not: about a minute; a machine without a C++ compiler
+    or ninja cannot build them and runs torch's operators: nothing to compare there)."""
     module = native.kernels()
     if module is None:
+        if shutil.which("c++") is None or shutil.which("ninja") is None:
+            pytest.skip("no C++ compiler or ninja: the native kernels cannot be built here")
         native._loaded.clear()
         module = native.build()
     return module
