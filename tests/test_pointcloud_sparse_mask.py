@@ -31,3 +31,13 @@ def test_sparse_voxel_mask_matches_its_definition():
     dup = np.vstack([pts[:50], pts[:3]])
     wd = np.r_[w[:50], w[:3] + 5]
     assert np.array_equal(pp.sparse_voxel_mask(dup, wd, 0.003, 2, 0.25), _as_searched(dup, wd, 0.003, 2, 0.25))
+
+
+def test_dense_grid_and_binary_search_agree(monkeypatch):
+    rng = np.random.default_rng(1)
+    pts, w, _ = pp._voxel_reduce(np.vstack([rng.random((3000, 3)) * [0.1, 0.1, 0.02], rng.random((60, 3))]),
+                                 None, None, 0.003)
+    dense = pp.sparse_voxel_mask(pts, w, 0.003, 3, 0.25)
+    monkeypatch.setattr(pp, "_DENSE_GRID_MAX_CELLS", 0)
+    assert np.array_equal(dense, pp.sparse_voxel_mask(pts, w, 0.003, 3, 0.25))
+    assert (~dense).sum() > 0
