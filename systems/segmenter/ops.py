@@ -440,7 +440,8 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         off = (torch.arange(B, device=query.device) * N).view(B, 1)
         flat = lambda t: (t + off).reshape(-1)  # noqa: E731
         idx, d = kernels.serial_window_knn(
-            query.reshape(B * M, 3).contiguous(), ref_sorted[0].reshape(B * N, 3), ref_sorted[1].reshape(B * N, 3),
+            query.reshape(B * M, 3).contiguous(), ref_sorted[0].reshape(B * N, 3).t().contiguous(),
+            ref_sorted[1].reshape(B * N, 3).t().contiguous(),
             flat(ref_serial.sorted(0)[1]), flat(ref_serial.sorted(1)[1]), flat(ref_serial.second_in_first()),
             flat(starts[0]), flat(starts[1]), width, k)
         return idx.view(B, M, k) - off.unsqueeze(-1), d.view(B, M, k)

@@ -40,7 +40,8 @@ void check_cpu_long(const torch::Tensor& t, const char* name, int64_t dim) {
 // candidate whose place on the first curve lies in the query's first window is a duplicate and skipped.
 // Returns (idx (M, k) int64 point indices, dist2 (M, k)), nearest first, ties to the earlier candidate
 // (first curve before second, then by place).
-//   query (M, 3); sorted0, sorted1 (N, 3): the reference points in each curve's order; order0, order1 (N):
+//   query (M, 3); sorted0, sorted1 (3, N): the reference points' x, y and z rows in each curve's order (rows,
+//   so that a window's distances are contiguous loads); order0, order1 (N):
 //   point index at each place; cross (N): the first curve's place of each place of the second curve's order.
 std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor sorted0, torch::Tensor sorted1,
                                              torch::Tensor order0, torch::Tensor order1, torch::Tensor cross,
@@ -54,7 +55,8 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
   check_cpu_long(cross, "cross", 1);
   check_cpu_long(start0, "start0", 1);
   check_cpu_long(start1, "start1", 1);
-  const int64_t M = query.size(0), N = sorted0.size(0);
+  const int64_t M = query.size(0), N = sorted0.size(1);
+  TORCH_CHECK(sorted0.size(0) == 3 && sorted1.size(0) == 3 && sorted1.size(1) == N, "sorted points must be (3, N)");
   TORCH_CHECK(width >= 1 && width <= N, "width must be in [1, N]");
   TORCH_CHECK(k >= 1 && k <= width, "k must be in [1, width]");
   TORCH_CHECK(start0.size(0) == M && start1.size(0) == M, "one start per query");
@@ -79,14 +81,17 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
       const float qx = q[3 * i], qy = q[3 * i + 1], qz = q[3 * i + 2];
       const int64_t a0 = st0[i], a1 = st1[i];
       for (int64_t c = 0; c < 2; ++c) {
-        const float* s = (c == 0 ? s0 : s1) + 3 * (c == 0 ? a0 : a1);
-        float* dc = d.data() + c * width;
+        const float* base = (c == 0 ? s0 : s1) + (c == 0 ? a0 : a1);
+        const float* __restrict xs = base;
+        const float* __restrict ys = base + N;
+        const float* __restrict zs = base + 2 * N;
+        float* __restrict dc = d.data() + c * width;
         for (int64_t o = 0; o < width; ++o) {
-          float dx = s[3 * o] - qx;
+          const float dx = xs[o] - qx;
           float v = dx * dx;
-          float dy = s[3 * o + 1] - qy;
+          const float dy = ys[o] - qy;
           v = v + dy * dy;
-          float dz = s[3 * o + 2] - qz;
+          const float dz = zs[o] - qz;
           dc[o] = v + dz * dz;
         }
       }
