@@ -43,7 +43,7 @@ $(STAMP): $(PY) pyproject.toml constraints.txt
 # ptnet's native CPU kernels, built once per machine and source (about a minute; a no-op when built; without a
 # compiler the segmenter uses torch's operators, which compute the same).
 kernels: $(STAMP)
-	-@$(PY) -m lapclip.systems.segmenter.native
+	-@$(PY) -m lapclip.systems.native
 
 # franka-sim (the FCI server the driver is tested against) pins numpy 1.26.4 and mujoco < 3.3, so it
 # gets its own venv. If it cannot be installed, the franka-sim tests skip and say why (pytest -rs).

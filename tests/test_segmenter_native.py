@@ -1,4 +1,4 @@
-"""ptnet's native CPU kernels (systems/segmenter/native) against torch's operators: the same neighbours, the same
+"""ptnet's native CPU kernels (systems/native) against torch's operators: the same neighbours, the same
 logits to rounding; used only where they may be (inference on float32 CPU clouds), off when told."""
 
 import shutil
@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from lapclip.diagrams.experiments.bench_segmenter import bench_cloud
-from lapclip.systems.segmenter import native, ops, ptnet
+from lapclip.systems import native
+from lapclip.systems.segmenter import ops, ptnet
 from lapclip.systems.segmenter.networks import make_network
 
 

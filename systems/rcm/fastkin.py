@@ -45,6 +45,7 @@ class BatchKinematics:
         self.X_LS = plant.GetFrameByName(shaft_frame).CalcPose(ctx, last).GetAsMatrix4()
         self.X_LT = plant.GetFrameByName(tip_frame).CalcPose(ctx, last).GetAsMatrix4()
         self.p_WR = np.asarray(p_WR, float).copy()
+        _native_newton()  # loaded now (with torch: ~1 s once per process), not in the first plan
 
     def frames(self, Q: np.ndarray, axes: bool = False):
         """Last link pose X_WL (N, 4, 4) of Q (N, 7); with ``axes`` also each joint's axis z_i and origin
@@ -109,11 +110,19 @@ def rotation_errors(R_A: np.ndarray, R_D: np.ndarray) -> np.ndarray:
     return v * np.minimum(f, 10.0)[:, None]
 
 
+def _native_newton():
+    """The native kernels' solve_poses, or None (not built or turned off: systems/native)."""
+    from lapclip.systems.native import kernels
+
+    module = kernels()
+    return getattr(module, "solve_poses", None)
+
+
 def solve_poses(kin: BatchKinematics, Q0: np.ndarray, R_d: np.ndarray, p_d: np.ndarray, joint: int,
                 value: np.ndarray, *, iterations: int = 8, tol_m: float = 1e-7, tol_rad: float = 1e-6,
                 max_step: float = 0.3, damping: float = 1e-9, give_up_after: int = 3, give_up_error: float = 0.02,
                 tangents: bool = False, groups: np.ndarray | None = None, step_tol: float = 0.0,
-                give_up_stalled: bool = False):
+                give_up_stalled: bool = False, native: bool = True):
     """Damped Newton from Q0 (N, 7) to the tip poses (R_d (N, 3, 3), p_d (N, 3)) with joint ``joint`` held
     at ``value`` (N,) (``joint`` -1: none held, minimum-norm steps; no tangents then). Returns (Q (N, 7),
     converged (N,) bool, position error (N,) m, rotation error (N,) rad)
@@ -126,7 +135,21 @@ def solve_poses(kin: BatchKinematics, Q0: np.ndarray, R_d: np.ndarray, p_d: np.n
     change is limited to ``max_step`` rad; a ``damping`` above 1e-8 makes the step a damped least-squares
     one (for seeds far from any solution). With ``groups`` (N,) ints, a group's rows all stop once one
     of them has converged (a question of existence). With ``step_tol`` (rad), a row whose Newton step is
-    smaller counts as converged after that step (its error is then of the order of the step squared)."""
+    smaller counts as converged after that step (its error is then of the order of the step squared).
+
+    With ``native`` (and the kernels built, systems/native) the same iteration runs in C++: the same rows
+    converge, to the same values to rounding (tests/test_rcm_native.py); ``native=False``: numpy always."""
+    newton = _native_newton() if native else None
+    if newton is not None:
+        Q0 = np.ascontiguousarray(Q0, float)
+        N = len(Q0)
+        Q, conv, e_p, e_r, T = newton(
+            kin._A, kin.X_LT, Q0, np.ascontiguousarray(R_d, float), np.ascontiguousarray(p_d, float), int(joint),
+            np.ascontiguousarray(np.broadcast_to(np.asarray(value, float), (N,))), int(iterations), float(tol_m),
+            float(tol_rad), float(max_step), float(damping), int(give_up_after), float(give_up_error),
+            bool(tangents), None if groups is None else np.asarray(groups, np.int64), float(step_tol),
+            bool(give_up_stalled))
+        return (Q, conv, e_p, e_r, T) if tangents else (Q, conv, e_p, e_r)
     Q = np.array(Q0, float)
     N = len(Q)
     value = np.broadcast_to(np.asarray(value, float), (N,))

@@ -61,7 +61,7 @@ class SegmenterConfig:
     region_tissue_odds: float = 3.0
     # "cpu" or "cuda".
     device: str = "cpu"
-    # ptnet on the CPU through its fused native kernels where they are built (segmenter/native: the same
+    # ptnet on the CPU through its fused native kernels where they are built (systems/native: the same
     # function to rounding, the same neighbours; ~1.7x faster on the 2-core machine); False: torch's operators.
     native_kernels: bool = True
     # Period at which the system checks its input for a new capture, seconds.

@@ -409,7 +409,7 @@ def serial_knn(query: torch.Tensor, ref: torch.Tensor, k: int, *, window: int = 
         bits: Morton bits per axis.
         query_serial, ref_serial: precomputed serializations of query and ref on one common grid (both or
             neither; see Serialization). Default: computed here on the bounding cube of query and ref.
-        kernels: the native kernels' module (segmenter/native) for the candidate search: the same neighbours
+        kernels: the native kernels' module (systems/native) for the candidate search: the same neighbours
             (ties aside) without the (B, M, 4 window) distance tensors.
     Returns:
         idx (B, M, k) int64 nearest first, dist2 (B, M, k).

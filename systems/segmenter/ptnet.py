@@ -258,7 +258,7 @@ class PointTransformerNet(nn.Module):
 
     arch = "ptnet"
     min_points = 64
-    # Inference on one CPU cloud by the native kernels where they are built (segmenter/native); False: torch's
+    # Inference on one CPU cloud by the native kernels where they are built (systems/native); False: torch's
     # operators always (SegmenterConfig.native_kernels).
     use_native = True
 
@@ -297,7 +297,7 @@ class PointTransformerNet(nn.Module):
         clouds, where use_native and they are built."""
         if not self.use_native or torch.is_grad_enabled() or pos.device.type != "cpu" or pos.dtype != torch.float32:
             return None
-        from lapclip.systems.segmenter.native import kernels
+        from lapclip.systems.native import kernels
 
         return kernels()
 

@@ -1,17 +1,19 @@
-"""ptnet's fused CPU kernels (ptnet_kernels.cpp): built once per machine, loaded when built, else torch's path.
+"""lapclip's C++ kernels of its hot loops: built once per machine, loaded when built, else the Python path.
 
-On the 2-core machine a ptnet forward pass spends most of its time writing and re-reading (N, K, C)
-neighbourhood tensors between torch operators; the kernels compute the serialized kNN's candidate search,
-the neighbourhood max-pooling and the grouped vector attention per point instead
-(docs/experiments/benchmarks.md has the figures). They serve inference on one cloud on the CPU
-(PointTransformerNet.native); training and CUDA use the torch operators, which compute the same function
-(tests/test_segmenter_native.py compares the two).
+- ``ptnet_kernels.cpp``: ptnet's inference on the CPU (the serialized kNN's candidate search, the neighbourhood
+  max-pooling, the grouped vector attention), where a forward pass spends most of its time writing and
+  re-reading (N, K, C) neighbourhood tensors between torch operators (PointTransformerNet.native; training and
+  CUDA use the torch operators, which compute the same function: tests/test_segmenter_native.py);
+- ``rcm_kernels.cpp``: the planner's batched damped Newton (rcm/fastkin.py solve_poses), whose numpy version
+  is one operator at a time over (N, 7, 7) stacks of a few tens of rows (tests/test_rcm_native.py);
+- ``module.cpp``: the one Python module binding both.
 
-Building takes about a minute (g++ with torch's headers; ``make`` does it, or ``python -m
-lapclip.systems.segmenter.native``) into ``$LAPCLIP_KERNELS_DIR`` (default ``~/.cache/lapclip/kernels``), in a
-folder named by the source's hash, torch's version and the CPU (the build is tuned for the CPU it runs on).
-At run time ``kernels()`` only loads an existing build: a missing one means torch's path, said once on the
-log, never a build in the middle of a procedure. ``LAPCLIP_NATIVE_KERNELS=0`` turns them off.
+docs/experiments/benchmarks.md has the figures. Building takes about a minute (g++ and ninja with torch's
+headers; ``make`` does it, or ``python -m lapclip.systems.native``) into ``$LAPCLIP_KERNELS_DIR`` (default
+``~/.cache/lapclip/kernels``), in a folder named by the sources' hash, torch's version and the CPU (the build is
+tuned for the CPU it runs on). At run time ``kernels()`` only loads an existing build: a missing one means the
+Python path, said once on the log, never a build in the middle of a procedure. ``LAPCLIP_NATIVE_KERNELS=0``
+turns them off.
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ import platform
 import sys
 from pathlib import Path
 
-SOURCE = Path(__file__).with_name("ptnet_kernels.cpp")
-NAME = "lapclip_ptnet_kernels"
+SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "ptnet_kernels.cpp", "rcm_kernels.cpp")]
+NAME = "lapclip_native_kernels"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"]  # OpenMP: at::parallel_for's threads
 
 log = logging.getLogger(__name__)
@@ -45,11 +47,11 @@ def _cpu_model() -> str:
 
 
 def build_dir() -> Path:
-    """Where this source, torch and CPU's build lives."""
+    """Where the build of these sources, torch and CPU lives."""
     import torch
 
     root = Path(os.environ.get("LAPCLIP_KERNELS_DIR") or Path.home() / ".cache" / "lapclip" / "kernels")
-    key = hashlib.sha256(SOURCE.read_bytes() + " ".join(
+    key = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + " ".join(
         [torch.__version__, sys.version, _cpu_model(), *CFLAGS]).encode()).hexdigest()[:16]
     return root / key
 
@@ -65,7 +67,7 @@ def build(verbose: bool = False):
 
     folder = build_dir()
     folder.mkdir(parents=True, exist_ok=True)
-    module = cpp.load(name=NAME, sources=[str(SOURCE)], extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"],
+    module = cpp.load(name=NAME, sources=[str(p) for p in SOURCES], extra_cflags=CFLAGS, extra_ldflags=["-fopenmp"],
                       build_directory=str(folder), verbose=verbose)
     _loaded["module"] = module
     return module
@@ -83,7 +85,7 @@ def kernels():
 
         path = _library(build_dir())
         reason = None if path else ("not built for this machine (build them: python -m "
-                                    "lapclip.systems.segmenter.native)")
+                                    "lapclip.systems.native)")
         if path:
             try:
                 loader = importlib.machinery.ExtensionFileLoader(NAME, str(path))
@@ -93,6 +95,6 @@ def kernels():
             except (ImportError, OSError) as e:
                 module, reason = None, f"{path} does not load ({e})"
     if module is None:
-        log.info("ptnet native kernels unused: %s; torch's operators compute the same", reason)
+        log.info("native kernels unused: %s; the Python path computes the same", reason)
     _loaded["module"] = module
     return module

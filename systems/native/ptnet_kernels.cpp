@@ -1,4 +1,4 @@
-// Fused CPU kernels for ptnet inference (one cloud, no autograd); see native.py for when they are used.
+// Fused CPU kernels for ptnet inference (no autograd); see __init__.py for when they are used.
 //
 // Each kernel computes what a sequence of torch operators of ptnet.py / ops.py computes, per point, without
 // materializing the (N, K, C) neighbourhood tensors: on the 2-core machine those tensors, written and read
@@ -382,7 +382,7 @@ torch::Tensor vector_attention(torch::Tensor P, torch::Tensor v, torch::Tensor A
   return out;
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_ptnet_kernels(pybind11::module_& m) {
   m.def("serial_window_knn", &serial_window_knn, "serial kNN candidate search (ops.serial_knn)");
   m.def("gather_max", &gather_max, "max over neighbour rows");
   m.def("vector_attention", &vector_attention, "ptnet's grouped vector attention for one cloud");
