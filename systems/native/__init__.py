@@ -12,8 +12,8 @@ docs/experiments/benchmarks.md has the figures. Building takes about a minute (g
 headers; ``make`` does it, or ``python -m lapclip.systems.native``) into ``$LAPCLIP_KERNELS_DIR`` (default
 ``~/.cache/lapclip/kernels``), in a folder named by the sources' hash, torch's version and the CPU (the build is
 tuned for the CPU it runs on). At run time ``kernels()`` only loads an existing build: a missing one means the
-Python path, said once on the log, never a build in the middle of a procedure. ``LAPCLIP_NATIVE_KERNELS=0``
-turns them off.
+Python path, said once as a warning on the log, never a build in the middle of a procedure.
+``LAPCLIP_NATIVE_KERNELS=0`` turns them off.
 """
 
 from __future__ import annotations
@@ -94,7 +94,8 @@ def kernels():
                 loader.exec_module(module)
             except (ImportError, OSError) as e:
                 module, reason = None, f"{path} does not load ({e})"
-    if module is None:
-        log.info("native kernels unused: %s; the Python path computes the same", reason)
+    if module is None:  # the user's choice is news to nobody; a missing build is (it runs 1.5-3x slower)
+        (log.info if reason.startswith("turned off") else log.warning)(
+            "native kernels unused: %s; the Python path computes the same, slower", reason)
     _loaded["module"] = module
     return module
