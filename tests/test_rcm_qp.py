@@ -157,3 +157,42 @@ def test_rcm_consistent_twist_is_tracked(kin):
     # (e = 0: no lateral correction requested; Q_HOME's own 0.02 mm RCM error would add one.)
     v, _ = qp.solve(st.J_T, V, st.J_P, st.B, np.zeros(3), Q_HOME, q_nominal=Q_HOME)
     np.testing.assert_allclose(st.J_T @ v, V, atol=2e-5)
+
+
+def test_a_ctrl_c_inside_the_solve_is_an_interrupt_not_a_qp_failure(kin, monkeypatch):
+    """OSQP catches a SIGINT that lands inside its solve and answers "interrupted": the QP raises
+    KeyboardInterrupt (the procedure then ends as interrupted), where a real failure returns (None, status)."""
+    qp = RcmQp(LIM.q_min, LIM.q_max, LIM.v_max, dt=1e-3)
+    st = kin.evaluate(Q_HOME)
+    args = (st.J_T, np.zeros(6), st.J_P, st.B, st.e_W, Q_HOME)
+    assert qp.solve(*args)[0] is not None
+
+    class Solver:  # OSQP as seen by RcmQp, answering a given status
+        def __init__(self, status):
+            self.info = type("Info", (), {"status": status, "iter": 3})()
+            self.solution = type("Solution", (), {"x": np.zeros(7)})()
+
+        def update_data_vec(self, **_):
+            pass
+
+        def update_data_mat(self, **_):
+            pass
+
+        def solve(self, raise_error=False):
+            return self
+
+        def update(self, **_):
+            pass
+
+        x = np.zeros(7)
+
+    def answer(status):
+        monkeypatch.setattr(qp, "_ext" if qp._ext is not None and qp._v_finite else "_solver", Solver(status))
+
+    answer("interrupted")
+    with pytest.raises(KeyboardInterrupt):
+        qp.solve(*args)
+    monkeypatch.undo()
+    answer("primal infeasible")
+    v, status = qp.solve(*args)
+    assert v is None and status == "primal infeasible"

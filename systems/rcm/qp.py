@@ -242,6 +242,8 @@ class RcmQp:
 
         Returns:
             (v, status): v (n,) rad/s (None when the solver failed), status the OSQP status string.
+        Raises:
+            KeyboardInterrupt: a Ctrl-C arrived during the solve (OSQP's "interrupted").
         """
         w_c = self.w_c if centring_weight is None else float(centring_weight)
         Js = J_T * self._sqrtQ                          # (6, n), rows scaled by sqrt(Q)
@@ -284,6 +286,10 @@ class RcmQp:
             self.last_status = status
             self.last_iter = res.info.iter
             x = np.array(res.x)
+        if status == "interrupted":
+            # OSQP catches a Ctrl-C (SIGINT) that lands inside its solve and returns this status instead of
+            # letting Python see the signal: the user's interrupt, not a failure of the QP.
+            raise KeyboardInterrupt("the QP solve was interrupted (Ctrl-C)")
         if (status != "solved" and status != "solved inaccurate") or not np.isfinite(x).all():
             return None, status
         return x, status
