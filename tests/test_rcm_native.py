@@ -1,24 +1,17 @@
 """The planner's Newton iteration in C++ (systems/native/rcm_kernels.cpp) against fastkin's numpy one: the same
 rows converge, to the same configurations and tangents (to rounding), for every option the planner uses."""
 
-import shutil
-
 import numpy as np
 import pytest
+from native_build import native_kernels_or_skip
 
 from lapclip.models.robot import Q_HOME, MakePandaPlant
-from lapclip.systems import native
 from lapclip.systems.rcm import fastkin
 
 
 @pytest.fixture(scope="module")
 def kin():
-    module = native.kernels()
-    if module is None:
-        if shutil.which("c++") is None or shutil.which("ninja") is None:
-            pytest.skip("no C++ compiler or ninja: the native kernels cannot be built here")
-        native._loaded.clear()
-        native.build()
+    native_kernels_or_skip()
     plant, _, _ = MakePandaPlant()
     return fastkin.BatchKinematics(plant, np.array([0.5, 0.0, 0.3]))
 

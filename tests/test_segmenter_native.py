@@ -1,11 +1,10 @@
 """ptnet's native CPU kernels (systems/native) against torch's operators: the same neighbours, the same
 logits to rounding; used only where they may be (inference on float32 CPU clouds), off when told."""
 
-import shutil
-
 import numpy as np
 import pytest
 import torch
+from native_build import native_kernels_or_skip
 
 from lapclip.diagrams.experiments.bench_segmenter import bench_cloud
 from lapclip.systems import native
@@ -15,15 +14,7 @@ from lapclip.systems.segmenter.networks import make_network
 
 @pytest.fixture(scope="module")
 def kernels():
-    """The built kernels (built here when `make` has not: about a minute; a machine without a C++ compiler
-    or ninja cannot build them and runs torch's operators: nothing to compare there)."""
-    module = native.kernels()
-    if module is None:
-        if shutil.which("c++") is None or shutil.which("ninja") is None:
-            pytest.skip("no C++ compiler or ninja: the native kernels cannot be built here")
-        native._loaded.clear()
-        module = native.build()
-    return module
+    return native_kernels_or_skip()
 
 
 def _cloud(n, seed):

@@ -258,8 +258,8 @@ class PointTransformerNet(nn.Module):
 
     arch = "ptnet"
     min_points = 64
-    # Inference on one CPU cloud by the native kernels where they are built (systems/native); False: torch's
-    # operators always (SegmenterConfig.native_kernels).
+    # Inference on float32 CPU clouds (one or a batch) by the native kernels where they are built
+    # (systems/native); False: torch's operators always (SegmenterConfig.native_kernels).
     use_native = True
 
     def __init__(self, num_classes: int = 7, widths=(32, 64, 128, 256), ks=(8, 8, 16, 16),
