@@ -1,6 +1,7 @@
 """The flying-pixel test of preprocessing (preprocess.sparse_voxel_mask) against its definition written plainly."""
 
 import numpy as np
+import pytest
 
 from lapclip.systems.pointcloud import preprocess as pp
 
@@ -19,7 +20,10 @@ def _as_searched(points, weights, size, max_points, ratio):
     return keep
 
 
-def test_sparse_voxel_mask_matches_its_definition():
+@pytest.mark.parametrize("path", ["native when built", "numpy"])
+def test_sparse_voxel_mask_matches_its_definition(monkeypatch, path):
+    if path == "numpy":
+        monkeypatch.setattr(pp, "_native", lambda: None)
     rng = np.random.default_rng(0)
     surface = np.vstack([rng.random((1500, 3)) * [0.06, 0.06, 0.01], [[0.01, 0.01, 0.03], [0.05, 0.02, 0.03]]])
     pts, w, _ = pp._voxel_reduce(np.vstack([surface, rng.random((40, 3)) * 0.5]), None, None, 0.003)  # + far pixels
@@ -34,6 +38,7 @@ def test_sparse_voxel_mask_matches_its_definition():
 
 
 def test_dense_grid_and_binary_search_agree(monkeypatch):
+    monkeypatch.setattr(pp, "_native", lambda: None)  # numpy's two ways (the native one: test_pointcloud_native.py)
     rng = np.random.default_rng(1)
     pts, w, _ = pp._voxel_reduce(np.vstack([rng.random((3000, 3)) * [0.1, 0.1, 0.02], rng.random((60, 3))]),
                                  None, None, 0.003)

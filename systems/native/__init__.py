@@ -27,7 +27,8 @@ import platform
 import sys
 from pathlib import Path
 
-SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "ptnet_kernels.cpp", "rcm_kernels.cpp")]
+SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "cloud_kernels.cpp", "ptnet_kernels.cpp",
+                                                         "rcm_kernels.cpp")]
 NAME = "lapclip_native_kernels"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"]  # OpenMP: at::parallel_for's threads
 

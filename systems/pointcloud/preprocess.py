@@ -38,7 +38,11 @@ points, so a scene without a visible table keeps its largest flat organ. RANSAC 
 sample and open3d's RNG (``open3d.utility.random.seed``) are seeded by ``seed``.
 
 Cost (2-core machine, one thread, CPU time): ~40 ms for a 480x300 synthetic capture (137k raw points)
-or a 960x600 bench capture (540k), ~130 ms for a full 1920x1200 capture (2.2M).
+or a 960x600 bench capture (540k), ~130 ms for a full 1920x1200 capture (2.2M) on the numpy path. Where
+the native kernels are built (systems/native/cloud_kernels.cpp), the crop and the pre-voxel grid are one
+C++ pass over the capture, and the flying-pixel test's neighbour search and the plane's least-squares steps
+run there too, with the same results (tests/test_pointcloud_native.py): the bench capture ~21 ms where the
+numpy path takes ~55 ms in the same minute.
 """
 
 from __future__ import annotations
@@ -55,17 +59,28 @@ def _o3d():
     return o3d
 
 
+def _native():
+    """The native kernels (systems/native/cloud_kernels.cpp) or None: the numpy path computes the same."""
+    from lapclip.systems.native import kernels
+
+    return kernels()
+
+
+def _crop_transform(X_WC: RigidTransform, config: PreprocessConfig) -> np.ndarray:
+    """(4, 4): from C to the crop box's frame."""
+    if config.crop_frame == "W":
+        return X_WC.GetAsMatrix4()
+    if config.crop_frame == "C":
+        return np.eye(4)
+    raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
+
+
 def crop_mask(points_C: np.ndarray, X_WC: RigidTransform, config: PreprocessConfig) -> np.ndarray:
     """(N,) bool: points (N, 3) m in C that lie inside the config's crop box (in W or C)."""
     lo = np.asarray(config.crop_min, np.float64)
     hi = np.asarray(config.crop_max, np.float64)
     pts = np.asarray(points_C)
-    if config.crop_frame == "W":
-        T = X_WC.GetAsMatrix4()
-    elif config.crop_frame == "C":
-        T = np.eye(4)
-    else:
-        raise ValueError(f"crop_frame must be 'W' or 'C', got {config.crop_frame!r}")
+    T = _crop_transform(X_WC, config)
     dt = pts.dtype if pts.dtype in (np.float32, np.float64) else np.float64
     pts = pts.astype(dt, copy=False)
     T = T.astype(dt)
@@ -180,6 +195,11 @@ def sparse_voxel_mask(points: np.ndarray, weights: np.ndarray, size: float, max_
     if max_points <= 0 or len(points) == 0:
         return keep
     w = np.asarray(weights)
+    native = _native() if w.dtype == np.int64 else None
+    max_nb = None if native is None else native.voxel_neighbour_max(  # z columns of cells (~1 ms where the
+        np.ascontiguousarray(points, np.float64), w, float(size))       # dense grid below takes ~5)
+    if max_nb is not None:
+        return ~((w <= max_points) & ((max_nb == 0) | (w < ratio * max_nb)))
     cols = [np.floor(points[:, k] / size).astype(np.int64) for k in range(3)]
     cols = [c - c.min() + 1 for c in cols]                 # one empty layer on each side
     dims = [int(c.max()) + 2 for c in cols]
@@ -228,14 +248,23 @@ def refine_plane(points: np.ndarray, plane: np.ndarray, distance: float, steps: 
     the table and a low organ settles on the dominant flat surface, the table). Returns (4,) with a
     unit normal."""
     plane = plane / max(np.linalg.norm(plane[:3]), 1e-12)
+    native = _native() if len(points) > 1000 else None  # two passes in C++ instead of six numpy operators
+    if native is not None:
+        points = np.ascontiguousarray(points, np.float64)
     for k in range(steps):
         band = distance / (2.0 ** (k * 4 / max(steps - 1, 1)))
-        inl = points[np.abs(points @ plane[:3] + plane[3]) <= band]
-        if len(inl) < 3:
+        if native is not None:
+            count, c, scatter = native.plane_band_moments(points, plane, band)
+        else:
+            inl = points[np.abs(points @ plane[:3] + plane[3]) <= band]
+            count = len(inl)
+            if count >= 3:
+                c = inl.mean(axis=0)
+                d = inl - c
+                scatter = d.T @ d
+        if count < 3:
             break
-        c = inl.mean(axis=0)
-        d = inl - c
-        n = np.linalg.eigh(d.T @ d)[1][:, 0]  # least-variance direction (3x3 scatter: 10x cheaper than an SVD)
+        n = np.linalg.eigh(scatter)[1][:, 0]  # least-variance direction (3x3 scatter: 10x cheaper than an SVD)
         if n @ plane[:3] < 0:
             n = -n
         plane = np.r_[n, -n @ c]
@@ -294,6 +323,19 @@ def table_plane_mask(points_C: np.ndarray, X_WC: RigidTransform, config: Preproc
     return ~inlier, plane
 
 
+def _native_crop_prevoxel(pts: np.ndarray, labels, X_WC: RigidTransform, config: PreprocessConfig):
+    """crop_mask then _voxel_reduce at ``prevoxel_size`` in one C++ pass over the capture (the same voxels,
+    sums and counts; 4-5x faster on a bench capture), or None where the numpy path must run (no native
+    kernels, another dtype, labels out of range, a grid too large for its bitmap)."""
+    native = _native() if pts.dtype in (np.float32, np.float64) else None
+    if native is None:
+        return None
+    lab = None if labels is None else np.asarray(labels).astype(np.int64, copy=False)
+    out = native.crop_prevoxel(pts, _crop_transform(X_WC, config), np.asarray(config.crop_min, np.float64),
+                               np.asarray(config.crop_max, np.float64), float(config.prevoxel_size), lab)
+    return None if out is None else out[:3]
+
+
 def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTransform,
                config: PreprocessConfig) -> tuple[np.ndarray, np.ndarray | None]:
     """Crop, outlier removal, table removal and 3 mm voxel grid (see the module docstring).
@@ -312,19 +354,23 @@ def preprocess(points_C: np.ndarray, labels: np.ndarray | None, X_WC: RigidTrans
         raise ValueError(f"labels ({len(labels)}) and points ({len(pts)}) differ in length")
     if config.voxel_size <= 0:
         raise ValueError(f"voxel_size must be > 0, got {config.voxel_size}")
-    keep = crop_mask(pts, X_WC, config)  # also drops NaN/inf rows
-    pts = pts[keep].astype(np.float64)
-    lab = None if labels is None else _check_labels(np.asarray(labels)[keep])
     pre = config.prevoxel_size
     if pre > 0:
         ratio = config.voxel_size / pre
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"voxel_size ({config.voxel_size}) must be an integer multiple of "
                              f"prevoxel_size ({pre})")
-        pts, w, lc = _voxel_reduce(pts, None, None, pre, labels=lab)
-    else:
-        w = np.ones(len(pts), np.int64)
-        lc = None if lab is None else np.eye(NUM_CLASSES, dtype=np.int64)[lab]
+    reduced = _native_crop_prevoxel(pts, labels, X_WC, config) if pre > 0 else None
+    if reduced is None:
+        keep = crop_mask(pts, X_WC, config)  # also drops NaN/inf rows
+        pts = pts[keep].astype(np.float64)
+        lab = None if labels is None else _check_labels(np.asarray(labels)[keep])
+        if pre > 0:
+            reduced = _voxel_reduce(pts, None, None, pre, labels=lab)
+        else:
+            lc = None if lab is None else np.eye(NUM_CLASSES, dtype=np.int64)[lab]
+            reduced = pts, np.ones(len(pts), np.int64), lc
+    pts, w, lc = reduced
     # table removal before outlier removal, so that the k-NN search skips the table's many points
     m, _ = table_plane_mask(pts, X_WC, config)
     if pre > 0:

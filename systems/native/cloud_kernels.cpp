@@ -1,0 +1,267 @@
+// Preprocessing's two passes over many points in C++ (pointcloud/preprocess.py):
+//
+// - crop_prevoxel: the crop box and the pre-voxel grid in one pass over the raw capture (numpy makes a mask,
+//   copies the kept rows, converts them to float64, then reduces them with a dozen array operations). The
+//   same arithmetic as preprocess.crop_mask and preprocess._voxel_reduce: each pre-voxel's sum is its points'
+//   coordinates added in capture order, as np.bincount adds them, and the voxels come in the grid's key order;
+//   only the crop's 3-term dot product may round differently from numpy's BLAS, for a point within float
+//   rounding of the box's faces (tests/test_pointcloud_native.py).
+// - plane_band_moments: one step of the table plane's least-squares refinement (preprocess.refine_plane) in
+//   two passes over the pre-voxels, where numpy selects, copies and reduces them with half a dozen operators;
+//   the same plane to rounding;
+// - voxel_neighbour_max: the flying-pixel test's 26-neighbour search over a table of the occupied cells.
+
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <stdexcept>
+#include <vector>
+
+namespace py = pybind11;
+
+namespace {
+
+constexpr int kClasses = 7;
+constexpr int64_t kMaxGridCells = int64_t(1) << 32;  // the pre-voxel occupancy bitmap: at most 512 MB
+
+template <typename T>
+using Arr = py::array_t<T, py::array::c_style | py::array::forcecast>;
+
+// Rank structure over an occupancy bitmap: a cell's voxel index is the number of occupied cells before it.
+struct Ranks {
+  std::vector<uint64_t> bits;
+  std::vector<int64_t> before;  // occupied cells in the words before each word
+  explicit Ranks(int64_t cells) : bits((cells + 63) / 64, 0), before((cells + 63) / 64 + 1, 0) {}
+  void set(int64_t key) { bits[key >> 6] |= uint64_t(1) << (key & 63); }
+  int64_t finish() {
+    for (size_t w = 0; w < bits.size(); ++w) before[w + 1] = before[w] + __builtin_popcountll(bits[w]);
+    return before.back();
+  }
+  int64_t rank(int64_t key) const {
+    uint64_t below = (uint64_t(1) << (key & 63)) - 1;
+    return before[key >> 6] + __builtin_popcountll(bits[key >> 6] & below);
+  }
+};
+
+template <typename T>
+py::object crop_prevoxel_t(const Arr<T>& points, const Arr<double>& X, const Arr<double>& lo_,
+                           const Arr<double>& hi_, double size, const py::object& labels_obj) {
+  if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must be (N, 3)");
+  if (X.size() != 16 || lo_.size() != 3 || hi_.size() != 3) throw std::invalid_argument("X (4, 4), lo and hi (3,)");
+  if (!(size > 0)) throw std::invalid_argument("size must be > 0");
+  const int64_t n = points.shape(0);
+  const T* p = points.data();
+  const double* x = X.data();
+  T M[12];  // the transform's rows in the points' precision, as crop_mask casts it
+  for (int i = 0; i < 12; ++i) M[i] = static_cast<T>(x[i]);
+  const double* lo = lo_.data();
+  const double* hi = hi_.data();
+  bool open_box = false;
+  for (int k = 0; k < 3; ++k) open_box |= !(std::isfinite(lo[k]) && std::isfinite(hi[k]));
+  const int64_t* labels = nullptr;
+  Arr<int64_t> lab_arr;
+  if (!labels_obj.is_none()) {
+    lab_arr = labels_obj.cast<Arr<int64_t>>();
+    if (lab_arr.ndim() != 1 || lab_arr.shape(0) != n) throw std::invalid_argument("labels must be (N,)");
+    labels = lab_arr.data();
+  }
+  // Pass 1: the crop (numpy's order: c = row . M[k, :3], then + M[k, 3], compared in float64) and the cells.
+  std::vector<int64_t> kept;
+  std::vector<int64_t> cells;
+  kept.reserve(n / 2);
+  cells.reserve(3 * (n / 2));
+  int64_t cmin[3] = {std::numeric_limits<int64_t>::max(), std::numeric_limits<int64_t>::max(),
+                     std::numeric_limits<int64_t>::max()};
+  int64_t cmax[3] = {std::numeric_limits<int64_t>::min(), std::numeric_limits<int64_t>::min(),
+                     std::numeric_limits<int64_t>::min()};
+  for (int64_t i = 0; i < n; ++i) {
+    const T* r = p + 3 * i;
+    if (open_box && !(std::isfinite(r[0]) && std::isfinite(r[1]) && std::isfinite(r[2]))) continue;
+    bool in = true;
+    for (int k = 0; k < 3 && in; ++k) {
+      T c = r[0] * M[4 * k] + r[1] * M[4 * k + 1] + r[2] * M[4 * k + 2];
+      c = c + M[4 * k + 3];
+      in = double(c) >= lo[k] && double(c) <= hi[k];
+    }
+    if (!in) continue;
+    if (labels && (labels[i] < 0 || labels[i] >= kClasses)) return py::none();  // Python says which
+    int64_t cell[3];
+    for (int k = 0; k < 3; ++k) {
+      double f = std::floor(double(r[k]) / size);
+      if (!(std::fabs(f) < 4e18)) return py::none();  // an open box with huge coordinates: numpy's path
+      cell[k] = int64_t(f);
+      cmin[k] = std::min(cmin[k], cell[k]);
+      cmax[k] = std::max(cmax[k], cell[k]);
+    }
+    kept.push_back(i);
+    cells.insert(cells.end(), cell, cell + 3);
+  }
+  const int64_t m = int64_t(kept.size());
+  int64_t dims[3] = {1, 1, 1};
+  if (m) {
+    double total = 1.0;
+    for (int k = 0; k < 3; ++k) {
+      dims[k] = cmax[k] - cmin[k] + 1;
+      total *= double(dims[k]);
+    }
+    if (total > double(kMaxGridCells)) return py::none();  // too sparse for a bitmap: numpy's path sorts
+  }
+  // Pass 2: occupancy and voxel indices in key order ((x * dy + y) * dz + z, as _voxel_reduce's key).
+  Ranks ranks(m ? dims[0] * dims[1] * dims[2] : 1);
+  std::vector<int64_t> key(m);
+  for (int64_t j = 0; j < m; ++j) {
+    const int64_t* c = cells.data() + 3 * j;
+    key[j] = ((c[0] - cmin[0]) * dims[1] + (c[1] - cmin[1])) * dims[2] + (c[2] - cmin[2]);
+    ranks.set(key[j]);
+  }
+  const int64_t v = m ? ranks.finish() : 0;
+  // Pass 3: sums in capture order (np.bincount's), counts and label counts.
+  py::array_t<double> means({v, int64_t(3)});
+  py::array_t<int64_t> counts(v);
+  double* mean = means.mutable_data();
+  int64_t* count = counts.mutable_data();
+  std::fill(mean, mean + 3 * v, 0.0);
+  std::fill(count, count + v, 0);
+  py::object label_counts = py::none();
+  int64_t* lc = nullptr;
+  if (labels) {
+    py::array_t<int64_t> lca({v, int64_t(kClasses)});
+    lc = lca.mutable_data();
+    std::fill(lc, lc + kClasses * v, 0);
+    label_counts = lca;
+  }
+  for (int64_t j = 0; j < m; ++j) {
+    const int64_t u = ranks.rank(key[j]);
+    const T* r = p + 3 * kept[j];
+    for (int k = 0; k < 3; ++k) mean[3 * u + k] += double(r[k]);
+    count[u] += 1;
+    if (lc) lc[kClasses * u + labels[kept[j]]] += 1;
+  }
+  for (int64_t u = 0; u < v; ++u)
+    for (int k = 0; k < 3; ++k) mean[3 * u + k] = mean[3 * u + k] / double(count[u]);
+  return py::make_tuple(means, counts, label_counts, m);
+}
+
+py::object crop_prevoxel(const py::array& points, const Arr<double>& X, const Arr<double>& lo,
+                         const Arr<double>& hi, double size, const py::object& labels) {
+  if (py::isinstance<py::array_t<float>>(points))
+    return crop_prevoxel_t<float>(points.cast<Arr<float>>(), X, lo, hi, size, labels);
+  return crop_prevoxel_t<double>(points.cast<Arr<double>>(), X, lo, hi, size, labels);
+}
+
+// One least-squares step of preprocess.refine_plane: the points within `band` of the plane (4,) (distance
+// ((x a + y b) + z c) + d), their count, mean and scatter matrix sum (p - mean)(p - mean)^T (two passes; numpy's
+// pairwise sums and BLAS products agree to rounding).
+py::tuple plane_band_moments(const Arr<double>& points, const Arr<double>& plane_, double band) {
+  if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must be (N, 3)");
+  if (plane_.size() != 4) throw std::invalid_argument("plane must be (4,)");
+  const int64_t n = points.shape(0);
+  const double* p = points.data();
+  const double* pl = plane_.data();
+  std::vector<uint8_t> in(n);
+  int64_t count = 0;
+  double sum[3] = {0.0, 0.0, 0.0};
+  for (int64_t i = 0; i < n; ++i) {
+    const double* r = p + 3 * i;
+    const double dist = r[0] * pl[0] + r[1] * pl[1] + r[2] * pl[2] + pl[3];
+    in[i] = std::fabs(dist) <= band;
+    if (in[i]) {
+      count += 1;
+      for (int a = 0; a < 3; ++a) sum[a] += r[a];
+    }
+  }
+  py::array_t<double> mean(3), scatter({3, 3});
+  double* c = mean.mutable_data();
+  double* S = scatter.mutable_data();
+  for (int a = 0; a < 3; ++a) c[a] = count ? sum[a] / double(count) : 0.0;
+  double s[6] = {0, 0, 0, 0, 0, 0};
+  for (int64_t i = 0; i < n; ++i) {
+    if (!in[i]) continue;
+    const double* r = p + 3 * i;
+    const double dx = r[0] - c[0], dy = r[1] - c[1], dz = r[2] - c[2];
+    s[0] += dx * dx;
+    s[1] += dx * dy;
+    s[2] += dx * dz;
+    s[3] += dy * dy;
+    s[4] += dy * dz;
+    s[5] += dz * dz;
+  }
+  const int idx[9] = {0, 1, 2, 1, 3, 4, 2, 4, 5};
+  for (int j = 0; j < 9; ++j) S[j] = s[idx[j]];
+  return py::make_tuple(count, mean, scatter);
+}
+
+// preprocess.sparse_voxel_mask's neighbour search: for each pre-voxel mean, the largest weight among the
+// voxels of the 26 cells around its own (0 where none is occupied); a cell's weight is that of its first
+// point, as np.unique's first index gives it. The points are sorted (stably) into columns of cells along z,
+// on a dense grid of the columns: 9 short column scans per point instead of numpy's 26 gathers from a dense
+// grid of the whole bounding box (tens of MB, touched anew at every capture). None where the columns' grid
+// would be too large (numpy's path).
+py::object voxel_neighbour_max(const Arr<double>& points, const Arr<int64_t>& weights, double size) {
+  if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must be (N, 3)");
+  const int64_t n = points.shape(0);
+  if (weights.ndim() != 1 || weights.shape(0) != n) throw std::invalid_argument("weights must be (N,)");
+  if (!(size > 0)) throw std::invalid_argument("size must be > 0");
+  py::array_t<int64_t> out(n);
+  int64_t* best = out.mutable_data();
+  if (n == 0) return std::move(out);
+  const double* p = points.data();
+  const int64_t* w = weights.data();
+  std::vector<int64_t> cell(3 * n);
+  int64_t lo[2] = {std::numeric_limits<int64_t>::max(), std::numeric_limits<int64_t>::max()};
+  int64_t hi[2] = {std::numeric_limits<int64_t>::min(), std::numeric_limits<int64_t>::min()};
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) {
+      const double f = std::floor(p[3 * i + a] / size);
+      if (!(std::fabs(f) < 1e15)) return py::none();
+      cell[3 * i + a] = int64_t(f);
+      if (a < 2) {
+        lo[a] = std::min(lo[a], cell[3 * i + a]);
+        hi[a] = std::max(hi[a], cell[3 * i + a]);
+      }
+    }
+  const int64_t nx = hi[0] - lo[0] + 3, ny = hi[1] - lo[1] + 3;  // one empty column on each side
+  if (double(nx) * double(ny) > double(int64_t(1) << 24)) return py::none();
+  auto column = [&](int64_t i) { return (cell[3 * i] - lo[0] + 1) * ny + (cell[3 * i + 1] - lo[1] + 1); };
+  std::vector<int32_t> start(nx * ny + 1, 0);
+  for (int64_t i = 0; i < n; ++i) start[column(i) + 1] += 1;
+  for (int64_t c = 0; c < nx * ny; ++c) start[c + 1] += start[c];
+  std::vector<int64_t> zs(n), ws(n);  // each column's points' z cells and weights, in input order
+  {
+    std::vector<int32_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < n; ++i) {
+      const int32_t at = fill[column(i)]++;
+      zs[at] = cell[3 * i + 2];
+      ws[at] = w[i];
+    }
+  }
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t col = column(i), z = cell[3 * i + 2];
+    int64_t m = 0;
+    for (int64_t dx = -1; dx <= 1; ++dx)
+      for (int64_t dy = -1; dy <= 1; ++dy) {
+        const int64_t c = col + dx * ny + dy;
+        bool seen[3] = {false, false, false};  // the first point of each of the cells z - 1, z, z + 1
+        for (int32_t s = start[c]; s < start[c + 1]; ++s) {
+          const int64_t dz = zs[s] - z;
+          if (dz < -1 || dz > 1 || seen[dz + 1]) continue;
+          seen[dz + 1] = true;
+          if (dx || dy || dz) m = std::max(m, ws[s]);
+        }
+      }
+    best[i] = m;
+  }
+  return std::move(out);
+}
+
+}  // namespace
+
+void bind_cloud_kernels(py::module_& m) {
+  m.def("crop_prevoxel", &crop_prevoxel, "preprocess's crop box and pre-voxel grid in one pass (or None)");
+  m.def("voxel_neighbour_max", &voxel_neighbour_max, "preprocess.sparse_voxel_mask's neighbour search");
+  m.def("plane_band_moments", &plane_band_moments, "one least-squares step of preprocess.refine_plane");
+}
