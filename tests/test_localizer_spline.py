@@ -142,6 +142,7 @@ def test_uniform_laplacian_rows():
     L = sk.uniform_laplacian(sk._knn(P, 5))
     np.testing.assert_allclose(np.asarray(L.sum(axis=1)).ravel(), 0.0, atol=1e-12)  # constants in the kernel
     assert np.allclose(L.diagonal(), 1.0)
+    assert np.array_equal(sk.dense_laplacian(sk._knn(P, 5)), L.toarray())  # the small regions' dense build
 
 
 def test_outlier_component_dropped():

@@ -144,6 +144,18 @@ def uniform_laplacian(nbr: np.ndarray) -> sp.csr_matrix:
     return (sp.identity(n, format="csr") - sp.diags(1.0 / deg) @ A).tocsr()
 
 
+def dense_laplacian(nbr: np.ndarray) -> np.ndarray:
+    """:func:`uniform_laplacian` as a dense (N, N) array, built without scipy.sparse (whose per-call overhead
+    was ~2 ms of the ~100-point regions' ~10 ms localization)."""
+    n, k = nbr.shape
+    A = np.zeros((n, n))
+    A[np.repeat(np.arange(n), k), nbr.ravel()] = 1.0
+    A = np.maximum(A, A.T)
+    L = -(A / A.sum(axis=1, keepdims=True))
+    L[np.diag_indices(n)] += 1.0
+    return L
+
+
 def _local_eigenvalues(P: np.ndarray, nbr: np.ndarray) -> np.ndarray:
     """(N, 3) ascending eigenvalues of each point's neighbourhood covariance (self included), m^2."""
     nb = np.concatenate([P[:, None, :], P[nbr]], axis=1)  # (N, k+1, 3)
@@ -164,10 +176,13 @@ def contract_points(P: np.ndarray, config: SkeletonConfig) -> tuple[np.ndarray, 
     """
     n = len(P)
     nbr = _knn(P, config.knn)
-    L = uniform_laplacian(nbr)
-    LtL = (L.T @ L).tocsc()
     dense = n <= _DENSE_MAX
-    LtL_dense = LtL.toarray() if dense else None
+    if dense:
+        L = dense_laplacian(nbr)
+        LtL_dense = L.T @ L
+    else:
+        L = uniform_laplacian(nbr)
+        LtL = (L.T @ L).tocsc()
     ev0 = _local_eigenvalues(P, nbr)
     area0 = np.sqrt(ev0[:, 1] * ev0[:, 2]) + 1e-18
     thick0 = float(np.mean(np.sqrt(ev0[:, 0] + ev0[:, 1])))
