@@ -42,6 +42,22 @@ _PAIRS_PER_CHUNK = 500_000
 # Polylines.
 
 
+# Up to this many points the graph steps run in the native kernels where built (brute-force k-NN there), up
+# to this many point-segment pairs the projection onto a polyline.
+_NATIVE_MAX_POINTS = 600
+_NATIVE_MAX_PAIRS = 1 << 20
+
+
+def _native(*arrays: np.ndarray):
+    """The native kernels (systems/native/geometry_kernels.cpp) for small sets of finite points, or None (the
+    numpy and scipy path computes the same)."""
+    if not all(len(a) and np.all(np.abs(a) < 1e6) for a in arrays):  # (NaN fails the test too)
+        return None
+    from lapclip.systems.native import kernels
+
+    return kernels()
+
+
 def as_polyline(polyline, min_vertices: int = 1, name: str = "polyline") -> np.ndarray:
     """The polyline as an (M, 3) float64 array.
 
@@ -182,6 +198,10 @@ def project_onto_polyline(points, polyline, *, samples: int | None = None) -> tu
             s_out[i:i + chunk] = s_dense[j]
             d2_out[i:i + chunk] = d2[np.arange(len(j)), j]
         return s_out, np.sqrt(d2_out)
+    native = _native(p, line) if len(p) * len(line) <= _NATIVE_MAX_PAIRS else None
+    if native is not None:  # one loop in C++ (the same arithmetic; ~10x faster on a vessel's points)
+        return native.project_polyline(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(line, np.float64),
+                                       s_vertices)
     a = line[:-1]
     ab = line[1:] - a
     len2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
@@ -234,8 +254,12 @@ def voxel_means(points, size: float) -> np.ndarray:
 
 
 def gap_components(points, gap_m: float) -> tuple[int, np.ndarray]:
-    """Connected components of points (N, 3) linked closer than ``gap_m`` (m): (count, (N,) labels)."""
+    """Connected components of points (N, 3) linked closer than ``gap_m`` (m): (count, (N,) labels), labelled
+    in the order of each component's first point."""
     P = _as_points(points)
+    native = _native(P) if 0 < gap_m and len(P) <= _NATIVE_MAX_POINTS else None
+    if native is not None:
+        return native.gap_labels(np.ascontiguousarray(P, np.float64), float(gap_m))
     pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
     G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(P), len(P)))
     return connected_components(G, directed=False)
@@ -254,8 +278,28 @@ def order_along_curve(points) -> tuple[np.ndarray, float]:
         (s (N,) m from one end of the path (direction arbitrary), the path's length m).
     Raises:
         RuntimeError: the spanning tree is not connected.
+
+    Up to ``_NATIVE_MAX_POINTS`` points the path comes from the native kernels where built (the same tree and
+    path; scipy's graph set-up was ~90 % of the time on a vessel's ~100 points).
     """
     Q = _as_points(points)
+    n = len(Q)
+    native = _native(Q) if 2 <= n <= _NATIVE_MAX_POINTS else None
+    V = None if native is None else Q[native.curve_path(np.ascontiguousarray(Q, np.float64), 10)]
+    if V is None:
+        V = _tree_path(Q)
+    if len(V) >= 5:  # smooth the zig-zag of the tree path, keep its ends
+        Vs = V.copy()
+        Vs[1:-1] = (V[:-2] + V[1:-1] + V[2:]) / 3.0
+        V = Vs
+    if len(V) < 2:
+        return np.zeros(n), 0.0
+    s, _ = project_onto_polyline(Q, V)
+    return s, polyline_length(V)
+
+
+def _tree_path(Q: np.ndarray) -> np.ndarray:
+    """order_along_curve's path (scipy): the vertices of the spanning tree's diameter path, from end to end."""
     n = len(Q)
     # 1e-12 keeps coincident points linked (a zero weight would mean "no edge").
     k = min(10, n - 1)
@@ -278,15 +322,7 @@ def order_along_curve(points) -> tuple[np.ndarray, float]:
         if pred[path[-1]] < 0:
             raise RuntimeError("minimum spanning tree is not connected")
         path.append(int(pred[path[-1]]))
-    V = Q[path[::-1]]
-    if len(V) >= 5:  # smooth the zig-zag of the tree path, keep its ends
-        Vs = V.copy()
-        Vs[1:-1] = (V[:-2] + V[1:-1] + V[2:]) / 3.0
-        V = Vs
-    if len(V) < 2:
-        return np.zeros(n), 0.0
-    s, _ = project_onto_polyline(Q, V)
-    return s, polyline_length(V)
+    return Q[path[::-1]]
 
 
 def bin_nodes(points, s: np.ndarray, spacing: float) -> np.ndarray:

@@ -6,7 +6,11 @@
   CUDA use the torch operators, which compute the same function: tests/test_segmenter_native.py);
 - ``rcm_kernels.cpp``: the planner's batched damped Newton (rcm/fastkin.py solve_poses), whose numpy version
   is one operator at a time over (N, 7, 7) stacks of a few tens of rows (tests/test_rcm_native.py);
-- ``module.cpp``: the one Python module binding both.
+- ``cloud_kernels.cpp``: preprocessing's passes over the raw capture (pointcloud/preprocess.py: the crop and
+  pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps);
+- ``geometry_kernels.cpp``: the graph steps of geometry.py (order_along_curve's spanning-tree path,
+  gap_components) on one vessel's few hundred points, where scipy.sparse's set-up was most of their time;
+- ``module.cpp``: the one Python module binding them all.
 
 docs/experiments/benchmarks.md has the figures. Building takes about a minute (g++ and ninja with torch's
 headers; ``make`` does it, or ``python -m lapclip.systems.native``) into ``$LAPCLIP_KERNELS_DIR`` (default
@@ -27,8 +31,8 @@ import platform
 import sys
 from pathlib import Path
 
-SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "cloud_kernels.cpp", "ptnet_kernels.cpp",
-                                                         "rcm_kernels.cpp")]
+SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "cloud_kernels.cpp", "geometry_kernels.cpp",
+                                                         "ptnet_kernels.cpp", "rcm_kernels.cpp")]
 NAME = "lapclip_native_kernels"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"]  # OpenMP: at::parallel_for's threads
 
