@@ -112,13 +112,13 @@ class _VectorAttention(nn.Module):
         self.attn_nn = nn.Sequential(nn.Linear(c, groups), nn.ReLU(), nn.Linear(groups, groups))
 
     def forward(self, x, g: _Graph):
-        q, k, v = self.qkv(x).chunk(3, dim=-1)
-        lin_a, lin_p1, lin_p2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2]
         G, C = self.groups, self.c
         if g.kernels is not None and not (torch.is_grad_enabled() and x.requires_grad):
             B, N, _ = x.shape
-            return self._fused(g.kernels, q.reshape(B * N, C), k.reshape(B * N, C), v.reshape(B * N, C),
-                               g.pos.reshape(B * N, 3), _flat_rows(g.nbr, B, N), g.scale).view(B, N, C)
+            return self._fused(g.kernels, x.reshape(B * N, C), g.pos.reshape(B * N, 3), _flat_rows(g.nbr, B, N),
+                               g.scale).view(B, N, C)
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        lin_a, lin_p1, lin_p2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2]
         h = torch.relu(lin_p1(g.rel))  # (B, N, K, C)
         a = nn.functional.linear(h, lin_a.weight @ lin_p2.weight, lin_a.weight @ lin_p2.bias + lin_a.bias)
         a = a + nn.functional.linear(q, lin_a.weight).unsqueeze(2)
@@ -134,20 +134,34 @@ class _VectorAttention(nn.Module):
         out_d = torch.einsum("bngc,gdc->bngd", hw, lin_p2.weight.view(G, C // G, C))
         return (out_v + out_d + lin_p2.bias.view(G, C // G)).reshape(B, N, C)
 
-    def _fused(self, kernels, q, k, v, pos, nbr, scale: float):
-        """forward by the native kernel on flat rows (q, k, v (R, C), pos (R, 3), nbr (R, K) into the rows):
-        the same function, with lin_p1's product moved onto the points (W1 (p_j - p_i) / s = P_j - P_i,
-        P = W1 p / s) and no (R, K, C) tensor."""
+    def _folded(self, scale: float) -> dict:
+        """The native path's weight products (a few small matrix products, made at every forward pass: a cache
+        would need to know of every change to the weights, and fused optimizers leave no trace of theirs). q
+        and k enter the attention only through A = attn_nn[0]'s weight, so one linear layer
+        [A W_q; A W_k; W_v] gives A q, A k and v: 2 G + C outputs where qkv and the two products by A take
+        3 C + 2 G."""
         lin_a, lin_p1, lin_p2, lin_a2 = self.attn_nn[0], self.pos_nn[0], self.pos_nn[2], self.attn_nn[2]
         G, C = self.groups, self.c
-        P = nn.functional.linear(pos, lin_p1.weight / scale)
-        w_a = lin_a.weight
+        W_q, W_k, W_v = self.qkv.weight.chunk(3, dim=0)
+        b_q, b_k, b_v = self.qkv.bias.chunk(3)
+        A = lin_a.weight
+        return {"weight": torch.cat([A @ W_q, A @ W_k, W_v]), "bias": torch.cat([A @ b_q, A @ b_k, b_v]),
+                "W1": lin_p1.weight / scale, "b1": lin_p1.bias.contiguous(),
+                "Mt": (A @ lin_p2.weight).t().contiguous(), "cst": (A @ lin_p2.bias + lin_a.bias).contiguous(),
+                "A2t": lin_a2.weight.t().contiguous(), "bA2": lin_a2.bias.contiguous(),
+                "W2t": lin_p2.weight.view(G, C // G, C).transpose(1, 2).contiguous(), "b2": lin_p2.bias.contiguous()}
+
+    def _fused(self, kernels, x, pos, nbr, scale: float):
+        """forward by the native kernel on flat rows (x (R, C), pos (R, 3), nbr (R, K) into the rows): the same
+        function, with A q, A k and v from one folded linear layer (:meth:`_folded`), lin_p1's product moved onto
+        the points (W1 (p_j - p_i) / s = P_j - P_i, P = W1 p / s) and no (R, K, C) tensor."""
+        f = self._folded(scale)
+        G = self.groups
+        qkv = nn.functional.linear(x, f["weight"], f["bias"])
+        P = nn.functional.linear(pos, f["W1"])
         return kernels.vector_attention(
-            P.contiguous(), v.contiguous(), nn.functional.linear(q, w_a).contiguous(),
-            nn.functional.linear(k, w_a).contiguous(), nbr.contiguous(), lin_p1.bias.contiguous(),
-            (w_a @ lin_p2.weight).t().contiguous(), (w_a @ lin_p2.bias + lin_a.bias).contiguous(),
-            lin_a2.weight.t().contiguous(), lin_a2.bias.contiguous(),
-            lin_p2.weight.view(G, C // G, C).transpose(1, 2).contiguous(), lin_p2.bias.contiguous())
+            P, qkv[:, 2 * G:].contiguous(), qkv[:, :G].contiguous(), qkv[:, G:2 * G].contiguous(),
+            nbr.contiguous(), f["b1"], f["Mt"], f["cst"], f["A2t"], f["bA2"], f["W2t"], f["b2"])
 
 
 class _ResBlock(nn.Module):
