@@ -139,3 +139,18 @@ def test_preprocess_native_equals_numpy(native, monkeypatch, with_labels):
     assert 1000 < len(ref_pts) < 0.2 * len(pts)
     assert np.array_equal(got_pts, ref_pts)
     assert (got_lab is None and ref_lab is None) or np.array_equal(got_lab, ref_lab)
+
+
+@pytest.mark.parametrize("k, rounded", [(2, False), (12, False), (12, True), (50, False)])
+def test_outlier_inliers_is_open3ds_mask(native, monkeypatch, k, rounded):
+    rng = np.random.default_rng(k)
+    pts = np.vstack([rng.normal(0, 0.05, (6000, 3)) * [1, 1, 0.1], rng.uniform(-0.3, 0.3, (120, 3))])
+    if rounded:  # ties and duplicated points
+        pts = np.round(pts, 3)
+    got = pp.statistical_outlier_mask(pts, k, 2.0)
+    monkeypatch.setattr(pp, "_native", lambda: None)
+    ref = pp.statistical_outlier_mask(pts, k, 2.0)
+    assert np.array_equal(got, ref)
+    assert 0 < (~ref).sum() < 0.1 * len(pts)
+    with pytest.raises(ValueError, match="finite"):
+        native.outlier_inliers(np.array([[0.0, 0, 0], [np.nan, 0, 0], [1.0, 0, 0]]), 1, 2.0)

@@ -40,9 +40,10 @@ sample and open3d's RNG (``open3d.utility.random.seed``) are seeded by ``seed``.
 Cost (2-core machine, one thread, CPU time): ~40 ms for a 480x300 synthetic capture (137k raw points)
 or a 960x600 bench capture (540k), ~130 ms for a full 1920x1200 capture (2.2M) on the numpy path. Where
 the native kernels are built (systems/native/cloud_kernels.cpp), the crop and the pre-voxel grid are one
-C++ pass over the capture, and the flying-pixel test's neighbour search and the plane's least-squares steps
-run there too, with the same results (tests/test_pointcloud_native.py): the bench capture ~21 ms where the
-numpy path takes ~55 ms in the same minute.
+C++ pass over the capture, and the flying-pixel test's neighbour search, the plane's least-squares steps
+and the statistical outlier removal (open3d's, on a k-d tree of ours) run there too, with the same
+results (tests/test_pointcloud_native.py): the bench capture ~18 ms where the numpy and open3d path takes
+~55 ms in the same minute.
 """
 
 from __future__ import annotations
@@ -234,6 +235,10 @@ def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: floa
     """(N,) bool inliers of open3d's statistical outlier removal (mean distance to ``neighbors``)."""
     if neighbors <= 0 or len(points) <= neighbors:
         return np.ones(len(points), bool)
+    pts = np.ascontiguousarray(points, np.float64)
+    native = _native() if np.isfinite(pts).all() else None
+    if native is not None:  # the same distances and sums on a k-d tree of ours: the same mask, ~30 % faster
+        return native.outlier_inliers(pts, int(neighbors), float(std_ratio))
     o3d = _o3d()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     _, idx = pcd.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
