@@ -233,7 +233,15 @@ def validate(model, ds: CloudDataset, stage: str, merge_mode: str, weights, devi
                 mi.append(a); tmi.append(b)
     for m, w in zip(model.modules(), was):
         m.training = w
-    return {"val_loss": tot / n, "val_miou": float(np.nanmean(mi)), "val_target_miou": float(np.nanmean(tmi))}
+    return {"val_loss": tot / n, "val_miou": _mean_or_nan(mi), "val_target_miou": _mean_or_nan(tmi)}
+
+
+def _mean_or_nan(values) -> float:
+    """The mean of the finite values; NaN (without numpy's empty-slice warning) when there is none, e.g. a
+    validation split whose clouds hold no target region."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else float("nan")
 
 
 # What a training writes into its folder (the module docstring); any of them there means a run is.
