@@ -31,7 +31,7 @@ namespace py = pybind11;
 namespace {
 
 constexpr int kClasses = 7;
-constexpr int64_t kMaxGridCells = int64_t(1) << 32;  // the pre-voxel occupancy bitmap: at most 512 MB
+constexpr int64_t kMaxGridCells = int64_t(1) << 28;  // the pre-voxel occupancy bitmap: at most 32 MB
 
 template <typename T>
 using Arr = py::array_t<T, py::array::c_style | py::array::forcecast>;
@@ -230,7 +230,7 @@ py::object voxel_neighbour_max(const Arr<double>& points, const Arr<int64_t>& we
       }
     }
   const int64_t nx = hi[0] - lo[0] + 3, ny = hi[1] - lo[1] + 3;  // one empty column on each side
-  if (double(nx) * double(ny) > double(int64_t(1) << 24)) return py::none();
+  if (double(nx) * double(ny) > double(int64_t(1) << 22)) return py::none();  // (16 MB of column starts)
   auto column = [&](int64_t i) { return (cell[3 * i] - lo[0] + 1) * ny + (cell[3 * i + 1] - lo[1] + 1); };
   std::vector<int32_t> start(nx * ny + 1, 0);
   for (int64_t i = 0; i < n; ++i) start[column(i) + 1] += 1;
