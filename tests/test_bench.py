@@ -19,6 +19,8 @@ def test_bench_writes_all_keys(tmp_path):
     assert result["registration_ok"] and result["registration_ms_p50"] > 0  # the shaft found at home
     assert result["machine"]["cores"] >= 1 and result["machine"]["drake"].startswith("1.")
     assert result["perception_ms_p90"] >= result["perception_ms_p50"] > result["perception_segment_ms_p50"] > 0
+    for key in ("qp_solve_ms", "controller_step_ms", "clearance_ms", "registration_ms", "localizer_ms"):
+        assert result[f"{key}_p90"] >= result[f"{key}_p50"] > 0  # every timed figure with its p50 and p90
     assert result["machine"]["load_start"]["runnable_others"] >= 0 and "load_end" in result["machine"]
 
 

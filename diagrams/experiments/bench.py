@@ -18,8 +18,9 @@ import numpy as np
 KEYS = ("segmenter_ms_p50", "segmenter_ms_p90", "segmenter_tta8_ms_p50", "segmenter_tta8_ms_p90",
         "segmenter_loaded_ms_p50", "segmenter_loaded_ms_p90", "segmenter_loaded_ratio",
         "segmenter_reference_ms_p50", "localizer_ms_p50", "localizer_ms_p90",
-        "perception_ms_p50", "perception_ms_p90", "qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50",
-        "plan_ms_p90", "clearance_ms_p50", "registration_ms_p50", "sim_realtime_factor",
+        "perception_ms_p50", "perception_ms_p90", "qp_solve_ms_p50", "qp_solve_ms_p90", "controller_step_ms_p50",
+        "controller_step_ms_p90", "plan_ms_p50", "plan_ms_p90", "clearance_ms_p50", "clearance_ms_p90",
+        "registration_ms_p50", "registration_ms_p90", "sim_realtime_factor",
         "generate_clouds_per_s", "train_step_ms", "train_step_reference_ms", "reachability_planned_of_ik")
 
 

@@ -1,11 +1,11 @@
 """Speed figures of the RCM stage and the reachability check of typical clip targets.
 
 ``bench_rcm()`` measures, on the Sim bench layout (trocar frame from :func:`bench_trocar`):
-- qp_solve_ms_p50: one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
+- qp_solve_ms_p50 (and _p90): one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
   sequence of problems of a real plan execution;
 - controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
 - plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification);
-- clearance_ms_p50 (:func:`bench_clearance`, on a capture of the bench): the shaft clearance check of one plan.
+- clearance_ms_p50, _p90 (:func:`bench_clearance`, on a capture of the bench): the shaft clearance check of one plan.
 All are wall-clock medians; on a shared machine the ``*_cpu_ms_p50`` figures (this thread's CPU time)
 show the cost without the other processes' share.
 """
@@ -148,6 +148,7 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
         qp_ms.append((time.perf_counter() - t0) * 1e3)
         osqp_iter.append(tracker.qp.last_iter)
     out["qp_solve_ms_p50"] = float(np.percentile(qp_ms[10:], 50))
+    out["qp_solve_ms_p90"] = float(np.percentile(qp_ms[10:], 90))
     out["qp_osqp_iterations_p50"] = float(np.percentile(osqp_iter, 50))
     out["controller_final_mode"] = m.mode
     return out
@@ -176,14 +177,15 @@ def bench_clearance(scenario, cloud, repeats: int = 20) -> dict:
         if plan.ok:
             break
     else:
-        return {"clearance_ms_p50": None}
+        return {"clearance_ms_p50": None, "clearance_ms_p90": None}
     idx = np.arange(0, len(plan.t_s), planner.config.clearance_every)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         capture.plan_clearance(plan.q[idx], plan.R_WT[idx], plan.p_WT[idx])
         times.append((time.perf_counter() - t0) * 1e3)
-    return {"clearance_ms_p50": float(np.percentile(times, 50)), "clearance_build_ms": build_ms,
+    return {"clearance_ms_p50": float(np.percentile(times, 50)), "clearance_ms_p90": float(np.percentile(times, 90)),
+            "clearance_build_ms": build_ms,
             "clearance_points": int(len(capture.occupancy.points_W)), "clearance_plan_samples": int(len(idx))}
 
 
