@@ -37,6 +37,8 @@ def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         if idx.shape[0] != 1:
             raise ValueError(f"index_points: {idx.shape[0]} index rows for {B} clouds")
         return torch.index_select(x, 1, idx.reshape(-1)).reshape(B, *idx.shape[1:], C)
+    if B == 1:  # one cloud: no offsets to add
+        return torch.index_select(x.reshape(N, C), 0, idx.reshape(-1)).reshape(*idx.shape, C)
     off = (torch.arange(B, device=x.device) * N).view(B, *([1] * (idx.dim() - 1)))
     # index_select on the flattened batch is several times faster on CPU than gather with an expanded index.
     return torch.index_select(x.reshape(B * N, C), 0, (idx + off).reshape(-1)).reshape(*idx.shape, C)

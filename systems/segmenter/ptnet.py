@@ -62,6 +62,8 @@ class _Graph:
 
 def _flat_rows(nbr: torch.Tensor, B: int, N: int) -> torch.Tensor:
     """Neighbour indices (B or 1, M, K) into each cloud's N rows as (B M, K) indices into the batch's B N rows."""
+    if B == 1:
+        return nbr.reshape(-1, nbr.shape[-1]).contiguous()
     off = (torch.arange(B, device=nbr.device) * N).view(B, 1, 1)
     return (nbr.expand(B, -1, -1) + off).reshape(-1, nbr.shape[-1])
 
