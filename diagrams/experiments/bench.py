@@ -44,7 +44,8 @@ def load_now() -> dict:
 def bench_perception(scenario, repeats: int = 9) -> dict:
     """preprocess + segment + decode + localize on one capture of the station's camera (ms, p50 and p90;
     also each step's p50: ``perception_preprocess_ms_p50``, ``perception_segment_ms_p50``,
-    ``perception_localize_ms_p50``)."""
+    ``perception_localize_ms_p50``; and ``perception_segmenter_threads``, the torch threads the segmenter's
+    policy chose, median)."""
     from lapclip.diagrams.station import HoldStill, MakeStation
     from lapclip.systems.localizer.system import localize_segmentation
     from lapclip.systems.pointcloud.source import cloud_from_points
@@ -56,7 +57,7 @@ def bench_perception(scenario, repeats: int = 9) -> dict:
     X_WC = station.GetOutputPort("camera.X_WC").Eval(context)
     segmenter = make_segmenter(scenario.segmenter)
     steps = {"total": [], "preprocess": [], "segment": [], "localize": []}
-    n_points = 0
+    n_points, threads = 0, []
     for i in range(repeats + 1):  # the first is a warm-up
         t0 = time.perf_counter()
         cloud = cloud_from_points(raw, X_WC, scenario.preprocess, capture_id=0)
@@ -69,6 +70,7 @@ def bench_perception(scenario, repeats: int = 9) -> dict:
             for key, dt in (("total", t3 - t0), ("preprocess", t1 - t0), ("segment", t2 - t1),
                             ("localize", t3 - t2)):
                 steps[key].append(1e3 * dt)
+            threads.append(getattr(segmenter, "last_threads", None) or 0)
         n_points = len(cloud.points)
     from lapclip.diagrams.experiments.bench_calibration import bench_registration
     from lapclip.diagrams.experiments.bench_rcm import bench_clearance
@@ -76,7 +78,8 @@ def bench_perception(scenario, repeats: int = 9) -> dict:
     out = {"perception_ms_p50": float(np.percentile(steps["total"], 50)),
            "perception_ms_p90": float(np.percentile(steps["total"], 90)),
            **{f"perception_{k}_ms_p50": float(np.percentile(v, 50)) for k, v in steps.items() if k != "total"},
-           "perception_raw_points": int(len(raw)), "perception_cloud_points": int(n_points)}
+           "perception_raw_points": int(len(raw)), "perception_cloud_points": int(n_points),
+           "perception_segmenter_threads": int(np.median(threads))}  # its thread policy's choice (threads.py)
     return {**out, **bench_clearance(scenario, cloud), **bench_registration(scenario, raw, X_WC)}
 
 
