@@ -25,6 +25,8 @@ Bad shapes raise ``ValueError`` naming the argument and the shape it had.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
@@ -50,8 +52,9 @@ _NATIVE_MAX_PAIRS = 1 << 20
 
 def _native(*arrays: np.ndarray):
     """The native kernels (systems/native/geometry_kernels.cpp) for small sets of finite points, or None (the
-    numpy and scipy path computes the same)."""
-    if not all(len(a) and np.all(np.abs(a) < 1e6) for a in arrays):  # (NaN fails the test too)
+    numpy and scipy path computes the same). Only in a process that has loaded torch already (perception: the
+    kernels link against it): a few milliseconds are not worth torch's import anywhere else."""
+    if "torch" not in sys.modules or not all(len(a) and np.all(np.abs(a) < 1e6) for a in arrays):  # (NaN: no)
         return None
     from lapclip.systems.native import kernels
 
@@ -199,9 +202,10 @@ def project_onto_polyline(points, polyline, *, samples: int | None = None) -> tu
             d2_out[i:i + chunk] = d2[np.arange(len(j)), j]
         return s_out, np.sqrt(d2_out)
     native = _native(p, line) if len(p) * len(line) <= _NATIVE_MAX_PAIRS else None
-    if native is not None:  # one loop in C++ (the same arithmetic; ~10x faster on a vessel's points)
-        return native.project_polyline(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(line, np.float64),
-                                       s_vertices)
+    found = None if native is None else native.project_polyline(  # one loop in C++ (~10x faster on a vessel's
+        np.ascontiguousarray(p, np.float64), np.ascontiguousarray(line, np.float64), s_vertices)  # points)
+    if found is not None:  # (None: a point as near two places of the line, where rounding decides: numpy's)
+        return found
     a = line[:-1]
     ab = line[1:] - a
     len2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
@@ -257,7 +261,7 @@ def gap_components(points, gap_m: float) -> tuple[int, np.ndarray]:
     """Connected components of points (N, 3) linked closer than ``gap_m`` (m): (count, (N,) labels), labelled
     in the order of each component's first point."""
     P = _as_points(points)
-    native = _native(P) if 0 < gap_m and len(P) <= _NATIVE_MAX_POINTS else None
+    native = _native(P) if 1e-9 <= gap_m and len(P) <= _NATIVE_MAX_POINTS else None  # (cells of the gap)
     if native is not None:
         return native.gap_labels(np.ascontiguousarray(P, np.float64), float(gap_m))
     pairs = cKDTree(P).query_pairs(gap_m, output_type="ndarray")
@@ -285,9 +289,8 @@ def order_along_curve(points) -> tuple[np.ndarray, float]:
     Q = _as_points(points)
     n = len(Q)
     native = _native(Q) if 2 <= n <= _NATIVE_MAX_POINTS else None
-    V = None if native is None else Q[native.curve_path(np.ascontiguousarray(Q, np.float64), 10)]
-    if V is None:
-        V = _tree_path(Q)
+    path = None if native is None else native.curve_path(np.ascontiguousarray(Q, np.float64), 10)  # (None: a tie)
+    V = _tree_path(Q) if path is None else Q[path]
     if len(V) >= 5:  # smooth the zig-zag of the tree path, keep its ends
         Vs = V.copy()
         Vs[1:-1] = (V[:-2] + V[1:-1] + V[2:]) / 3.0

@@ -71,3 +71,27 @@ def test_non_finite_points_take_the_numpy_path(native):
         native.curve_path(np.array([[0.0, 0, 0], [np.inf, 0, 0]]), 10)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         native.gap_labels(np.zeros((4, 2)), 0.01)
+
+
+def test_ties_give_scipys_path(native, monkeypatch):
+    """Where rounding or ties decide (points on a lattice, coincident points, a point as near two places of a
+    line), the kernels step aside and the results are scipy's and numpy's."""
+    rng = np.random.default_rng(3)
+    lattice = [np.unique(rng.integers(0, 12, (n, 3)), axis=0) * 1e-3 for n in (30, 60, 120)]
+    close = np.array([[.002, .006, 0], [.002, .001, 0], [.006, .003, 0], [.008, .001, 0], [.008, .004, 0],
+                      [.009, -.002, 0], [.009, -.002 + 1e-9, 0], [.017, -.002, 0], [.023, -.001, 0],
+                      [.031, -.002, 0], [.038, -.001, 0], [.044, 0, 0], [.048, -.003, 0]])
+    twins = np.vstack([_curve(rng, 40), _curve(rng, 40)[:5]])
+    twins[-5:] = twins[:5]  # coincident points
+    sets = [*lattice, close, twins]
+    got = [G.order_along_curve(Q) for Q in sets]
+    P = np.array([[-0.004999999999999999, 0.035, 0.0]])
+    line = np.array([[.01, .02, -.01], [0, .04, -.02], [-.02, .05, -.01], [-.03, .06, .01]])
+    proj = G.project_onto_polyline(P, line)
+    _scipy(monkeypatch)
+    for (s, length), Q in zip(got, sets):
+        s_ref, length_ref = G.order_along_curve(Q)
+        np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-15)  # the same path (the projection to rounding)
+        assert length == length_ref
+    ref = G.project_onto_polyline(P, line)
+    assert np.array_equal(proj[0], ref[0]) and np.array_equal(proj[1], ref[1])

@@ -92,6 +92,26 @@ def test_crop_prevoxel_leaves_the_numpy_path_its_errors_and_edge_cases(native):
         pp._native_crop_prevoxel(pts, None, X_WC, dataclasses.replace(CONFIG, crop_frame="Q"))
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_points_on_the_crop_boxs_faces_are_cropped_as_numpy_crops_them(native, dtype):
+    _, _, X_WC = _capture()
+    rng = np.random.default_rng(0)
+    faces = []
+    for axis in range(3):  # points on each face of the W box, a rounding step either side included
+        for bound in (CONFIG.crop_min, CONFIG.crop_max):
+            p = np.c_[rng.uniform(CONFIG.crop_min[0], CONFIG.crop_max[0], 500),
+                      rng.uniform(CONFIG.crop_min[1], CONFIG.crop_max[1], 500),
+                      rng.uniform(CONFIG.crop_min[2], CONFIG.crop_max[2], 500)]
+            p[:, axis] = bound[axis] + rng.choice([-1e-12, 0.0, 1e-12], 500)
+            faces.append(p)
+    pts = X_WC.inverse().multiply(np.vstack(faces).T).T.astype(dtype)
+    keep = pp.crop_mask(pts, X_WC, CONFIG)
+    assert 0.2 < keep.mean() < 0.8
+    ref = pp._voxel_reduce(pts[keep].astype(np.float64), None, None, CONFIG.prevoxel_size)
+    got = pp._native_crop_prevoxel(pts, None, X_WC, CONFIG)
+    assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1])
+
+
 def test_voxel_neighbour_max_gives_the_dense_grids_mask(native, monkeypatch):
     pts, _, X_WC = _capture(2)
     pv, w, _ = pp._voxel_reduce(pts[pp.crop_mask(pts, X_WC, CONFIG)].astype(np.float64), None, None, 0.003)
@@ -106,6 +126,13 @@ def test_voxel_neighbour_max_gives_the_dense_grids_mask(native, monkeypatch):
             assert np.array_equal(got, ref)
             assert 0 < (~got).sum() < len(got)
     assert native.voxel_neighbour_max(np.zeros((0, 3)), np.zeros(0, np.int64), 0.003).shape == (0,)
+    column = np.c_[np.zeros(100), np.zeros(100), np.arange(100) * 0.003 + 0.0015]  # 100 cells deep: numpy's path
+    assert native.voxel_neighbour_max(column, np.ones(100, np.int64), 0.003) is None
+    f32 = np.array([[0, 0, 0], [10 * 0.003, 0, 0], [8.5 * 0.003, 0, 0]], np.float32)  # float32: numpy's own path
+    with monkeypatch.context() as m:
+        m.setattr(pp, "_native", lambda: None)
+        ref32 = pp.sparse_voxel_mask(f32, np.ones(3, np.int64), 0.003, 2, 0.0)
+    assert np.array_equal(pp.sparse_voxel_mask(f32, np.ones(3, np.int64), 0.003, 2, 0.0), ref32)
     assert native.voxel_neighbour_max(np.array([[0.0, 0, 0], [1e6, 0, 0]]), np.ones(2, np.int64), 1e-5) is None
     with pytest.raises(ValueError, match="weights"):
         native.voxel_neighbour_max(pv, w[:-1], 0.003)
@@ -122,10 +149,11 @@ def test_plane_refinement_agrees_to_rounding(native, monkeypatch):
     ref = pp.refine_plane(pv, start, 0.01)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
     assert abs(ref[:3] @ n) > 0.9999  # it found the table
-    count, mean, scatter = native.plane_band_moments(pv, ref, 1e-3)
-    inl = pv[np.abs(pv @ ref[:3] + ref[3]) <= 1e-3]
+    band = np.abs(pv @ ref[:3] + ref[3]) <= 1e-3
+    count, mean, scatter = native.plane_band_moments(pv, band)
+    inl = pv[band]
     assert count == len(inl)
-    np.testing.assert_allclose(mean, inl.mean(0), atol=1e-14)
+    assert np.array_equal(mean, inl.mean(0))  # summed row after row, as numpy sums along the first axis
     np.testing.assert_allclose(scatter, (inl - inl.mean(0)).T @ (inl - inl.mean(0)), rtol=1e-10, atol=1e-16)
 
 
@@ -154,3 +182,9 @@ def test_outlier_inliers_is_open3ds_mask(native, monkeypatch, k, rounded):
     assert 0 < (~ref).sum() < 0.1 * len(pts)
     with pytest.raises(ValueError, match="finite"):
         native.outlier_inliers(np.array([[0.0, 0, 0], [np.nan, 0, 0], [1.0, 0, 0]]), 1, 2.0)
+
+
+def test_outlier_removal_refuses_a_ratio_open3d_refuses(native):
+    pts = np.random.default_rng(0).normal(size=(500, 3))
+    with pytest.raises(RuntimeError, match="ratio"):  # open3d's own error, as without the kernels
+        pp.statistical_outlier_mask(pts, 12, 0.0)

@@ -1,14 +1,14 @@
 // Preprocessing's two passes over many points in C++ (pointcloud/preprocess.py):
 //
-// - crop_prevoxel: the crop box and the pre-voxel grid in one pass over the raw capture (numpy makes a mask,
+// - masked_prevoxel: the pre-voxel grid of the rows numpy's crop keeps, in one pass over the raw capture (numpy
 //   copies the kept rows, converts them to float64, then reduces them with a dozen array operations). The
-//   same arithmetic as preprocess.crop_mask and preprocess._voxel_reduce: each pre-voxel's sum is its points'
-//   coordinates added in capture order, as np.bincount adds them, and the voxels come in the grid's key order;
-//   only the crop's 3-term dot product may round differently from numpy's BLAS, for a point within float
-//   rounding of the box's faces (tests/test_pointcloud_native.py).
-// - plane_band_moments: one step of the table plane's least-squares refinement (preprocess.refine_plane) in
-//   two passes over the pre-voxels, where numpy selects, copies and reduces them with half a dozen operators;
-//   the same plane to rounding;
+//   same arithmetic as preprocess._voxel_reduce: each pre-voxel's sum is its points' coordinates added in
+//   capture order, as np.bincount adds them, and the voxels come in the grid's key order: the same voxels, bit
+//   for bit (tests/test_pointcloud_native.py). The crop itself stays numpy's (its BLAS products round as they
+//   do, which a loop here would not reproduce for points on the box's faces).
+// - plane_band_moments: one step of the table plane's least-squares refinement (preprocess.refine_plane) on
+//   numpy's band, in two passes over the pre-voxels, where numpy copies and reduces them with half a dozen
+//   operators; the same plane to rounding;
 // - voxel_neighbour_max: the flying-pixel test's 26-neighbour search over a table of the occupied cells;
 // - outlier_inliers: open3d's statistical outlier removal on a k-d tree of ours (the same k-NN distances and
 //   sums, the same mask; ~30 % faster than open3d's on the pre-voxels).
@@ -53,20 +53,13 @@ struct Ranks {
 };
 
 template <typename T>
-py::object crop_prevoxel_t(const Arr<T>& points, const Arr<double>& X, const Arr<double>& lo_,
-                           const Arr<double>& hi_, double size, const py::object& labels_obj) {
+py::object masked_prevoxel_t(const Arr<T>& points, const Arr<bool>& keep, double size, const py::object& labels_obj) {
   if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must be (N, 3)");
-  if (X.size() != 16 || lo_.size() != 3 || hi_.size() != 3) throw std::invalid_argument("X (4, 4), lo and hi (3,)");
-  if (!(size > 0)) throw std::invalid_argument("size must be > 0");
   const int64_t n = points.shape(0);
+  if (keep.ndim() != 1 || keep.shape(0) != n) throw std::invalid_argument("keep must be (N,)");
+  if (!(size > 0)) throw std::invalid_argument("size must be > 0");
   const T* p = points.data();
-  const double* x = X.data();
-  T M[12];  // the transform's rows in the points' precision, as crop_mask casts it
-  for (int i = 0; i < 12; ++i) M[i] = static_cast<T>(x[i]);
-  const double* lo = lo_.data();
-  const double* hi = hi_.data();
-  bool open_box = false;
-  for (int k = 0; k < 3; ++k) open_box |= !(std::isfinite(lo[k]) && std::isfinite(hi[k]));
+  const bool* kp = keep.data();
   const int64_t* labels = nullptr;
   Arr<int64_t> lab_arr;
   if (!labels_obj.is_none()) {
@@ -74,7 +67,7 @@ py::object crop_prevoxel_t(const Arr<T>& points, const Arr<double>& X, const Arr
     if (lab_arr.ndim() != 1 || lab_arr.shape(0) != n) throw std::invalid_argument("labels must be (N,)");
     labels = lab_arr.data();
   }
-  // Pass 1: the crop (numpy's order: c = row . M[k, :3], then + M[k, 3], compared in float64) and the cells.
+  // Pass 1: the kept rows' cells (floor(double(x) / size), as _voxel_reduce on the rows converted to float64).
   std::vector<int64_t> kept;
   std::vector<int64_t> cells;
   kept.reserve(n / 2);
@@ -84,20 +77,13 @@ py::object crop_prevoxel_t(const Arr<T>& points, const Arr<double>& X, const Arr
   int64_t cmax[3] = {std::numeric_limits<int64_t>::min(), std::numeric_limits<int64_t>::min(),
                      std::numeric_limits<int64_t>::min()};
   for (int64_t i = 0; i < n; ++i) {
+    if (!kp[i]) continue;
     const T* r = p + 3 * i;
-    if (open_box && !(std::isfinite(r[0]) && std::isfinite(r[1]) && std::isfinite(r[2]))) continue;
-    bool in = true;
-    for (int k = 0; k < 3 && in; ++k) {
-      T c = r[0] * M[4 * k] + r[1] * M[4 * k + 1] + r[2] * M[4 * k + 2];
-      c = c + M[4 * k + 3];
-      in = double(c) >= lo[k] && double(c) <= hi[k];
-    }
-    if (!in) continue;
     if (labels && (labels[i] < 0 || labels[i] >= kClasses)) return py::none();  // Python says which
     int64_t cell[3];
     for (int k = 0; k < 3; ++k) {
-      double f = std::floor(double(r[k]) / size);
-      if (!(std::fabs(f) < 4e18)) return py::none();  // an open box with huge coordinates: numpy's path
+      const double f = std::floor(double(r[k]) / size);
+      if (!(std::fabs(f) < 4e18)) return py::none();  // NaN kept by an open box, or huge: numpy's path
       cell[k] = int64_t(f);
       cmin[k] = std::min(cmin[k], cell[k]);
       cmax[k] = std::max(cmax[k], cell[k]);
@@ -151,33 +137,27 @@ py::object crop_prevoxel_t(const Arr<T>& points, const Arr<double>& X, const Arr
   return py::make_tuple(means, counts, label_counts, m);
 }
 
-py::object crop_prevoxel(const py::array& points, const Arr<double>& X, const Arr<double>& lo,
-                         const Arr<double>& hi, double size, const py::object& labels) {
+py::object masked_prevoxel(const py::array& points, const Arr<bool>& keep, double size, const py::object& labels) {
   if (py::isinstance<py::array_t<float>>(points))
-    return crop_prevoxel_t<float>(points.cast<Arr<float>>(), X, lo, hi, size, labels);
-  return crop_prevoxel_t<double>(points.cast<Arr<double>>(), X, lo, hi, size, labels);
+    return masked_prevoxel_t<float>(points.cast<Arr<float>>(), keep, size, labels);
+  return masked_prevoxel_t<double>(points.cast<Arr<double>>(), keep, size, labels);
 }
 
-// One least-squares step of preprocess.refine_plane: the points within `band` of the plane (4,) (distance
-// ((x a + y b) + z c) + d), their count, mean and scatter matrix sum (p - mean)(p - mean)^T (two passes; numpy's
-// pairwise sums and BLAS products agree to rounding).
-py::tuple plane_band_moments(const Arr<double>& points, const Arr<double>& plane_, double band) {
+// One least-squares step of preprocess.refine_plane on the points of a band (the mask: numpy's own test of the
+// distance, so that no point changes sides): their count, mean (summed row after row, as numpy sums along the
+// first axis: the same mean) and scatter matrix sum (p - mean)(p - mean)^T (BLAS's product agrees to rounding).
+py::tuple plane_band_moments(const Arr<double>& points, const Arr<bool>& band) {
   if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must be (N, 3)");
-  if (plane_.size() != 4) throw std::invalid_argument("plane must be (4,)");
   const int64_t n = points.shape(0);
+  if (band.ndim() != 1 || band.shape(0) != n) throw std::invalid_argument("band must be (N,)");
   const double* p = points.data();
-  const double* pl = plane_.data();
-  std::vector<uint8_t> in(n);
+  const bool* in = band.data();
   int64_t count = 0;
   double sum[3] = {0.0, 0.0, 0.0};
   for (int64_t i = 0; i < n; ++i) {
-    const double* r = p + 3 * i;
-    const double dist = r[0] * pl[0] + r[1] * pl[1] + r[2] * pl[2] + pl[3];
-    in[i] = std::fabs(dist) <= band;
-    if (in[i]) {
-      count += 1;
-      for (int a = 0; a < 3; ++a) sum[a] += r[a];
-    }
+    if (!in[i]) continue;
+    count += 1;
+    for (int a = 0; a < 3; ++a) sum[a] += p[3 * i + a];
   }
   py::array_t<double> mean(3), scatter({3, 3});
   double* c = mean.mutable_data();
@@ -234,6 +214,9 @@ py::object voxel_neighbour_max(const Arr<double>& points, const Arr<int64_t>& we
   auto column = [&](int64_t i) { return (cell[3 * i] - lo[0] + 1) * ny + (cell[3 * i + 1] - lo[1] + 1); };
   std::vector<int32_t> start(nx * ny + 1, 0);
   for (int64_t i = 0; i < n; ++i) start[column(i) + 1] += 1;
+  int32_t longest = 0;
+  for (int64_t c = 0; c < nx * ny; ++c) longest = std::max(longest, start[c + 1]);
+  if (longest > 64) return py::none();  // a deep column (each point scans 9 whole columns): numpy's path
   for (int64_t c = 0; c < nx * ny; ++c) start[c + 1] += start[c];
   std::vector<int64_t> zs(n), ws(n);  // each column's points' z cells and weights, in input order
   {
@@ -377,7 +360,7 @@ py::array_t<bool> outlier_inliers(const Arr<double>& points, int64_t k, double s
 }  // namespace
 
 void bind_cloud_kernels(py::module_& m) {
-  m.def("crop_prevoxel", &crop_prevoxel, "preprocess's crop box and pre-voxel grid in one pass (or None)");
+  m.def("masked_prevoxel", &masked_prevoxel, "preprocess's pre-voxel grid of the cropped rows in one pass (or None)");
   m.def("outlier_inliers", &outlier_inliers, "open3d's statistical outlier removal (the same mask)");
   m.def("voxel_neighbour_max", &voxel_neighbour_max, "preprocess.sparse_voxel_mask's neighbour search");
   m.def("plane_band_moments", &plane_band_moments, "one least-squares step of preprocess.refine_plane");

@@ -4,7 +4,9 @@
 //   k-nearest-neighbour graph (of all pairs where that graph is not connected): the same k-NN distances as
 //   cKDTree's (squared distance ((0 + dx^2) + dy^2) + dz^2, then its root), the same tree (Kruskal over the
 //   edges by weight; a tree is unique where the weights differ), the same tree distances (each node's parent's
-//   plus its edge, as Dijkstra adds them) and the same ends (the first farthest node, as np.argmax);
+//   plus its edge, as Dijkstra adds them) and the same ends (the first farthest node, as np.argmax); where
+//   a tie could let scipy choose otherwise (coincident points, equal distances at the k-th neighbour, equal
+//   edge weights), None, and the caller takes scipy's;
 // - gap_labels: gap_components' connected components of the points closer than a gap (squared distance <= gap^2,
 //   as cKDTree.query_pairs), labelled in the order of each component's first point, as scipy's
 //   connected_components labels them;
@@ -92,8 +94,10 @@ int64_t first_max(const std::vector<double>& d) {
   return int64_t(std::max_element(d.begin(), d.end()) - d.begin());  // the first of equal maxima
 }
 
-// (P,) indices of the path from one end a to the other b (a: the farthest node from node 0; b: from a).
-py::array_t<int64_t> curve_path(const Arr& points, int64_t k) {
+// (P,) indices of the path from one end a to the other b (a: the farthest node from node 0; b: from a), or None
+// where a tie could make scipy's choice differ from ours (coincident points, equal distances at the k-th
+// neighbour, equal edge weights in the tree's order): the caller takes scipy's path there.
+py::object curve_path(const Arr& points, int64_t k) {
   int64_t n;
   const double* p = points_of(points, n);
   if (n < 2) throw std::invalid_argument("curve_path needs >= 2 points");
@@ -110,7 +114,9 @@ py::array_t<int64_t> curve_path(const Arr& points, int64_t k) {
       if ((a.second == i) != (b.second == i)) return a.second == i;
       return a.second < b.second;
     };
-    std::partial_sort(cand.begin(), cand.begin() + (k + 1), cand.end(), self_first);
+    std::partial_sort(cand.begin(), cand.begin() + std::min(k + 2, n), cand.end(), self_first);
+    if (cand[0].second != i || cand[1].first == 0.0) return py::none();  // a coincident point
+    if (k + 1 < n && cand[k].first == cand[k + 1].first) return py::none();  // a tie at the k-th neighbour
     for (int64_t r = 1; r <= k; ++r) edges.push_back({std::sqrt(cand[r].first) + 1e-12, i, cand[r].second});
   }
   Sets graph(n);
@@ -122,6 +128,11 @@ py::array_t<int64_t> curve_path(const Arr& points, int64_t k) {
       for (int64_t j = i + 1; j < n; ++j) edges.push_back({std::sqrt(sq_dist(p + 3 * i, p + 3 * j)) + 1e-12, i, j});
   }
   std::stable_sort(edges.begin(), edges.end(), [](const Edge& a, const Edge& b) { return a.w < b.w; });
+  for (size_t e = 1; e < edges.size(); ++e) {  // equal weights of two different edges: the order is scipy's
+    const Edge &x = edges[e - 1], &y = edges[e];
+    const bool same = (x.i == y.i && x.j == y.j) || (x.i == y.j && x.j == y.i);
+    if (x.w == y.w && !same) return py::none();
+  }
   Sets tree(n);
   std::vector<std::vector<std::pair<int64_t, double>>> adj(n);
   for (const Edge& e : edges)
@@ -143,7 +154,7 @@ py::array_t<int64_t> curve_path(const Arr& points, int64_t k) {
   std::reverse(path.begin(), path.end());
   py::array_t<int64_t> out(int64_t(path.size()));
   std::copy(path.begin(), path.end(), out.mutable_data());
-  return out;
+  return std::move(out);
 }
 
 // (count, (N,) labels) of the components of the points linked closer than gap (cells of the gap's size).
@@ -195,8 +206,9 @@ py::tuple gap_labels(const Arr& points, double gap) {
 // project_onto_polyline's exact closest points: for each point the segment of least squared distance (the
 // first of equal ones, as np.argmin), the arc length there (s_vertices[j] + t |ab_j|) and the distance. The
 // same arithmetic as numpy's, summed in order (numpy's einsum may round the 3-term dot products differently:
-// agreement to rounding).
-py::tuple project_polyline(const Arr& points, const Arr& line, const Arr& s_vertices) {
+// agreement to rounding). None where a point is as near (to 1e-9 of the distance squared) to two places of
+// the line more than 1e-9 m apart in arc length: rounding could choose either, so the caller takes numpy's.
+py::object project_polyline(const Arr& points, const Arr& line, const Arr& s_vertices) {
   int64_t n, m;
   const double* p = points_of(points, n);
   const double* v = points_of(line, m);
@@ -214,10 +226,14 @@ py::tuple project_polyline(const Arr& points, const Arr& line, const Arr& s_vert
   py::array_t<double> s_out(n), d_out(n);
   double* so = s_out.mutable_data();
   double* dd = d_out.mutable_data();
+  std::vector<std::pair<double, double>> near;
+  near.reserve(m);
   for (int64_t i = 0; i < n; ++i) {
     const double* q = p + 3 * i;
     double best = std::numeric_limits<double>::infinity(), best_t = 0.0;
     int64_t best_j = 0;
+    std::vector<std::pair<double, double>>& seen = near;  // (d2, s) of every segment, for the tie test
+    seen.clear();
     for (int64_t j = 0; j + 1 < m; ++j) {
       const double* a = v + 3 * j;
       const double* e = ab.data() + 3 * j;
@@ -229,6 +245,7 @@ py::tuple project_polyline(const Arr& points, const Arr& line, const Arr& s_vert
         const double r = q[c] - (a[c] + t * e[c]);
         d2 = d2 + r * r;
       }
+      seen.push_back({d2, sv[j] + t * len[j]});
       if (d2 < best) {
         best = d2;
         best_t = t;
@@ -237,6 +254,9 @@ py::tuple project_polyline(const Arr& points, const Arr& line, const Arr& s_vert
     }
     so[i] = sv[best_j] + best_t * len[best_j];
     dd[i] = std::sqrt(best);
+    const double tol = 1e-9 * best + 1e-300;
+    for (const auto& [d2, s_j] : seen)
+      if (d2 <= best + tol && std::fabs(s_j - so[i]) > 1e-9) return py::none();
   }
   return py::make_tuple(s_out, d_out);
 }

@@ -39,7 +39,7 @@ sample and open3d's RNG (``open3d.utility.random.seed``) are seeded by ``seed``.
 
 Cost (2-core machine, one thread, CPU time): ~40 ms for a 480x300 synthetic capture (137k raw points)
 or a 960x600 bench capture (540k), ~130 ms for a full 1920x1200 capture (2.2M) on the numpy path. Where
-the native kernels are built (systems/native/cloud_kernels.cpp), the crop and the pre-voxel grid are one
+the native kernels are built (systems/native/cloud_kernels.cpp), the pre-voxel grid of the cropped rows is one
 C++ pass over the capture, and the flying-pixel test's neighbour search, the plane's least-squares steps
 and the statistical outlier removal (open3d's, on a k-d tree of ours) run there too, with the same
 results (tests/test_pointcloud_native.py): the bench capture ~18 ms where the numpy and open3d path takes
@@ -196,7 +196,7 @@ def sparse_voxel_mask(points: np.ndarray, weights: np.ndarray, size: float, max_
     if max_points <= 0 or len(points) == 0:
         return keep
     w = np.asarray(weights)
-    native = _native() if w.dtype == np.int64 else None
+    native = _native() if w.dtype == np.int64 and np.asarray(points).dtype == np.float64 else None
     max_nb = None if native is None else native.voxel_neighbour_max(  # z columns of cells (~1 ms where the
         np.ascontiguousarray(points, np.float64), w, float(size))       # dense grid below takes ~5)
     if max_nb is not None:
@@ -236,7 +236,7 @@ def statistical_outlier_mask(points: np.ndarray, neighbors: int, std_ratio: floa
     if neighbors <= 0 or len(points) <= neighbors:
         return np.ones(len(points), bool)
     pts = np.ascontiguousarray(points, np.float64)
-    native = _native() if np.isfinite(pts).all() else None
+    native = _native() if std_ratio > 0 and np.isfinite(pts).all() else None  # (open3d refuses ratios <= 0)
     if native is not None:  # the same distances and sums on a k-d tree of ours: the same mask, ~30 % faster
         return native.outlier_inliers(pts, int(neighbors), float(std_ratio))
     o3d = _o3d()
@@ -258,8 +258,8 @@ def refine_plane(points: np.ndarray, plane: np.ndarray, distance: float, steps: 
         points = np.ascontiguousarray(points, np.float64)
     for k in range(steps):
         band = distance / (2.0 ** (k * 4 / max(steps - 1, 1)))
-        if native is not None:
-            count, c, scatter = native.plane_band_moments(points, plane, band)
+        if native is not None:  # (numpy's band: the same points in it)
+            count, c, scatter = native.plane_band_moments(points, np.abs(points @ plane[:3] + plane[3]) <= band)
         else:
             inl = points[np.abs(points @ plane[:3] + plane[3]) <= band]
             count = len(inl)
@@ -329,15 +329,16 @@ def table_plane_mask(points_C: np.ndarray, X_WC: RigidTransform, config: Preproc
 
 
 def _native_crop_prevoxel(pts: np.ndarray, labels, X_WC: RigidTransform, config: PreprocessConfig):
-    """crop_mask then _voxel_reduce at ``prevoxel_size`` in one C++ pass over the capture (the same voxels,
-    sums and counts; 4-5x faster on a bench capture), or None where the numpy path must run (no native
-    kernels, another dtype, labels out of range, a grid too large for its bitmap)."""
+    """crop_mask then _voxel_reduce at ``prevoxel_size``, the reduction in one C++ pass over the capture (the
+    same voxels, sums and counts; 3x faster on a bench capture), or None where the numpy path must run (no
+    native kernels, another dtype, labels out of range, a grid too large for its bitmap). The crop stays
+    crop_mask's own."""
     native = _native() if pts.dtype in (np.float32, np.float64) else None
     if native is None:
         return None
+    keep = crop_mask(pts, X_WC, config)
     lab = None if labels is None else np.asarray(labels).astype(np.int64, copy=False)
-    out = native.crop_prevoxel(pts, _crop_transform(X_WC, config), np.asarray(config.crop_min, np.float64),
-                               np.asarray(config.crop_max, np.float64), float(config.prevoxel_size), lab)
+    out = native.masked_prevoxel(np.ascontiguousarray(pts), keep, float(config.prevoxel_size), lab)
     return None if out is None else out[:3]
 
 
