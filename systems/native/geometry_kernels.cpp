@@ -226,14 +226,13 @@ py::object project_polyline(const Arr& points, const Arr& line, const Arr& s_ver
   py::array_t<double> s_out(n), d_out(n);
   double* so = s_out.mutable_data();
   double* dd = d_out.mutable_data();
-  std::vector<std::pair<double, double>> near;
+  std::vector<std::pair<double, double>> near;  // (d2, s) of every segment for one point: the tie test
   near.reserve(m);
   for (int64_t i = 0; i < n; ++i) {
     const double* q = p + 3 * i;
     double best = std::numeric_limits<double>::infinity(), best_t = 0.0;
     int64_t best_j = 0;
-    std::vector<std::pair<double, double>>& seen = near;  // (d2, s) of every segment, for the tie test
-    seen.clear();
+    near.clear();
     for (int64_t j = 0; j + 1 < m; ++j) {
       const double* a = v + 3 * j;
       const double* e = ab.data() + 3 * j;
@@ -245,7 +244,7 @@ py::object project_polyline(const Arr& points, const Arr& line, const Arr& s_ver
         const double r = q[c] - (a[c] + t * e[c]);
         d2 = d2 + r * r;
       }
-      seen.push_back({d2, sv[j] + t * len[j]});
+      near.push_back({d2, sv[j] + t * len[j]});
       if (d2 < best) {
         best = d2;
         best_t = t;
@@ -255,7 +254,7 @@ py::object project_polyline(const Arr& points, const Arr& line, const Arr& s_ver
     so[i] = sv[best_j] + best_t * len[best_j];
     dd[i] = std::sqrt(best);
     const double tol = 1e-9 * best + 1e-300;
-    for (const auto& [d2, s_j] : seen)
+    for (const auto& [d2, s_j] : near)
       if (d2 <= best + tol && std::fabs(s_j - so[i]) > 1e-9) return py::none();
   }
   return py::make_tuple(s_out, d_out);
