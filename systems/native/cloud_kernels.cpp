@@ -1,4 +1,4 @@
-// Preprocessing's two passes over many points in C++ (pointcloud/preprocess.py):
+// Preprocessing's passes over many points in C++ (pointcloud/preprocess.py):
 //
 // - masked_prevoxel: the pre-voxel grid of the rows numpy's crop keeps, in one pass over the raw capture (numpy
 //   copies the kept rows, converts them to float64, then reduces them with a dozen array operations). The
