@@ -218,8 +218,9 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM, handled like Ctrl-C (the run stops with the arm holding and writes its report)."""
 
 
-def _sigterm_as_interrupt():
-    """Installs SIGTERM -> _Terminated for the run (main thread only); returns the restore function."""
+def _sigterm_as_interrupt(seen: dict):
+    """Installs SIGTERM -> _Terminated for the run (main thread only; ``seen["signal"]`` records it);
+    returns the restore function."""
     import signal
     import threading
 
@@ -227,6 +228,7 @@ def _sigterm_as_interrupt():
         return lambda: None
 
     def handler(signum, frame):
+        seen["signal"] = "SIGTERM"
         raise _Terminated()
 
     previous = signal.signal(signal.SIGTERM, handler)
@@ -239,29 +241,35 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _never_catch_up(simulator, rate: float, slack_s: float = 0.02) -> None:
+def _never_catch_up(simulator, rate: float, slack_s: float = 0.02):
     """On the real arm, a diagram that fell behind the wall clock (a long perception step) must not then
     run faster than real time to catch up: the planned joint path would reach the robot faster than
-    planned. Drake's pacing catches up; this monitor re-anchors it (``ResetStatistics``) whenever the
-    diagram is more than ``slack_s`` behind, so sim time never runs ahead of its pace."""
-    from pydrake.systems.framework import EventStatus
-
-    def monitor(root_context):
+    planned. Drake's pacing catches up; this check (one of the run's monitor's) re-anchors it
+    (``ResetStatistics``) whenever the diagram is more than ``slack_s`` behind, so sim time never runs
+    ahead of its pace."""
+    def check(root_context):
         sim_elapsed = root_context.get_time() - _anchor["t_sim"]
         wall_elapsed = time.monotonic() - _anchor["t_wall"]
         if wall_elapsed * rate - sim_elapsed > slack_s:
             simulator.ResetStatistics()
             _anchor.update(t_sim=root_context.get_time(), t_wall=time.monotonic())
             _anchor["resets"] += 1
-        return EventStatus.DidNothing()
 
     _anchor = {"t_sim": 0.0, "t_wall": time.monotonic(), "resets": 0}
-    simulator.set_monitor(monitor)
+    return check
+
+
+def _raise_if_interrupted(seen: dict, interrupted) -> None:
+    """A Ctrl-C / SIGTERM whose KeyboardInterrupt a compiled callback swallowed (drake's log sink prints
+    "LOG ERROR ... KeyboardInterrupt" and goes on) still ends the run: its handler recorded it, and the run
+    checks that record before it starts and after every simulator step."""
+    if seen["signal"] is not None or (interrupted is not None and interrupted()):
+        raise KeyboardInterrupt(seen["signal"] or "interrupted")
 
 
 def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshcat=None, phantom=None,
                  operator=None, quiet: bool = False, hardware: bool = False, lcm=None,
-                 realtime_rate: float | None = None, before_start=None, stop=None) -> dict:
+                 realtime_rate: float | None = None, before_start=None, stop=None, interrupted=None) -> dict:
     """Builds the diagram, runs it until the gate ends it (or simulation_duration), and reports.
 
     The whole run loop is the diagram's: the gate requests captures and ends the simulation through its
@@ -276,10 +284,14 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
             for the robot's status).
         stop: the run's StopSwitch (default: a new one, on ``built.stop`` for ``before_start``): its press holds
             the arm within one control period and stops the gate (docs/architecture.md, "The operator's station").
+        interrupted: callable, True once a Ctrl-C / SIGTERM came (the CLI's ``INTERRUPTS.pending``): the run
+            then ends as "interrupted" before it starts or after the current step, even where the signal's
+            KeyboardInterrupt was swallowed on its way.
     Returns:
         the report dict (docs/architecture.md keys, plus per-clip diagnostics).
     """
     from pydrake.systems.analysis import SimulatorStatus
+    from pydrake.systems.framework import EventStatus
 
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
@@ -305,10 +317,20 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
                                        operator=operator, on_clip=on_clip, hardware=hardware, lcm=lcm, stop=stop)
     simulator = Simulator(built.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
+    seen = {"signal": None}
+    checks = []
     if realtime_rate is not None:
         simulator.set_target_realtime_rate(realtime_rate)
         if hardware:
-            _never_catch_up(simulator, realtime_rate)
+            checks.append(_never_catch_up(simulator, realtime_rate))
+    checks.append(lambda root_context: _raise_if_interrupted(seen, interrupted))
+
+    def monitor(root_context):
+        for check in checks:
+            check(root_context)
+        return EventStatus.DidNothing()
+
+    simulator.set_monitor(monitor)
     root = simulator.get_mutable_context()
     gate_context = built.gate.GetMyContextFromRoot(root)
     if meshcat is not None:
@@ -319,9 +341,10 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     if meshcat is not None and record_html:
         # The live page shows the arm where it is while the run records it for replay.html.
         meshcat.StartRecording(set_visualizations_while_recording=True)
-    restore = _sigterm_as_interrupt()
+    restore = _sigterm_as_interrupt(seen)
     status = "running"
     try:
+        _raise_if_interrupted(seen, interrupted)
         simulator.Initialize()
         if before_start is not None:
             before_start(built, simulator)
@@ -365,7 +388,8 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     return report
 
 
-def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, meshcat=None) -> dict:
+def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, meshcat=None,
+                  interrupted=None) -> dict:
     """Runs the procedure on n novel phantoms (seeds phantom.seed, +1, ...); writes one report each
     (out_dir/phantom_<seed>/) and summary.json: clips succeeded / attempted, re-acquisitions."""
     import copy
@@ -376,7 +400,7 @@ def RunProcedures(scenario: Scenario, *, n_phantoms: int, out_dir: str | Path, m
         s = copy.deepcopy(scenario)
         s.phantom.seed = scenario.phantom.seed + k
         print(f"=== phantom seed {s.phantom.seed} ({k + 1}/{n_phantoms}) ===", flush=True)
-        reports.append(RunProcedure(s, out_dir=out / f"phantom_{s.phantom.seed}"))
+        reports.append(RunProcedure(s, out_dir=out / f"phantom_{s.phantom.seed}", interrupted=interrupted))
         if reports[-1]["status"] == "interrupted":
             break
     summary = {

@@ -65,6 +65,12 @@ class Person:
     def state_is(self, driver, word: str, timeout: float = 90.0) -> None:
         self.wait(driver, lambda: self.text(driver, "state") == word, f"state {word!r}", timeout)
 
+    def showed(self, driver, word: str, timeout: float = 90.0) -> None:
+        """Waits until the page has shown ``word`` since the last look (a short motion at the test's rate may be
+        over before the next poll: ``window.lapclipSeen`` keeps it)."""
+        mark = len(self.seen)
+        self.wait(driver, lambda: word in self.seen[mark:], f"state {word!r} shown", timeout)
+
     def button(self, driver, action: str, mm: str | None = None):
         from selenium.webdriver.common.by import By
 
@@ -166,8 +172,9 @@ def _approve_target_and_plan(person: Person, driver, shots: bool = False) -> Non
 def test_one_clip_through_the_page(tmp_path):
     def steps(person: Person, driver):
         _approve_target_and_plan(person, driver, shots=True)
-        person.state_is(driver, "MOVING")
-        person.shot(driver, "moving")
+        person.showed(driver, "MOVING")
+        if person.text(driver, "state") == "MOVING":  # (the figure; a loaded machine may be past it already)
+            person.shot(driver, "moving")
         # With the last-millimetre check the motion stops at the align waypoint and the corrected insertion is
         # reviewed too.
         person.wait(driver, lambda: person.text(driver, "state") in ("at target", "plan review"), "the target")

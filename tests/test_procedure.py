@@ -87,3 +87,22 @@ def test_the_log_is_readable_with_foxglove_schemas(one_clip_run):
     assert {"foxglove.PointCloud", "foxglove.SceneUpdate", "foxglove.FrameTransform"} <= schemas
     topics = {c.topic for c in summary.channels.values()}
     assert {"/camera/points", "/tf", "/operator/events", "/scenario"} <= topics
+
+
+def test_an_interrupt_a_callback_swallowed_still_ends_the_run_at_the_next_step(tmp_path):
+    """A signal's KeyboardInterrupt raised inside a compiled callback (drake's log sink) is printed and lost;
+    the signal's record (``interrupted``) still ends the run within a step, with its report."""
+    from lapclip.diagrams.procedure import RunProcedure
+
+    scenario = LoadScenario(scenario_name="OneClip", data="{segmenter: {use_ground_truth: true}, "
+                                                          "logging: {log_clouds: false}}")
+    calls = []
+
+    def interrupted():  # the signal "came" at the 50th look, well inside the first second of sim time
+        calls.append(1)
+        return len(calls) >= 50
+
+    report = RunProcedure(scenario, out_dir=tmp_path, quiet=True, interrupted=interrupted)
+    assert report["status"] == "interrupted"
+    assert len(calls) == 50 and report["sim_s"] < 1.0
+    assert json.loads((tmp_path / "report.json").read_text())["status"] == "interrupted"

@@ -159,7 +159,8 @@ def run_run(args) -> int:
         from lapclip.diagrams.procedure import RunProcedure
 
         page, meshcat = start_page(scenario)
-        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm, operator=page, meshcat=meshcat)
+        report = RunProcedure(scenario, out_dir=out, hardware=True, lcm=lcm, operator=page, meshcat=meshcat,
+                              interrupted=INTERRUPTS.pending)
     except KeyboardInterrupt:
         if out is None and plan.removes_nothing:
             out = plan.commit()

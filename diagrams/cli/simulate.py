@@ -224,13 +224,14 @@ def run_simulate(args) -> int:
         INTERRUPTS.arm()   # a signal during the set-up above ends the run here, with its report
         from lapclip.diagrams.procedure import RunProcedure, RunProcedures
         if args.phantoms > 1:
-            summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat)
+            summary = RunProcedures(scenario, n_phantoms=args.phantoms, out_dir=out, meshcat=meshcat,
+                                    interrupted=INTERRUPTS.pending)
             codes = [procedure_exit_code(s, 1, 1) for s in summary["statuses"]]
             if any(codes):
                 return EXIT_NOT_COMPLETED
             return procedure_exit_code("completed", summary["success_count"], summary["clip_count"])
         report = RunProcedure(scenario, out_dir=out, meshcat=meshcat, operator=page,
-                              realtime_rate=1.0 if page is not None else None)
+                              realtime_rate=1.0 if page is not None else None, interrupted=INTERRUPTS.pending)
     except KeyboardInterrupt:
         write_interrupted(out, scenario, wall_s=time.perf_counter() - wall0, n_phantoms=args.phantoms)
         print("lapclip simulate: interrupted (report.json: interrupted)", flush=True)
