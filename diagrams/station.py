@@ -19,8 +19,9 @@ The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Dra
 flange, the table, the trocar marker at the scenario's ``X_WR`` and the phantom (anchored
 SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
 bench's Zivid One+ M class intrinsics; and a stand-in for the robot's own joint position loop
-(InverseDynamicsController on a plant of only the robot and tool, with the command's velocity and
-acceleration by discrete derivatives; ``scenario.robot`` gains: stiff, critically damped at 150 rad/s; the
+(inverse dynamics on a plant of only the robot and tool of a PD with the command's velocity and
+acceleration by discrete derivatives fed forward, ``_add_joint_loop``; ``scenario.robot`` gains: stiff,
+critically damped at 150 rad/s; the
 references within the Panda's velocity and acceleration limits and the position error within
 ``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps is followed at a bounded speed).
 Contact is switched off (the robot, tool and table load without collision geometry, so the plant runs no
@@ -107,6 +108,49 @@ def CameraInfoFromConfig(camera) -> CameraInfo:
 def CameraPose(scenario: Scenario) -> RigidTransform:
     """X_WC of the bench camera (the scenario's calibrated rpy_deg, else its look-at)."""
     return camera_pose(scenario.camera)
+
+
+@dataclass
+class _JointLoop:
+    """The stand-in's ports: desired_state (14), desired_acceleration (7), estimated_state (the ports the
+    plant's state feeds), torque (7)."""
+
+    desired_state: object
+    desired_acceleration: object
+    estimated_state: tuple
+    torque: object
+
+
+def _add_joint_loop(builder, controller_plant, robot, n: int) -> _JointLoop:
+    """Inverse dynamics of ``vd = a_ref + kp (q_ref - q) + kd (v_ref - v)``: with ``robot.ki`` 0 (the default)
+    PD and feed-forward from primitives, so the diagram has no continuous state and the simulator integrates
+    nothing between its discrete steps (Drake's InverseDynamicsController keeps a PID's integral as
+    continuous state, which the error-controlled integrator then stepped at every 1 ms: about a tenth of the
+    run's time); with an integral gain, InverseDynamicsController itself."""
+    if robot.ki != 0.0:
+        c = builder.AddNamedSystem("panda.controller", InverseDynamicsController(
+            controller_plant, kp=[robot.kp] * n, ki=[robot.ki] * n, kd=[robot.kd] * n,
+            has_reference_acceleration=True))
+        return _JointLoop(c.get_input_port_desired_state(), c.get_input_port_desired_acceleration(),
+                          (c.get_input_port_estimated_state(),), c.get_output_port_control())
+    from pydrake.systems.controllers import InverseDynamics
+    from pydrake.systems.primitives import MatrixGain
+
+    minus = builder.AddNamedSystem("panda.minus_estimated_state", Gain(-1.0, 2 * n))
+    error = builder.AddNamedSystem("panda.state_error", Adder(2, 2 * n))
+    builder.Connect(minus.get_output_port(), error.get_input_port(1))
+    gains = builder.AddNamedSystem("panda.pd", MatrixGain(np.hstack([robot.kp * np.eye(n), robot.kd * np.eye(n)])))
+    builder.Connect(error.get_output_port(), gains.get_input_port())
+    vd = builder.AddNamedSystem("panda.acceleration_command", Adder(2, n))
+    builder.Connect(gains.get_output_port(), vd.get_input_port(0))
+    dynamics = builder.AddNamedSystem("panda.controller", InverseDynamics(
+        controller_plant, InverseDynamics.InverseDynamicsMode.kInverseDynamics))
+    dynamics.plant = controller_plant  # (pydrake's InverseDynamics does not keep its plant alive; the diagram
+    #                                     keeps its systems' Python objects, so this reference lives as long)
+    builder.Connect(vd.get_output_port(), dynamics.get_input_port_desired_acceleration())
+    return _JointLoop(error.get_input_port(0), vd.get_input_port(1),
+                      (minus.get_input_port(), dynamics.get_input_port_estimated_state()),
+                      dynamics.get_output_port_generalized_force())
 
 
 def _add_camera(builder, scene_graph, scenario: Scenario, X_WC: RigidTransform):
@@ -229,10 +273,7 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     dt = scenario.plant_config.time_step
     interpolator = builder.AddNamedSystem("panda.interpolator", StateInterpolatorWithDiscreteDerivative(
         n, dt, suppress_initial_transient=True))
-    robot = scenario.robot
-    controller = builder.AddNamedSystem("panda.controller", InverseDynamicsController(
-        controller_plant, kp=[robot.kp] * n, ki=[robot.ki] * n, kd=[robot.kd] * n,
-        has_reference_acceleration=True))
+    controller = _add_joint_loop(builder, controller_plant, scenario.robot, n)
     # The reference velocity and acceleration within the Panda's limits and the position error within
     # STAND_IN_MAX_ERROR_RAD: a command that jumps (which the real arm's rate limiting would smooth or refuse)
     # then brings the arm there at a bounded speed instead of torques the joints do not have.
@@ -260,13 +301,14 @@ def MakeStation(scenario: Scenario, meshcat=None, *, hardware: bool = False, pha
     builder.Connect(v_ref.get_output_port(), acceleration.get_input_port())
     a_ref = builder.AddNamedSystem("panda.acceleration_limit", Saturation(-lim.a_max, lim.a_max))
     builder.Connect(acceleration.get_output_port(), a_ref.get_input_port())
-    builder.Connect(a_ref.get_output_port(), controller.get_input_port_desired_acceleration())
+    builder.Connect(a_ref.get_output_port(), controller.desired_acceleration)
     state_ref = builder.AddNamedSystem("panda.desired_state", Multiplexer([n, n]))
     builder.Connect(q_ref.get_output_port(), state_ref.get_input_port(0))
     builder.Connect(v_ref.get_output_port(), state_ref.get_input_port(1))
-    builder.Connect(state_ref.get_output_port(), controller.get_input_port_desired_state())
-    builder.Connect(plant.get_state_output_port(panda), controller.get_input_port_estimated_state())
-    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port(panda))
+    builder.Connect(state_ref.get_output_port(), controller.desired_state)
+    for port in controller.estimated_state:
+        builder.Connect(plant.get_state_output_port(panda), port)
+    builder.Connect(controller.torque, plant.get_actuation_input_port(panda))
     demux = builder.AddNamedSystem("panda.demux", Demultiplexer([n, n]))
     builder.Connect(plant.get_state_output_port(panda), demux.get_input_port())
     builder.ExportInput(interpolator.get_input_port(), "panda.position")

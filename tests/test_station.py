@@ -52,6 +52,36 @@ def test_follows_a_commanded_step(station):
     assert abs(q[0] - q_cmd[0]) < 5e-3
 
 
+def _follow(scenario, q_cmd, t_s):
+    from pydrake.systems.analysis import Simulator
+
+    diagram = MakeStation(scenario)
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    diagram.GetInputPort("panda.position").FixValue(context, q_cmd)
+    simulator.AdvanceTo(t_s)
+    return context.num_continuous_states(), diagram.GetOutputPort("panda.state_estimated").Eval(context)
+
+
+def test_the_joint_loop_is_inverse_dynamics_of_pd_without_continuous_state():
+    """With ki 0 the stand-in for the arm's joint loop is built from primitives (no PID integral, so no
+    continuous state to integrate): it follows a command as Drake's InverseDynamicsController with the same
+    gains does (ki 1e-300 takes that path), and its plant outlives the garbage collector."""
+    import copy
+    import gc
+
+    scenario = LoadScenario(scenario_name="Sim", data="{camera: {render_scale: 0.25}}")
+    q_cmd = np.asarray(scenario.robot.q_home) + np.array([0.05, -0.03, 0.0, 0.04, 0.0, 0.02, -0.05])
+    gc.collect()
+    n_pd, x_pd = _follow(scenario, q_cmd, 0.3)
+    with_integral = copy.deepcopy(scenario)
+    with_integral.robot.ki = 1e-300
+    n_pid, x_pid = _follow(with_integral, q_cmd, 0.3)
+    assert (n_pd, n_pid) == (0, 7)
+    assert np.max(np.abs(x_pd - x_pid)) < 1e-9
+    assert np.max(np.abs(x_pd[:7] - q_cmd)) < 0.02 < np.max(np.abs(x_pd[:7] - scenario.robot.q_home))
+
+
 def test_camera_cloud_lies_on_the_phantom_bench(station):
     scenario, diagram, parts, _, context = station
     cloud = diagram.GetOutputPort("camera.point_cloud").Eval(context)
