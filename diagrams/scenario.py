@@ -66,8 +66,9 @@ class RobotConfig:
     # Initial joint positions, rad (default: shaft through the default trocar, tip 5 cm inside).
     q_home: list[float] = field(default_factory=lambda: [float(v) for v in Q_HOME])
     # Gains of the inverse-dynamics PD that stands in for the robot's own joint position loop (1/s^2,
-    # 1/s^3, 1/s: they are multiplied by the mass matrix; ki != 0 takes Drake's InverseDynamicsController). Critically damped at 150 rad/s, with the command's
-    # acceleration fed forward: the arm follows the command to a few microradians and stops when it stops.
+    # 1/s^3, 1/s: they are multiplied by the mass matrix; ki != 0 takes Drake's InverseDynamicsController).
+    # Critically damped at 150 rad/s, with the command's acceleration fed forward: the arm follows the command
+    # to a few microradians and stops when it stops.
     kp: float = 22500.0
     ki: float = 0.0
     kd: float = 300.0
