@@ -3,6 +3,7 @@ skip them (with the reason, shown by `make test`'s -rs) where either is missing.
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 
@@ -24,6 +25,13 @@ BROWSER_MARKS = [
 ]
 
 
+def _render_scale() -> tuple[str, ...]:
+    """Half the device pixels (the same CSS layout) unless the figures are being updated: the 3D view renders
+    in software here (SwiftShader), and at full size its frames kept the renderer, and with it every WebDriver
+    command, seconds behind on 2 cores."""
+    return () if os.environ.get("LAPCLIP_UPDATE_FIGURES") else ("--force-device-scale-factor=0.5",)
+
+
 def headless_chrome(size: str = "1280,800"):
     """A headless Chromium driven by chromedriver, with no background traffic (this machine's network is
     closed) and no throttling of a page left in the background, in a fresh profile."""
@@ -35,7 +43,7 @@ def headless_chrome(size: str = "1280,800"):
     for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
               "--disable-background-networking", "--disable-component-update", "--disable-sync",
               "--no-first-run", "--disable-renderer-backgrounding", "--disable-background-timer-throttling",
-              f"--user-data-dir={tempfile.mkdtemp()}", f"--window-size={size}"):
+              f"--user-data-dir={tempfile.mkdtemp()}", f"--window-size={size}", *_render_scale()):
         options.add_argument(a)
     options.binary_location = CHROMIUM
     return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
