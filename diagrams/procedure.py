@@ -244,7 +244,7 @@ def _write_atomic(path: Path, text: str) -> None:
 def _never_catch_up(simulator, rate: float, slack_s: float = 0.02):
     """On the real arm, a diagram that fell behind the wall clock (a long perception step) must not then
     run faster than real time to catch up: the planned joint path would reach the robot faster than
-    planned. Drake's pacing catches up; this check (one of the run's monitor's) re-anchors it
+    planned. Drake's pacing catches up; this check (one of the run's monitor checks) re-anchors it
     (``ResetStatistics``) whenever the diagram is more than ``slack_s`` behind, so sim time never runs
     ahead of its pace."""
     def check(root_context):

@@ -19,8 +19,8 @@ The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Dra
 flange, the table, the trocar marker at the scenario's ``X_WR`` and the phantom (anchored
 SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
 bench's Zivid One+ M class intrinsics; and a stand-in for the robot's own joint position loop
-(inverse dynamics on a plant of only the robot and tool of a PD with the command's velocity and
-acceleration by discrete derivatives fed forward, ``_add_joint_loop``; ``scenario.robot`` gains: stiff,
+(inverse dynamics, on a plant of only the robot and tool, of a PD on the command with its velocity and
+acceleration by discrete derivatives fed forward: ``_add_joint_loop``; ``scenario.robot`` gains: stiff,
 critically damped at 150 rad/s; the
 references within the Panda's velocity and acceleration limits and the position error within
 ``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps is followed at a bounded speed).
