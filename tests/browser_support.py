@@ -26,10 +26,10 @@ BROWSER_MARKS = [
 
 
 def _render_scale() -> tuple[str, ...]:
-    """Half the device pixels (the same CSS layout) unless the figures are being updated: the 3D view renders
-    in software here (SwiftShader), and at full size its frames kept the renderer, and with it every WebDriver
-    command, seconds behind on 2 cores."""
-    return () if os.environ.get("LAPCLIP_UPDATE_FIGURES") else ("--force-device-scale-factor=0.5",)
+    """A quarter of the device pixels each way (the same CSS layout) unless the figures are being updated: the
+    3D view renders in software here (SwiftShader), and at full size its frames kept the renderer, and with it
+    every WebDriver command, seconds behind on 2 cores."""
+    return () if os.environ.get("LAPCLIP_UPDATE_FIGURES") else ("--force-device-scale-factor=0.25",)
 
 
 def headless_chrome(size: str = "1280,800"):
