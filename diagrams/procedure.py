@@ -244,7 +244,7 @@ def _write_atomic(path: Path, text: str) -> None:
 def _never_catch_up(simulator, rate: float, slack_s: float = 0.02):
     """On the real arm, a diagram that fell behind the wall clock (a long perception step) must not then
     run faster than real time to catch up: the planned joint path would reach the robot faster than
-    planned. Drake's pacing catches up; this check (one of the run's monitor checks) re-anchors it
+    planned. Drake's pacing catches up; this check (in the run's monitor) re-anchors it
     (``ResetStatistics``) whenever the diagram is more than ``slack_s`` behind, so sim time never runs
     ahead of its pace."""
     def check(root_context):
@@ -318,17 +318,18 @@ def RunProcedure(scenario: Scenario, *, out_dir: str | Path | None = None, meshc
     simulator = Simulator(built.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     seen = {"signal": None}
-    checks = []
+    pace = None
     if realtime_rate is not None:
         simulator.set_target_realtime_rate(realtime_rate)
         if hardware:
-            checks.append(_never_catch_up(simulator, realtime_rate))
-    checks.append(lambda root_context: _raise_if_interrupted(seen, interrupted))
+            pace = _never_catch_up(simulator, realtime_rate)
+    did_nothing = EventStatus.DidNothing()
 
-    def monitor(root_context):
-        for check in checks:
-            check(root_context)
-        return EventStatus.DidNothing()
+    def monitor(root_context):  # after every step (a Python call: keep it short)
+        _raise_if_interrupted(seen, interrupted)
+        if pace is not None:
+            pace(root_context)
+        return did_nothing
 
     simulator.set_monitor(monitor)
     root = simulator.get_mutable_context()
