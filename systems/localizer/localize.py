@@ -114,13 +114,15 @@ def fit_surface_offset(surface_C: VesselSpline, points_C: np.ndarray, radius: fl
     points with |b_i| < 0.9 r with weights cos^2(phi_i) = 1 - (b_i / r)^2.
     """
     if radius <= 0 or len(points_C) == 0:
-        return 0.0
+        return 0.0  # (before the feet are computed)
     _, a, b = _frame_offsets(surface_C, points_C)
     return _offset_from(a, b, radius)
 
 
 def _offset_from(a: np.ndarray, b: np.ndarray, radius: float) -> float:
     """fit_surface_offset from the points' offsets a (along v_perp) and b (across) from their feet."""
+    if radius <= 0 or len(a) == 0:
+        return 0.0
     ok = np.abs(b) < 0.9 * radius
     if not ok.any():
         return 2.0 * radius / np.pi
@@ -159,7 +161,7 @@ def fit_tube_offsets(surface_C: VesselSpline, points_C: np.ndarray, radius: floa
     B = _legendre_basis(2.0 * s / L - 1.0, degree)  # (N, m)
     m = B.shape[1]
     x = np.zeros(2 * m)
-    x[0] = _offset_from(a, b, radius) if radius > 0 and len(points_C) else 0.0  # fit_surface_offset's value
+    x[0] = _offset_from(a, b, radius)  # fit_surface_offset's value, from the offsets at hand
     lam = 1e-3
     for _ in range(iterations):
         al, be = B @ x[:m], B @ x[m:]
