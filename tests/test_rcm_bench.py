@@ -12,7 +12,9 @@ def test_bench_rcm_keys_and_values():
     out = bench_rcm(repeats=1, steps=300)
     for key in ("qp_solve_ms_p50", "controller_step_ms_p50", "plan_ms_p50"):
         assert out[key] is not None and math.isfinite(out[key]) and out[key] > 0.0, key
-    assert out["qp_solve_ms_p50"] < out["controller_step_ms_p50"]   # the step includes the QP
+    assert out["qp_solve_ms_p50"] < out["controller_step_python_ms_p50"]   # the Python step includes the QP
+    if out["controller_native"]:                  # the C++ step (QP included) beats the Python path's QP alone
+        assert out["controller_step_ms_p50"] < out["qp_solve_ms_p50"]
     assert out["plans_ok"] >= 6
 
 

@@ -200,6 +200,9 @@ def test_holds_on_failure(tracker, plan, plant, fault):
         assert "stale" in m.reason
         q_hold = m.q_cmd.copy()
     elif fault == "solver":
+        # OSQP fails: the Python path's QP (the C++ step hands it every step it cannot settle:
+        # test_rcm_native_step.py).
+        tracker._native = None
         tracker.qp.solve = lambda *a, **k: (None, "primal infeasible")
         tracker.step(m, 0.3, x, plan)
         assert "QP failed (primal infeasible)" in m.reason

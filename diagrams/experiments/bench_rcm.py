@@ -1,9 +1,11 @@
 """Speed figures of the RCM stage and the reachability check of typical clip targets.
 
 ``bench_rcm()`` measures, on the Sim bench layout (trocar frame from :func:`bench_trocar`):
-- qp_solve_ms_p50 (and _p90): one RcmQp.solve (matrix assembly + osqp update + warm-started solve) on the
-  sequence of problems of a real plan execution;
-- controller_step_ms_p50: one RcmTracker.step (plant Jacobians from the cached context + QP + logic);
+- qp_solve_ms_p50 (and _p90): one RcmQp.solve of the Python path (matrix assembly + osqp update +
+  warm-started solve) on the sequence of problems of a real plan execution;
+- controller_step_ms_p50: one RcmTracker.step (its C++ tracking step where the kernels are built:
+  rcm/native_step.py; ``controller_native`` says which), controller_step_python_ms_p50 the Python path's
+  (plant Jacobians from the cached context + OSQP + logic);
 - plan_ms_p50: one ClipPlanner.plan_clip (ptsd path, diff-IK, toppra per phase, verification);
 - clearance_ms_p50, _p90 (:func:`bench_clearance`, on a capture of the bench): the shaft clearance check of one plan.
 All are wall-clock medians; on a shared machine the ``*_cpu_ms_p50`` figures (this thread's CPU time)
@@ -88,7 +90,7 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
         steps: controller steps timed (at 1 kHz: seconds of plan execution x 1000).
     """
     from lapclip.models.robot import Q_HOME, MakePandaPlant
-    from lapclip.systems.rcm.controller import ControllerMemory, RcmTracker
+    from lapclip.systems.rcm.controller import RcmTracker
     from lapclip.systems.rcm.planner import ClipPlanner
 
     X_WR = bench_trocar()
@@ -114,44 +116,58 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
         out["plan_cpu_ms_p50"] = float(np.percentile(plan_cpu_ms, 50))
     if not plans:
         return out
-    # Controller: step through the first plan with an ideal position follower, timing each step and
-    # recording each QP's inputs.
+    # Controller: step through the first plan with an ideal position follower, timing each step: the
+    # default tracker (its C++ step where the kernels are built) and the Python path, whose QP inputs are
+    # recorded and solved again alone.
     cplant, _, _ = MakePandaPlant()
-    tracker = RcmTracker(cplant, X_WR.translation())
     plan = plans[0]
-    m = ControllerMemory()
-    x = np.concatenate((Q_HOME, np.zeros(7)))
-    period = tracker.config.period_s
+    n_steps = min(steps, int(plan.duration_s / 1e-3))
+    tracker = RcmTracker(cplant, X_WR.translation())
+    m, step_ms, step_cpu_ms = _time_steps(tracker, plan, n_steps)
+    out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
+    out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))
+    out["controller_step_cpu_ms_p50"] = float(np.percentile(step_cpu_ms[10:], 50))
+    out["controller_native"] = tracker._native is not None
+    python = RcmTracker(cplant, X_WR.translation(), native=False)
     qp_inputs = []
-    orig_solve = tracker.qp.solve
+    orig_solve = python.qp.solve
 
     def recording_solve(*args, **kwargs):
         qp_inputs.append((args, kwargs))
         return orig_solve(*args, **kwargs)
 
-    tracker.qp.solve = recording_solve
-    step_ms, step_cpu_ms = [], []
-    for k in range(min(steps, int(plan.duration_s / period))):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        tracker.step(m, k * period, x, plan)
-        step_ms.append((time.perf_counter() - t0) * 1e3)
-        step_cpu_ms.append((time.thread_time() - c0) * 1e3)
-        x = np.concatenate((m.q_cmd, np.zeros(7)))
-    tracker.qp.solve = orig_solve
-    out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
-    out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))
-    out["controller_step_cpu_ms_p50"] = float(np.percentile(step_cpu_ms[10:], 50))
+    python.qp.solve = recording_solve
+    _, py_ms, _ = _time_steps(python, plan, n_steps)
+    python.qp.solve = orig_solve
+    out["controller_step_python_ms_p50"] = float(np.percentile(py_ms[10:], 50))
     qp_ms, osqp_iter = [], []
     for args, kwargs in qp_inputs:
         t0 = time.perf_counter()
         orig_solve(*args, **kwargs)
         qp_ms.append((time.perf_counter() - t0) * 1e3)
-        osqp_iter.append(tracker.qp.last_iter)
+        osqp_iter.append(python.qp.last_iter)
     out["qp_solve_ms_p50"] = float(np.percentile(qp_ms[10:], 50))
     out["qp_solve_ms_p90"] = float(np.percentile(qp_ms[10:], 90))
     out["qp_osqp_iterations_p50"] = float(np.percentile(osqp_iter, 50))
     out["controller_final_mode"] = m.mode
     return out
+
+
+def _time_steps(tracker, plan, n_steps: int):
+    """(memory, wall ms, thread CPU ms) of each of n_steps tracker steps through plan from its start."""
+    from lapclip.systems.rcm.controller import ControllerMemory
+
+    m = ControllerMemory()
+    x = np.concatenate((plan.q[0], np.zeros(7)))
+    period = tracker.config.period_s
+    step_ms, step_cpu_ms = [], []
+    for k in range(n_steps):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        tracker.step(m, k * period, x, plan)
+        step_ms.append((time.perf_counter() - t0) * 1e3)
+        step_cpu_ms.append((time.thread_time() - c0) * 1e3)
+        x = np.concatenate((m.q_cmd, np.zeros(7)))
+    return m, step_ms, step_cpu_ms
 
 
 def bench_clearance(scenario, cloud, repeats: int = 20) -> dict:

@@ -6,6 +6,9 @@
   CUDA use the torch operators, which compute the same function: tests/test_segmenter_native.py);
 - ``rcm_kernels.cpp``: the planner's batched damped Newton (rcm/fastkin.py solve_poses), whose numpy version
   is one operator at a time over (N, 7, 7) stacks of a few tens of rows (tests/test_rcm_native.py);
+- ``tracker_kernels.cpp``: the RCM controller's 1 kHz tracking step (rcm/controller.py), the plan's reference,
+  the kinematics and the QP (solved exactly by an active set; OSQP where that does not settle) in one call
+  (tests/test_rcm_native.py);
 - ``cloud_kernels.cpp``: preprocessing's passes over the raw capture (pointcloud/preprocess.py: the crop and
   pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps);
 - ``geometry_kernels.cpp``: the graph steps of geometry.py (order_along_curve's spanning-tree path,
@@ -32,7 +35,8 @@ import sys
 from pathlib import Path
 
 SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "cloud_kernels.cpp", "geometry_kernels.cpp",
-                                                         "ptnet_kernels.cpp", "rcm_kernels.cpp")]
+                                                         "ptnet_kernels.cpp", "rcm_kernels.cpp",
+                                                         "tracker_kernels.cpp")]
 NAME = "lapclip_native_kernels"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"]  # OpenMP: at::parallel_for's threads
 

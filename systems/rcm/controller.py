@@ -20,6 +20,7 @@ from pydrake.systems.framework import LeafSystem
 from lapclip.systems.rcm.brake import BRAKE_ACCELERATION_FRACTION, brake_step
 from lapclip.systems.rcm.config import ControllerConfig
 from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error_floats
+from lapclip.systems.rcm.native_step import NEEDS_OSQP, RCM_TOO_LARGE, NativeTrackStep
 from lapclip.systems.rcm.plan_table import PlanTable
 from lapclip.systems.rcm.qp import RcmQp
 from lapclip.systems.types import ControllerStatus, Plan
@@ -105,9 +106,11 @@ class RcmTracker:
         p_WR: (3,) trocar point in W (m).
         config: ControllerConfig.
         limits: PandaLimits-like (q_min, q_max, v_max arrays).
+        native: take the C++ tracking step where the kernels are built (rcm/native_step.py); False: always
+            the Python path (Drake's kinematics, numpy, OSQP).
     """
 
-    def __init__(self, plant, p_WR, config: ControllerConfig | None = None, limits=None):
+    def __init__(self, plant, p_WR, config: ControllerConfig | None = None, limits=None, native: bool = True):
         if limits is None:
             from lapclip.models.robot import PandaLimits
             limits = PandaLimits()
@@ -122,6 +125,9 @@ class RcmTracker:
         self.qp = RcmQp(limits.q_min, limits.q_max, limits.v_max, dt=c.period_s, task_weight=q.task_weight,
                         eps=q.eps, centring_weight=q.centring_weight, centring_gain=q.centring_gain,
                         rcm_gain=q.rcm_gain, eps_abs=q.eps_abs, eps_rel=q.eps_rel, max_iter=q.max_iter)
+        # The tracking step in C++ where the kernels are built (native_step.py); the Python path below
+        # computes the same (the QP to OSQP's tolerance) and takes over where the native QP does not settle.
+        self._native = NativeTrackStep.make(plant, self.kin, self.qp) if native else None
 
     # -------------------------------------------------------------------------------------------------
     def _brake(self, m: ControllerMemory) -> None:
@@ -283,31 +289,57 @@ class RcmTracker:
     def _track(self, m: ControllerMemory, t: float, q_meas: np.ndarray) -> ControllerMemory:
         c = self.config
         plan = m.plan
-        rcm_measured = self.kin.rcm_error(q_meas)
-        m.rcm_error_measured_m = rcm_measured
-        m.max_rcm_error_m = max(m.max_rcm_error_m, rcm_measured)
         tau = t - m.t_start
-        q_ref, p_ref, R_ref, V_ff, phase = self._table(plan).at(tau)
+        table = self._table(plan)
+        native = self._native
+        if native is not None:
+            code, q_new, v, seg, rcm_measured, rcm, track_m, track_rad, _ = native(
+                table, tau, m.q_cmd, q_meas, self.kin._p_WR, c.kp_rotation, c.kp_position, c.max_rcm_error_m)
+            if code != NEEDS_OSQP:
+                self._record(m, plan, tau, rcm_measured, rcm, track_m, track_rad, table.phase[seg])
+                if code == RCM_TOO_LARGE:
+                    return self._rcm_fault(m)
+                return self._advance(m, plan, tau, q_new, v, "solved")
+        rcm_measured = self.kin.rcm_error(q_meas)
+        q_ref, p_ref, R_ref, V_ff, phase = table.at(tau)
         R_WT, (px, py, pz), J_T, J_P, B, e_W, rcm, _, _ = self.kin.evaluate_raw(m.q_cmd)
-        m.rcm_error_m = rcm
         ex, ey, ez = p_ref[0] - px, p_ref[1] - py, p_ref[2] - pz
         rx, ry, rz = rotation_error_floats(R_WT, R_ref)
-        m.tracking_error_m = math.sqrt(ex * ex + ey * ey + ez * ez)
-        m.tracking_error_rad = math.sqrt(rx * rx + ry * ry + rz * rz)
-        m.phase = str(phase)
-        m.progress = float(min(1.0, tau / plan.duration_s)) if plan.duration_s > 0 else 1.0
+        self._record(m, plan, tau, rcm_measured, rcm, math.sqrt(ex * ex + ey * ey + ez * ez),
+                     math.sqrt(rx * rx + ry * ry + rz * rz), phase)
         if rcm > c.max_rcm_error_m:
-            return self._hold(m, FAULT, f"RCM error {rcm * 1e3:.2f} mm > "
-                                        f"{c.max_rcm_error_m * 1e3:.2f} mm: holding")
+            return self._rcm_fault(m)
         kr, kp = c.kp_rotation, c.kp_position
         V = np.array((V_ff[0] + kr * rx, V_ff[1] + kr * ry, V_ff[2] + kr * rz,
                       V_ff[3] + kp * ex, V_ff[4] + kp * ey, V_ff[5] + kp * ez))
         v, status = self.qp.solve(J_T, V, J_P, B, e_W, m.q_cmd, q_nominal=q_ref)
-        m.solver = status
         if v is None:
+            m.solver = status
             return self._hold(m, FAULT, f"QP failed ({status}): holding")
         v = np.minimum(np.maximum(v, self._neg_v_max), self.v_max)   # never a jump beyond v_max * dt
-        m.q_cmd = m.q_cmd + v * c.period_s
+        return self._advance(m, plan, tau, m.q_cmd + v * c.period_s, v, status)
+
+    @staticmethod
+    def _record(m: ControllerMemory, plan: Plan, tau: float, rcm_measured: float, rcm: float, track_m: float,
+                track_rad: float, phase) -> None:
+        m.rcm_error_measured_m = rcm_measured
+        m.max_rcm_error_m = max(m.max_rcm_error_m, rcm_measured)
+        m.rcm_error_m = rcm
+        m.tracking_error_m = track_m
+        m.tracking_error_rad = track_rad
+        m.phase = str(phase)
+        m.progress = float(min(1.0, tau / plan.duration_s)) if plan.duration_s > 0 else 1.0
+
+    def _rcm_fault(self, m: ControllerMemory) -> ControllerMemory:
+        limit = self.config.max_rcm_error_m
+        return self._hold(m, FAULT, f"RCM error {m.rcm_error_m * 1e3:.2f} mm > {limit * 1e3:.2f} mm: holding")
+
+    def _advance(self, m: ControllerMemory, plan: Plan, tau: float, q_new: np.ndarray, v: np.ndarray,
+                 status: str) -> ControllerMemory:
+        """The step's command (q_new = q_cmd + v dt, |v| <= v_max) and the plan's end."""
+        c = self.config
+        m.solver = status
+        m.q_cmd = q_new
         m.v_cmd = v
         if tau >= plan.duration_s:
             settled = m.tracking_error_m <= c.done_tol_m and m.tracking_error_rad <= c.done_tol_rad
