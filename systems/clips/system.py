@@ -77,10 +77,11 @@ class ClipEvaluator(LeafSystem):
         self._state_port = self.DeclareVectorInputPort("panda.state_estimated", 14)
         self._state = self.DeclareAbstractState(Value[object](_EvalState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
+        mine = {self.abstract_state_ticket(self._state)}   # functions of the state alone (cached until it changes)
         self.DeclareAbstractOutputPort("placed_clips", lambda: Value[object](()),
-                                       lambda c, o: o.set_value(self._s(c).placed))
+                                       lambda c, o: o.set_value(self._s(c).placed), prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("rcm_max", lambda: Value[object]({}),
-                                       lambda c, o: o.set_value(dict(self._s(c).rcm_max)))
+                                       lambda c, o: o.set_value(dict(self._s(c).rcm_max)), prerequisites_of_calc=mine)
 
     def _s(self, context) -> _EvalState:
         return context.get_abstract_state(self._state).get_value()

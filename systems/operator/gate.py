@@ -126,18 +126,27 @@ class OperatorGate(LeafSystem):
         self._tool_port = self.DeclareAbstractInputPort("tool_observation", Value[object](None))
         self._state_index = self.DeclareAbstractState(Value[object](initial_state(clips)))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_s, 0.0, self._update)
+        # Every output is a function of the gate's own state alone: cached until that changes (not recomputed
+        # at every 1 kHz step of the arm, which the default prerequisites, all sources, would do).
+        mine = {self.abstract_state_ticket(self._state_index)}
         self.DeclareAbstractOutputPort("capture_request", lambda: AbstractValue.Make(0),
-                                       lambda c, o: o.set_value(self._gs(c).capture_request))
+                                       lambda c, o: o.set_value(self._gs(c).capture_request),
+                                       prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("plan", lambda: Value[object](None),
-                                       lambda c, o: o.set_value(self._gs(c).approved))
+                                       lambda c, o: o.set_value(self._gs(c).approved),
+                                       prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("events", lambda: Value[object](()),
-                                       lambda c, o: o.set_value(self._gs(c).events))
+                                       lambda c, o: o.set_value(self._gs(c).events),
+                                       prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("status", lambda: AbstractValue.Make(""),
-                                       lambda c, o: o.set_value(status_text(self._gs(c))))
+                                       lambda c, o: o.set_value(status_text(self._gs(c))),
+                                       prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("records", lambda: Value[object](()),
-                                       lambda c, o: o.set_value(self._gs(c).records))
+                                       lambda c, o: o.set_value(self._gs(c).records),
+                                       prerequisites_of_calc=mine)
         self.DeclareAbstractOutputPort("target", lambda: Value[object](None),
-                                       lambda c, o: o.set_value(self._current_target(self._gs(c))))
+                                       lambda c, o: o.set_value(self._current_target(self._gs(c))),
+                                       prerequisites_of_calc=mine)
         # Ends the simulation once done; offset by half a period so the final update has landed.
         self.DeclarePeriodicPublishEvent(period_s, 0.5 * period_s, self._check_done)
 
