@@ -8,7 +8,7 @@
   is one operator at a time over (N, 7, 7) stacks of a few tens of rows (tests/test_rcm_native.py);
 - ``tracker_kernels.cpp``: the RCM controller's 1 kHz tracking step (rcm/controller.py), the plan's reference,
   the kinematics and the QP (solved exactly by an active set; OSQP where that does not settle) in one call
-  (tests/test_rcm_native.py);
+  (tests/test_rcm_native_step.py);
 - ``cloud_kernels.cpp``: preprocessing's passes over the raw capture (pointcloud/preprocess.py: the crop and
   pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps);
 - ``geometry_kernels.cpp``: the graph steps of geometry.py (order_along_curve's spanning-tree path,

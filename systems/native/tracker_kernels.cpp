@@ -8,7 +8,7 @@
 // velocities (each iteration one KKT solve of at most 9 x 9): its solution is the one OSQP approaches to its
 // tolerance (1e-6), and its optimality (bounds, RCM rows, multipliers' signs) is checked before it is used;
 // where the method does not settle, the caller takes the Python path with OSQP
-// (tests/test_rcm_native.py compares the two).
+// (tests/test_rcm_native_step.py compares the two).
 
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
