@@ -13,6 +13,7 @@
   pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps);
 - ``geometry_kernels.cpp``: the graph steps of geometry.py (order_along_curve's spanning-tree path,
   gap_components) on one vessel's few hundred points, where scipy.sparse's set-up was most of their time;
+- ``chain_math.h``: the small dense helpers both RCM kernels use (the joint chain, 4 x 4 products, the solve);
 - ``module.cpp``: the one Python module binding them all.
 
 docs/experiments/benchmarks.md has the figures. Building takes about a minute (g++ and ninja with torch's
@@ -37,6 +38,7 @@ from pathlib import Path
 SOURCES = [Path(__file__).with_name(name) for name in ("module.cpp", "cloud_kernels.cpp", "geometry_kernels.cpp",
                                                          "ptnet_kernels.cpp", "rcm_kernels.cpp",
                                                          "tracker_kernels.cpp")]
+HEADERS = [Path(__file__).with_name("chain_math.h")]  # shared by the RCM kernels (part of the build's key)
 NAME = "lapclip_native_kernels"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp"]  # OpenMP: at::parallel_for's threads
 
@@ -60,7 +62,7 @@ def build_dir() -> Path:
     import torch
 
     root = Path(os.environ.get("LAPCLIP_KERNELS_DIR") or Path.home() / ".cache" / "lapclip" / "kernels")
-    key = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + " ".join(
+    key = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES + HEADERS) + " ".join(
         [torch.__version__, sys.version, _cpu_model(), *CFLAGS]).encode()).hexdigest()[:16]
     return root / key
 

@@ -16,7 +16,12 @@
 #include <stdexcept>
 #include <vector>
 
+#include "chain_math.h"
+
 namespace py = pybind11;
+using lapclip_native::chain_pose;
+using lapclip_native::mat4;
+using lapclip_native::solve;
 
 namespace {
 
@@ -27,39 +32,10 @@ struct Chain {
   const double* X_LT;  // (4, 4) the tip frame on the last link
 };
 
-// 4 x 4 product c = a b (row-major), summed over k in order.
-inline void mat4(const double* a, const double* b, double* c) {
-  for (int i = 0; i < 4; ++i)
-    for (int j = 0; j < 4; ++j) {
-      double s = a[i * 4] * b[j];
-      for (int k = 1; k < 4; ++k) s = s + a[i * 4 + k] * b[k * 4 + j];
-      c[i * 4 + j] = s;
-    }
-}
-
 // Tip rotation R (3 x 3), position p (3) and Jacobian Jt (6 x 7, rows [w; v]) of q (7).
 void tip_and_jacobian(const Chain& ch, const double* q, double* R, double* p, double* Jt) {
-  double X[16], M[16], T[16], z[7][3], o[7][3];
-  for (int k = 0; k < 7; ++k) {
-    const double* A = ch.A + 16 * k;
-    const double c = std::cos(q[k]), s = std::sin(q[k]);
-    for (int r = 0; r < 4; ++r) {
-      M[r * 4 + 0] = c * A[r * 4 + 0] + s * A[r * 4 + 1];
-      M[r * 4 + 1] = c * A[r * 4 + 1] - s * A[r * 4 + 0];
-      M[r * 4 + 2] = A[r * 4 + 2];
-      M[r * 4 + 3] = A[r * 4 + 3];
-    }
-    if (k == 0) {
-      std::copy(M, M + 16, X);
-    } else {
-      mat4(X, M, T);
-      std::copy(T, T + 16, X);
-    }
-    for (int r = 0; r < 3; ++r) {
-      z[k][r] = X[r * 4 + 2];
-      o[k][r] = X[r * 4 + 3];
-    }
-  }
+  double X[16], T[16], z[7][3], o[7][3];
+  chain_pose(ch.A, q, X, z, o);
   mat4(X, ch.X_LT, T);
   for (int r = 0; r < 3; ++r) {
     for (int c = 0; c < 3; ++c) R[r * 3 + c] = T[r * 4 + c];
@@ -93,31 +69,6 @@ void rotation_error(const double* RA, const double* RD, double* w) {
   w[0] = v0 * f;
   w[1] = v1 * f;
   w[2] = v2 * f;
-}
-
-// Solve the n x n system a x = b in place (a row-major, destroyed; b becomes x); partial pivoting.
-void solve(double* a, double* b, int n) {
-  for (int c = 0; c < n; ++c) {
-    int piv = c;
-    for (int r = c + 1; r < n; ++r)
-      if (std::fabs(a[r * n + c]) > std::fabs(a[piv * n + c])) piv = r;
-    if (piv != c) {
-      for (int j = 0; j < n; ++j) std::swap(a[c * n + j], a[piv * n + j]);
-      std::swap(b[c], b[piv]);
-    }
-    const double d = a[c * n + c];
-    for (int r = c + 1; r < n; ++r) {
-      const double f = a[r * n + c] / d;
-      if (f == 0.0) continue;
-      for (int j = c; j < n; ++j) a[r * n + j] -= f * a[c * n + j];
-      b[r] -= f * b[c];
-    }
-  }
-  for (int c = n - 1; c >= 0; --c) {
-    double s = b[c];
-    for (int j = c + 1; j < n; ++j) s -= a[c * n + j] * b[j];
-    b[c] = s / a[c * n + c];
-  }
 }
 
 inline double norm3(const double* x) { return std::sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]); }

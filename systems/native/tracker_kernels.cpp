@@ -18,7 +18,11 @@
 #include <stdexcept>
 #include <vector>
 
+#include "chain_math.h"
+
 namespace py = pybind11;
+using lapclip_native::chain_pose;
+using lapclip_native::mat4;
 
 namespace {
 
@@ -27,43 +31,6 @@ using Arr = py::array_t<double, py::array::c_style | py::array::forcecast>;
 const double* checked(const Arr& a, py::ssize_t size, const char* what) {
   if (a.size() != size) throw std::invalid_argument(std::string(what) + ": wrong size");
   return a.data();
-}
-
-// c = a b for 4 x 4 row-major matrices.
-inline void mat4(const double* a, const double* b, double* c) {
-  for (int i = 0; i < 4; ++i)
-    for (int j = 0; j < 4; ++j) {
-      double s = a[i * 4] * b[j];
-      for (int k = 1; k < 4; ++k) s = s + a[i * 4 + k] * b[k * 4 + j];
-      c[i * 4 + j] = s;
-    }
-}
-
-// Gaussian elimination with partial pivoting, a (n x n, destroyed), b becomes x; false when singular.
-bool solve_in_place(double* a, double* b, int n) {
-  for (int c = 0; c < n; ++c) {
-    int piv = c;
-    for (int r = c + 1; r < n; ++r)
-      if (std::fabs(a[r * n + c]) > std::fabs(a[piv * n + c])) piv = r;
-    if (!(std::fabs(a[piv * n + c]) > 1e-14)) return false;
-    if (piv != c) {
-      for (int j = 0; j < n; ++j) std::swap(a[c * n + j], a[piv * n + j]);
-      std::swap(b[c], b[piv]);
-    }
-    const double d = a[c * n + c];
-    for (int r = c + 1; r < n; ++r) {
-      const double f = a[r * n + c] / d;
-      if (f == 0.0) continue;
-      for (int j = c; j < n; ++j) a[r * n + j] -= f * a[c * n + j];
-      b[r] -= f * b[c];
-    }
-  }
-  for (int c = n - 1; c >= 0; --c) {
-    double s = b[c];
-    for (int j = c + 1; j < n; ++j) s -= a[c * n + j] * b[j];
-    b[c] = s / a[c * n + c];
-  }
-  return true;
 }
 
 // Rotation vector w with exp([w]) R_A = R_D, |w| <= pi (kinematics.rotation_error_floats, near pi included).
@@ -182,25 +149,8 @@ struct Core {
 
   // Shaft frame S (R_WS 9, p_WS 3) and, with z / o, each joint's axis and origin in W.
   void shaft(const double* q, double* R_WS, double* p_WS, double (*z)[3], double (*o)[3]) const {
-    double X[16], M[16], T[16];
-    for (int k = 0; k < 7; ++k) {
-      const double* Ak = A + 16 * k;
-      const double c = std::cos(q[k]), s = std::sin(q[k]);
-      for (int r = 0; r < 4; ++r) {
-        M[r * 4 + 0] = c * Ak[r * 4 + 0] + s * Ak[r * 4 + 1];
-        M[r * 4 + 1] = c * Ak[r * 4 + 1] - s * Ak[r * 4 + 0];
-        M[r * 4 + 2] = Ak[r * 4 + 2];
-        M[r * 4 + 3] = Ak[r * 4 + 3];
-      }
-      if (k == 0) {
-        std::copy(M, M + 16, X);
-      } else {
-        mat4(X, M, T);
-        std::copy(T, T + 16, X);
-      }
-      if (z)
-        for (int r = 0; r < 3; ++r) z[k][r] = X[r * 4 + 2], o[k][r] = X[r * 4 + 3];
-    }
+    double X[16], T[16];
+    chain_pose(A, q, X, z, o);
     mat4(X, X_LS, T);
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) R_WS[r * 3 + c] = T[r * 4 + c];
@@ -263,7 +213,7 @@ struct Core {
           if (fixed[j] != 0) s -= C[r * 7 + j] * v[j];
         b[nf + r] = s;
       }
-      if (!solve_in_place(K, b, n)) return -1;
+      if (!lapclip_native::solve(K, b, n, 1e-14)) return -1;
       for (int a = 0; a < nf; ++a) v[free_idx[a]] = b[a];
       const double mu0 = b[nf], mu1 = b[nf + 1];
       bool changed = false;
