@@ -121,8 +121,8 @@ def bench_rcm(repeats: int = 3, steps: int = 3000) -> dict:
     # recorded and solved again alone.
     cplant, _, _ = MakePandaPlant()
     plan = plans[0]
-    n_steps = min(steps, int(plan.duration_s / 1e-3))
     tracker = RcmTracker(cplant, X_WR.translation())
+    n_steps = min(steps, int(plan.duration_s / tracker.config.period_s))
     m, step_ms, step_cpu_ms = _time_steps(tracker, plan, n_steps)
     out["controller_step_ms_p50"] = float(np.percentile(step_ms[10:], 50))
     out["controller_step_ms_p90"] = float(np.percentile(step_ms[10:], 90))

@@ -5,7 +5,7 @@ rcm/fastkin.py reads it, the tool's frames, the QP's limits and weights, all fix
 the tracker's RcmQp) and one native copy of each plan's interpolation table. One call is what
 RcmTracker._track computes in Python with Drake's kinematics and OSQP; the QP is solved exactly by an
 active set and the Python path with OSQP takes over for a step where that does not settle
-(tests/test_rcm_native.py compares the two paths).
+(tests/test_rcm_native_step.py compares the two paths).
 """
 
 from __future__ import annotations
