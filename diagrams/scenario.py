@@ -160,9 +160,10 @@ class Scenario:
     simulator_config: SimulatorConfig = field(default_factory=SimulatorConfig)
 
     # Plant configuration (time step and contact parameters) of the simulated station's MultibodyPlant:
-    # discrete, 1 ms, Drake's "lagged" contact approximation (contact is filtered out; see station.py).
+    # discrete, 1 ms, Drake's "lagged" contact approximation (contact is filtered out; see station.py); its
+    # step a discrete update (no sampled output ports), simultaneous with the 1 kHz controller's.
     plant_config: MultibodyPlantConfig = field(default_factory=lambda: MultibodyPlantConfig(
-        time_step=0.001, discrete_contact_approximation="lagged"))
+        time_step=0.001, discrete_contact_approximation="lagged", use_sampled_output_ports=False))
 
     # A map of {bus_name: lcm_params} for the LCM transceivers of the hardware station (hardware.lcm_bus)
     # and the visualization (visualization.lcm_bus). "default" is memq://: in-process, nothing leaves it.

@@ -88,6 +88,7 @@ OneOfEverything:
   plant_config:
     time_step: 0.001
     discrete_contact_approximation: lagged
+    use_sampled_output_ports: false
   lcm_buses:
     default:
       lcm_url: "memq://"

@@ -367,7 +367,7 @@ def test_plan_table_matches_plan_reference(plan):
 
 
 def test_memory_deepcopy_is_independent(tracker, plan):
-    """Drake clones the memory twice per step: the clone shares the immutable plan and owns its arrays."""
+    """A copy of the memory (RcmController.memory) shares the immutable plan and owns its arrays."""
     import copy
 
     m = _run(tracker, ControllerMemory(), plan, 20)
@@ -387,7 +387,7 @@ def test_leaf_system_position_mirrors_memory(plan):
     sim.Initialize()
     for k in range(1, 40):
         sim.AdvanceTo(k * 0.0125)
-        m = ctx.get_abstract_state(0).get_value()
+        m = ctrl.memory(ctx)
         np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), m.q_cmd)
     assert m.mode == EXECUTING and np.max(np.abs(m.q_cmd - Q_HOME)) > 0.0
 

@@ -108,7 +108,7 @@ def test_hold_comes_before_a_new_plan_and_before_faults(plant, plan):
 
 
 class _Follower(LeafSystem):
-    """An ideal arm: the measured position is the last command (1 ms late)."""
+    """An ideal arm: at each step (simultaneous with the controller's) it reaches the command it reads."""
 
     def __init__(self, q0):
         super().__init__()
@@ -143,20 +143,20 @@ def test_a_press_holds_the_diagram_within_one_control_period(plant, plan):
     assert ctrl.GetOutputPort("status").Eval(ctx).mode == EXECUTING
     switch.press("test")
     x = np.array(arm.get_output_port().Eval(arm_ctx))
-    measured = x[:7]                                               # what the next control step reads
+    q0 = np.array(ctrl.GetOutputPort("panda.position").Eval(ctx))  # the command at the press
     assert np.max(np.abs(x[7:])) > 1e-3                            # the arm is moving
     v_before = np.max(np.abs(x[7:]))
     sim.AdvanceTo(0.4 + DT)                                        # one control period
     st = ctrl.GetOutputPort("status").Eval(ctx)
     assert st.mode == STOPPED and st.reason == "stopped by test"
     q1 = np.array(ctrl.GetOutputPort("panda.position").Eval(ctx))
-    assert np.max(np.abs(q1 - measured)) / DT < v_before            # already slower than before the press
+    assert np.max(np.abs(q1 - q0)) / DT < v_before                  # already slower than before the press
     sim.AdvanceTo(0.4 + 0.05)                                      # at rest within 50 ms, and held
     q_rest = np.array(ctrl.GetOutputPort("panda.position").Eval(ctx))
     sim.AdvanceTo(0.6)
     np.testing.assert_array_equal(ctrl.GetOutputPort("panda.position").Eval(ctx), q_rest)
     np.testing.assert_allclose(arm.get_output_port().Eval(arm_ctx)[7:], 0.0, atol=1e-12)  # at rest
-    assert np.max(np.abs(q_rest - measured)) < 0.05 * v_before      # near where STOP found it
+    assert np.max(np.abs(q_rest - q0)) < 0.05 * v_before            # near where STOP found it
 
 
 def test_unconnected_hold_is_false(plant):

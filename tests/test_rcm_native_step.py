@@ -153,3 +153,60 @@ def test_an_rcm_error_above_the_limit_holds_as_the_python_path_does(plan):
         tr.step(m, 0.0, np.concatenate((p.q[0], np.zeros(7))), p)
         assert m.mode == "fault" and m.reason.startswith("RCM error 4.")
         assert m.rcm_error_m > tr.config.max_rcm_error_m
+
+
+def _same_memory(a: ControllerMemory, b: ControllerMemory) -> None:
+    for f in dataclasses.fields(ControllerMemory):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb, err_msg=f.name)
+        elif isinstance(va, float) and np.isnan(va):
+            assert np.isnan(vb), f.name
+        else:
+            assert va == vb or va is vb, (f.name, va, vb)
+
+
+def test_the_leaf_systems_one_call_step_is_the_trackers_step(plan):
+    """RcmController's executing steps in one C++ call on its memory vector (RcmController._fast_step) leave
+    exactly the memory RcmTracker.step leaves, field by field: along a plan followed with a lag, with the
+    measured state repeated (stale counting), and a jump shortly before the plan's end (handed to the
+    tracker's path, which faults and holds)."""
+    from pydrake.common.value import AbstractValue
+
+    from lapclip.systems.rcm.controller import RcmController
+
+    p, p_WR = plan
+    ctrl = RcmController(MakePandaPlant()[0], p_WR)
+    tracker = RcmTracker(MakePandaPlant()[0], p_WR)
+    fast = []
+    execute = ctrl._fast.execute
+    ctrl._fast.execute = lambda *a: fast.append(execute(*a)[0]) or execute(*a)
+    ctx = ctrl.CreateDefaultContext()
+    x = np.concatenate((p.q[0], np.zeros(7)))
+    state_port = ctrl.GetInputPort("panda.state_estimated")
+    state_port.FixValue(ctx, x)
+    ctrl.GetInputPort("plan").FixValue(ctx, AbstractValue.Make(p))
+    ctrl.GetInputPort("hold").FixValue(ctx, AbstractValue.Make(False))
+    ctrl.ExecuteInitializationEvents(ctx)
+    m = ControllerMemory()
+    tracker.step(m, 0.0, x, None)   # what initialization latches: the measured q
+    m.mode, m.solver = "idle", "not run"
+    P = tracker.config.period_s
+    n = int(p.duration_s / P) + 50
+    for k in range(n):
+        t = k * P
+        if k in (40, 41, 42):
+            pass                                    # the same measurement three times: stale counting
+        elif k == n - 60:
+            x = x.copy()
+            x[3] += 0.2                             # a jump: the tracker faults
+        else:
+            x = np.concatenate((m.q_cmd - 1e-5, m.v_cmd))
+        ctx.SetTime(t)
+        state_port.FixValue(ctx, x)
+        ctx.SetDiscreteState(ctrl.EvalUniquePeriodicDiscreteUpdate(ctx))
+        tracker.step(m, t, x, p)
+        _same_memory(ctrl.memory(ctx), m)
+    assert fast.count(0) > 0.9 * n and 1 in fast
+    assert m.mode == "fault" and "jumped" in m.reason
+    assert ctrl.GetOutputPort("status").Eval(ctx) == m.status()

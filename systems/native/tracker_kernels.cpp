@@ -242,11 +242,87 @@ struct Core {
   // RcmTracker._track's arithmetic: see the file's comment. Returns (code, q_new (7), v (7), segment,
   // rcm_measured, rcm_commanded, tracking_m, tracking_rad, qp_iterations); code 0: stepped; 1: the RCM error
   // of the command is above max_rcm (nothing stepped); 2: the QP needs OSQP (nothing stepped).
+  // One tracking step's results (track() returns them as a tuple; execute() writes them into the memory).
+  struct Step {
+    int code = 0, seg = 0, iters = 0;
+    double rcm_meas = 0.0, rcm = 0.0, track_m = 0.0, track_rad = 0.0;
+    double q_new[7], v[7];
+  };
+
   py::tuple track(const Table& table, double tau, Arr q_cmd_, Arr q_meas_, Arr p_WR_, double kr, double kp,
                   double max_rcm) const {
+    Step r;
+    step(table, tau, checked(q_cmd_, 7, "q_cmd"), checked(q_meas_, 7, "q_meas"), checked(p_WR_, 3, "p_WR"), kr, kp,
+         max_rcm, r);
+    auto q_new = py::array_t<double>(7), v_out = py::array_t<double>(7);
+    std::copy(r.q_new, r.q_new + 7, q_new.mutable_data());
+    std::copy(r.v, r.v + 7, v_out.mutable_data());
+    return py::make_tuple(r.code, q_new, v_out, r.seg, r.rcm_meas, r.rcm, r.track_m, r.track_rad, r.iters);
+  }
+
+  // Where the controller's memory vector (rcm/memory.py MemoryCodec) keeps what a tracking step changes.
+  void set_memory_layout(py::array_t<long long, py::array::c_style | py::array::forcecast> lay) {
+    if (lay.size() != 11) throw std::invalid_argument("memory layout: 11 offsets expected");
+    const long long* l = lay.data();
+    for (int i = 0; i < 11; ++i) layout[i] = static_cast<int>(l[i]);
+    layout_size = 0;
+    for (int i = 0; i < 11; ++i)
+      layout_size = std::max<py::ssize_t>(layout_size, layout[i] + ((i == 1 || i == 2) ? 7 : 1));
+  }
+
+  // The executing controller's step on its memory vector (RcmTracker.step with the mode "executing", STOP
+  // not pressed, the running plan on the input, tau before the plan's end): the measured state's checks
+  // (finite, no jump beyond max_dev from the command, not stale beyond stale_steps), the tracking step, and
+  // the memory's new numbers written into mem_out (a copy of mem). Returns (0, q_new) when stepped; (1, None)
+  // where any check or the step itself needs the Python path (which then does the whole step again).
+  py::tuple execute(const Table& table, double tau, double duration, Arr x_, Arr q_cmd_, Arr mem_,
+                    py::array_t<double, py::array::c_style> mem_out_, Arr phase_handles_, double solved_handle,
+                    double max_dev, double stale_steps, Arr p_WR_, double kr, double kp, double max_rcm) const {
+    if (layout_size == 0) throw std::logic_error("execute: set_memory_layout first");
+    const double* x = checked(x_, 14, "x");
     const double* q_cmd = checked(q_cmd_, 7, "q_cmd");
-    const double* q_meas = checked(q_meas_, 7, "q_meas");
-    const double* p_WR = checked(p_WR_, 3, "p_WR");
+    const double* mem = mem_.data();
+    if (mem_.size() < layout_size || mem_out_.size() != mem_.size())
+      throw std::invalid_argument("execute: memory vectors of the wrong size");
+    auto fallback = [] { return py::make_tuple(1, py::none()); };
+    for (int i = 0; i < 14; ++i)
+      if (!std::isfinite(x[i])) return fallback();
+    const int QL = layout[1], V = layout[2];
+    double dev = 0.0;
+    bool same = true;
+    for (int i = 0; i < 7; ++i) {
+      dev = std::max(dev, std::fabs(x[i] - q_cmd[i]));
+      same = same && x[i] == mem[QL + i];
+    }
+    if (!(dev <= max_dev)) return fallback();
+    const double stale = same ? mem[layout[0]] + 1.0 : 0.0;
+    if (stale > stale_steps) return fallback();
+    Step r;
+    step(table, tau, q_cmd, x, checked(p_WR_, 3, "p_WR"), kr, kp, max_rcm, r);
+    if (r.code != 0 || r.seg < 0 || r.seg >= phase_handles_.size()) return fallback();
+    double* out = mem_out_.mutable_data();
+    std::copy(mem, mem + mem_.size(), out);
+    out[layout[0]] = stale;
+    for (int i = 0; i < 7; ++i) out[QL + i] = x[i], out[V + i] = r.v[i];
+    out[layout[3]] = r.rcm_meas;
+    const double old_max = mem[layout[4]];
+    out[layout[4]] = r.rcm_meas > old_max ? r.rcm_meas : old_max;  // Python's max(old, new)
+    out[layout[5]] = r.rcm, out[layout[6]] = r.track_m, out[layout[7]] = r.track_rad;
+    out[layout[8]] = phase_handles_.data()[r.seg];
+    out[layout[9]] = duration > 0.0 ? std::min(1.0, tau / duration) : 1.0;
+    out[layout[10]] = solved_handle;
+    auto q_new = py::array_t<double>(7);
+    std::copy(r.q_new, r.q_new + 7, q_new.mutable_data());
+    return py::make_tuple(0, q_new);
+  }
+
+ private:
+  // STALE, Q_LAST, V, RCM_MEASURED, MAX_RCM, RCM, TRACKING_M, TRACKING_RAD, PHASE, PROGRESS, SOLVER.
+  int layout[11] = {0};
+  py::ssize_t layout_size = 0;
+
+  void step(const Table& table, double tau, const double* q_cmd, const double* q_meas, const double* p_WR,
+            double kr, double kp, double max_rcm, Step& r) const {
     double R_WS[9], p_WS[3], e[3], z[7][3], o[7][3];
     shaft(q_meas, R_WS, p_WS, nullptr, nullptr);
     rcm_of(R_WS, p_WS, p_WR, e);
@@ -268,15 +344,15 @@ struct Core {
     rotation_log(R_WT, R_ref, rot);
     const double track_m = std::sqrt(ex * ex + ey * ey + ez * ez);
     const double track_rad = std::sqrt(rot[0] * rot[0] + rot[1] * rot[1] + rot[2] * rot[2]);
-    auto q_new = py::array_t<double>(7), v_out = py::array_t<double>(7);
-    double* qn = q_new.mutable_data();
-    double* v = v_out.mutable_data();
+    double* qn = r.q_new;
+    double* v = r.v;
     std::copy(q_cmd, q_cmd + 7, qn);
     std::fill(v, v + 7, 0.0);
-    auto result = [&](int code, int iters) {
-      return py::make_tuple(code, q_new, v_out, seg, rcm_meas, rcm, track_m, track_rad, iters);
-    };
-    if (rcm > max_rcm) return result(1, 0);
+    r.seg = seg, r.rcm_meas = rcm_meas, r.rcm = rcm, r.track_m = track_m, r.track_rad = track_rad;
+    if (rcm > max_rcm) {
+      r.code = 1;
+      return;
+    }
     // Tip Jacobian J_T (6 x 7, rows [w; v]) and the shaft point's J_P (3 x 7): z_k x (p - o_k).
     double J_T[42], C[14], d[2], V[6];
     double b1[3], b2[3];
@@ -309,13 +385,14 @@ struct Core {
     const int iters = qp(J_T, V, C, d, q_cmd, q_ref, v);
     if (iters < 0) {
       std::fill(v, v + 7, 0.0);
-      return result(2, 0);
+      r.code = 2;
+      return;
     }
     for (int i = 0; i < 7; ++i) {
       v[i] = std::min(std::max(v[i], -v_max[i]), v_max[i]);  // never a jump beyond v_max * dt
       qn[i] = q_cmd[i] + v[i] * dt;
     }
-    return result(0, iters);
+    r.code = 0, r.iters = iters;
   }
 };
 
@@ -331,5 +408,10 @@ void bind_tracker_kernels(py::module_& m) {
            py::arg("v_max"), py::arg("task_weight"), py::arg("dt"), py::arg("eps"), py::arg("centring_weight"),
            py::arg("centring_gain"), py::arg("rcm_gain"))
       .def("track", &Core::track, py::arg("table"), py::arg("tau"), py::arg("q_cmd"), py::arg("q_meas"),
-           py::arg("p_WR"), py::arg("kr"), py::arg("kp"), py::arg("max_rcm"));
+           py::arg("p_WR"), py::arg("kr"), py::arg("kp"), py::arg("max_rcm"))
+      .def("set_memory_layout", &Core::set_memory_layout, py::arg("offsets"))
+      .def("execute", &Core::execute, py::arg("table"), py::arg("tau"), py::arg("duration"), py::arg("x"),
+           py::arg("q_cmd"), py::arg("mem"), py::arg("mem_out"), py::arg("phase_handles"), py::arg("solved_handle"),
+           py::arg("max_dev"), py::arg("stale_steps"), py::arg("p_WR"), py::arg("kr"), py::arg("kp"),
+           py::arg("max_rcm"));
 }

@@ -11,15 +11,16 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from lapclip.systems.rcm import memory
 from lapclip.systems.rcm.brake import BRAKE_ACCELERATION_FRACTION, brake_step
 from lapclip.systems.rcm.config import ControllerConfig
 from lapclip.systems.rcm.kinematics import RcmKinematics, rotation_error_floats
+from lapclip.systems.rcm.memory import DONE, EXECUTING, FAULT, HOLD, IDLE, STOPPED, ControllerMemory, MemoryCodec
 from lapclip.systems.rcm.native_step import NEEDS_OSQP, RCM_TOO_LARGE, NativeTrackStep
 from lapclip.systems.rcm.plan_table import PlanTable
 from lapclip.systems.rcm.qp import RcmQp
@@ -27,75 +28,8 @@ from lapclip.systems.types import ControllerStatus, Plan
 
 log = logging.getLogger(__name__)
 
-IDLE, EXECUTING, DONE, HOLD, FAULT, STOPPED = "idle", "executing", "done", "hold", "fault", "stopped"
 # STOP brakes from the last command when the measured position is this close to it (rad, each joint).
 STOP_LATCH_TOLERANCE_RAD = 0.01
-
-
-@dataclass
-class ControllerMemory:
-    """The controller's state (abstract state of RcmController).
-
-    Attributes:
-        initialized: q_cmd has been latched from the measured state.
-        q_cmd: (7,) commanded joint positions (rad); v_cmd: (7,) its velocity (rad/s; STOP brakes it).
-        mode: idle | executing | done | hold | fault | stopped (the ``hold`` input: STOP pressed).
-        plan: the plan being (or last) executed; shared, never modified (plans are immutable).
-        plan_id: its id ("" when none).
-        t_start: simulation time at which it started (s).
-        done_plan_id: id of the last plan that finished.
-        refused_plan_id: id of the last plan refused (not ok, wrong start, ...), so it is reported once.
-        reason: why the controller holds or refused (empty when all is well).
-        phase: current plan phase ("" when none).
-        progress: fraction of the plan's duration elapsed (0..1).
-        rcm_error_m, tracking_error_m, tracking_error_rad: at the last step (commanded configuration).
-        rcm_error_measured_m: RCM error of the measured configuration at the last step (m).
-        max_rcm_error_m: largest measured RCM error since the current plan started (m).
-        solver: last QP status.
-        q_meas_last: (7,) last measured q (stale detection); stale_count: unchanged steps.
-    """
-
-    initialized: bool = False
-    q_cmd: np.ndarray = field(default_factory=lambda: np.zeros(7))
-    v_cmd: np.ndarray = field(default_factory=lambda: np.zeros(7))
-    mode: str = IDLE
-    plan: Plan | None = None
-    plan_id: str = ""
-    t_start: float = 0.0
-    done_plan_id: str = ""
-    refused_plan_id: str = ""
-    reason: str = ""
-    phase: str = ""
-    progress: float = 0.0
-    rcm_error_m: float = float("nan")
-    tracking_error_m: float = float("nan")
-    tracking_error_rad: float = float("nan")
-    solver: str = "not run"
-    q_meas_last: np.ndarray = field(default_factory=lambda: np.full(7, np.nan))
-    stale_count: int = 0
-    rcm_error_measured_m: float = float("nan")
-    max_rcm_error_m: float = float("nan")
-
-    def __deepcopy__(self, memo):
-        # Drake clones abstract state twice per 1 kHz step (into the update's scratch state and back):
-        # share the (immutable) plan and the str/float fields, copy the two arrays.
-        new = object.__new__(type(self))
-        d = new.__dict__
-        d.update(self.__dict__)
-        d["q_cmd"] = self.q_cmd.copy()
-        d["q_meas_last"] = self.q_meas_last.copy()
-        d["v_cmd"] = self.v_cmd.copy()
-        return new
-
-    def status(self) -> ControllerStatus:
-        """The value published on the ``status`` port."""
-        return ControllerStatus(
-            mode=self.mode, phase=self.phase or self.mode, plan_id=self.plan_id, progress=self.progress,
-            done=self.mode == DONE, done_plan_id=self.done_plan_id, holding=self.mode in (HOLD, FAULT, STOPPED),
-            refused_plan_id=self.refused_plan_id, rcm_error_m=self.rcm_error_m,
-            rcm_error_measured_m=self.rcm_error_measured_m, max_rcm_error_m=self.max_rcm_error_m,
-            tracking_error_m=self.tracking_error_m, tracking_error_rad=self.tracking_error_rad,
-            solver=self.solver, reason=self.reason)
 
 
 class RcmTracker:
@@ -401,17 +335,48 @@ class RcmController(LeafSystem):
         self._plan_port = self.DeclareAbstractInputPort(name="plan", model_value=AbstractValue.Make(None))
         self._hold_port = self.DeclareAbstractInputPort(name="hold", model_value=AbstractValue.Make(False))
         self._hold_by_port = self.DeclareAbstractInputPort(name="hold_by", model_value=AbstractValue.Make(""))
-        self._mem_index = self.DeclareAbstractState(AbstractValue.Make(ControllerMemory()))
-        # q_cmd is mirrored into a discrete state so that panda.position (read by the station every
-        # step) is a C++ state output port rather than a Python callback; the memory stays the truth.
+        # The memory is numeric discrete state (memory.MemoryCodec): the 1 kHz update is a discrete update,
+        # simultaneous with the plant's step. q_cmd is a group of its own: panda.position (read by the station
+        # every step) is a C++ state output port rather than a Python callback.
+        self._codec = MemoryCodec()
         self._q_index = self.DeclareDiscreteState(7)
+        self._mem_index = self.DeclareDiscreteState(self._codec.pack(ControllerMemory()))
+        self._memo: tuple[bytes | None, ControllerMemory | None] = (None, None)
+        # The executing steps' fast path: one C++ call on the memory vector (native_step.execute).
+        self._fast = self.tracker._native
+        if self._fast is not None:
+            self._fast.use_memory_layout(memory.TRACKING_LAYOUT)
+        self._executing, self._solved = self._codec.name(EXECUTING), self._codec.name("solved")
+        self._phases: dict[int, tuple] = {}
         self.DeclareStateOutputPort("panda.position", self._q_index)
         self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make(ControllerStatus()),
-                                       calc=self._calc_status,
-                                       prerequisites_of_calc={self.abstract_state_ticket(self._mem_index)})
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=c.period_s, offset_sec=0.0,
-                                                    update=self._update)
+                                       calc=self._calc_status, prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=c.period_s, offset_sec=0.0, update=self._update)
+
+    # ---- the memory in the context ----
+    def _key_and_memo(self, context) -> tuple[bytes, ControllerMemory | None]:
+        q = context.get_discrete_state(self._q_index).value()
+        key = q.tobytes() + context.get_discrete_state(self._mem_index).value().tobytes()
+        memo_key, memo = self._memo
+        return key, (memo if memo_key == key else None)
+
+    def memory(self, context) -> ControllerMemory:
+        """The controller's memory in ``context`` (its own copy)."""
+        key, m = self._key_and_memo(context)
+        if m is not None:
+            return copy.deepcopy(m)
+        return self._codec.unpack(context.get_discrete_state(self._q_index).value(),
+                                  context.get_discrete_state(self._mem_index).value())
+
+    def _write(self, m: ControllerMemory, discrete_state, q_changed: bool = True) -> None:
+        vec = self._codec.pack(m)
+        discrete_state.get_mutable_vector(self._mem_index).set_value(vec)
+        if q_changed:
+            discrete_state.get_mutable_vector(self._q_index).set_value(m.q_cmd)
+        # The decoded memory of the new state, reused by the next step that starts from exactly that state
+        # (any other context or state is decoded from its own numbers).
+        self._memo = (np.asarray(m.q_cmd, float).tobytes() + vec.tobytes(), m)
 
     def _plan_value(self, context):
         # One Eval (the connected case, every step); HasValue only when that fails.
@@ -434,24 +399,65 @@ class RcmController(LeafSystem):
         by = self._hold_by_port.Eval(context) if self._hold_by_port.HasValue(context) else ""
         return True, str(by)
 
-    def _initialize(self, context, state):
-        m = copy.deepcopy(context.get_abstract_state(self._mem_index).get_value())
+    def _initialize(self, context, discrete_state):
+        m = self.memory(context)
         x = self._state_port.Eval(context)
         if np.all(np.isfinite(x)):
             m.q_cmd = np.array(x[:7], float)
             m.q_meas_last = m.q_cmd.copy()
             m.initialized = True
-        state.get_mutable_abstract_state(self._mem_index).set_value(m)
-        state.get_mutable_discrete_state(self._q_index).set_value(m.q_cmd)
+        self._write(m, discrete_state)
 
-    def _update(self, context, state):
-        m = state.get_mutable_abstract_state(self._mem_index).get_mutable_value()
-        q_before = m.q_cmd
+    def _phase_handles(self, table: PlanTable) -> np.ndarray:
+        entry = self._phases.get(id(table))
+        if entry is None or entry[0] is not table:
+            if len(self._phases) >= 4:
+                self._phases.clear()
+            handles = np.array([self._codec.name(str(p)) for p in table.phase], float)
+            entry = self._phases[id(table)] = (table, handles)
+        return entry[1]
+
+    def _fast_step(self, t: float, x: np.ndarray, plan, q: np.ndarray, vec: np.ndarray, discrete_state) -> bool:
+        """The executing step in one C++ call where nothing but tracking happens (the running plan on the
+        input, STOP not pressed, before the plan's end, the measured state sound): the same numbers as
+        RcmTracker.step (tests/test_rcm_native_step.py). False: the tracker takes the step."""
+        if vec[memory.MODE] != self._executing or self._codec.plan(vec[memory.PLAN]) is not plan:
+            return False
+        tau = t - vec[memory.T_START]
+        if not tau < plan.duration_s:
+            return False
+        c = self.tracker.config
+        table = self.tracker._table(plan)
+        out = np.empty(self._codec.size)
+        code, q_new = self._fast.execute(table, tau, plan.duration_s, x, q, vec, out, self._phase_handles(table),
+                                         self._solved, c.max_tracking_deviation_rad, c.stale_steps,
+                                         self.tracker.kin._p_WR, c.kp_rotation, c.kp_position, c.max_rcm_error_m)
+        if code:
+            return False
+        discrete_state.get_mutable_vector(self._mem_index).set_value(out)
+        discrete_state.get_mutable_vector(self._q_index).set_value(q_new)
+        return True
+
+    def _update(self, context, discrete_state):
+        q = context.get_discrete_state(self._q_index).value()
+        vec = context.get_discrete_state(self._mem_index).value()
+        x = self._state_port.Eval(context)
+        plan = self._plan_value(context)
         hold, by = self._hold_value(context)
-        self.tracker.step(m, context.get_time(), self._state_port.Eval(context), self._plan_value(context),
-                          hold, by)
-        if m.q_cmd is not q_before:       # the tracker replaces q_cmd (never edits it in place)
-            state.get_mutable_discrete_state(self._q_index).set_value(m.q_cmd)
+        if self._fast is not None and not hold and plan is not None and self._fast_step(
+                context.get_time(), x, plan, q, vec, discrete_state):
+            self._memo = (None, None)
+            return
+        key, m = self._key_and_memo(context)
+        if m is None:
+            m = self._codec.unpack(context.get_discrete_state(self._q_index).value(),
+                                   context.get_discrete_state(self._mem_index).value())
+        self._memo = (None, None)     # m is changed in place below
+        q_before = m.q_cmd
+        self.tracker.step(m, context.get_time(), x, plan, hold, by)
+        # The tracker replaces q_cmd (never edits it in place).
+        self._write(m, discrete_state, q_changed=m.q_cmd is not q_before)
 
     def _calc_status(self, context, output):
-        output.set_value(context.get_abstract_state(self._mem_index).get_value().status())
+        key, m = self._key_and_memo(context)
+        output.set_value((m if m is not None else self.memory(context)).status())

@@ -75,3 +75,16 @@ class NativeTrackStep:
         code STEPPED, RCM_TOO_LARGE (nothing stepped) or NEEDS_OSQP (nothing stepped)."""
         return self.core.track(self.table(table), tau, q_cmd, q_meas, p_WR, kp_rotation, kp_position,
                                max_rcm_error_m)
+
+    def use_memory_layout(self, offsets) -> None:
+        """Where :meth:`execute` finds and writes the controller's memory fields (memory.TRACKING_LAYOUT)."""
+        self.core.set_memory_layout(np.asarray(offsets, np.int64))
+
+    def execute(self, table: PlanTable, tau: float, duration: float, x, q_cmd, mem, mem_out, phase_handles,
+                solved_handle: float, max_dev: float, stale_steps: int, p_WR, kp_rotation: float,
+                kp_position: float, max_rcm_error_m: float):
+        """The executing controller's whole step on its memory vector (RcmController's fast path; see
+        tracker_kernels.cpp ``execute``): (0, q_new) with mem_out written, or (1, None): take the Python step."""
+        return self.core.execute(self.table(table), tau, duration, x, q_cmd, mem, mem_out, phase_handles,
+                                 solved_handle, max_dev, float(stale_steps), p_WR, kp_rotation, kp_position,
+                                 max_rcm_error_m)
