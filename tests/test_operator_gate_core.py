@@ -88,6 +88,21 @@ def test_the_first_step_starts_the_first_clip_and_requests_a_capture():
     assert s0.mode == core.CAPTURE and s0.events == ()            # the input state is not changed
 
 
+def test_same_state_compares_values_and_the_gate_idles_without_a_change():
+    import dataclasses
+
+    s0 = initial_state([DUCT0, DUCT1])
+    s1, _ = step(s0, inputs(t=0.0), Answers())
+    assert not core.same_state(s0, s1)
+    assert core.same_state(s1, dataclasses.replace(s1, records=tuple(s1.records)))
+    assert not core.same_state(s1, dataclasses.replace(s1, mode_since=s1.mode_since + 1.0))
+    assert core.same_state(dataclasses.replace(s1, state_invalid_since=math.nan),
+                           dataclasses.replace(s1, state_invalid_since=math.nan))
+    waiting = at(core.WAIT_LOCALIZATION, capture_request=2, awaiting_capture=2, target=None)
+    s2, out = step(waiting, inputs(loc=localization(0)), Answers())   # an older capture's localization
+    assert core.same_state(waiting, s2) and out.events == ()
+
+
 def test_no_clip_left_completes_and_an_operator_who_stops_finishes():
     s, out = step(initial_state([]), inputs(), Answers())
     assert out.done and s.outcome == "completed" and s.reason == "all clips done"

@@ -80,6 +80,24 @@ def test_capture_on_request_in_a_simulation():
     assert s.GetOutputPort("cloud").Eval(ctx).capture_id == 1
 
 
+def test_a_poll_without_a_new_request_says_it_did_nothing():
+    """An idle poll leaves the state (and every cache downstream of it) alone: Drake skips its apply."""
+    from pydrake.systems.framework import EventStatus
+
+    s = PointCloudSource(CFG, poll_period_s=0.01)
+    ctx = s.CreateDefaultContext()
+    s.GetInputPort("point_cloud").FixValue(ctx, AbstractValue.Make(_drake_cloud(_surface())))
+    s.GetInputPort("X_WC").FixValue(ctx, AbstractValue.Make(RigidTransform([0.5, 0, 0.6])))
+    req = s.GetInputPort("capture_request").FixValue(ctx, AbstractValue.Make(0))
+    severity = lambda: s._on_poll(ctx, ctx.Clone().get_mutable_state()).severity()  # noqa: E731
+    assert severity() == EventStatus.Severity.kSucceeded       # the counter's first value is remembered
+    Simulator(s, ctx).AdvanceTo(0.02)
+    assert severity() == EventStatus.Severity.kDidNothing
+    assert s.GetOutputPort("cloud").Eval(ctx).capture_id == -1
+    req.GetMutableData().set_value(1)
+    assert severity() == EventStatus.Severity.kSucceeded       # a new request: a capture
+
+
 def test_periodic_capture():
     s = PointCloudSource(CFG, period_s=0.1)
     ctx = s.CreateDefaultContext()

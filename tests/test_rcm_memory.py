@@ -34,6 +34,9 @@ def test_round_trip_keeps_every_field_and_the_plan_object():
             assert np.isnan(got)
         else:
             assert got == value and type(got) is type(value), name
+    assert repr(codec.status(vec)) == repr(m.status())     # (repr: NaN fields compare equal)
+    idle = ControllerMemory()
+    assert repr(codec.status(codec.pack(idle))) == repr(idle.status())
     # The same strings and plan give the same numbers; a new one gets a new handle.
     np.testing.assert_array_equal(codec.pack(back), vec)
     other = codec.pack(_memory(Plan(plan_id="clip-y")))

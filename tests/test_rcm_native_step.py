@@ -179,8 +179,17 @@ def test_the_leaf_systems_one_call_step_is_the_trackers_step(plan):
     ctrl = RcmController(MakePandaPlant()[0], p_WR)
     tracker = RcmTracker(MakePandaPlant()[0], p_WR)
     fast = []
-    execute = ctrl._fast.execute
-    ctrl._fast.execute = lambda *a: fast.append(execute(*a)[0]) or execute(*a)
+    executor = ctrl._fast.executor
+
+    def counting(table):
+        step = executor(table)
+
+        def counted(*args):
+            fast.append(step(*args))
+            return fast[-1]
+        return counted
+
+    ctrl._fast.executor = counting
     ctx = ctrl.CreateDefaultContext()
     x = np.concatenate((p.q[0], np.zeros(7)))
     state_port = ctrl.GetInputPort("panda.state_estimated")

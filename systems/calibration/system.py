@@ -8,7 +8,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.math import RigidTransform
 from pydrake.perception import PointCloud
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.calibration.config import CalibrationConfig
 from lapclip.systems.calibration.estimate import CameraCorrection, estimate_camera_correction
@@ -135,11 +135,12 @@ class ToolRegistration(LeafSystem):
         return self._frame_S.CalcPoseInWorld(self._plant_context)
 
     def _poll(self, context, state):
+        # A poll without a new capture changes nothing and says so (Drake leaves the state untouched).
         if not self._request_port.HasValue(context):
-            return
+            return EventStatus.DidNothing()
         req = int(self._request_port.Eval(context))
         if req <= self._state(context, self._last):
-            return
+            return EventStatus.DidNothing()
         state.get_mutable_abstract_state(int(self._last)).set_value(req)
         pc = self._cloud_port.Eval(context)
         xyz = pc.xyzs().T if pc.size() > 0 else np.zeros((0, 3))

@@ -21,7 +21,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.geometry import FramePoseVector
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.clips.evaluate import diagnose, evaluate_clip
 from lapclip.systems.types import ClipRecord, ControllerStatus, GateEvent, PlacedClip, _Immutable
@@ -110,6 +110,8 @@ class ClipEvaluator(LeafSystem):
         if rcm_max is not s.rcm_max or placed is not s.placed or seen != s.seen_events:
             state.get_mutable_abstract_state(self._state).set_value(
                 _EvalState(placed=placed, seen_events=seen, rcm_max=rcm_max))
+            return EventStatus.Succeeded()
+        return EventStatus.DidNothing()     # (Drake then leaves the state, and what depends on it, alone)
 
     def _place(self, event: GateEvent, q, records: tuple[ClipRecord, ...]) -> PlacedClip:
         X_WT = self.tip_pose(q)

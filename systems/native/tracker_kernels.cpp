@@ -273,18 +273,20 @@ struct Core {
   // The executing controller's step on its memory vector (RcmTracker.step with the mode "executing", STOP
   // not pressed, the running plan on the input, tau before the plan's end): the measured state's checks
   // (finite, no jump beyond max_dev from the command, not stale beyond stale_steps), the tracking step, and
-  // the memory's new numbers written into mem_out (a copy of mem). Returns (0, q_new) when stepped; (1, None)
-  // where any check or the step itself needs the Python path (which then does the whole step again).
-  py::tuple execute(const Table& table, double tau, double duration, Arr x_, Arr q_cmd_, Arr mem_,
-                    py::array_t<double, py::array::c_style> mem_out_, Arr phase_handles_, double solved_handle,
-                    double max_dev, double stale_steps, Arr p_WR_, double kr, double kp, double max_rcm) const {
+  // the memory's new numbers written into mem_out (a copy of mem) and the new command into q_out (both may be
+  // views of the update's discrete state). Returns 0 when stepped; 1 (nothing written) where any check or the
+  // step itself needs the Python path (which then does the whole step again).
+  int execute(const Table& table, double tau, double duration, Arr x_, Arr q_cmd_, Arr mem_,
+              py::array_t<double, py::array::c_style> mem_out_, py::array_t<double, py::array::c_style> q_out_,
+              Arr phase_handles_, double solved_handle, double max_dev, double stale_steps, Arr p_WR_, double kr,
+              double kp, double max_rcm) const {
     if (layout_size == 0) throw std::logic_error("execute: set_memory_layout first");
     const double* x = checked(x_, 14, "x");
     const double* q_cmd = checked(q_cmd_, 7, "q_cmd");
     const double* mem = mem_.data();
-    if (mem_.size() < layout_size || mem_out_.size() != mem_.size())
+    if (mem_.size() < layout_size || mem_out_.size() != mem_.size() || q_out_.size() != 7)
       throw std::invalid_argument("execute: memory vectors of the wrong size");
-    auto fallback = [] { return py::make_tuple(1, py::none()); };
+    auto fallback = [] { return 1; };
     for (int i = 0; i < 14; ++i)
       if (!std::isfinite(x[i])) return fallback();
     const int QL = layout[1], V = layout[2];
@@ -311,9 +313,8 @@ struct Core {
     out[layout[8]] = phase_handles_.data()[r.seg];
     out[layout[9]] = duration > 0.0 ? std::min(1.0, tau / duration) : 1.0;
     out[layout[10]] = solved_handle;
-    auto q_new = py::array_t<double>(7);
-    std::copy(r.q_new, r.q_new + 7, q_new.mutable_data());
-    return py::make_tuple(0, q_new);
+    std::copy(r.q_new, r.q_new + 7, q_out_.mutable_data());
+    return 0;
   }
 
  private:
@@ -411,7 +412,8 @@ void bind_tracker_kernels(py::module_& m) {
            py::arg("p_WR"), py::arg("kr"), py::arg("kp"), py::arg("max_rcm"))
       .def("set_memory_layout", &Core::set_memory_layout, py::arg("offsets"))
       .def("execute", &Core::execute, py::arg("table"), py::arg("tau"), py::arg("duration"), py::arg("x"),
-           py::arg("q_cmd"), py::arg("mem"), py::arg("mem_out"), py::arg("phase_handles"), py::arg("solved_handle"),
+           py::arg("q_cmd"), py::arg("mem"), py::arg("mem_out"), py::arg("q_out"), py::arg("phase_handles"),
+           py::arg("solved_handle"),
            py::arg("max_dev"), py::arg("stale_steps"), py::arg("p_WR"), py::arg("kr"), py::arg("kp"),
            py::arg("max_rcm"));
 }

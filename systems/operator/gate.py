@@ -49,6 +49,7 @@ from lapclip.systems.operator.gate_core import (
     GateInputs,
     GateState,
     initial_state,
+    same_state,
     status_text,
     step,
 )
@@ -200,9 +201,13 @@ class OperatorGate(LeafSystem):
             self.stop.release(if_presses=presses)
         if out.plan_request is not None:
             self.worker.submit(out.plan_request)  # planned while the diagram runs on
-        state.get_mutable_abstract_state(self._state_index).set_value(new)
+        unchanged = same_state(s, new)
+        if not unchanged:
+            state.get_mutable_abstract_state(self._state_index).set_value(new)
         if self._observe is not None:
             try:
                 self._observe(new, inputs.t)
             except Exception as e:  # the operator's display must never stop the gate
                 log.debug("operator.observe raised %s: %s", type(e).__name__, e)
+        # A step that changed nothing says so: Drake then leaves the state, and what depends on it, alone.
+        return EventStatus.DidNothing() if unchanged else EventStatus.Succeeded()

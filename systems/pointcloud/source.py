@@ -16,7 +16,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.perception import PointCloud
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.pointcloud.config import PreprocessConfig
 from lapclip.systems.pointcloud.preprocess import preprocess
@@ -72,16 +72,19 @@ def _cloud_status(cloud: Cloud, n_raw: int | None = None) -> str:
     return f"capture {cloud.capture_id}: {len(cloud.points)} points{raw} at t={cloud.time:.3f} s"
 
 
-def _poll_capture_request(source, context, state) -> None:
-    """Both sources: remember the capture-request counter, and capture when it increased."""
+def _poll_capture_request(source, context, state) -> EventStatus:
+    """Both sources: remember the capture-request counter, and capture when it increased. A poll that
+    changes nothing says so (Drake then leaves the state, and what depends on it, untouched)."""
     if not source._request_port.HasValue(context):
-        return
+        return EventStatus.DidNothing()
     req = int(source._request_port.Eval(context))
     last = context.get_abstract_state(int(source._last_request_state)).get_value()
-    if req != last:
-        state.get_mutable_abstract_state(int(source._last_request_state)).set_value(req)
+    if req == last:
+        return EventStatus.DidNothing()
+    state.get_mutable_abstract_state(int(source._last_request_state)).set_value(req)
     if request_increased(last, req):
         source._capture(context, state)
+    return EventStatus.Succeeded()
 
 
 class PointCloudSource(LeafSystem):
@@ -161,7 +164,7 @@ class PointCloudSource(LeafSystem):
         state.get_mutable_abstract_state(int(self._n_captures_state)).set_value(n + 1)
 
     def _on_poll(self, context, state):
-        _poll_capture_request(self, context, state)
+        return _poll_capture_request(self, context, state)
 
     def _on_period(self, context, state):
         self._capture(context, state)
@@ -280,7 +283,7 @@ class FileCloudSource(LeafSystem):
         state.get_mutable_abstract_state(int(self._n_captures_state)).set_value(n + 1)
 
     def _on_poll(self, context, state):
-        _poll_capture_request(self, context, state)
+        return _poll_capture_request(self, context, state)
 
     def _on_forced(self, context, state):
         self._capture(context, state)

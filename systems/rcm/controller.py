@@ -347,7 +347,7 @@ class RcmController(LeafSystem):
         if self._fast is not None:
             self._fast.use_memory_layout(memory.TRACKING_LAYOUT)
         self._executing, self._solved = self._codec.name(EXECUTING), self._codec.name("solved")
-        self._phases: dict[int, tuple] = {}
+        self._fast_plans: dict[float, tuple] = {}
         self.DeclareStateOutputPort("panda.position", self._q_index)
         self.DeclareAbstractOutputPort(name="status", alloc=lambda: AbstractValue.Make(ControllerStatus()),
                                        calc=self._calc_status, prerequisites_of_calc={self.xd_ticket()})
@@ -408,35 +408,38 @@ class RcmController(LeafSystem):
             m.initialized = True
         self._write(m, discrete_state)
 
-    def _phase_handles(self, table: PlanTable) -> np.ndarray:
-        entry = self._phases.get(id(table))
-        if entry is None or entry[0] is not table:
-            if len(self._phases) >= 4:
-                self._phases.clear()
-            handles = np.array([self._codec.name(str(p)) for p in table.phase], float)
-            entry = self._phases[id(table)] = (table, handles)
-        return entry[1]
+    def _fast_entry(self, handle: float):
+        """(plan, its one-call step, its phases' handles, duration) of a plan handle (kept for a few plans)."""
+        entry = self._fast_plans.get(handle)
+        if entry is None:
+            plan = self._codec.plan(handle)
+            if plan is None:
+                return None
+            table = self.tracker._table(plan)
+            phases = np.array([self._codec.name(str(p)) for p in table.phase], float)
+            if len(self._fast_plans) >= 4:
+                self._fast_plans.clear()
+            entry = self._fast_plans[handle] = (plan, self._fast.executor(table), phases, float(plan.duration_s))
+        return entry
 
     def _fast_step(self, t: float, x: np.ndarray, plan, q: np.ndarray, vec: np.ndarray, discrete_state) -> bool:
         """The executing step in one C++ call where nothing but tracking happens (the running plan on the
         input, STOP not pressed, before the plan's end, the measured state sound): the same numbers as
         RcmTracker.step (tests/test_rcm_native_step.py). False: the tracker takes the step."""
-        if vec[memory.MODE] != self._executing or self._codec.plan(vec[memory.PLAN]) is not plan:
+        if vec[memory.MODE] != self._executing:
             return False
+        entry = self._fast_entry(float(vec[memory.PLAN]))
+        if entry is None or entry[0] is not plan:
+            return False
+        _, execute, phases, duration = entry
         tau = t - vec[memory.T_START]
-        if not tau < plan.duration_s:
+        if not tau < duration:
             return False
         c = self.tracker.config
-        table = self.tracker._table(plan)
-        out = np.empty(self._codec.size)
-        code, q_new = self._fast.execute(table, tau, plan.duration_s, x, q, vec, out, self._phase_handles(table),
-                                         self._solved, c.max_tracking_deviation_rad, c.stale_steps,
-                                         self.tracker.kin._p_WR, c.kp_rotation, c.kp_position, c.max_rcm_error_m)
-        if code:
-            return False
-        discrete_state.get_mutable_vector(self._mem_index).set_value(out)
-        discrete_state.get_mutable_vector(self._q_index).set_value(q_new)
-        return True
+        return execute(tau, duration, x, q, vec, discrete_state.get_mutable_vector(self._mem_index).get_mutable_value(),
+                       discrete_state.get_mutable_vector(self._q_index).get_mutable_value(), phases, self._solved,
+                       c.max_tracking_deviation_rad, float(c.stale_steps), self.tracker.kin._p_WR, c.kp_rotation,
+                       c.kp_position, c.max_rcm_error_m) == 0
 
     def _update(self, context, discrete_state):
         q = context.get_discrete_state(self._q_index).value()
@@ -460,4 +463,5 @@ class RcmController(LeafSystem):
 
     def _calc_status(self, context, output):
         key, m = self._key_and_memo(context)
-        output.set_value((m if m is not None else self.memory(context)).status())
+        output.set_value(m.status() if m is not None else
+                         self._codec.status(context.get_discrete_state(self._mem_index).value()))

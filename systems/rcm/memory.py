@@ -164,6 +164,19 @@ class MemoryCodec:
         out[_Q_LAST] = m.q_meas_last
         return out
 
+    def status(self, vec: np.ndarray) -> ControllerStatus:
+        """The ``status`` of the memory a vector holds (what ``unpack(q, vec).status()`` gives, without it)."""
+        head = vec[:_HEAD].tolist()
+        names = self._names
+        mode = names[int(head[MODE])]
+        return ControllerStatus(
+            mode=mode, phase=names[int(head[PHASE])] or mode, plan_id=names[int(head[PLAN_ID])],
+            progress=head[PROGRESS], done=mode == DONE, done_plan_id=names[int(head[DONE_PLAN_ID])],
+            holding=mode in (HOLD, FAULT, STOPPED), refused_plan_id=names[int(head[REFUSED_PLAN_ID])],
+            rcm_error_m=head[RCM_ERROR], rcm_error_measured_m=head[RCM_MEASURED], max_rcm_error_m=head[MAX_RCM],
+            tracking_error_m=head[TRACKING_M], tracking_error_rad=head[TRACKING_RAD],
+            solver=names[int(head[SOLVER])], reason=names[int(head[REASON])])
+
     def unpack(self, q_cmd: np.ndarray, vec: np.ndarray) -> ControllerMemory:
         """A new ControllerMemory from q_cmd (7,) and a vector made by :meth:`pack` (its own arrays)."""
         vec = np.asarray(vec, float)

@@ -80,11 +80,12 @@ class NativeTrackStep:
         """Where :meth:`execute` finds and writes the controller's memory fields (memory.TRACKING_LAYOUT)."""
         self.core.set_memory_layout(np.asarray(offsets, np.int64))
 
-    def execute(self, table: PlanTable, tau: float, duration: float, x, q_cmd, mem, mem_out, phase_handles,
-                solved_handle: float, max_dev: float, stale_steps: int, p_WR, kp_rotation: float,
-                kp_position: float, max_rcm_error_m: float):
-        """The executing controller's whole step on its memory vector (RcmController's fast path; see
-        tracker_kernels.cpp ``execute``): (0, q_new) with mem_out written, or (1, None): take the Python step."""
-        return self.core.execute(self.table(table), tau, duration, x, q_cmd, mem, mem_out, phase_handles,
-                                 solved_handle, max_dev, float(stale_steps), p_WR, kp_rotation, kp_position,
-                                 max_rcm_error_m)
+    def executor(self, table: PlanTable):
+        """The bound one-call step of a plan table: ``f(tau, duration, x, q_cmd, mem, mem_out, q_out,
+        phase_handles, solved_handle, max_dev, stale_steps, p_WR, kp_rotation, kp_position, max_rcm_error_m)``
+        -> 0 (stepped: mem_out and q_out written) or 1 (nothing written: take the Python step). The executing
+        controller's whole step on its memory vector (RcmController's fast path; tracker_kernels.cpp
+        ``execute``)."""
+        import functools
+
+        return functools.partial(self.core.execute, self.table(table))

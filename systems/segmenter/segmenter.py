@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
 from lapclip.systems.segmenter.config import DECODINGS, SegmenterConfig
 from lapclip.systems.segmenter.threads import set_inference_threads
@@ -287,7 +287,7 @@ class SegmenterSystem(LeafSystem):
         cloud = self._cloud_port.Eval(context)
         last = context.get_abstract_state(self._seg_index).get_value()
         if cloud.capture_id < 0 or cloud.capture_id == last.capture_id:
-            return
+            return EventStatus.DidNothing()     # (Drake then leaves the state, and what depends on it, alone)
         seg = self._segmenter.segment_cloud(cloud)
         if seg.ok:
             n1 = int((seg.labels == 1).sum())
