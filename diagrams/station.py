@@ -14,21 +14,20 @@ downstream is wired once:
   image: see ``lapclip.systems.types.render_labels_to_classes``), ``camera.depth_image``,
   ``query_object`` (SceneGraph), ``body_poses`` (MultibodyPlant).
 
-The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Drake's MultibodyPlantConfig:
-1 ms, lagged contact approximation; its step a discrete update, simultaneous with the controller's) with the Panda (identified inertias), the clip applier welded to the
-flange, the table, the trocar marker at the scenario's ``X_WR`` and the phantom (anchored
-SceneGraph geometry with per-class render labels); a depth camera (RgbdSensor, headless VTK) with the
-bench's Zivid One+ M class intrinsics; and a stand-in for the robot's own joint position loop
-(inverse dynamics, on a plant of only the robot and tool, of a PD on the command with its velocity and
-acceleration by discrete derivatives fed forward: ``_add_joint_loop``; ``scenario.robot`` gains: stiff,
-critically damped at 150 rad/s; the
-references within the Panda's velocity and acceleration limits and the position error within
-``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps is followed at a bounded speed).
-Contact is switched off (the robot, tool and table load without collision geometry, so the plant runs no
-contact query at its steps; the phantom's proximity geometry is filtered): the clip applier meets soft
-tissue, which this rigid model cannot represent; clearance is checked geometrically by the planner instead.
-With a Meshcat, the scene is drawn as ``scenario.visualization`` (Drake's VisualizationConfig) says.
-"""
+The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Drake's MultibodyPlantConfig: 1
+ms, lagged contact approximation; its step a discrete update, simultaneous with the controller's) with the
+Panda (identified inertias), the clip applier welded to the flange, the table, the trocar marker at the
+scenario's ``X_WR`` and the phantom (anchored SceneGraph geometry with per-class render labels); a depth
+camera (RgbdSensor, headless VTK) with the bench's Zivid One+ M class intrinsics; and a stand-in for the
+robot's own joint position loop (inverse dynamics, on a plant of only the robot and tool, of a PD on the
+command with its velocity and acceleration by discrete derivatives fed forward: ``_add_joint_loop``;
+``scenario.robot`` gains: stiff, critically damped at 150 rad/s; the references within the Panda's velocity
+and acceleration limits and the position error within ``STAND_IN_MAX_ERROR_RAD``, so that a command that jumps
+is followed at a bounded speed). Contact is switched off (the robot, tool and table load without collision
+geometry, so the plant runs no contact query at its steps; the phantom's proximity geometry is filtered): the
+clip applier meets soft tissue, which this rigid model cannot represent; clearance is checked geometrically by
+the planner instead. With a Meshcat, the scene is drawn as ``scenario.visualization`` (Drake's
+VisualizationConfig) says. """
 
 from __future__ import annotations
 
