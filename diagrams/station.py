@@ -14,8 +14,8 @@ downstream is wired once:
   image: see ``lapclip.systems.types.render_labels_to_classes``), ``camera.depth_image``,
   ``query_object`` (SceneGraph), ``body_poses`` (MultibodyPlant).
 
-The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Drake's MultibodyPlantConfig: 1
-ms, lagged contact approximation; its step a discrete update, simultaneous with the controller's) with the
+The simulated variant: a discrete MultibodyPlant (``scenario.plant_config``, Drake's MultibodyPlantConfig:
+1 ms, lagged contact approximation; its step a discrete update, simultaneous with the controller's) with the
 Panda (identified inertias), the clip applier welded to the flange, the table, the trocar marker at the
 scenario's ``X_WR`` and the phantom (anchored SceneGraph geometry with per-class render labels); a depth
 camera (RgbdSensor, headless VTK) with the bench's Zivid One+ M class intrinsics; and a stand-in for the
