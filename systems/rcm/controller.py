@@ -316,6 +316,10 @@ class RcmController(LeafSystem):
       max_rcm_error_m (measured, since the plan started), tracking_error_m, tracking_error_rad, solver,
       reason). A refused plan shows as ``plan_id`` = its id with ``holding`` True and the reason.
 
+    State: two discrete groups, q_cmd and the rest of the memory (rcm/memory.MemoryCodec; ``memory(context)``
+    decodes both); the 1 kHz update is a periodic discrete update, simultaneous with the plant's step (both
+    read the state before it).
+
     On a QP failure, a stale or jumping measured state or an RCM error above the threshold it brakes the
     command to rest (brake.py, as for every hold) and reports why (mode "fault"); a new plan id is needed to
     move again.
@@ -342,7 +346,7 @@ class RcmController(LeafSystem):
         self._q_index = self.DeclareDiscreteState(7)
         self._mem_index = self.DeclareDiscreteState(self._codec.pack(ControllerMemory()))
         self._memo: tuple[bytes | None, ControllerMemory | None] = (None, None)
-        # The executing steps' fast path: one C++ call on the memory vector (native_step.execute).
+        # The executing steps' fast path: one C++ call on the memory vector (NativeTrackStep.executor).
         self._fast = self.tracker._native
         if self._fast is not None:
             self._fast.use_memory_layout(memory.TRACKING_LAYOUT)
