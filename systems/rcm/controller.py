@@ -8,7 +8,6 @@ operator gate and the clip evaluator by attribute.
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 
@@ -345,7 +344,6 @@ class RcmController(LeafSystem):
         self._codec = MemoryCodec()
         self._q_index = self.DeclareDiscreteState(7)
         self._mem_index = self.DeclareDiscreteState(self._codec.pack(ControllerMemory()))
-        self._memo: tuple[bytes | None, ControllerMemory | None] = (None, None)
         # The executing steps' fast path: one C++ call on the memory vector (NativeTrackStep.executor).
         self._fast = self.tracker._native
         if self._fast is not None:
@@ -359,28 +357,15 @@ class RcmController(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=c.period_s, offset_sec=0.0, update=self._update)
 
     # ---- the memory in the context ----
-    def _key_and_memo(self, context) -> tuple[bytes, ControllerMemory | None]:
-        q = context.get_discrete_state(self._q_index).value()
-        key = q.tobytes() + context.get_discrete_state(self._mem_index).value().tobytes()
-        memo_key, memo = self._memo
-        return key, (memo if memo_key == key else None)
-
     def memory(self, context) -> ControllerMemory:
         """The controller's memory in ``context`` (its own copy)."""
-        key, m = self._key_and_memo(context)
-        if m is not None:
-            return copy.deepcopy(m)
         return self._codec.unpack(context.get_discrete_state(self._q_index).value(),
                                   context.get_discrete_state(self._mem_index).value())
 
     def _write(self, m: ControllerMemory, discrete_state, q_changed: bool = True) -> None:
-        vec = self._codec.pack(m)
-        discrete_state.get_mutable_vector(self._mem_index).set_value(vec)
+        discrete_state.get_mutable_vector(self._mem_index).set_value(self._codec.pack(m))
         if q_changed:
             discrete_state.get_mutable_vector(self._q_index).set_value(m.q_cmd)
-        # The decoded memory of the new state, reused by the next step that starts from exactly that state
-        # (any other context or state is decoded from its own numbers).
-        self._memo = (np.asarray(m.q_cmd, float).tobytes() + vec.tobytes(), m)
 
     def _plan_value(self, context):
         # One Eval (the connected case, every step); HasValue only when that fails.
@@ -453,19 +438,12 @@ class RcmController(LeafSystem):
         hold, by = self._hold_value(context)
         if self._fast is not None and not hold and plan is not None and self._fast_step(
                 context.get_time(), x, plan, q, vec, discrete_state):
-            self._memo = (None, None)
             return
-        key, m = self._key_and_memo(context)
-        if m is None:
-            m = self._codec.unpack(context.get_discrete_state(self._q_index).value(),
-                                   context.get_discrete_state(self._mem_index).value())
-        self._memo = (None, None)     # m is changed in place below
+        m = self._codec.unpack(q, vec)
         q_before = m.q_cmd
         self.tracker.step(m, context.get_time(), x, plan, hold, by)
         # The tracker replaces q_cmd (never edits it in place).
         self._write(m, discrete_state, q_changed=m.q_cmd is not q_before)
 
     def _calc_status(self, context, output):
-        key, m = self._key_and_memo(context)
-        output.set_value(m.status() if m is not None else
-                         self._codec.status(context.get_discrete_state(self._mem_index).value()))
+        output.set_value(self._codec.status(context.get_discrete_state(self._mem_index).value()))
