@@ -91,6 +91,7 @@ _FLOAT_FIELDS = ("t_start", "progress", "rcm_error_m", "tracking_error_m", "trac
 _HEAD = 3 + len(_STR_FIELDS) + len(_FLOAT_FIELDS)      # initialized, stale_count, plan handle, strings, floats
 _V = slice(_HEAD, _HEAD + 7)
 _Q_LAST = slice(_HEAD + 7, _HEAD + 14)
+_NO_Q = np.zeros(7)     # (status does not read q_cmd)
 # Offsets of single fields in the vector.
 STALE, PLAN = 1, 2
 MODE, PLAN_ID, DONE_PLAN_ID, REFUSED_PLAN_ID, REASON, PHASE, SOLVER = range(3, 3 + len(_STR_FIELDS))
@@ -165,17 +166,8 @@ class MemoryCodec:
         return out
 
     def status(self, vec: np.ndarray) -> ControllerStatus:
-        """The ``status`` of the memory a vector holds (what ``unpack(q, vec).status()`` gives, without it)."""
-        head = vec[:_HEAD].tolist()
-        names = self._names
-        mode = names[int(head[MODE])]
-        return ControllerStatus(
-            mode=mode, phase=names[int(head[PHASE])] or mode, plan_id=names[int(head[PLAN_ID])],
-            progress=head[PROGRESS], done=mode == DONE, done_plan_id=names[int(head[DONE_PLAN_ID])],
-            holding=mode in (HOLD, FAULT, STOPPED), refused_plan_id=names[int(head[REFUSED_PLAN_ID])],
-            rcm_error_m=head[RCM_ERROR], rcm_error_measured_m=head[RCM_MEASURED], max_rcm_error_m=head[MAX_RCM],
-            tracking_error_m=head[TRACKING_M], tracking_error_rad=head[TRACKING_RAD],
-            solver=names[int(head[SOLVER])], reason=names[int(head[REASON])])
+        """The ``status`` of the memory a vector holds (ControllerMemory.status of its unpacked memory)."""
+        return self.unpack(_NO_Q, vec).status()
 
     def unpack(self, q_cmd: np.ndarray, vec: np.ndarray) -> ControllerMemory:
         """A new ControllerMemory from q_cmd (7,) and a vector made by :meth:`pack` (its own arrays)."""
