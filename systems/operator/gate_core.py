@@ -155,20 +155,10 @@ class GateState(_Immutable):
     stop_where: str = ""
 
 
-def _same_value(a, b) -> bool:
-    if a is b:
-        return True
-    if isinstance(a, tuple) and isinstance(b, tuple):
-        return len(a) == len(b) and all(x is y for x, y in zip(a, b))
-    if isinstance(a, float) and isinstance(b, float):
-        return a == b or (a != a and b != b)
-    return type(a) is type(b) and isinstance(a, (int, str, bool)) and a == b
-
-
 def same_state(a: GateState, b: GateState) -> bool:
     """Whether two gate states hold the same values: field by field, objects by identity (the states'
     values are immutable), tuples element by element, numbers and strings by value (NaN equals NaN)."""
-    return all(_same_value(getattr(a, name), getattr(b, name)) for name in _STATE_FIELDS)
+    return a is b or all(st.same_value(getattr(a, name), getattr(b, name)) for name in _STATE_FIELDS)
 
 
 _STATE_FIELDS = tuple(GateState.__dataclass_fields__)

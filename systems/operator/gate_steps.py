@@ -9,6 +9,7 @@ They are pure (no Drake Context, no clock): the gate's core and its tests call t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -76,12 +77,31 @@ class PlanResult(_Immutable):
     error: str = ""
 
 
+@functools.cache
+def field_names(cls) -> tuple[str, ...]:
+    """The field names of a dataclass (dataclasses.fields walks the class's fields at every call)."""
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def same_value(a, b) -> bool:
+    """Whether two state values are the same: objects by identity (the states' values are immutable),
+    tuples element by element, numbers and strings by value (NaN equals NaN)."""
+    if a is b:
+        return True
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(x is y for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (a != a and b != b)
+    return type(a) is type(b) and isinstance(a, (int, str, bool)) and a == b
+
+
 class Draft:
     """A mutable working copy of a GateState for one step (the input state is never changed)."""
 
     def __init__(self, state, t: float):
         self._cls = type(state)
-        self.__dict__.update({f.name: getattr(state, f.name) for f in dataclasses.fields(self._cls)})
+        self._state = state
+        self.__dict__.update({name: getattr(state, name) for name in field_names(self._cls)})
         self.records = list(state.records)
         self.t = t
         self.new_events: list[GateEvent] = []
@@ -89,8 +109,12 @@ class Draft:
         self.release_stop = False  # the operator chose after a STOP: the shell releases the switch
 
     def freeze(self):
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self._cls)}
+        """The new state; the input state itself where no value changed (a step that only waited)."""
+        values = {name: getattr(self, name) for name in field_names(self._cls)}
         values.update(records=tuple(self.records), events=self.events + tuple(self.new_events))
+        old = self._state
+        if not self.new_events and all(same_value(v, getattr(old, k)) for k, v in values.items()):
+            return old
         return self._cls(**values)
 
     def event(self, kind: str, **fields) -> None:
