@@ -188,3 +188,37 @@ def test_outlier_removal_refuses_a_ratio_open3d_refuses(native):
     pts = np.random.default_rng(0).normal(size=(500, 3))
     with pytest.raises(RuntimeError, match="ratio"):  # open3d's own error, as without the kernels
         pp.statistical_outlier_mask(pts, 12, 0.0)
+
+
+def _depth_image(seed=0, h=120, w=160):
+    """A depth image (float32, m) of a tilted plane with a raised box (depth discontinuities), a sphere cap,
+    missing returns (NaN), an inf, zero and negative depths."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = 0.8 + 4e-4 * u + 2e-4 * v
+    z[30:60, 40:90] -= 0.05
+    cap = (u - 120) ** 2 + (v - 80) ** 2 < 400
+    z[cap] -= 0.02 * np.sqrt(1 - ((u[cap] - 120) ** 2 + (v[cap] - 80) ** 2) / 400)
+    z = (z + rng.normal(0, 1e-4, z.shape)).astype(np.float32)
+    z[rng.random(z.shape) < 0.05] = np.nan
+    z[5, 7], z[9, 11], z[13, 17] = np.inf, 0.0, -0.3
+    return z
+
+
+def test_the_cameras_passes_give_numpys_image_and_points_bit_for_bit(native):
+    from lapclip.systems.pointcloud.camera import depth_to_points
+    from lapclip.systems.pointcloud.noise import incidence_cosine
+
+    K = np.array([[140.0, 0, 79.5], [0, 141.0, 59.5], [0, 0, 1]])
+    for seed in range(3):
+        z = _depth_image(seed)
+        ref = incidence_cosine(z, K, native=False)
+        got = incidence_cosine(z, K)
+        assert got.dtype == np.float32 and np.array_equal(got, ref)
+        assert 0.5 < np.mean(ref > 0.9) < 0.95  # the plane faces the camera; edges and holes do not
+        pts_ref, valid_ref = depth_to_points(z, K, native=False)
+        pts, valid = depth_to_points(z[..., None], K)  # (H, W, 1) as the renderer gives it
+        assert np.array_equal(valid, valid_ref) and not valid[5, 7] and not valid[13, 17]
+        assert pts.dtype == np.float32 and np.array_equal(pts, pts_ref)
+    tiny = np.full((2, 5), 0.5, np.float32)  # no interior pixels
+    assert np.array_equal(incidence_cosine(tiny, K), np.zeros((2, 5), np.float32))

@@ -12,6 +12,11 @@
 // - voxel_neighbour_max: the flying-pixel test's 26-neighbour search over a table of the occupied cells;
 // - outlier_inliers: open3d's statistical outlier removal on a k-d tree of ours (the same k-NN distances and
 //   sums, the same mask; ~30 % faster than open3d's on the pre-voxels).
+// - incidence_cosine and depth_points: the simulated camera's per-pixel passes (pointcloud/noise.py
+//   incidence_cosine, pointcloud/camera.py depth_to_points) in one pass each, where numpy makes a dozen image-wide
+//   temporaries. Each value is computed with the operations numpy performs, in its order and precisions (the
+//   depths and their differences in float32, the back-projected x and y and everything after in float64,
+//   numpy's promotions): the same images bit for bit (tests/test_pointcloud_native.py).
 
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
@@ -357,6 +362,88 @@ py::array_t<bool> outlier_inliers(const Arr<double>& points, int64_t k, double s
   return keep;
 }
 
+// noise.py's one_sided for one interior pixel along one axis: the forward difference P[next] - P[here] or the
+// backward one P[here] - P[prev], whichever is shorter (the forward one also where the backward length is
+// not finite). x, y in float64, z in float32, as numpy computes them.
+struct Diff {
+  double x, y;
+  float z;
+};
+
+inline Diff diff_of(double x1, double y1, float z1, double x0, double y0, float z0) {
+  return {x1 - x0, y1 - y0, z1 - z0};
+}
+
+inline double length2(const Diff& d) {
+  double n2 = d.x * d.x;
+  n2 += d.y * d.y;
+  n2 += double(d.z * d.z);
+  return n2;
+}
+
+inline Diff shorter(const Diff& f, const Diff& b) {
+  const double f2 = length2(f), b2 = length2(b);
+  return (f2 < b2 || !std::isfinite(b2)) ? f : b;
+}
+
+py::array_t<float> incidence_cosine(const Arr<float>& depth, double fx, double fy, double cx, double cy) {
+  if (depth.ndim() != 2) throw std::invalid_argument("depth must be (H, W)");
+  const int64_t h = depth.shape(0), w = depth.shape(1);
+  py::array_t<float> out({h, w});
+  float* c = out.mutable_data();
+  std::fill(c, c + h * w, 0.0f);
+  if (h < 3 || w < 3) return out;
+  const float* z = depth.data();
+  std::vector<double> u(w), v(h);
+  for (int64_t j = 0; j < w; ++j) u[j] = (double(float(j) + 0.5f) - cx) / fx;
+  for (int64_t i = 0; i < h; ++i) v[i] = (double(float(i) + 0.5f) - cy) / fy;
+  auto X = [&](int64_t i, int64_t j) { return u[j] * double(z[i * w + j]); };
+  auto Y = [&](int64_t i, int64_t j) { return v[i] * double(z[i * w + j]); };
+  auto D = [&](int64_t i1, int64_t j1, int64_t i0, int64_t j0) {
+    return diff_of(X(i1, j1), Y(i1, j1), z[i1 * w + j1], X(i0, j0), Y(i0, j0), z[i0 * w + j0]);
+  };
+  at::parallel_for(1, h - 1, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      for (int64_t j = 1; j < w - 1; ++j) {
+        const Diff a = shorter(D(i, j + 1, i, j), D(i, j, i, j - 1));
+        const Diff b = shorter(D(i + 1, j, i, j), D(i, j, i - 1, j));
+        const double az = double(a.z), bz = double(b.z);
+        const double nx = a.y * bz - az * b.y;
+        const double ny = az * b.x - a.x * bz;
+        const double nz = a.x * b.y - a.y * b.x;
+        const double ru = u[j], rv = v[i];
+        const double dot = std::fabs(nx * ru + ny * rv + nz);
+        const double norm = std::sqrt((nx * nx + ny * ny + nz * nz) * (ru * ru + rv * rv + 1.0));
+        const float cos = float(dot / norm);
+        c[i * w + j] = std::isfinite(cos) ? cos : 0.0f;  // numpy's nan_to_num(nan=0, posinf=0, neginf=0)
+      }
+    }
+  });
+  return out;
+}
+
+py::tuple depth_points(const Arr<float>& depth, double fx, double fy, double cx, double cy) {
+  if (depth.ndim() != 2) throw std::invalid_argument("depth must be (H, W)");
+  const int64_t h = depth.shape(0), w = depth.shape(1);
+  const float* z = depth.data();
+  py::array_t<bool> valid({h, w});
+  bool* ok = valid.mutable_data();
+  int64_t n = 0;
+  for (int64_t k = 0; k < h * w; ++k) n += (ok[k] = std::isfinite(z[k]) && z[k] > 0.0f);
+  py::array_t<float> pts({n, int64_t(3)});
+  float* p = pts.mutable_data();
+  for (int64_t i = 0, r = 0; i < h; ++i)
+    for (int64_t j = 0; j < w; ++j) {
+      if (!ok[i * w + j]) continue;
+      const double zz = double(z[i * w + j]);
+      p[3 * r] = float((double(j) + 0.5 - cx) / fx * zz);
+      p[3 * r + 1] = float((double(i) + 0.5 - cy) / fy * zz);
+      p[3 * r + 2] = z[i * w + j];
+      ++r;
+    }
+  return py::make_tuple(pts, valid);
+}
+
 }  // namespace
 
 void bind_cloud_kernels(py::module_& m) {
@@ -364,4 +451,6 @@ void bind_cloud_kernels(py::module_& m) {
   m.def("outlier_inliers", &outlier_inliers, "open3d's statistical outlier removal (the same mask)");
   m.def("voxel_neighbour_max", &voxel_neighbour_max, "preprocess.sparse_voxel_mask's neighbour search");
   m.def("plane_band_moments", &plane_band_moments, "one least-squares step of preprocess.refine_plane");
+  m.def("incidence_cosine", &incidence_cosine, "noise.incidence_cosine of a float32 depth image (the same image)");
+  m.def("depth_points", &depth_points, "camera.depth_to_points of a float32 depth image (the same points and mask)");
 }

@@ -99,12 +99,13 @@ def believed_camera_pose(camera) -> RigidTransform:
     return RigidTransform(R, X.translation() + dp)
 
 
-def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def depth_to_points(depth: np.ndarray, K: np.ndarray, native: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a depth image into camera-frame points.
 
     Args:
         depth: (H, W) or (H, W, 1) float depth along C's +z, m; missing returns are NaN, inf, or <= 0.
         K: (3, 3) pinhole matrix (or ``[width, height, fx, fy, cx, cy]``).
+        native: by the C++ kernel where it is built (the same points and mask); False: numpy's operators.
 
     Returns:
         points_C: (N, 3) float32, m, frame C, one per valid pixel in row-major order.
@@ -116,6 +117,12 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.nd
     if np.asarray(K).shape != (3, 3):
         K = intrinsics_matrix(K)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if native:
+        from lapclip.systems.native import kernels
+
+        k = kernels()
+        if k is not None:  # native/cloud_kernels.cpp: the same arithmetic in one pass
+            return k.depth_points(depth, float(fx), float(fy), float(cx), float(cy))
     valid = np.isfinite(depth) & (depth > 0)
     v, u = np.nonzero(valid)
     z = depth[v, u]

@@ -26,11 +26,18 @@ import numpy as np
 from lapclip.systems.pointcloud.config import NoiseConfig
 
 
-def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+def _native():
+    from lapclip.systems.native import kernels
+
+    return kernels()
+
+
+def incidence_cosine(depth: np.ndarray, K: np.ndarray, native: bool = True) -> np.ndarray:
     """|cos| of the angle between the estimated surface normal and the viewing ray, per pixel.
 
     Args:
         depth: (H, W) float depth, m (NaN = no return). K: (3, 3) pinhole matrix.
+        native: by the C++ kernel where it is built (the same values); False: numpy's operators.
 
     Returns:
         (H, W) float32 in [0, 1]; 0 where the normal cannot be estimated (image border, missing
@@ -39,6 +46,9 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     h, w = depth.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = np.asarray(depth, np.float32)
+    native = _native() if native else None
+    if native is not None:  # the same image bit for bit, in one pass (native/cloud_kernels.cpp)
+        return native.incidence_cosine(z, float(fx), float(fy), float(cx), float(cy))
     u = ((np.arange(w, dtype=np.float32) + 0.5 - cx) / fx)[None, :]  # pixel centres at +0.5
     v = ((np.arange(h, dtype=np.float32) + 0.5 - cy) / fy)[:, None]
     X, Y = u * z, v * z
