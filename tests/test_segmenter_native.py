@@ -44,6 +44,28 @@ def test_gather_max_is_the_max_over_the_neighbours(kernels):
         kernels.gather_max(y.double(), nbr)
 
 
+@pytest.mark.parametrize("c", [32, 256, 12])  # the 8-lane sums and a width that is not a multiple of 8
+def test_layer_norm_relu_is_relu_of_the_residual_plus_layer_norm(kernels, c):
+    torch.manual_seed(c)
+    norm = torch.nn.LayerNorm(c)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    y = 3.0 + 2.0 * torch.randn(700, c)  # an offset mean: the variance is taken about it
+    x = torch.randn(700, c)
+    with torch.inference_mode():
+        for residual in (None, x):
+            expected = torch.relu(norm(y) if residual is None else residual + norm(y))
+            out = ptnet._norm_relu(norm, y.clone(), residual, kernels)
+            assert torch.allclose(out, expected, rtol=1e-5, atol=1e-5), (out - expected).abs().max()
+            assert (out == 0).any() and (out > 0).any()
+        y_nan = y.clone()
+        y_nan[3, 0] = float("nan")
+        assert torch.isnan(ptnet._norm_relu(norm, y_nan, None, kernels)[3]).all()  # NaN stays NaN, as torch's
+    with pytest.raises(RuntimeError, match="residual"):
+        kernels.layer_norm_relu_(y.clone(), norm.weight.detach(), norm.bias.detach(), x[:5], norm.eps)
+
+
 @pytest.mark.parametrize("c, groups", [(64, 8), (256, 8), (32, 4)])  # the 8-group fast path and the general one
 def test_vector_attention_is_the_torch_function(kernels, c, groups):
     torch.manual_seed(c + groups)

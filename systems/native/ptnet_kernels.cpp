@@ -382,8 +382,75 @@ torch::Tensor vector_attention(torch::Tensor P, torch::Tensor v, torch::Tensor A
   return out;
 }
 
+// relu(residual + LayerNorm(y)) (or relu(LayerNorm(y)) without a residual) in one pass over the rows, written
+// into y (a temporary of the caller's): y (R, C), weight and bias (C), residual (R, C) or an empty tensor.
+// Per row: the mean, then the (biased, as torch's) variance about it, each summed in 8 float lanes (the loops
+// vectorize; C is a multiple of 8 in ptnet, other widths take one lane), then
+// (y - mean) / sqrt(var + eps) * weight + bias; equal to torch's operators to rounding.
+inline float relu(float v) { return v < 0.0f ? 0.0f : v; }  // NaN stays NaN, as torch.relu
+
+inline float lane_sum(const float* x, int64_t n) {
+  if (n % 8 != 0) {
+    float s = 0.0f;
+    for (int64_t c = 0; c < n; ++c) s += x[c];
+    return s;
+  }
+  float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  for (int64_t c = 0; c < n; c += 8)
+    for (int l = 0; l < 8; ++l) acc[l] += x[c + l];
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+}
+
+inline float lane_sq(const float* x, int64_t n, float mean) {
+  if (n % 8 != 0) {
+    float s = 0.0f;
+    for (int64_t c = 0; c < n; ++c) s += (x[c] - mean) * (x[c] - mean);
+    return s;
+  }
+  float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  for (int64_t c = 0; c < n; c += 8)
+    for (int l = 0; l < 8; ++l) {
+      const float d = x[c + l] - mean;
+      acc[l] += d * d;
+    }
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+}
+
+torch::Tensor layer_norm_relu_(torch::Tensor y, torch::Tensor weight, torch::Tensor bias, torch::Tensor residual,
+                               double eps) {
+  check_cpu_float(y, "y", 2);
+  check_cpu_float(weight, "weight", 1);
+  check_cpu_float(bias, "bias", 1);
+  const int64_t R = y.size(0), C = y.size(1);
+  TORCH_CHECK(C >= 1 && weight.size(0) == C && bias.size(0) == C, "weight and bias must have the rows' width");
+  const bool res = residual.numel() > 0;
+  if (res) {
+    check_cpu_float(residual, "residual", 2);
+    TORCH_CHECK(residual.size(0) == R && residual.size(1) == C, "residual must have y's shape");
+  }
+  float* yp = y.data_ptr<float>();
+  const float *wp = weight.data_ptr<float>(), *bp = bias.data_ptr<float>();
+  const float* rp = res ? residual.data_ptr<float>() : nullptr;
+  const float epsf = float(eps);
+  at::parallel_for(0, R, 256, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      float* __restrict row = yp + i * C;
+      const float m = lane_sum(row, C) / float(C);
+      const float inv = 1.0f / std::sqrt(lane_sq(row, C, m) / float(C) + epsf);
+      if (res) {
+        const float* __restrict r = rp + i * C;
+        for (int64_t c = 0; c < C; ++c) row[c] = relu(r[c] + ((row[c] - m) * inv * wp[c] + bp[c]));
+      } else {
+        for (int64_t c = 0; c < C; ++c) row[c] = relu((row[c] - m) * inv * wp[c] + bp[c]);
+      }
+    }
+  });
+  return y;
+}
+
 void bind_ptnet_kernels(pybind11::module_& m) {
   m.def("serial_window_knn", &serial_window_knn, "serial kNN candidate search (ops.serial_knn)");
   m.def("gather_max", &gather_max, "max over neighbour rows");
   m.def("vector_attention", &vector_attention, "ptnet's grouped vector attention for one cloud");
+  m.def("layer_norm_relu_", &layer_norm_relu_, "relu(residual + LayerNorm(y)) into y");
 }

@@ -31,6 +31,18 @@ from torch import nn
 from lapclip.systems.segmenter import ops
 
 
+def _norm_relu(norm: nn.LayerNorm, y: torch.Tensor, residual: torch.Tensor | None = None, kernels=None):
+    """relu(residual + norm(y)) (relu(norm(y)) without a residual). With the native kernels (inference) in one
+    pass, written into y: callers pass a y of their own making (a layer's fresh output)."""
+    if kernels is None or (torch.is_grad_enabled() and y.requires_grad):
+        return torch.relu(norm(y) if residual is None else residual + norm(y))
+    C = y.shape[-1]
+    flat = y.reshape(-1, C)
+    flat = flat if flat.is_contiguous() else flat.contiguous()
+    res = torch.empty(0) if residual is None else residual.reshape(-1, C).contiguous()
+    return kernels.layer_norm_relu_(flat, norm.weight, norm.bias, res, norm.eps).view(y.shape)
+
+
 class _LinLN(nn.Module):
     """Linear -> LayerNorm -> ReLU (per point; no batch statistics)."""
 
@@ -39,8 +51,8 @@ class _LinLN(nn.Module):
         self.lin = nn.Linear(c_in, c_out, bias=False)
         self.norm = nn.LayerNorm(c_out)
 
-    def forward(self, x):
-        return torch.relu(self.norm(self.lin(x)))
+    def forward(self, x, kernels=None):
+        return _norm_relu(self.norm, self.lin(x), kernels=kernels)
 
 
 class _Graph:
@@ -178,8 +190,8 @@ class _ResBlock(nn.Module):
         self.norm_post = nn.LayerNorm(c)
 
     def forward(self, x, g: _Graph):
-        y = torch.relu(self.norm_attn(self.attn(self.pre(x), g)))
-        return torch.relu(x + self.norm_post(self.post(y)))
+        y = _norm_relu(self.norm_attn, self.attn(self.pre(x, g.kernels), g), kernels=g.kernels)
+        return _norm_relu(self.norm_post, self.post(y), x, g.kernels)
 
 
 class _LocalBlock(nn.Module):
@@ -194,7 +206,7 @@ class _LocalBlock(nn.Module):
 
     def forward(self, x, g: _Graph):
         y = _max_pool_linear(self.lin_x, self.lin_rel, x, g.pos, g.nbr, None, g.scale, g.kernels)
-        return torch.relu(x + self.norm(y))
+        return _norm_relu(self.norm, y, x, g.kernels)
 
 
 class _Down(nn.Module):
@@ -226,7 +238,7 @@ class _Down(nn.Module):
     def pool(self, x, pos, centres, nbr, kernels=None):
         """Features (B, M, c_out) of the centres from x (B, N, c_in) at pos (B, N, 3)."""
         y = _max_pool_linear(self.lin_x, self.lin_rel, x, pos, nbr, centres, self.scale, kernels)
-        return torch.relu(self.norm(y))
+        return _norm_relu(self.norm, y, kernels=kernels)
 
     def forward(self, x, pos, serial: ops.Serialization | None = None):
         """Returns (features, sub-sampled positions, the sub-sampled points' Serialization on pos's grid or None)."""
@@ -240,9 +252,9 @@ class _Up(nn.Module):
         self.mlp_sub = _LinLN(c_in, c_out)
         self.mlp = _LinLN(c_out, c_out)
 
-    def forward(self, x, x_sub, idx, w):
+    def forward(self, x, x_sub, idx, w, kernels=None):
         """x (B, N, c_out) plus x_sub (B, M, c_in) interpolated by (idx, w) (ops.interpolation_weights)."""
-        return self.mlp(x) + ops.interpolate(self.mlp_sub(x_sub), idx, w)
+        return self.mlp(x, kernels) + ops.interpolate(self.mlp_sub(x_sub, kernels), idx, w)
 
 
 @dataclass
@@ -337,7 +349,7 @@ class PointTransformerNet(nn.Module):
     def apply(self, pos: torch.Tensor, s: Structure) -> torch.Tensor:
         """Logits (B, N, num_classes) of normalized positions pos (B, N, 3) on the Structure s (batch B or 1)."""
         kern = self.kernels(pos)
-        x = self.mlp_input(pos)
+        x = self.mlp_input(pos, kern)
         g = _Graph(pos, s.nbrs[0], 0.1, kern)
         x = self.transformer_input(x, g)
         xs, gs = [x], [g]
@@ -350,7 +362,7 @@ class PointTransformerNet(nn.Module):
             gs.append(g)
         x = self.transformer_summit(x, gs[-1])
         for i in (2, 1, 0):
-            x = self.transition_up[i](xs[i], x, *s.interp[i])
+            x = self.transition_up[i](xs[i], x, *s.interp[i], kern)
             x = self.transformers_up[i](x, gs[i])
         return self.mlp_output(x)
 
