@@ -73,6 +73,14 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
   int64_t* out_i = idx.data_ptr<int64_t>();
   float* out_d = dist.data_ptr<float>();
   const float inf = std::numeric_limits<float>::infinity();
+  // The visiting order: each window's middle first, then alternately one place further down and up.
+  std::vector<int64_t> visit;
+  visit.reserve(2 * width);
+  for (int64_t c = 0; c < 2; ++c)
+    for (int64_t s = 0; s < width; ++s) {
+      const int64_t half = (s + 1) / 2, o = width / 2 + (s % 2 == 1 ? -half : half);
+      visit.push_back(c * width + o);
+    }
   at::parallel_for(0, M, 64, [&](int64_t begin, int64_t end) {
     std::vector<float> d(2 * width);
     std::vector<int64_t> pick(k);
@@ -99,14 +107,18 @@ std::vector<torch::Tensor> serial_window_knn(torch::Tensor query, torch::Tensor 
         const int64_t r = cr[a1 + o] - a0;
         if (r >= 0 && r < width) d[width + o] = inf;
       }
-      // The k nearest by insertion into a sorted list (strictly-less shifts: of equal distances the earlier
-      // candidate stays first, as a first-minimum search would choose).
+      // The k smallest by (distance, candidate) -- of equal distances the earlier candidate first, as a
+      // first-minimum search would choose -- by insertion into a sorted list. The candidates are visited from
+      // the middle of each window outwards (where the curve puts the query's nearest), so the list is tight
+      // early and most of the others are turned away by one comparison; the order of the visits does not
+      // change the result, the key is total.
       int64_t filled = 0;
-      for (int64_t j = 0; j < 2 * width; ++j) {
+      for (int64_t t = 0; t < 2 * width; ++t) {
+        const int64_t j = visit[t];
         const float v = d[j];
-        if (filled == k && !(v < best_d[k - 1])) continue;
+        if (filled == k && !(v < best_d[k - 1] || (v == best_d[k - 1] && j < pick[k - 1]))) continue;
         int64_t pos = filled < k ? filled++ : k - 1;
-        while (pos > 0 && best_d[pos - 1] > v) {
+        while (pos > 0 && (best_d[pos - 1] > v || (best_d[pos - 1] == v && pick[pos - 1] > j))) {
           best_d[pos] = best_d[pos - 1];
           pick[pos] = pick[pos - 1];
           --pos;
