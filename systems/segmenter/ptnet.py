@@ -101,9 +101,11 @@ def _max_pool_linear(lin_x: nn.Linear, lin_rel: nn.Linear, x, pos, nbr, centres,
     centres: (B or 1, M) indices into pos of the centres i, or None when every point is its own centre.
     """
     p = nn.functional.linear(pos, lin_rel.weight / scale)
-    y = _gather_max(lin_x(x) + p, nbr, kernels)
     p_i = p if centres is None else ops.index_points(p, centres)
-    return y - p_i + lin_rel.bias
+    if torch.is_grad_enabled():
+        return _gather_max(lin_x(x) + p, nbr, kernels) - p_i + lin_rel.bias
+    # Inference: the same operations in place on the layer's own temporaries.
+    return _gather_max(lin_x(x).add_(p), nbr, kernels).sub_(p_i).add_(lin_rel.bias)
 
 
 class _VectorAttention(nn.Module):
