@@ -1,5 +1,6 @@
-"""Preprocessing's C++ passes (systems/native/cloud_kernels.cpp) against the numpy path they replace: the same
-pre-voxels, the same flying-pixel mask, the same table plane (to rounding), the same preprocessed cloud."""
+"""Preprocessing's and the simulated camera's C++ passes (systems/native/cloud_kernels.cpp) against the numpy path
+they replace: the same pre-voxels, the same flying-pixel mask, the same table plane (to rounding), the same
+preprocessed cloud, the same incidence cosines and back-projected points (bit for bit)."""
 
 import dataclasses
 

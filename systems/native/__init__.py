@@ -1,16 +1,18 @@
 """lapclip's C++ kernels of its hot loops: built once per machine, loaded when built, else the Python path.
 
 - ``ptnet_kernels.cpp``: ptnet's inference on the CPU (the serialized kNN's candidate search, the neighbourhood
-  max-pooling, the grouped vector attention), where a forward pass spends most of its time writing and
-  re-reading (N, K, C) neighbourhood tensors between torch operators (PointTransformerNet.native; training and
-  CUDA use the torch operators, which compute the same function: tests/test_segmenter_native.py);
+  max-pooling, the grouped vector attention, relu(residual + LayerNorm)), where a forward pass spends most of
+  its time writing and re-reading (N, K, C) neighbourhood tensors between torch operators
+  (PointTransformerNet.native; training and CUDA use the torch operators, which compute the same function:
+  tests/test_segmenter_native.py);
 - ``rcm_kernels.cpp``: the planner's batched damped Newton (rcm/fastkin.py solve_poses), whose numpy version
   is one operator at a time over (N, 7, 7) stacks of a few tens of rows (tests/test_rcm_native.py);
 - ``tracker_kernels.cpp``: the RCM controller's 1 kHz tracking step (rcm/controller.py), the plan's reference,
   the kinematics and the QP (solved exactly by an active set; OSQP where that does not settle) in one call
   (tests/test_rcm_native_step.py);
 - ``cloud_kernels.cpp``: preprocessing's passes over the raw capture (pointcloud/preprocess.py: the crop and
-  pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps);
+  pre-voxel grid, the flying-pixel test's neighbour search, the table plane's least-squares steps) and the
+  simulated camera's (pointcloud/noise.py incidence_cosine, camera.py depth_to_points: numpy's values bit for bit);
 - ``geometry_kernels.cpp``: the graph steps of geometry.py (order_along_curve's spanning-tree path,
   gap_components) on one vessel's few hundred points, where scipy.sparse's set-up was most of their time;
 - ``chain_math.h``: the small dense helpers both RCM kernels use (the joint chain, 4 x 4 products, the solve);
