@@ -399,6 +399,8 @@ torch::Tensor vector_attention(torch::Tensor P, torch::Tensor v, torch::Tensor A
 // Per row: the mean, then the (biased, as torch's) variance about it, each summed in 8 float lanes (the loops
 // vectorize; C is a multiple of 8 in ptnet, other widths take one lane), then
 // (y - mean) / sqrt(var + eps) * weight + bias; equal to torch's operators to rounding.
+namespace {
+
 inline float relu(float v) { return v < 0.0f ? 0.0f : v; }  // NaN stays NaN, as torch.relu
 
 inline float lane_sum(const float* x, int64_t n) {
@@ -427,6 +429,8 @@ inline float lane_sq(const float* x, int64_t n, float mean) {
     }
   return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
 }
+
+}  // namespace
 
 torch::Tensor layer_norm_relu_(torch::Tensor y, torch::Tensor weight, torch::Tensor bias, torch::Tensor residual,
                                double eps) {
