@@ -46,9 +46,9 @@ def incidence_cosine(depth: np.ndarray, K: np.ndarray, native: bool = True) -> n
     h, w = depth.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = np.asarray(depth, np.float32)
-    native = _native() if native else None
-    if native is not None:  # the same image bit for bit, in one pass (native/cloud_kernels.cpp)
-        return native.incidence_cosine(z, float(fx), float(fy), float(cx), float(cy))
+    kern = _native() if native else None
+    if kern is not None:  # the same image bit for bit, in one pass (native/cloud_kernels.cpp)
+        return kern.incidence_cosine(z, float(fx), float(fy), float(cx), float(cy))
     u = ((np.arange(w, dtype=np.float32) + 0.5 - cx) / fx)[None, :]  # pixel centres at +0.5
     v = ((np.arange(h, dtype=np.float32) + 0.5 - cy) / fy)[:, None]
     X, Y = u * z, v * z
