@@ -54,20 +54,10 @@ from lapclip.systems.operator.gate_core import (
     step,
 )
 from lapclip.systems.operator.planning import PlanningWorker
+from lapclip.systems.ports import eval_or
 from lapclip.systems.types import ClipRecord, Cloud, ControllerStatus, Localization
 
 log = logging.getLogger(__name__)
-
-
-def _eval_or(port, context, default):
-    """The port's value, or ``default`` where it has none (unconnected): one Eval when connected (every
-    update), HasValue only when that fails."""
-    try:
-        return port.Eval(context)
-    except RuntimeError:
-        if port.HasValue(context):
-            raise
-        return default
 
 
 class OperatorGate(LeafSystem):
@@ -193,10 +183,10 @@ class OperatorGate(LeafSystem):
     def _update(self, context, state):
         s = self._gs(context)
         x = np.asarray(self._state_port.Eval(context), float)
-        loc = _eval_or(self._loc_port, context, None)
+        loc = eval_or(self._loc_port, context, None)
         loc = Localization() if loc is None else loc
-        ctrl = _eval_or(self._ctrl_port, context, None)
-        cloud = _eval_or(self._cloud_port, context, None)
+        ctrl = eval_or(self._ctrl_port, context, None)
+        cloud = eval_or(self._cloud_port, context, None)
         presses, stop = 0, None
         if self.stop is not None:
             presses = len(self.stop.presses())
@@ -205,7 +195,7 @@ class OperatorGate(LeafSystem):
                   if s.pending is not None and stop is None else None)
         inputs = GateInputs(t=context.get_time(), q=x[:7], v=x[7:], localization=loc, controller=ctrl,
                             plan_result=result, cloud=cloud,
-                            tool=_eval_or(self._tool_port, context, None),
+                            tool=eval_or(self._tool_port, context, None),
                             stop=stop)
         new, out = step(s, inputs, self._operator, adjust_fn=self._adjust_fn, execution_timeout_s=self._timeout,
                         tool_check=self._tool_check)

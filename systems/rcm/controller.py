@@ -15,6 +15,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from lapclip.systems.ports import eval_or
 from lapclip.systems.rcm import memory
 from lapclip.systems.rcm.brake import BRAKE_ACCELERATION_FRACTION, brake_step
 from lapclip.systems.rcm.config import ControllerConfig
@@ -368,22 +369,10 @@ class RcmController(LeafSystem):
             discrete_state.get_mutable_vector(self._q_index).set_value(m.q_cmd)
 
     def _plan_value(self, context):
-        # One Eval (the connected case, every step); HasValue only when that fails.
-        try:
-            return self._plan_port.Eval(context)
-        except RuntimeError:
-            if self._plan_port.HasValue(context):
-                raise
-            return None
+        return eval_or(self._plan_port, context, None)
 
     def _hold_value(self, context) -> tuple[bool, str]:
-        try:  # one Eval when connected (every step); unconnected (a controller alone): no STOP
-            hold = self._hold_port.Eval(context)
-        except RuntimeError:
-            if self._hold_port.HasValue(context):
-                raise
-            return False, ""
-        if not hold:
+        if not eval_or(self._hold_port, context, False):  # unconnected (a controller alone): no STOP
             return False, ""
         by = self._hold_by_port.Eval(context) if self._hold_by_port.HasValue(context) else ""
         return True, str(by)
